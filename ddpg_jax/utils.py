@@ -1,0 +1,37 @@
+"""Small process-level helpers called from entry points (scripts, tests), never at import."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def default_cache_dir() -> Path:
+    """Persistent compilation-cache folder: ``$DDPG_JAX_CACHE_DIR`` or ``~/.cache/ddpg_jax/jax``."""
+    return Path(os.environ.get("DDPG_JAX_CACHE_DIR", Path.home() / ".cache" / "ddpg_jax" / "jax"))
+
+
+def enable_compilation_cache(path: str | Path | None = None) -> Path:
+    """Turn on JAX's persistent compilation cache so a second process skips recompiling.
+
+    MJX programs take 10-60 s to compile on a CPU; with the cache a repeat run loads them in
+    seconds. Returns the cache folder.
+    """
+    import jax
+
+    cache = Path(path) if path is not None else default_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return cache
+
+
+def quiet_mjx_import():
+    """Import ``mujoco.mjx`` without its "Failed to import warp" lines on stdout (harmless)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx  # noqa: F401
+    return mjx
