@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ddpg_jax import rotations
 from ddpg_jax.robot import DHParams
 
 
@@ -88,45 +89,22 @@ def condition_number(jacobian):
 
 
 def quaternion_from_matrix(rot):
-    """Unit quaternion (w, x, y, z) with w >= 0 of rotation matrices (..., 3, 3) (Shepperd's method)."""
-    m = rot
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    # Four candidate (unnormalised) quaternions; use the one with the largest pivot for accuracy.
-    cands = jnp.stack(
-        [
-            jnp.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            jnp.stack([m[..., 2, 1] - m[..., 1, 2], 1 + 2 * m[..., 0, 0] - tr, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            jnp.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - tr, m[..., 1, 2] + m[..., 2, 1]], -1),
-            jnp.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + 2 * m[..., 2, 2] - tr], -1),
-        ],
-        axis=-2,
-    )
-    pivots = jnp.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
-    best = jnp.argmax(pivots, axis=-1)
-    quat = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
-    return quat * jnp.where(quat[..., :1] < 0, -1.0, 1.0)
+    """Unit quaternion (w, x, y, z) with w >= 0 of rotation matrices (..., 3, 3)."""
+    return rotations.quaternion_from_matrix(jnp.asarray(rot), jnp)
 
 
 def rotvec_from_matrix(rot):
     """Rotation vector (axis times angle in [0, pi]) of rotation matrices (..., 3, 3)."""
-    quat = quaternion_from_matrix(rot)
-    w, v = quat[..., 0], quat[..., 1:]
-    sin_half = jnp.linalg.norm(v, axis=-1)
-    angle = 2.0 * jnp.arctan2(sin_half, w)
-    # angle / sin(angle / 2), smooth at 0 (limit 2 / w with w -> 1).
-    safe = jnp.where(sin_half > 1e-7, sin_half, 1.0)
-    scale = jnp.where(sin_half > 1e-7, angle / safe, 2.0 / jnp.maximum(w, 1e-12))
-    return v * scale[..., None]
+    return rotations.rotvec_from_matrix(jnp.asarray(rot), jnp)
 
 
 def orientation_error(rot_goal, rot):
     """Orientation error as the rotation vector of ``R_goal R^T`` (base frame), shape (..., 3).
 
-    Its norm is the angle between the two orientations; driving ``rot`` along it by that angle
-    reaches ``rot_goal``.
+    Its norm is the angle between the two orientations; rotating ``rot`` about it by that angle
+    gives ``rot_goal``.
     """
-    return rotvec_from_matrix(rot_goal @ jnp.swapaxes(rot, -1, -2))
+    return rotations.orientation_error(jnp.asarray(rot_goal), jnp.asarray(rot), jnp)
 
 
 class IKResult(NamedTuple):

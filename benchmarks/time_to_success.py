@@ -1,0 +1,118 @@
+"""Wall-clock and transitions to 95% success, from a cold start of the process.
+
+    python benchmarks/time_to_success.py --num-envs 1024 --budget-s 120
+    python benchmarks/time_to_success.py --sweep sweep.json --budget-s 60     # several configs
+
+Trains with the default preset (or the overrides given) and evaluates the deterministic policy
+on the fixed 1000-pair evaluation set (the env issue's semantics) every ``--eval-every`` chunks;
+the clock starts at process start, so compilation is included (pass --cold to use an empty
+compilation cache). Stops at ``--target`` success or after ``--budget-s``. Saves the success-vs-
+wall-clock curve as JSON and PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+T_PROCESS = time.perf_counter()
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float) -> dict:
+    import jax
+
+    from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.evaluation import make_jax_evaluator, summarize
+    from ddpg_jax.train import Trainer, eval_env_config, preset_config
+
+    cfg = preset_config(overrides.pop("preset", "default"), **overrides)
+    trainer = Trainer(cfg)
+    eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
+    evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)
+    state = trainer.init()
+    curve, reached = [], None
+    chunk = 0
+    while chunk < cfg.num_chunks and time.perf_counter() - t_origin < budget_s:
+        state, m = trainer.train_chunk(state)
+        chunk += 1
+        if chunk % eval_every == 0 or chunk == cfg.num_chunks:
+            ev = summarize(jax.device_get(evaluate(state.learner.actor)))
+            point = {
+                "wall_s": time.perf_counter() - t_origin, "chunk": chunk,
+                "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
+                "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
+            }
+            curve.append(point)
+            print(json.dumps(point), flush=True)
+            if ev["success_rate"] >= target and reached is None:
+                reached = point
+                break
+    return {"config": {**overrides, "preset": cfg.preset}, "target": target, "reached": reached, "curve": curve,
+            "best_success": max((p["success_rate"] for p in curve), default=0.0)}
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for r in results:
+        xs = [p["wall_s"] for p in r["curve"]]
+        ys = [p["success_rate"] for p in r["curve"]]
+        ax.plot(xs, ys, marker="o", ms=3, label=r.get("label", json.dumps(r["config"]))[:60])
+    ax.axhline(r["target"], color="gray", ls="--", lw=1)
+    ax.set_xlabel("wall clock from process start [s]")
+    ax.set_ylabel("evaluation success rate")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--num-envs", type=int, default=1024)
+    p.add_argument("--robot", default="ur5e")
+    p.add_argument("--algo", default="ddpg")
+    p.add_argument("--budget-s", type=float, default=180.0)
+    p.add_argument("--target", type=float, default=0.95)
+    p.add_argument("--eval-every", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=1000)
+    p.add_argument("--total-steps", type=int, default=50_000_000)
+    p.add_argument("--sweep", type=Path, default=None, help="JSON list of override dicts, run one after another")
+    p.add_argument("--cold", action="store_true", help="use an empty compilation cache (the honest cold-start figure)")
+    p.add_argument("--out-dir", default="benchmarks/results")
+    args = p.parse_args(argv)
+    from ddpg_jax import utils
+
+    utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
+    from benchmarks._common import device_info, save_results
+
+    base = {"num_envs": args.num_envs, "robot": args.robot, "algo": args.algo, "total_steps": args.total_steps}
+    sweep = json.loads(args.sweep.read_text()) if args.sweep else [{}]
+    results = []
+    for i, extra in enumerate(sweep):
+        t_origin = T_PROCESS if i == 0 else time.perf_counter()
+        label = extra.pop("label", None) if isinstance(extra, dict) else None
+        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin)
+        res["label"] = label or json.dumps(extra)
+        res["clock_includes_process_start"] = i == 0
+        results.append(res)
+        print("RESULT", json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}), flush=True)
+    info = device_info()
+    path = save_results("time_to_success", {"results": results, "cold_cache": args.cold}, args.out_dir, info=info)
+    plot(results, path.with_suffix(".png"))
+    print(f"saved {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

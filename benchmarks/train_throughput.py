@@ -1,0 +1,91 @@
+"""Throughput of the full training loop (env + replay + updates) against the number of envs.
+
+    python benchmarks/train_throughput.py                       # 256 1024 4096 16384 on the GPU
+    python benchmarks/train_throughput.py --num-envs 8 --chunks 2 --chunk-steps 5   # CPU smoke
+
+For each size: the default preset's jitted chunk (``chunk_steps`` env steps with their updates) is
+compiled and run once (compile time reported apart), then timed over ``chunks`` chunks after the
+learning starts (warm-up of random actions excluded). Reports env steps/s, transitions/s and
+updates/s; saves JSON under benchmarks/results/ and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict) -> dict:
+    import jax
+
+    from ddpg_jax.train import Trainer, preset_config
+
+    cfg = preset_config("default", num_envs=num_envs, chunk_steps=chunk_steps, warmup_steps=0,
+                        total_steps=num_envs * chunk_steps * (chunks + 2), **overrides)
+    # Tiny smoke sizes: a batch the first chunk can fill, so updates run from the second chunk on.
+    cfg = dataclasses.replace(cfg, batch_size=min(cfg.batch_size, num_envs * chunk_steps))
+    trainer = Trainer(cfg)
+    state = trainer.init()
+    t0 = time.perf_counter()
+    state, m = trainer.train_chunk(state)  # compile + first chunk (fills batch_size rows first)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    state, m = trainer.train_chunk(state)
+    jax.block_until_ready(m)
+    updates0 = int(m["updates"])
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+        state, m = trainer.train_chunk(state)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    updates = int(m["updates"]) - updates0
+    env_steps = chunks * chunk_steps
+    return {
+        "num_envs": num_envs,
+        "batch_size": cfg.batch_size,
+        "updates_per_step": cfg.updates_per_step,
+        "compile_plus_first_chunk_s": compile_s,
+        "seconds": dt,
+        "env_steps_per_s": env_steps / dt,
+        "transitions_per_s": env_steps * num_envs / dt,
+        "updates_per_s": updates / dt,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
+    p.add_argument("--chunks", type=int, default=3)
+    p.add_argument("--chunk-steps", type=int, default=50)
+    p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    p.add_argument("--out-dir", default="benchmarks/results")
+    args = p.parse_args(argv)
+    from ddpg_jax import utils
+
+    utils.enable_compilation_cache()
+    from benchmarks._common import device_info, markdown_table, save_results
+
+    info = device_info()
+    rows = []
+    for n in args.num_envs:
+        try:
+            row = measure(n, args.chunks, args.chunk_steps, {"backend": args.backend})
+        except Exception as err:  # e.g. out of memory at the largest size: record and go on
+            row = {"num_envs": n, "error": f"{type(err).__name__}: {str(err)[:200]}"}
+        rows.append(row)
+        print(row, flush=True)
+    path = save_results("train_throughput", {"backend": args.backend, "rows": rows}, args.out_dir, info=info)
+    print(f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset)\n")
+    print(markdown_table(rows, [("envs", "num_envs"), ("env steps/s", "env_steps_per_s"), ("transitions/s", "transitions_per_s"),
+                                ("updates/s", "updates_per_s"), ("compile + 1st chunk [s]", "compile_plus_first_chunk_s")]))
+    print(f"saved {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

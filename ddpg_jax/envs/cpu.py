@@ -1,0 +1,407 @@
+"""The reach environment on C MuJoCo, in numpy: the CPU twin of :class:`~ddpg_jax.envs.reach.ReachEnv`.
+
+One arm, stateful, for CPU consumers (the real-time runner, the gymnasium wrapper, evaluation
+without a GPU). It builds the same MJCF as the MJX backend and runs the task code of
+:mod:`ddpg_jax.envs.task` with ``xp=numpy`` in the same order as ``ReachEnv.step``, so for the same
+state it returns the same observation, reward and flags (``tests/test_env_parity.py``). The TCP
+pose comes from MuJoCo's site ``tcp`` (equal to the D-H forward kinematics), its speed from
+``mj_jacSite``. ``step`` is numpy + MuJoCo only (no jax); there is no auto-reset: after
+``terminated or truncated`` the caller calls :meth:`CpuReachEnv.reset`.
+
+Where C MuJoCo and MJX differ (measured in ``tests/test_env_parity.py``): while no servo
+saturates, trajectories agree to ~1e-6 rad over 20 control steps (float32 vs float64). A servo
+whose force is clamped at its effort limit is integrated differently: C MuJoCo's implicitfast
+drops its kv from the implicit damping, MJX keeps it, and trajectories part by ~1e-2 rad over 20
+steps of random actions. With a payload, MJX's first substep of an episode applies the weight
+without its moment (its data starts without kinematics); this env starts from the real pose.
+
+    env = CpuReachEnv(load_robot("ur5e"), ReachConfig(), seed=0)
+    obs = env.reset()
+    obs, reward, terminated, truncated, info = env.step(action)
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from ddpg_jax import mjcf
+from ddpg_jax.envs import task
+from ddpg_jax.envs.reach import ReachEnv, payload_wrench
+from ddpg_jax.envs.task import ReachConfig
+from ddpg_jax.robot import Robot
+
+# C MuJoCo resets an unstable state itself (to qpos0) and counts one of these warnings; the JAX
+# backends see NaN instead. Either way the step is reported as non-finite.
+_BAD_STATE_WARNINGS = (
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+)
+
+
+def _obs_slice(name: str) -> tuple[slice, float]:
+    """Where part ``name`` of the observation lies in :data:`task.OBS_LAYOUT`, and its scale."""
+    start = 0
+    for part, size, scale, _ in task.OBS_LAYOUT:
+        if part == name:
+            return slice(start, start + size), scale
+        start += size
+    raise KeyError(name)
+
+
+_ROT_SLICE, _ROT_SCALE = _obs_slice("tcp_rot_error")
+
+
+def _vector(name: str, value, size: int) -> np.ndarray:
+    """``value`` as a finite float64 vector of ``size`` values; raises ``ValueError`` naming it."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}={value!r} is not a numeric array of shape ({size},)") from err
+    if arr.shape != (size,):
+        raise ValueError(f"{name} has shape {arr.shape}; expected ({size},), got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}={arr.tolist()} has non-finite values")
+    return arr
+
+
+class CpuReachEnv:
+    """Reach (and track) a goal with one arm on C MuJoCo; numpy in, numpy out.
+
+    Attributes: ``model`` / ``data`` (``mujoco.MjModel`` / ``MjData``), ``robot``, ``config``;
+    properties ``q``, ``qdot`` (6,), ``tcp_pos`` (3,), ``tcp_rot`` (3, 3), ``tcp_speed``, ``goal_pos`` (3,),
+    ``goal_rot`` (3, 3), ``prev_action`` (6,) float32, ``t`` (control steps this episode),
+    ``path_end`` (6,), ``phase_rate``,
+    ``payload_mass`` [kg], ``reached`` (success already counted), ``episode_return``.
+    """
+
+    # The metric names are the JAX env's (they depend on the config only).
+    metric_names = ReachEnv.metric_names
+
+    def __init__(self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None):
+        self.robot = robot
+        self.config = config.validate()
+        self.model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)  # forward kinematics of goal configurations
+        self.tcp_site = self.model.site(mjcf.TCP_SITE).id
+        self.tcp_body = int(self.model.site_bodyid[self.tcp_site])
+        self.q_min = np.asarray(robot.q_min, np.float64)
+        self.q_max = np.asarray(robot.q_max, np.float64)
+        self.vel_max = np.asarray(robot.vel_max, np.float64)
+        self.effort_max = np.asarray(robot.effort_max, np.float64)
+        self.reach = float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum())
+        self.rng = np.random.default_rng(seed)
+        self._jacp = np.zeros((3, self.model.nv))
+        # Views into MjData (stable for the data's lifetime).
+        self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl
+        self._xfrc = self.data.xfrc_applied
+        self._warnings = [self.data.warning[w] for w in _BAD_STATE_WARNINGS]
+        self.reset_to(0.5 * (self.q_min + self.q_max), 0.5 * (self.q_min + self.q_max), payload_mass=0.0)
+
+    # ---------------------------------------------------------------- sizes
+    @property
+    def observation_size(self) -> int:
+        return task.OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return task.ACTION_SIZE
+
+    # ---------------------------------------------------------------- state
+    @property
+    def q(self) -> np.ndarray:
+        return self._qpos.copy()
+
+    @property
+    def qdot(self) -> np.ndarray:
+        return self._qvel.copy()
+
+    @property
+    def tcp_pos(self) -> np.ndarray:
+        return self._tcp_pos.copy()
+
+    @property
+    def tcp_rot(self) -> np.ndarray:
+        return self._tcp_rot.copy()
+
+    @property
+    def tcp_speed(self) -> float:
+        """TCP linear speed [m/s]: |J_linear(q) qdot| by ``mj_jacSite``."""
+        return self._tcp_speed
+
+    @property
+    def goal_pos(self) -> np.ndarray:
+        return self._goal_pos.copy()
+
+    @property
+    def goal_rot(self) -> np.ndarray:
+        return self._goal_rot.copy()
+
+    @property
+    def prev_action(self) -> np.ndarray:
+        return self._prev_action.copy()
+
+    @property
+    def t(self) -> int:
+        return self._t
+
+    @property
+    def path_end(self) -> np.ndarray:
+        """Joint configuration of a moving goal at phase 1 (the goal's configuration when fixed)."""
+        return self._path_end.copy()
+
+    @property
+    def phase_rate(self) -> float:
+        """Moving-goal phase advance per control step [rad] (0 for fixed goals)."""
+        return self._phase_rate
+
+    @property
+    def payload_mass(self) -> float:
+        return self._payload_mass
+
+    @property
+    def reached(self) -> bool:
+        return bool(self._reached)
+
+    @property
+    def episode_return(self) -> float:
+        return self._episode_return
+
+    # ---------------------------------------------------------------- kinematics
+    def tcp_pose(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position (3,) and rotation (3, 3) of joint configuration ``q`` (6,), by MuJoCo."""
+        d = self._scratch
+        d.qpos[:] = q
+        mujoco.mj_kinematics(self.model, d)
+        return d.site_xpos[self.tcp_site].copy(), d.site_xmat[self.tcp_site].reshape(3, 3).copy()
+
+    def _update_kinematics(self):
+        """TCP pose and speed of the current ``data.qpos`` / ``qvel`` (kinematics + com positions)."""
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_jacSite(m, d, self._jacp, None, self.tcp_site)
+        self._tcp_pos = d.site_xpos[self.tcp_site].copy()
+        self._tcp_rot = d.site_xmat[self.tcp_site].reshape(3, 3).copy()
+        v = self._jacp @ self._qvel
+        self._tcp_speed = math.sqrt(float(np.dot(v, v)))
+
+    def observation(self) -> np.ndarray:
+        """The (24,) float32 observation of the current state, in :data:`task.OBS_LAYOUT` order."""
+        return task.observe(self.q, self.qdot, self._tcp_pos, self._tcp_rot, self._goal_pos, self._goal_rot, self._prev_action, np)
+
+    # ---------------------------------------------------------------- sampling
+    def sample_start_goal(self, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A random in-limit start configuration and a goal configuration whose TCPs are at least
+        ``min_goal_distance`` apart (the first of ``goal_candidates`` tries that is, else the
+        farthest): the rule of ``ReachEnv.sample_start_goal``, with numpy's RNG."""
+        rng = self.rng if rng is None else rng
+        q0 = rng.uniform(self.q_min, self.q_max)
+        cands = rng.uniform(self.q_min, self.q_max, (self.config.goal_candidates, 6))
+        start_pos, _ = self.tcp_pose(q0)
+        gap = np.array([np.linalg.norm(self.tcp_pose(c)[0] - start_pos) for c in cands])
+        ok = gap >= self.config.min_goal_distance
+        pick = int(np.argmax(ok)) if np.any(ok) else int(np.argmax(gap))
+        return q0, cands[pick]
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, seed: int | np.random.Generator | None = None) -> np.ndarray:
+        """A new episode from a random start and goal; returns the (24,) float32 observation.
+
+        ``seed``: an int re-seeds the env's generator, a ``np.random.Generator`` becomes it, None
+        continues the current one.
+        """
+        if isinstance(seed, np.random.Generator):
+            self.rng = seed
+        elif seed is not None:
+            self.rng = np.random.default_rng(seed)
+        q0, goal_q = self.sample_start_goal(self.rng)
+        return self.reset_to(q0, goal_q)
+
+    def reset_to(self, q0, goal_q, path_end=None, phase_rate=None, payload_mass=None) -> np.ndarray:
+        """A new episode from joint configuration ``q0`` (6,) at rest, goal = TCP pose of ``goal_q`` (6,).
+
+        Moving goals (``goal_mode="moving"``) follow the joint-space path from ``goal_q`` to
+        ``path_end`` (default: uniform in the limits) at ``phase_rate`` rad per control step
+        (default: the JAX env's rule, pi * goal_speed / chord * control_dt). ``payload_mass`` [kg]
+        defaults to uniform in [0, payload_mass_max]. Returns the observation.
+        """
+        cfg = self.config
+        q0 = _vector("q0", q0, 6)
+        goal_q = _vector("goal_q", goal_q, 6)
+        if cfg.goal_mode == "moving":
+            path_end = self.rng.uniform(self.q_min, self.q_max) if path_end is None else _vector("path_end", path_end, 6)
+            if phase_rate is None:
+                chord = np.linalg.norm(self.tcp_pose(path_end)[0] - self.tcp_pose(goal_q)[0])
+                phase_rate = math.pi * cfg.goal_speed / max(chord, 1e-3) * cfg.control_dt
+        else:
+            if path_end is not None or (phase_rate is not None and phase_rate != 0.0):
+                raise ValueError(
+                    f"path_end={path_end!r}, phase_rate={phase_rate!r}: a goal path needs goal_mode='moving' "
+                    f"(this env's goal_mode is {cfg.goal_mode!r})"
+                )
+            path_end, phase_rate = goal_q, 0.0
+        phase_rate = float(phase_rate)
+        if not math.isfinite(phase_rate):
+            raise ValueError(f"phase_rate={phase_rate!r}; it must be finite")
+        if payload_mass is None:
+            payload_mass = float(self.rng.uniform(0.0, cfg.payload_mass_max)) if cfg.payload_mass_max > 0 else 0.0
+        payload_mass = float(payload_mass)
+        if not (math.isfinite(payload_mass) and payload_mass >= 0):
+            raise ValueError(f"payload_mass={payload_mass!r}; it must be a finite mass >= 0 kg")
+
+        self._goal_pos, self._goal_rot = self.tcp_pose(goal_q)
+        self._path_start, self._path_end, self._phase_rate = goal_q, path_end, phase_rate
+        self._prev_action = np.zeros(6, np.float32)
+        self._t = 0
+        self._payload_mass = payload_mass
+        self._episode_return = 0.0
+        self._reached = np.bool_(False)
+
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = q0
+        d.ctrl[:] = q0 if cfg.action_mode == "position" else 0.0
+        mujoco.mj_forward(m, d)
+        self._update_kinematics()
+        return self.observation()
+
+    def set_state(self, q, qdot, prev_action=None, t: int | None = None) -> np.ndarray:
+        """Put the arm at joint angles ``q`` (6,) and velocities ``qdot`` (6,) within the episode
+        (goal, payload and ``reached`` kept); optionally the previous action and step count.
+        Returns the observation."""
+        q, qdot = _vector("q", q, 6), _vector("qdot", qdot, 6)
+        if prev_action is not None:
+            self._prev_action = _vector("prev_action", prev_action, 6).astype(np.float32)
+        if t is not None:
+            if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or t < 0:
+                raise ValueError(f"t={t!r}; it must be an integer >= 0 (control steps taken)")
+            self._t = int(t)
+        self._qpos[:] = q
+        self._qvel[:] = qdot
+        if self.config.action_mode == "position":
+            self._ctrl[:] = q
+        self._update_kinematics()
+        return self.observation()
+
+    def set_goal(self, goal_pos, goal_rot=None) -> np.ndarray:
+        """Set the goal to position ``goal_pos`` (3,) [m] and rotation ``goal_rot`` (3, 3) (default:
+        keep the current one), e.g. for an external goal sequence. With ``goal_mode="moving"`` the
+        episode's path stops: the goal stays where it is set. Returns the observation."""
+        pos = _vector("goal_pos", goal_pos, 3)
+        if goal_rot is None:
+            rot = self._goal_rot
+        else:
+            try:
+                rot = np.asarray(goal_rot, np.float64)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"goal_rot={goal_rot!r} is not a (3, 3) rotation matrix") from err
+            if rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
+                raise ValueError(f"goal_rot={goal_rot!r} is not a finite (3, 3) matrix")
+            if not (np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) and np.linalg.det(rot) > 0):
+                raise ValueError(f"goal_rot={rot.tolist()} is not a rotation matrix (R R^T = I, det R = 1)")
+        self._goal_pos, self._goal_rot = pos.copy(), rot.copy()
+        self._phase_rate = 0.0
+        self._path_end = self._path_start
+        return self.observation()
+
+    # ---------------------------------------------------------------- step
+    def _check_action(self, action) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"action={action!r} is not a numeric array of shape (6,)") from err
+        if a.shape != (task.ACTION_SIZE,):
+            raise ValueError(f"action has shape {a.shape}; expected ({task.ACTION_SIZE},), got {action!r}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action={a.tolist()} has non-finite values")
+        return a
+
+    def step(self, action):
+        """One control step: action rule, ``decimation`` MuJoCo steps, reward and flags, in the
+        order of ``ReachEnv.step``. Returns ``(obs, reward, terminated, truncated, info)``.
+
+        ``info``: ``metrics`` (the JAX env's metric names, floats), ``dist``, ``rot_err``,
+        ``tcp_speed``, ``tcp_pos``, ``goal_pos``, ``is_success``, ``nonfinite``, ``t``.
+        """
+        cfg, m, d = self.config, self.model, self.data
+        action = np.clip(self._check_action(action), -1.0, 1.0)
+        q = self._qpos.copy()
+        self._ctrl[:] = task.control(q, action, self.q_min, self.q_max, self.vel_max, self.effort_max, cfg, np)
+        for w in self._warnings:
+            w.number = 0
+        mass = self._payload_mass
+        for _ in range(cfg.decimation):
+            if mass > 0:
+                payload_wrench(self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np)
+            mujoco.mj_step(m, d)
+        finite = not any(w.number for w in self._warnings)
+        finite = finite and bool(np.all(np.isfinite(self._qpos)) and np.all(np.isfinite(self._qvel)))
+        if not finite:  # back to the last finite joint state, at rest (the episode ends here)
+            self._qpos[:] = q
+            self._qvel[:] = 0.0
+            for w in self._warnings:
+                w.number = 0
+        q1, qd1 = self._qpos.copy(), self._qvel.copy()
+
+        t = self._t + 1
+        if cfg.goal_mode == "moving" and self._phase_rate != 0.0:
+            s = task.moving_goal_phase(np.float64(t), self._phase_rate, np)
+            self._goal_pos, self._goal_rot = self.tcp_pose(self._path_start + (self._path_end - self._path_start) * s)
+        goal_pos, goal_rot = self._goal_pos, self._goal_rot
+
+        self._update_kinematics()
+        tcp_pos, tcp_rot, tcp_speed = self._tcp_pos, self._tcp_rot, self._tcp_speed
+        # The observation does not depend on the outcome; computing it first lets the orientation
+        # error (the costly part, rotvec of R_goal R_tcp^T) be taken from it instead of twice.
+        obs = task.observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, np)
+        dist = math.sqrt(float(np.dot(tcp_pos - goal_pos, tcp_pos - goal_pos)))
+        rot_vec = obs[_ROT_SLICE].astype(np.float64) / _ROT_SCALE
+        rot_err = math.sqrt(float(np.dot(rot_vec, rot_vec)))
+        success_now = np.bool_(task.is_success(dist, rot_err, tcp_speed, cfg, np))
+        first_success = success_now & ~self._reached
+        terminated, truncated, timeout_fail = task.outcome(success_now | self._reached, t, cfg, np)
+        terms = task.reward_terms(
+            dist, rot_err, action, self._prev_action, q1, self.q_min, self.q_max, self.reach,
+            float(first_success), float(timeout_fail), cfg, np,
+        )
+        terms = {k: float(v) for k, v in terms.items()}  # float64 (a float32 term would make the sum float32)
+        reward = sum(terms.values())
+        self._prev_action = action
+        self._t = t
+        self._reached = self._reached | success_now
+
+        # A non-finite physics state ends the episode as terminal with no reward (as in ReachEnv).
+        terminated = bool(terminated) or not finite
+        reward = reward if finite else 0.0
+        truncated = bool(truncated) and not terminated
+        done = terminated or truncated
+        self._episode_return += reward
+
+        metrics = {f"reward/{k}": v for k, v in terms.items()}
+        metrics.update(
+            dist=dist,
+            rot_err=rot_err,
+            tcp_speed=tcp_speed,
+            is_success=float(success_now),
+            nonfinite=float(not finite),
+            episode_done=float(done),
+            episode_return=self._episode_return if done else 0.0,
+            episode_success=float(done and bool(self._reached)),
+        )
+        info = {
+            "metrics": metrics,
+            "dist": dist,
+            "rot_err": rot_err,
+            "tcp_speed": tcp_speed,
+            "tcp_pos": tcp_pos.copy(),
+            "goal_pos": goal_pos.copy(),
+            "is_success": bool(success_now),
+            "nonfinite": not finite,
+            "t": t,
+        }
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,320 @@
+"""The reach environment in JAX: functional ``reset(key)`` / ``step(state, action)``.
+
+Two physics backends share the task code: MJX (the product, vmapped over thousands of arms) and a
+kinematic twin whose joints follow the servo target ideally (for fast CPU tests and tutorials).
+Both compute the TCP from the jnp D-H kinematics, so for the same joint state they return the
+same observation, reward and flags. Functions are unbatched: ``jax.vmap`` them over envs (the
+leading axis of every batched leaf is the env axis, ready to shard over devices).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ddpg_jax import kinematics
+from ddpg_jax.envs import task
+from ddpg_jax.envs.task import ReachConfig
+from ddpg_jax.robot import Robot
+
+GRAVITY = 9.81
+
+
+@struct.dataclass
+class TaskState:
+    """Per-env task variables carried between steps."""
+
+    goal_pos: jax.Array  # (3,) goal TCP position [m]
+    goal_rot: jax.Array  # (3, 3) goal TCP orientation
+    path_start: jax.Array  # (6,) joint configuration of the goal at phase 0
+    path_end: jax.Array  # (6,) joint configuration of the goal at phase 1 (== start for fixed goals)
+    phase_rate: jax.Array  # () moving-goal phase advance per control step [rad]
+    prev_action: jax.Array  # (6,) previous normalised action
+    t: jax.Array  # () int32 control steps taken in this episode
+    payload_mass: jax.Array  # () payload at the flange [kg]
+    key: jax.Array  # PRNG key for the next auto-reset
+    episode_return: jax.Array  # () reward summed over the episode so far
+    reached: jax.Array  # () bool: success already counted this episode
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment (batched: every leaf gains a leading env axis)."""
+
+    physics: Any  # backend physics state: mjx.Data or KinematicPhysicsState
+    task: TaskState
+    obs: jax.Array  # (24,) float32 observation after the step (after auto-reset: the new episode's)
+    reward: jax.Array  # () float32
+    terminated: jax.Array  # () float32, 1 = terminal (do not bootstrap)
+    truncated: jax.Array  # () float32, 1 = time limit without terminal outcome (bootstrap)
+    metrics: dict  # named float32 scalars: reward terms, distance, success, ...
+    info: dict  # "final_obs": (24,) observation before auto-reset (the bootstrap target)
+
+
+@struct.dataclass
+class KinematicPhysicsState:
+    q: jax.Array  # (6,) joint angles [rad]
+    qdot: jax.Array  # (6,) joint velocities [rad/s]
+
+
+class KinematicPhysics:
+    """Ideal servo: the joints reach the target within one control step, qdot = (q' - q) / dt."""
+
+    name = "kinematic"
+
+    def __init__(self, robot: Robot, config: ReachConfig):
+        if config.action_mode != "position":
+            raise ValueError(
+                f"the kinematic backend supports action_mode='position' only, got {config.action_mode!r}; "
+                "use backend='mjx' or 'cpu' for torque control"
+            )
+        self.control_dt = config.control_dt
+
+    def init(self, q0):
+        return KinematicPhysicsState(q=q0, qdot=jnp.zeros_like(q0))
+
+    def step(self, phys, ctrl, payload_mass):
+        del payload_mass  # an ideal servo carries any payload
+        return KinematicPhysicsState(q=ctrl, qdot=(ctrl - phys.q) / self.control_dt)
+
+    def joints(self, phys):
+        return phys.q, phys.qdot
+
+
+class MJXPhysics:
+    """MuJoCo MJX physics of the generated model, ``decimation`` substeps per control step."""
+
+    name = "mjx"
+
+    def __init__(self, robot: Robot, config: ReachConfig):
+        from ddpg_jax import mjcf, utils
+
+        mjx = utils.quiet_mjx_import()
+        self._mjx = mjx
+        self.mj_model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
+        self.model = mjx.put_model(self.mj_model)
+        self.decimation = config.decimation
+        self.position_mode = config.action_mode == "position"
+        self.tcp_site = self.mj_model.site(mjcf.TCP_SITE).id
+        self.tcp_body = int(self.mj_model.site_bodyid[self.tcp_site])
+        self.with_payload = config.payload_mass_max > 0
+
+    def init(self, q0):
+        data = self._mjx.make_data(self.model)
+        ctrl = q0 if self.position_mode else jnp.zeros_like(q0)
+        return data.replace(qpos=q0.astype(data.qpos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
+
+    def step(self, data, ctrl, payload_mass):
+        data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
+
+        def substep(d, _):
+            if self.with_payload:
+                d = d.replace(xfrc_applied=payload_wrench(d.xfrc_applied, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, payload_mass, jnp))
+            return self._mjx.step(self.model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=self.decimation)
+        return data
+
+    def joints(self, data):
+        return data.qpos, data.qvel
+
+
+def payload_wrench(xfrc, flange_pos, link_com, body, mass, xp):
+    """External wrench on the last link equal to a point mass's weight hanging at the flange.
+
+    MuJoCo applies ``xfrc_applied`` at the body's centre of mass, so the weight's moment about it,
+    (flange - com) x F, is added as torque.
+    """
+    force = xp.stack([xp.zeros_like(mass), xp.zeros_like(mass), -GRAVITY * mass])
+    torque = xp.cross(flange_pos - link_com, force)
+    wrench = xp.concatenate([force, torque])
+    if xp is jnp:
+        return xfrc.at[body].set(wrench.astype(xfrc.dtype))
+    xfrc[body] = wrench
+    return xfrc
+
+
+PHYSICS = {"mjx": MJXPhysics, "kinematic": KinematicPhysics}
+
+
+class ReachEnv:
+    """Reach (and track) a goal pose with a six-axis arm; the task of :mod:`ddpg_jax.envs.task`.
+
+    Static things (the robot's arrays, the compiled model) live on the object; the state is an
+    :class:`EnvState` pytree. ``reset`` / ``step`` are pure and unbatched.
+    """
+
+    def __init__(self, robot: Robot, config: ReachConfig = ReachConfig(), backend: str = "mjx", autoreset: bool = True):
+        if backend not in PHYSICS:
+            raise ValueError(f"backend={backend!r}; allowed: {sorted(PHYSICS)} (and 'cpu' via make_env)")
+        self.robot = robot
+        self.config = config.validate()
+        self.backend = backend
+        self.autoreset = autoreset
+        self.physics = PHYSICS[backend](robot, config)
+        f32 = jnp.float32
+        self.q_min = jnp.asarray(robot.q_min, f32)
+        self.q_max = jnp.asarray(robot.q_max, f32)
+        self.vel_max = jnp.asarray(robot.vel_max, f32)
+        self.effort_max = jnp.asarray(robot.effort_max, f32)
+        self.dh = jax.tree.map(lambda x: jnp.asarray(x, f32), robot.dh)
+        self.reach = float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum())
+
+    # ---------------------------------------------------------------- sizes
+    @property
+    def observation_size(self) -> int:
+        return int(jax.eval_shape(self.reset, jax.random.key(0)).obs.shape[-1])
+
+    @property
+    def action_size(self) -> int:
+        return task.ACTION_SIZE
+
+    # ---------------------------------------------------------------- sampling
+    def sample_start_goal(self, key):
+        """A random in-limit start configuration and goal configuration whose TCPs are at least
+        ``min_goal_distance`` apart (the first of ``goal_candidates`` tries that is, else the farthest)."""
+        k_start, k_goal = jax.random.split(key)
+        q0 = jax.random.uniform(k_start, (6,), jnp.float32, self.q_min, self.q_max)
+        cands = jax.random.uniform(k_goal, (self.config.goal_candidates, 6), jnp.float32, self.q_min, self.q_max)
+        start_pos, _ = kinematics.tcp_pose(self.dh, q0)
+        cand_pos, _ = kinematics.tcp_pose(self.dh, cands)
+        gap = jnp.linalg.norm(cand_pos - start_pos, axis=-1)
+        ok = gap >= self.config.min_goal_distance
+        pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(gap))
+        return q0, cands[pick]
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, key) -> EnvState:
+        """A new episode from a random start and goal."""
+        key, k_pair = jax.random.split(key)
+        q0, goal_q = self.sample_start_goal(k_pair)
+        return self.reset_to(key, q0, goal_q)
+
+    def reset_to(self, key, q0, goal_q) -> EnvState:
+        """A new episode from the given start and goal joint configurations (evaluation sets)."""
+        key, k_path, k_payload = jax.random.split(key, 3)
+        q0 = jnp.asarray(q0, jnp.float32)
+        goal_q = jnp.asarray(goal_q, jnp.float32)
+        if self.config.goal_mode == "moving":
+            path_end = jax.random.uniform(k_path, (6,), jnp.float32, self.q_min, self.q_max)
+            chord = jnp.linalg.norm(kinematics.tcp_pose(self.dh, path_end)[0] - kinematics.tcp_pose(self.dh, goal_q)[0])
+            phase_rate = math.pi * self.config.goal_speed / jnp.maximum(chord, 1e-3) * self.config.control_dt
+        else:
+            path_end = goal_q
+            phase_rate = jnp.zeros((), jnp.float32)
+        payload = jax.random.uniform(k_payload, (), jnp.float32, 0.0, self.config.payload_mass_max)
+        goal_pos, goal_rot = kinematics.tcp_pose(self.dh, goal_q)
+        ts = TaskState(
+            goal_pos=goal_pos,
+            goal_rot=goal_rot,
+            path_start=goal_q,
+            path_end=path_end,
+            phase_rate=jnp.asarray(phase_rate, jnp.float32),
+            prev_action=jnp.zeros(6, jnp.float32),
+            t=jnp.zeros((), jnp.int32),
+            payload_mass=payload,
+            key=key,
+            episode_return=jnp.zeros((), jnp.float32),
+            reached=jnp.zeros((), bool),
+        )
+        phys = self.physics.init(q0)
+        q, qdot = self.physics.joints(phys)
+        obs = self._observe(q, qdot, ts)
+        zero = jnp.zeros((), jnp.float32)
+        metrics = {name: zero for name in self.metric_names()}
+        return EnvState(phys, ts, obs, zero, zero, zero, metrics, {"final_obs": obs})
+
+    # ---------------------------------------------------------------- step
+    def _observe(self, q, qdot, ts):
+        tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q)
+        return task.observe(q, qdot, tcp_pos, tcp_rot, ts.goal_pos, ts.goal_rot, ts.prev_action, jnp)
+
+    def metric_names(self) -> list[str]:
+        terms = ["distance", "action_change", "success", "timeout"]
+        if self.config.w_orientation:
+            terms.append("orientation")
+        if self.config.w_joint_range:
+            terms.append("joint_range")
+        return [f"reward/{t}" for t in terms] + [
+            "dist",
+            "rot_err",
+            "tcp_speed",
+            "is_success",
+            "nonfinite",
+            "episode_done",
+            "episode_return",
+            "episode_success",
+        ]
+
+    def step(self, state: EnvState, action) -> EnvState:
+        """One control step: action rule, ``decimation`` physics steps, reward, flags, auto-reset."""
+        cfg = self.config
+        ts = state.task
+        action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        q, _ = self.physics.joints(state.physics)
+        ctrl = task.control(q, action, self.q_min, self.q_max, self.vel_max, self.effort_max, cfg, jnp)
+        phys = self.physics.step(state.physics, ctrl, ts.payload_mass)
+        q1, qd1 = self.physics.joints(phys)
+        finite = jnp.all(jnp.isfinite(q1)) & jnp.all(jnp.isfinite(qd1))
+        q1 = jnp.where(finite, q1, q)
+        qd1 = jnp.where(finite, qd1, 0.0)
+
+        t = ts.t + 1
+        if cfg.goal_mode == "moving":
+            s = task.moving_goal_phase(t.astype(jnp.float32), ts.phase_rate, jnp)
+            goal_q = ts.path_start + (ts.path_end - ts.path_start) * s
+            goal_pos, goal_rot = kinematics.tcp_pose(self.dh, goal_q)
+        else:
+            goal_pos, goal_rot = ts.goal_pos, ts.goal_rot
+
+        tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q1)
+        tcp_speed = jnp.linalg.norm(kinematics.geometric_jacobian(self.dh, q1)[:3] @ qd1)
+        dist = jnp.linalg.norm(tcp_pos - goal_pos)
+        rot_err = jnp.linalg.norm(kinematics.orientation_error(goal_rot, tcp_rot))
+        success_now = task.is_success(dist, rot_err, tcp_speed, cfg, jnp)
+        first_success = success_now & ~ts.reached
+        terminated, truncated, timeout_fail = task.outcome(success_now | ts.reached, t, cfg, jnp)
+        terms = task.reward_terms(
+            dist, rot_err, action, ts.prev_action, q1, self.q_min, self.q_max, self.reach,
+            first_success.astype(jnp.float32), timeout_fail.astype(jnp.float32), cfg, jnp,
+        )
+        reward = sum(terms.values())
+        ts = ts.replace(goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=ts.reached | success_now)
+        obs = task.observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, jnp)
+
+        # A non-finite physics state ends the episode as terminal, with no reward and the last
+        # finite observation; the env alone is reset and the event counted.
+        terminated = jnp.where(finite, terminated, True)
+        reward = jnp.where(finite, reward, 0.0)
+        done = terminated | truncated
+        episode_return = ts.episode_return + reward
+        ts = ts.replace(episode_return=episode_return)
+
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        metrics = {f"reward/{k}": f32(v) for k, v in terms.items()}
+        metrics.update(
+            dist=f32(dist),
+            rot_err=f32(rot_err),
+            tcp_speed=f32(tcp_speed),
+            is_success=f32(success_now),
+            nonfinite=f32(~finite),
+            episode_done=f32(done),
+            episode_return=f32(jnp.where(done, episode_return, 0.0)),
+            episode_success=f32(done & ts.reached),
+        )
+        new = EnvState(phys, ts, obs, f32(reward), f32(terminated), f32(truncated & ~terminated), metrics, {"final_obs": obs})
+        if not self.autoreset:
+            return new
+        key, k_reset = jax.random.split(ts.key)
+        fresh = self.reset(k_reset)
+        new = new.replace(task=new.task.replace(key=key))
+        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        return new.replace(
+            physics=jax.tree.map(pick, fresh.physics, new.physics),
+            task=jax.tree.map(pick, fresh.task, new.task),
+            obs=pick(fresh.obs, obs),
+        )

@@ -1,0 +1,232 @@
+"""The reach task, defined once for every backend.
+
+Everything here is written over an array namespace ``xp`` (``numpy`` or ``jax.numpy``) so the
+MJX env, the kinematic twin and the C MuJoCo twin (and through the export metadata, any CPU
+consumer) compute the same observation, action rule, reward and flags from the same state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from ddpg_jax import rotations
+
+# --------------------------------------------------------------------------------------------
+# Observation: order and scalings, the single definition reused by export and real-time runner.
+# --------------------------------------------------------------------------------------------
+OBS_LAYOUT: tuple[tuple[str, int, float, str], ...] = (
+    ("q", 6, 1.0 / math.pi, "joint angles [rad] / pi"),
+    ("qdot", 6, 1.0 / (2.0 * math.pi), "joint velocities [rad/s] / (2 pi)"),
+    ("tcp_pos_error", 3, 1.0, "TCP position minus goal position [m], base frame"),
+    ("tcp_rot_error", 3, 1.0, "rotation vector of R_goal R_tcp^T [rad], base frame"),
+    ("prev_action", 6, 1.0, "previous normalised action in [-1, 1]"),
+)
+OBS_SIZE = sum(size for _, size, _, _ in OBS_LAYOUT)
+ACTION_SIZE = 6
+ORIENTATION_ERROR_CONVENTION = "rotvec(R_goal @ R_tcp.T): axis * angle, angle in [0, pi], base frame"
+
+ACTION_MODES = ("position", "torque")
+GOAL_MODES = ("fixed", "moving")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReachConfig:
+    """The reach task's settings. Defaults are the document's (sections 2.2-2.3 and 4.2)."""
+
+    physics_dt: float = 1.0 / 240.0
+    """Physics step [s] (the document's 1/240 s)."""
+    decimation: int = 4
+    """Physics steps per control step: the policy runs at 1 / (physics_dt * decimation) = 60 Hz."""
+    horizon: int = 150
+    """Control steps per episode (150 = 2.5 s at 60 Hz)."""
+    action_mode: str = "position"
+    """``"position"``: the servo target becomes clip(q + a * max_step, joint limits), max_step =
+    velocity limit * control period; ``"torque"``: a * effort limit is applied as joint torque."""
+    goal_mode: str = "fixed"
+    """``"fixed"``: one goal per episode; ``"moving"``: the goal moves along a smooth reachable path."""
+    goal_speed: float = 0.1
+    """Moving goals: mean goal speed along the path's chord [m/s]."""
+    min_goal_distance: float = 0.15
+    """Goals are at least this far from the start TCP position [m]."""
+    goal_candidates: int = 16
+    """Random configurations tried per reset to meet ``min_goal_distance`` (the farthest is used if
+    none does; with the shipped arms practically all resets meet it)."""
+    success_radius: float = 0.02
+    """Success: TCP within this distance of the goal [m] ..."""
+    settle_speed: float = 0.05
+    """... and moving slower than this [m/s] ("reached and settled")."""
+    pose_task: bool = False
+    """Success also needs the orientation error under ``orientation_tolerance_deg``."""
+    orientation_tolerance_deg: float = 10.0
+    """Orientation tolerance of the pose variant [deg]."""
+    terminate_on_success: bool = True
+    """Training episodes end on success; evaluation runs the full horizon (set False)."""
+    payload_mass_max: float = 0.0
+    """Random payload at the flange, uniform in [0, payload_mass_max] kg per episode (0 = none).
+    Modelled as the weight of a point mass at the flange (its inertia is neglected)."""
+    w_distance: float = 3.0
+    """Weight of the distance term, reward -= w_distance * dist."""
+    w_action_change: float = 0.05
+    """Weight of the action-change term, reward -= w_action_change * |a - a_prev|."""
+    success_bonus: float = 100.0
+    """Added once, on the step that succeeds."""
+    timeout_penalty: float = 50.0
+    """Subtracted at time-out without success. Non-zero: time-out is terminal (no bootstrap);
+    zero: time-out is a truncation that bootstraps from the kept final observation."""
+    w_orientation: float = 0.0
+    """Weight of the orientation term, reward -= w_orientation * angle(R_goal R_tcp^T)."""
+    w_joint_range: float = 0.0
+    """Weight of the joint-range penalty (the document's 5.3): sum over joints of
+    max(0, |q - mid| / half_range - (1 - joint_range_margin))^2 / joint_range_margin^2."""
+    joint_range_margin: float = 0.1
+    """Fraction of each joint's half range, next to each limit, where the penalty acts."""
+    normalize_terms: bool = False
+    """Normalise terms before weighting: distance / arm reach, action change / (2 sqrt 6),
+    orientation / pi (the document's advice on mixing metres and radians)."""
+
+    @property
+    def control_dt(self) -> float:
+        return self.physics_dt * self.decimation
+
+    def validate(self) -> "ReachConfig":
+        """Raise ``ValueError`` naming the bad field and what is allowed; return self."""
+        checks = [
+            ("physics_dt", self.physics_dt > 0 and math.isfinite(self.physics_dt), "> 0"),
+            ("decimation", isinstance(self.decimation, int) and self.decimation >= 1, "an integer >= 1"),
+            ("horizon", isinstance(self.horizon, int) and self.horizon >= 1, "an integer >= 1"),
+            ("action_mode", self.action_mode in ACTION_MODES, f"one of {list(ACTION_MODES)}"),
+            ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
+            ("goal_speed", self.goal_speed >= 0, ">= 0"),
+            ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
+            ("goal_candidates", isinstance(self.goal_candidates, int) and self.goal_candidates >= 1, "an integer >= 1"),
+            ("success_radius", self.success_radius > 0, "> 0"),
+            ("settle_speed", self.settle_speed > 0, "> 0"),
+            ("orientation_tolerance_deg", 0 < self.orientation_tolerance_deg <= 180, "in (0, 180]"),
+            ("payload_mass_max", self.payload_mass_max >= 0, ">= 0"),
+            ("joint_range_margin", 0 < self.joint_range_margin <= 1, "in (0, 1]"),
+            ("timeout_penalty", self.timeout_penalty >= 0, ">= 0 (a penalty is subtracted)"),
+        ]
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(f"ReachConfig.{name}={getattr(self, name)!r}; allowed: {allowed}")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces of the task, each over the array namespace xp.
+# --------------------------------------------------------------------------------------------
+
+
+def max_step(vel_max, config: ReachConfig):
+    """Largest joint-target increment per control step [rad]: velocity limit * control period."""
+    return vel_max * config.control_dt
+
+
+def servo_target(q, action, q_min, q_max, vel_max, config: ReachConfig, xp):
+    """The document's action rule: clip(q + clip(a, -1, 1) * max_step, joint limits)."""
+    a = xp.clip(action, -1.0, 1.0)
+    return xp.clip(q + a * max_step(vel_max, config), q_min, q_max)
+
+
+def control(q, action, q_min, q_max, vel_max, effort_max, config: ReachConfig, xp):
+    """Actuator command for an action: a position target [rad] or joint torques [N m]."""
+    if config.action_mode == "torque":
+        return xp.clip(action, -1.0, 1.0) * effort_max
+    return servo_target(q, action, q_min, q_max, vel_max, config, xp)
+
+
+def observe(q, qdot, tcp_pos, tcp_rot, goal_pos, goal_rot, prev_action, xp):
+    """The 24-value float32 observation, in :data:`OBS_LAYOUT` order."""
+    parts = {
+        "q": q,
+        "qdot": qdot,
+        "tcp_pos_error": tcp_pos - goal_pos,
+        "tcp_rot_error": rotations.orientation_error(goal_rot, tcp_rot, xp),
+        "prev_action": prev_action,
+    }
+    obs = xp.concatenate([parts[name] * scale for name, _, scale, _ in OBS_LAYOUT], axis=-1)
+    return obs.astype(xp.float32)
+
+
+def joint_range_penalty(q, q_min, q_max, margin, xp):
+    """Zero inside the joint range less ``margin`` of the half range; quadratic to 1 at a limit."""
+    mid, half = 0.5 * (q_min + q_max), 0.5 * (q_max - q_min)
+    excess = xp.maximum(0.0, xp.abs(q - mid) / half - (1.0 - margin)) / margin
+    return xp.sum(excess**2, axis=-1)
+
+
+def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, config: ReachConfig, xp):
+    """Named, weighted reward terms (each already multiplied by its weight); their sum is the reward."""
+    change = xp.linalg.norm(action - prev_action, axis=-1)
+    d, c, o = dist, change, rot_err
+    if config.normalize_terms:
+        d, c, o = dist / reach, change / (2.0 * math.sqrt(ACTION_SIZE)), rot_err / math.pi
+    terms = {
+        "distance": -config.w_distance * d,
+        "action_change": -config.w_action_change * c,
+        "success": config.success_bonus * success,
+        "timeout": -config.timeout_penalty * timeout_fail,
+    }
+    if config.w_orientation:
+        terms["orientation"] = -config.w_orientation * o
+    if config.w_joint_range:
+        terms["joint_range"] = -config.w_joint_range * joint_range_penalty(q, q_min, q_max, config.joint_range_margin, xp)
+    return terms
+
+
+def is_success(dist, rot_err, tcp_speed, config: ReachConfig, xp):
+    """Reached and settled: within ``success_radius``, slower than ``settle_speed`` (and oriented)."""
+    ok = (dist < config.success_radius) & (tcp_speed < config.settle_speed)
+    if config.pose_task:
+        ok = ok & (rot_err < math.radians(config.orientation_tolerance_deg))
+    return ok
+
+
+def outcome(success, t, config: ReachConfig, xp):
+    """(terminated, truncated, timeout_fail) after control step number ``t`` (1-based).
+
+    Success terminates when ``terminate_on_success``. A time-out without success is terminal
+    when ``timeout_penalty`` is non-zero, otherwise a truncation (the learner bootstraps).
+    """
+    timeout = t >= config.horizon
+    ended_by_success = success & config.terminate_on_success
+    timeout_fail = timeout & ~success
+    if config.timeout_penalty > 0:
+        terminated = ended_by_success | timeout_fail
+    else:
+        terminated = ended_by_success
+    truncated = timeout & ~terminated
+    return terminated, truncated, timeout_fail
+
+
+def episode_metrics(dist, rot_err, success_radius: float, xp) -> dict[str, Any]:
+    """Evaluation semantics shared by every evaluator: a fixed horizon with no early stop.
+
+    Args: per-step distance to the goal ``dist`` and orientation error ``rot_err``, (..., T).
+    Returns per episode: ``final_err`` (distance at the last step), ``avg_err`` (mean distance),
+    ``success`` (final_err < success_radius), ``final_rot_err``, ``first_reach_step`` (first step
+    within the radius, T if never) and ``hold_fraction`` (fraction of steps within the radius
+    from the first reach on; 0 if never reached).
+    """
+    horizon = dist.shape[-1]
+    inside = dist < success_radius
+    reached = xp.any(inside, axis=-1)
+    first = xp.where(reached, xp.argmax(inside, axis=-1), horizon)
+    steps = xp.arange(horizon)
+    after = steps >= first[..., None]
+    held = xp.sum(inside & after, axis=-1) / xp.maximum(horizon - first, 1)
+    return {
+        "final_err": dist[..., -1],
+        "avg_err": xp.mean(dist, axis=-1),
+        "success": (dist[..., -1] < success_radius).astype(xp.float32),
+        "final_rot_err": rot_err[..., -1],
+        "first_reach_step": first,
+        "hold_fraction": xp.where(reached, held, 0.0),
+    }
+
+
+def moving_goal_phase(t, phase_rate, xp):
+    """Path parameter in [0, 1] of a moving goal at control step ``t``: 0.5 - 0.5 cos(rate * t)."""
+    return 0.5 - 0.5 * xp.cos(phase_rate * t)

@@ -1,0 +1,141 @@
+"""DDPG and TD3 losses and updates, pure functions over explicit parameters.
+
+DDPG: y = r + gamma (1 - terminated) Q'(s', mu'(s')); critic loss mean (Q(s, a) - y)^2;
+actor loss -mean Q(s, mu(s)); soft target update after every update.
+TD3: target policy smoothing (clipped Gaussian noise on mu'(s')), clipped double Q
+(min of two target critics), the actor and targets updated every ``policy_delay`` critic updates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ddpg_jax.networks import Actor, Critic
+
+ALGOS = ("ddpg", "td3")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Hyper-parameters of the update (the static parts of TrainConfig the learner needs)."""
+
+    algo: str = "ddpg"
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    max_grad_norm: float = 0.0  # 0 = no clipping
+    policy_delay: int = 1
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+
+
+@struct.dataclass
+class LearnerState:
+    actor: Any  # actor params
+    critic: Any  # critic params (num_critics stacked)
+    target_actor: Any
+    target_critic: Any
+    actor_opt: Any
+    critic_opt: Any
+    updates: jax.Array  # () int32 critic updates done
+
+
+def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
+    adam = optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam) if max_grad_norm > 0 else adam
+
+
+class Learner:
+    """Networks, optimisers and the update of DDPG / TD3."""
+
+    def __init__(self, config: LearnerConfig, obs_size: int, action_size: int, hidden=(256, 256), critic_layer_norm: bool = False):
+        if config.algo not in ALGOS:
+            raise ValueError(f"algo={config.algo!r}; allowed: {list(ALGOS)}")
+        self.config = config
+        self.obs_size, self.action_size = obs_size, action_size
+        self.actor = Actor(action_size=action_size, hidden=tuple(hidden))
+        self.critic = Critic(hidden=tuple(hidden), num_critics=2 if config.algo == "td3" else 1, layer_norm=critic_layer_norm)
+        self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
+        self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
+
+    def init(self, key) -> LearnerState:
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_size), jnp.float32)
+        act = jnp.zeros((1, self.action_size), jnp.float32)
+        actor = self.actor.init(k_actor, obs)["params"]
+        critic = self.critic.init(k_critic, obs, act)["params"]
+        return LearnerState(
+            actor=actor,
+            critic=critic,
+            target_actor=actor,
+            target_critic=critic,
+            actor_opt=self.actor_tx.init(actor),
+            critic_opt=self.critic_tx.init(critic),
+            updates=jnp.zeros((), jnp.int32),
+        )
+
+    # ------------------------------------------------------------------ pieces
+    def policy(self, actor_params, obs):
+        return self.actor.apply({"params": actor_params}, obs)
+
+    def q_values(self, critic_params, obs, action):
+        """(num_critics, batch) Q-values."""
+        return self.critic.apply({"params": critic_params}, obs, action)
+
+    def td_target(self, state: LearnerState, batch, key):
+        """Bootstrap target y, shape (batch,)."""
+        cfg = self.config
+        next_action = self.policy(state.target_actor, batch["next_obs"])
+        if cfg.algo == "td3":
+            noise = jnp.clip(cfg.target_noise * jax.random.normal(key, next_action.shape), -cfg.target_noise_clip, cfg.target_noise_clip)
+            next_action = jnp.clip(next_action + noise, -1.0, 1.0)
+        next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action), axis=0)
+        return batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * next_q
+
+    def critic_loss(self, critic_params, target, batch):
+        q = self.q_values(critic_params, batch["obs"], batch["action"])
+        loss = jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0))
+        return loss, q[0]
+
+    def actor_loss(self, actor_params, critic_params, obs):
+        q = self.q_values(critic_params, obs, self.policy(actor_params, obs))
+        return -jnp.mean(q[0])
+
+    # ------------------------------------------------------------------ update
+    def update(self, state: LearnerState, batch, key):
+        """One critic update, and an actor + target update every ``policy_delay`` critic updates."""
+        cfg = self.config
+        target = jax.lax.stop_gradient(self.td_target(state, batch, key))
+        (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch)
+        c_updates, critic_opt = self.critic_tx.update(c_grads, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, c_updates)
+        updates = state.updates + 1
+
+        def actor_step(_):
+            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"])
+            a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
+            actor = optax.apply_updates(state.actor, a_updates)
+            return actor, actor_opt, a_loss, soft_update(state.target_actor, actor, cfg.tau), soft_update(state.target_critic, critic, cfg.tau)
+
+        def skip(_):
+            return state.actor, state.actor_opt, jnp.nan, state.target_actor, state.target_critic
+
+        if cfg.policy_delay == 1:
+            actor, actor_opt, a_loss, t_actor, t_critic = actor_step(None)
+        else:
+            actor, actor_opt, a_loss, t_actor, t_critic = jax.lax.cond(updates % cfg.policy_delay == 0, actor_step, skip, None)
+        new = LearnerState(actor, critic, t_actor, t_critic, actor_opt, critic_opt, updates)
+        metrics = {"critic_loss": c_loss, "actor_loss": jnp.asarray(a_loss, jnp.float32), "q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+        return new, metrics
+
+
+def soft_update(target, online, tau: float):
+    """theta' <- tau theta + (1 - tau) theta'."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)

@@ -1,0 +1,68 @@
+"""Actor and critic networks (Flax linen), the document's architecture by default.
+
+Actor: Linear(obs, 256)-ReLU-Linear(256, 256)-ReLU-Linear(256, 6)-Tanh, times ``max_action``.
+Critic: concat(obs, action) -> 256 -> 256 -> 1 with ReLU; ``num_critics`` independent copies
+(2 for TD3's clipped double Q) evaluated in one vmapped call; optionally LayerNorm before each
+ReLU (the critic only: the exported actor keeps the document's layout).
+
+Parameter layout (the export reads it): actor params ``{"Dense_0": {"kernel": (in, out),
+"bias": (out,)}, "Dense_1": ..., "Dense_<depth>": ...}``; ``max_action`` is a constructor
+argument, not a parameter.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+
+class Actor(nn.Module):
+    """Deterministic policy obs -> action in [-max_action, max_action]."""
+
+    action_size: int = 6
+    hidden: Sequence[int] = (256, 256)
+    max_action: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return jnp.tanh(nn.Dense(self.action_size)(x)) * self.max_action
+
+
+class Critic(nn.Module):
+    """Q(obs, action) of ``num_critics`` independent critics, output shape (num_critics, ...)."""
+
+    hidden: Sequence[int] = (256, 256)
+    num_critics: int = 1
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs, action):
+        q_net = nn.vmap(
+            _QNetwork,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return q_net(hidden=tuple(self.hidden), layer_norm=self.layer_norm)(obs, action)
+
+
+class _QNetwork(nn.Module):
+    hidden: Sequence[int]
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], axis=-1)
+        for width in self.hidden:
+            x = nn.Dense(width)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return nn.Dense(1)(x)[..., 0]

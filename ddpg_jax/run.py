@@ -1,0 +1,340 @@
+"""The training run around the jitted trainer: run directory, logging, evaluation, checkpoints.
+
+Run directory layout::
+
+    RUN_DIR/config.json       TrainConfig, task config, robot table, run id, versions
+    RUN_DIR/metrics.jsonl     one row per chunk (transitions, losses, return, success, rates)
+    RUN_DIR/tb/               TensorBoard events of the same rows
+    RUN_DIR/checkpoints/N/    orbax: the whole TrainingState ("state") and the actor ("actor")
+    RUN_DIR/plots/*.png       training curves (reward, critic loss, actor loss, success rate)
+    RUN_DIR/eval.json         the final evaluation
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from ddpg_jax import checkpoint, evaluation
+from ddpg_jax.train import TrainConfig, Trainer, eval_env_config, update_to_data_ratio
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+EVAL_FILE = "eval.json"
+
+
+class RunDirError(ValueError):
+    """The run directory cannot be used as asked; the message says how to proceed."""
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (np.floating, np.integer)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def config_from_json(data: dict) -> TrainConfig:
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    values = {k: v for k, v in data.items() if k in fields}
+    if "hidden" in values:
+        values["hidden"] = tuple(values["hidden"])
+    return TrainConfig(**values)
+
+
+def read_run_config(run_dir: Path) -> dict:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise RunDirError(f"{run_dir} is not a training run directory: no {CONFIG_FILE}")
+    return json.loads(path.read_text())
+
+
+def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool) -> tuple[TrainConfig, bool]:
+    """Check the run directory before anything is compiled; returns (config to use, resuming)."""
+    run_dir = Path(run_dir)
+    has_run = (run_dir / CONFIG_FILE).is_file()
+    if resume:
+        if not has_run:
+            raise RunDirError(f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one")
+        saved = config_from_json(read_run_config(run_dir)["train"])
+        if checkpoint.latest_step(run_dir) is None:
+            raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")
+        if config.total_steps > saved.total_steps:
+            saved = dataclasses.replace(saved, total_steps=config.total_steps)
+        return saved, True
+    if has_run and not overwrite:
+        raise RunDirError(
+            f"{run_dir} already holds a run ({CONFIG_FILE} exists): pass --resume to continue it, "
+            "--overwrite to replace it, or choose another --out"
+        )
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"--out {run_dir} exists and is not a directory")
+    return config, False
+
+
+class Logger:
+    """metrics.jsonl + TensorBoard (+ the rows kept in memory for plots)."""
+
+    def __init__(self, run_dir: Path, resume: bool):
+        self.path = Path(run_dir) / METRICS_FILE
+        self.rows: list[dict] = []
+        if resume and self.path.is_file():
+            self.rows = [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+        elif self.path.exists():
+            self.path.unlink()
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
+        except Exception:  # TensorBoard is optional at run time
+            self.tb = None
+
+    def log(self, row: dict):
+        row = _jsonable(row)
+        self.rows.append(row)
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            step = row["transitions"]
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and v is not None and k != "transitions":
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None) -> dict:
+    """Evaluate the actor on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin."""
+    backend = backend or trainer.config.backend
+    env_cfg = eval_env_config(trainer.env_config)
+    from ddpg_jax.envs.reach import ReachEnv
+
+    if backend == "cpu":
+        probe = ReachEnv(trainer.env.robot, env_cfg, backend="kinematic", autoreset=False)
+        _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
+        policy = jax.jit(trainer.learner.policy)
+        per_episode = evaluation.evaluate_cpu(trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q))
+    else:
+        env = ReachEnv(trainer.env.robot, env_cfg, backend=backend, autoreset=False)
+        evaluate = evaluation.make_jax_evaluator(env, trainer.learner.policy, num_episodes, seed)
+        per_episode = jax.device_get(evaluate(actor_params))
+    summary = evaluation.summarize(per_episode)
+    summary["backend"] = backend
+    summary["seed"] = seed
+    return summary
+
+
+class _StopFlag:
+    """First Ctrl-C: finish the chunk, checkpoint, exit cleanly. Second: interrupt at once."""
+
+    def __init__(self):
+        self.stop = False
+        self._previous = None
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.stop:
+                raise KeyboardInterrupt
+            self.stop = True
+
+        try:
+            self._previous = signal.signal(signal.SIGINT, handler)
+        except ValueError:  # not the main thread
+            self._previous = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def run(
+    config: TrainConfig,
+    out: Path,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    on_chunk: Callable[[dict], None] | None = None,
+    max_chunks: int | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped"}.
+
+    ``max_chunks`` stops early after that many chunks of this call (with a checkpoint), which a
+    resume then continues exactly.
+    """
+    out = Path(out)
+    config = config.validate()
+    config, resuming = prepare_run_dir(out, config, resume, overwrite)
+    trainer = Trainer(config)  # builds env and networks; nothing compiled yet
+    out.mkdir(parents=True, exist_ok=True)
+
+    abstract = jax.eval_shape(trainer.init)
+    if resuming:
+        state, step = checkpoint.restore(out, "state", abstract)
+        meta = read_run_config(out)
+        chunk = int(step)
+    else:
+        state, chunk = trainer.init(), 0
+        meta = {
+            "run_id": uuid.uuid4().hex[:12],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "train": dataclasses.asdict(config),
+            "env": dataclasses.asdict(trainer.env_config),
+            "robot": trainer.env.robot.to_table(),
+            "versions": {"jax": jax.__version__},
+        }
+    meta["train"] = dataclasses.asdict(config)
+    (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
+    logger = Logger(out, resuming)
+
+    transitions_per_chunk = config.chunk_steps * config.num_envs
+    start_chunk, last_saved = chunk, chunk
+    stopped = False
+    t_start = time.perf_counter()
+    first_chunk_s = None
+    bar = _Progress(config, enabled=progress, start=chunk)
+    with _StopFlag() as flag, bar:
+        while chunk < config.num_chunks:
+            t0 = time.perf_counter()
+            state, metrics = trainer.train_chunk(state)
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            if first_chunk_s is None:
+                first_chunk_s = dt
+            chunk += 1
+            transitions = chunk * transitions_per_chunk
+            row = {k: float(v) for k, v in metrics.items()}
+            row.update(
+                chunk=chunk,
+                env_steps=chunk * config.chunk_steps,
+                transitions=transitions,
+                wall_s=time.perf_counter() - t_start,
+                env_steps_per_s=config.chunk_steps / dt,
+                transitions_per_s=transitions_per_chunk / dt,
+                utd=update_to_data_ratio(int(metrics["updates"]), config.batch_size, transitions),
+            )
+            if config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
+                ev = final_evaluation(trainer, state.learner.actor, min(config.eval_episodes, 256), config.eval_seed)
+                row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
+            logger.log(row)
+            bar.update(row)
+            if on_chunk is not None:
+                on_chunk(row)
+            done_here = max_chunks is not None and chunk - start_chunk >= max_chunks
+            if flag.stop or done_here or (config.checkpoint_every and chunk % config.checkpoint_every == 0):
+                checkpoint.save(out, chunk, state, state.learner.actor)
+                last_saved = chunk
+            if flag.stop or done_here:
+                stopped = True
+                break
+    if last_saved != chunk:
+        checkpoint.save(out, chunk, state, state.learner.actor)
+    logger.close()
+
+    result: dict[str, Any] = {"config": config, "state": state, "rows": logger.rows, "stopped": stopped, "run_dir": out}
+    plot_curves(out, logger.rows)
+    if not stopped:
+        t_eval = time.perf_counter()
+        ev = final_evaluation(trainer, state.learner.actor, config.eval_episodes, config.eval_seed)
+        ev["eval_s"] = time.perf_counter() - t_eval
+        ev.update(
+            run_id=meta["run_id"],
+            transitions=chunk * transitions_per_chunk,
+            updates=int(jax.device_get(state.learner.updates)),
+            train_wall_s=time.perf_counter() - t_start,
+            first_chunk_s=first_chunk_s,
+        )
+        (out / EVAL_FILE).write_text(json.dumps(_jsonable(ev), indent=2))
+        result["eval"] = ev
+    return result
+
+
+def plot_curves(out: Path, rows: list[dict]) -> Path | None:
+    if not rows:
+        return None
+    from ddpg_jax import plots
+
+    (out / "plots").mkdir(exist_ok=True)
+    return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")
+
+
+class _Progress:
+    """A rich progress bar with transitions/s, episode return, success rate and losses."""
+
+    def __init__(self, config: TrainConfig, enabled: bool, start: int):
+        self.enabled = enabled
+        self.total = config.num_chunks
+        self.start = start
+        self.progress = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.progress = Progress(
+                TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
+                TextColumn("{task.fields[stats]}"),
+            )
+            self.progress.__enter__()
+            self.task = self.progress.add_task("train", total=self.total, completed=self.start, stats="compiling...")
+        return self
+
+    def update(self, row: dict):
+        if self.progress is None:
+            return
+        def f(v, fmt):
+            return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+        stats = (
+            f"{f(row['transitions_per_s'], ',.0f')} trans/s | return {f(row.get('episode_return'), '.1f')} | "
+            f"success {f(row.get('success_rate'), '.0%')} | critic {f(row.get('critic_loss'), '.3g')} | actor {f(row.get('actor_loss'), '.3g')}"
+        )
+        self.progress.update(self.task, completed=row["chunk"], stats=stats)
+
+    def __exit__(self, *exc):
+        if self.progress is not None:
+            self.progress.__exit__(*exc)
+
+
+def load_trainer_config(run_dir: Path) -> TrainConfig:
+    """The TrainConfig a run directory was trained with."""
+    return config_from_json(read_run_config(run_dir)["train"])
+
+
+def load_actor_params(run_dir: Path, step: int | None = None):
+    """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's device."""
+    from ddpg_jax.learner import Learner, LearnerConfig
+    from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
+
+    config = load_trainer_config(run_dir)
+    learner = Learner(LearnerConfig(algo=config.algo), OBS_SIZE, ACTION_SIZE, config.hidden)
+    abstract = jax.eval_shape(lambda k: learner.init(k).actor, jax.random.PRNGKey(0))
+    params, step = checkpoint.restore(Path(run_dir), "actor", abstract, step)
+    return params, config, step
+
+
+def load_policy(run_dir: Path, step: int | None = None) -> Callable:
+    """A jitted ``obs (..., 24) -> action (..., 6)`` in [-1, 1] from a run's checkpoint."""
+    from ddpg_jax.networks import Actor
+    from ddpg_jax.envs.task import ACTION_SIZE
+
+    params, config, _ = load_actor_params(run_dir, step)
+    actor = Actor(action_size=ACTION_SIZE, hidden=tuple(config.hidden))
+    return jax.jit(lambda obs: actor.apply({"params": params}, obs))

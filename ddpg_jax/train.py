@@ -1,0 +1,370 @@
+"""The trainer: jitted DDPG / TD3 over thousands of vectorised arms, one ``TrainingState`` carry.
+
+Units used everywhere: one *env step* is one vectorised step of all ``num_envs`` environments,
+i.e. ``num_envs`` transitions; ``total_steps`` counts transitions; ``updates_per_step`` is
+critic updates per env step; the update-to-data ratio is updates * batch_size / transitions.
+
+``make_trainer(config)`` builds the pieces; ``Trainer.init(seed)`` gives the initial state and
+``Trainer.train_chunk(state)`` runs ``chunk_steps`` env steps with their updates as one jitted
+``lax.scan`` (the state is donated). The Python loop in :func:`run` only logs, evaluates and
+checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ddpg_jax import replay
+from ddpg_jax.envs import make_config, make_env
+from ddpg_jax.envs import task as task_lib
+from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
+
+PRESETS = ("default", "document")
+NOISE_TYPES = ("gaussian", "ou")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run needs; ``--help`` shows every field. Counts are integers."""
+
+    robot: str = "ur5e"
+    """Shipped robot name (see robots/) or the path of your own D-H table (.toml)."""
+    task: str = "reach"
+    """Task: reach (fixed goal), track (moving goal) or pose (position and orientation)."""
+    backend: str = "mjx"
+    """Physics: mjx (the product) or kinematic (ideal servo, fast on a CPU)."""
+    timeout_penalty: float = 0.0
+    """The task's time-out penalty. The document's 50 makes the time-out a terminal outcome the
+    observation cannot predict (time is not observed), which swamps the critic's loss; 0 makes
+    it a truncation that bootstraps (the default preset). --preset document uses 50."""
+    algo: str = "ddpg"
+    """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
+    preset: str = "default"
+    """default (tuned for thousands of envs) or document (the source document's table)."""
+    seed: int = 0
+    """Seed of everything random in the run."""
+    num_envs: int = 8
+    """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
+    total_steps: int = 40_000
+    """Training length in transitions (env steps x num_envs)."""
+    batch_size: int = 1024
+    """Minibatch size of each update."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (rounded down to whole env steps)."""
+    gamma: float = 0.97
+    """Discount factor, in (0, 1)."""
+    tau: float = 0.05
+    """Soft target update rate, in (0, 1]."""
+    actor_lr: float = 3e-4
+    """Actor Adam learning rate."""
+    critic_lr: float = 3e-4
+    """Critic Adam learning rate."""
+    max_grad_norm: float = 10.0
+    """Global gradient-norm clip (0 = off)."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this before they enter the replay buffer (the env's reward and
+    every logged return stay in the task's units); the document warns that large returns
+    destabilise the critic."""
+    updates_per_step: float = 2.0
+    """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps)."""
+    policy_delay: int = 1
+    """Critic updates per actor (and target) update."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of actor and critic (the document's 256 x 2)."""
+    critic_layer_norm: bool = False
+    """LayerNorm before each critic ReLU (the actor, which is exported, keeps the document's layout)."""
+    noise_type: str = "gaussian"
+    """Exploration noise: gaussian or ou (Ornstein-Uhlenbeck)."""
+    noise_start: float = 0.3
+    """Exploration noise std at the start (actions are in [-1, 1])."""
+    noise_end: float = 0.04
+    """Exploration noise std at the end of the decay (the document: below 0.05 late in training)."""
+    noise_decay_fraction: float = 0.7
+    """Fraction of total_steps over which the std decays linearly from start to end."""
+    per_env_noise: bool = True
+    """Scale each env's noise by its own factor, uniform in [per_env_noise_min, 1], redrawn per episode."""
+    per_env_noise_min: float = 0.1
+    """Smallest per-env noise factor."""
+    ou_theta: float = 0.15
+    """OU mean reversion per step (noise_type=ou); the std schedule sets its sigma."""
+    target_noise: float = 0.2
+    """TD3 target policy smoothing noise std."""
+    target_noise_clip: float = 0.5
+    """TD3 target policy smoothing noise clip."""
+    warmup_steps: int = 8192
+    """Transitions of uniform random actions before learning starts."""
+    chunk_steps: int = 50
+    """Env steps per jitted chunk (one progress/log row per chunk)."""
+    eval_episodes: int = 1000
+    """Start/goal pairs of the final evaluation (exploration off, fixed horizon)."""
+    eval_seed: int = 12345
+    """Seed of the evaluation set (the same pairs for every run)."""
+    eval_every: int = 0
+    """Evaluate every this many chunks during training (0 = only at the end)."""
+    checkpoint_every: int = 20
+    """Save a checkpoint every this many chunks (and at the end and on Ctrl-C)."""
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def env_steps(self) -> int:
+        return max(1, math.ceil(self.total_steps / self.num_envs))
+
+    @property
+    def num_chunks(self) -> int:
+        return max(1, math.ceil(self.env_steps / self.chunk_steps))
+
+    @property
+    def update_every(self) -> int:
+        return 1 if self.updates_per_step >= 1 else int(round(1.0 / self.updates_per_step))
+
+    @property
+    def updates_per_event(self) -> int:
+        return int(round(self.updates_per_step)) if self.updates_per_step >= 1 else 1
+
+    def learner_config(self) -> LearnerConfig:
+        return LearnerConfig(
+            algo=self.algo, gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
+            max_grad_norm=self.max_grad_norm, policy_delay=self.policy_delay,
+            target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
+        )
+
+    def validate(self) -> "TrainConfig":
+        """Refuse bad input before anything is compiled; the message says what is allowed."""
+        from ddpg_jax.envs import BACKENDS, TASKS
+
+        def bad(field, allowed):
+            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+
+        if self.algo not in ALGOS:
+            bad("algo", f"one of {list(ALGOS)}")
+        if self.preset not in PRESETS:
+            bad("preset", f"one of {list(PRESETS)}")
+        if self.task not in TASKS:
+            bad("task", f"one of {sorted(TASKS)}")
+        if self.backend not in BACKENDS or self.backend == "cpu":
+            bad("backend", "mjx or kinematic (the C MuJoCo backend is for evaluation and real time)")
+        if self.noise_type not in NOISE_TYPES:
+            bad("noise_type", f"one of {list(NOISE_TYPES)}")
+        for field in ("num_envs", "total_steps", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay"):
+            value = getattr(self, field)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                bad(field, "a positive integer")
+        for field in ("warmup_steps", "eval_every", "checkpoint_every"):
+            value = getattr(self, field)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                bad(field, "an integer >= 0")
+        if self.batch_size > self.buffer_size:
+            bad("batch_size", f"at most --buffer-size ({self.buffer_size})")
+        if self.buffer_size < self.num_envs:
+            bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
+        if not self.timeout_penalty >= 0:
+            bad("timeout_penalty", "a number >= 0")
+        if not 0.0 < self.gamma < 1.0:
+            bad("gamma", "a number in (0, 1)")
+        if not 0.0 < self.tau <= 1.0:
+            bad("tau", "a number in (0, 1]")
+        for field in ("actor_lr", "critic_lr", "reward_scale"):
+            if not getattr(self, field) > 0:
+                bad(field, "a positive number")
+        if self.max_grad_norm < 0:
+            bad("max_grad_norm", "a number >= 0 (0 = no clipping)")
+        ups = self.updates_per_step
+        if not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6):
+            bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25")
+        if not (0 <= self.noise_end <= self.noise_start):
+            bad("noise_end", f"in [0, --noise-start ({self.noise_start})]")
+        if not 0 < self.noise_decay_fraction <= 1:
+            bad("noise_decay_fraction", "in (0, 1]")
+        if not 0 <= self.per_env_noise_min <= 1:
+            bad("per_env_noise_min", "in [0, 1]")
+        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+            bad("hidden", "one or more positive layer widths")
+        return self
+
+
+def preset_config(preset: str = "default", **overrides) -> TrainConfig:
+    """The preset's config with overrides (``--preset document`` is the document's table)."""
+    if preset not in PRESETS:
+        raise ValueError(f"--preset={preset!r} is not allowed: one of {list(PRESETS)}")
+    base = TrainConfig(preset=preset)
+    if preset == "document":
+        base = dataclasses.replace(
+            base,
+            actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.005, batch_size=256, buffer_size=1_000_000,
+            noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
+            max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0,
+        )
+    return dataclasses.replace(base, **overrides)
+
+
+@struct.dataclass
+class TrainingState:
+    """The whole training run as one pytree: the carry of the jitted loop and what a checkpoint holds."""
+
+    learner: LearnerState
+    buffer: replay.ReplayBuffer
+    env: Any  # batched EnvState
+    noise: jax.Array  # (num_envs, action_size) OU noise state
+    noise_scale: jax.Array  # (num_envs,) per-env noise factors
+    key: jax.Array  # uint32[2] PRNG key
+    env_steps: jax.Array  # () int32 env steps taken
+
+
+CHUNK_METRICS = (
+    "reward", "dist", "episodes", "episode_return", "success_rate", "nonfinite", "critic_loss", "actor_loss",
+    "q_mean", "noise_std", "updates",
+)
+
+
+class Trainer:
+    """The compiled pieces of a run: env, learner, ``init`` and the jitted ``train_chunk``."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config.validate()
+        self.env_config = make_config(config.task, timeout_penalty=config.timeout_penalty)
+        self.env = make_env_for(config, self.env_config)
+        self.learner = Learner(config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm)
+        self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
+
+    # ------------------------------------------------------------------ init
+    def init(self, seed: int | None = None) -> TrainingState:
+        cfg = self.config
+        key = jax.random.PRNGKey(cfg.seed if seed is None else seed)
+        key, k_learner, k_env, k_scale = jax.random.split(key, 4)
+        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        state = TrainingState(
+            learner=self.learner.init(k_learner),
+            buffer=replay.init(cfg.buffer_size, cfg.num_envs, self.env.observation_size, self.env.action_size),
+            env=env_state,
+            noise=jnp.zeros((cfg.num_envs, self.env.action_size), jnp.float32),
+            noise_scale=self._draw_scales(k_scale),
+            key=key,
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+        # Every leaf its own buffer: targets start equal to the online params, and the state is donated.
+        return jax.tree.map(lambda x: jnp.array(x, copy=True), state)
+
+    def _draw_scales(self, key):
+        cfg = self.config
+        if not cfg.per_env_noise:
+            return jnp.ones((cfg.num_envs,), jnp.float32)
+        return jax.random.uniform(key, (cfg.num_envs,), jnp.float32, cfg.per_env_noise_min, 1.0)
+
+    # ------------------------------------------------------------------ schedule
+    def noise_std(self, env_steps):
+        """Exploration std after ``env_steps``: linear from noise_start to noise_end, then flat."""
+        cfg = self.config
+        decay_steps = max(1.0, cfg.noise_decay_fraction * cfg.env_steps)
+        frac = jnp.clip(env_steps.astype(jnp.float32) / decay_steps, 0.0, 1.0)
+        return cfg.noise_start + (cfg.noise_end - cfg.noise_start) * frac
+
+    # ------------------------------------------------------------------ one env step
+    def _env_step(self, ts: TrainingState, _):
+        cfg = self.config
+        key, k_noise, k_warm, k_scale, k_update = jax.random.split(ts.key, 5)
+        obs = ts.env.obs
+        std = self.noise_std(ts.env_steps)
+        eps = jax.random.normal(k_noise, ts.noise.shape)
+        if cfg.noise_type == "ou":
+            noise = ts.noise - cfg.ou_theta * ts.noise + std * eps
+        else:
+            noise = std * eps
+        action = self.learner.policy(ts.learner.actor, obs) + noise * ts.noise_scale[:, None]
+        warm = ts.env_steps * cfg.num_envs < cfg.warmup_steps
+        random_action = jax.random.uniform(k_warm, action.shape, jnp.float32, -1.0, 1.0)
+        action = jnp.clip(jnp.where(warm, random_action, action), -1.0, 1.0)
+
+        env_state = jax.vmap(self.env.step)(ts.env, action)
+        done = (env_state.terminated + env_state.truncated) > 0
+        buffer = replay.insert(ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated)
+        noise = jnp.where(done[:, None], 0.0, noise)
+        noise_scale = jnp.where(done, self._draw_scales(k_scale), ts.noise_scale)
+
+        ts = ts.replace(env=env_state, buffer=buffer, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
+        learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.size() >= cfg.batch_size)
+        learner, lmetrics = jax.lax.cond(learn, self._updates, self._no_updates, ts.learner, buffer, k_update)
+        ts = ts.replace(learner=learner)
+
+        m = env_state.metrics
+        episodes = jnp.sum(m["episode_done"])
+        step_metrics = {
+            "reward": jnp.mean(env_state.reward),
+            "dist": jnp.mean(m["dist"]),
+            "episodes": episodes,
+            "episode_return_sum": jnp.sum(m["episode_return"]),
+            "episode_success_sum": jnp.sum(m["episode_success"]),
+            "nonfinite": jnp.sum(m["nonfinite"]),
+            "noise_std": std,
+            "learned": learn.astype(jnp.float32),
+            **lmetrics,
+        }
+        return ts, step_metrics
+
+    def _updates(self, learner: LearnerState, buffer, key):
+        def one(carry, k):
+            k_batch, k_target = jax.random.split(k)
+            batch = replay.sample(buffer, k_batch, self.config.batch_size)
+            return self.learner.update(carry, batch, k_target)
+
+        learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
+        return learner, {
+            "critic_loss": jnp.mean(metrics["critic_loss"]),
+            "actor_loss": jnp.nanmean(metrics["actor_loss"]),
+            "q_mean": jnp.mean(metrics["q_mean"]),
+        }
+
+    def _no_updates(self, learner, buffer, key):
+        nan = jnp.full((), jnp.nan, jnp.float32)
+        return learner, {"critic_loss": nan, "actor_loss": nan, "q_mean": nan}
+
+    def _train_chunk(self, ts: TrainingState):
+        ts, per_step = jax.lax.scan(self._env_step, ts, None, length=self.config.chunk_steps)
+        episodes = jnp.sum(per_step["episodes"])
+        safe = jnp.maximum(episodes, 1.0)
+        learned = per_step["learned"] > 0
+
+        def masked_mean(x):
+            return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(jnp.sum(learned & jnp.isfinite(x)), 1)
+
+        metrics = {
+            "reward": jnp.mean(per_step["reward"]),
+            "dist": jnp.mean(per_step["dist"]),
+            "episodes": episodes,
+            "episode_return": jnp.where(episodes > 0, jnp.sum(per_step["episode_return_sum"]) / safe, jnp.nan),
+            "success_rate": jnp.where(episodes > 0, jnp.sum(per_step["episode_success_sum"]) / safe, jnp.nan),
+            "nonfinite": jnp.sum(per_step["nonfinite"]),
+            "critic_loss": jnp.where(jnp.any(learned), masked_mean(per_step["critic_loss"]), jnp.nan),
+            "actor_loss": jnp.where(jnp.any(learned), masked_mean(per_step["actor_loss"]), jnp.nan),
+            "q_mean": jnp.where(jnp.any(learned), masked_mean(per_step["q_mean"]), jnp.nan),
+            "noise_std": per_step["noise_std"][-1],
+            "updates": ts.learner.updates,
+        }
+        return ts, metrics
+
+
+def make_env_for(config: TrainConfig, env_config=None):
+    """The training env of a config (auto-reset on)."""
+    env_config = env_config if env_config is not None else make_config(config.task)
+    from pathlib import Path
+
+    if Path(config.robot).suffix == ".toml":
+        return make_env(config.robot, backend=config.backend, task=config.task, config=env_config)
+    return make_env(f"{config.robot}-{config.task}", backend=config.backend, config=env_config)
+
+
+def eval_env_config(env_config):
+    """Evaluation semantics: the same task, fixed horizon, no early stop."""
+    return dataclasses.replace(env_config, terminate_on_success=False)
+
+
+def update_to_data_ratio(updates: int, batch_size: int, transitions: int) -> float:
+    return updates * batch_size / max(transitions, 1)
+
+
+__all__ = ["TrainConfig", "TrainingState", "Trainer", "preset_config", "task_lib"]

@@ -1,0 +1,73 @@
+"""Evaluate a trained run: python scripts/evaluate.py RUN_DIR [--episodes 1000] [--backend cpu]
+
+Deterministic policy (exploration off), a fixed seed, N start/goal pairs, a fixed horizon with no
+early stop; prints and saves final_err, avg_err, success rate, final orientation error, first-reach
+step and hold fraction (RUN_DIR/eval_<backend>.json). --backend mjx runs on the GPU (or CPU) with
+MJX, cpu on the C MuJoCo twin, kinematic on the ideal-servo twin; the default is the run's own
+backend on a GPU and the C MuJoCo twin on a CPU-only machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    run_dir: tyro.conf.Positional[Path]
+    """A training run directory (holding config.json and checkpoints/)."""
+    episodes: int = 1000
+    """Start/goal pairs to evaluate."""
+    seed: int | None = None
+    """Evaluation-set seed (default: the run's eval_seed)."""
+    backend: str | None = None
+    """mjx, kinematic or cpu (default: the run's backend on a GPU, cpu otherwise)."""
+
+
+def main(args: Args) -> int:
+    from ddpg_jax import utils
+
+    utils.enable_compilation_cache()
+    import jax
+    from rich.console import Console
+    from rich.table import Table
+
+    from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params
+    from ddpg_jax.train import Trainer
+
+    if args.episodes <= 0:
+        print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)
+        return 2
+    if args.backend not in (None, "mjx", "kinematic", "cpu"):
+        print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
+        return 2
+    try:
+        params, config, step = load_actor_params(args.run_dir)
+    except (RunDirError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
+    trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
+    seed = config.eval_seed if args.seed is None else args.seed
+    ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
+    ev["checkpoint_step"] = step
+    out = Path(args.run_dir) / f"eval_{backend}.json"
+    out.write_text(json.dumps(ev, indent=2))
+    table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key in ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter"):
+        table.add_row(key, f"{ev[key]:.4f}")
+    Console().print(table)
+    print(f"saved {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args, description=__doc__)))

@@ -1,0 +1,96 @@
+"""Train a policy: python scripts/train.py --num-envs 1024
+
+Units: one env step is one vectorised step of all --num-envs environments (= num_envs
+transitions); --total-steps counts transitions; --updates-per-step is critic updates per env step;
+the logged update-to-data ratio (utd) is updates x batch size / transitions.
+
+The default (8 envs, 40,000 transitions) runs on a CPU-only machine in a few minutes; on a GPU,
+scale with --num-envs 1024 (or more) and --total-steps. --preset document reproduces the
+source document's hyper-parameter table. Ctrl-C saves a checkpoint and exits; --resume continues.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import tyro
+
+
+def _preset_from_argv(argv: list[str]) -> str:
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--preset="):
+            return arg.split("=", 1)[1]
+    return "default"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    from ddpg_jax import utils
+
+    utils.enable_compilation_cache()
+    from ddpg_jax.run import RunDirError, run
+    from ddpg_jax.train import TrainConfig, preset_config
+
+    @dataclasses.dataclass(frozen=True)
+    class TrainArgs(TrainConfig):
+        out: Path | None = None
+        """Run directory (default: runs/<robot>-<task>-<algo>-<time>)."""
+        resume: bool = False
+        """Continue the run in --out from its latest checkpoint."""
+        overwrite: bool = False
+        """Replace a run already in --out."""
+        progress: bool = True
+        """Show the progress bar."""
+
+    preset = _preset_from_argv(argv)
+    try:
+        defaults = preset_config(preset)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**dataclasses.asdict(defaults)), description=__doc__)
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    config = TrainConfig(**{k: v for k, v in dataclasses.asdict(args).items() if k in names})
+    out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        config.validate()
+        result = run(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
+    except (ValueError, RunDirError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print_summary(result)
+    return 0
+
+
+def print_summary(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    rows = result["rows"]
+    last = rows[-1] if rows else {}
+    table = Table(title=f"run {result['run_dir']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    cfg = result["config"]
+    table.add_row("robot / task / algo", f"{cfg.robot} / {cfg.task} / {cfg.algo} ({cfg.preset} preset)")
+    table.add_row("transitions", f"{last.get('transitions', 0):,}")
+    table.add_row("updates (utd)", f"{int(last.get('updates', 0)):,} ({last.get('utd', 0):.2f})")
+    table.add_row("wall clock [s]", f"{last.get('wall_s', 0):.1f}")
+    table.add_row("transitions/s (last chunk)", f"{last.get('transitions_per_s', 0):,.0f}")
+    ev = result.get("eval")
+    if ev:
+        table.add_row(f"eval success ({ev['episodes']} pairs)", f"{ev['success_rate']:.1%}")
+        table.add_row("eval final_err / avg_err [m]", f"{ev['final_err']:.4f} / {ev['avg_err']:.4f}")
+        table.add_row("eval hold fraction / jitter", f"{ev['hold_fraction']:.2f} / {ev['jitter']:.3f}")
+    elif result["stopped"]:
+        table.add_row("status", "stopped early: checkpoint saved, continue with --resume")
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

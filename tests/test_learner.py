@@ -1,0 +1,144 @@
+"""DDPG / TD3 maths: exact targets and losses, and probe environments with known Q-values."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ddpg_jax.learner import Learner, LearnerConfig, soft_update
+
+OBS, ACT = 4, 2
+
+
+def _batch(key, n=64, terminated=None):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    return {
+        "obs": jax.random.normal(k1, (n, OBS)),
+        "action": jax.random.uniform(k2, (n, ACT), minval=-1, maxval=1),
+        "reward": jax.random.normal(k3, (n,)),
+        "next_obs": jax.random.normal(k4, (n, OBS)),
+        "terminated": (jnp.arange(n) % 3 == 0).astype(jnp.float32) if terminated is None else terminated,
+    }
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3"])
+def test_td_target_and_losses_exact(algo):
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.9, target_noise=0.2, target_noise_clip=0.3), OBS, ACT, hidden=(16, 16))
+    state = learner.init(jax.random.PRNGKey(0))
+    # Targets differ from the online nets, so the test sees which one is used.
+    state = state.replace(
+        target_actor=jax.tree.map(lambda x: x * 0.5, state.actor),
+        target_critic=jax.tree.map(lambda x: x * 1.5, state.critic),
+    )
+    batch = _batch(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    y = learner.td_target(state, batch, key)
+
+    # Independent computation with the networks' own apply functions.
+    next_a = learner.actor.apply({"params": state.target_actor}, batch["next_obs"])
+    if algo == "td3":
+        eps = jnp.clip(0.2 * jax.random.normal(key, next_a.shape), -0.3, 0.3)
+        next_a = jnp.clip(next_a + eps, -1, 1)
+    q_next = learner.critic.apply({"params": state.target_critic}, batch["next_obs"], next_a)
+    assert q_next.shape == ((2 if algo == "td3" else 1), 64)
+    expected = batch["reward"] + 0.9 * (1 - batch["terminated"]) * q_next.min(axis=0)
+    np.testing.assert_allclose(y, expected, rtol=1e-6, atol=1e-6)
+    # Terminal transitions do not bootstrap.
+    term = np.asarray(batch["terminated"]) > 0
+    np.testing.assert_allclose(np.asarray(y)[term], np.asarray(batch["reward"])[term], atol=1e-6)
+
+    loss, _ = learner.critic_loss(state.critic, y, batch)
+    q = learner.critic.apply({"params": state.critic}, batch["obs"], batch["action"])
+    np.testing.assert_allclose(loss, np.mean(np.sum((np.asarray(q) - np.asarray(y)[None]) ** 2, axis=0)), rtol=1e-5)
+    a_loss = learner.actor_loss(state.actor, state.critic, batch["obs"])
+    pi = learner.actor.apply({"params": state.actor}, batch["obs"])
+    np.testing.assert_allclose(a_loss, -np.mean(np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], pi))[0]), rtol=1e-5)
+
+
+def test_soft_update():
+    target = {"w": jnp.ones(3)}
+    online = {"w": jnp.full(3, 3.0)}
+    np.testing.assert_allclose(soft_update(target, online, 0.25)["w"], 1.5)
+
+
+def _train(learner, batch_fn, steps, seed=0):
+    state = learner.init(jax.random.PRNGKey(seed))
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            k1, k2 = jax.random.split(k)
+            s, m = learner.update(s, batch_fn(k1), k2)
+            return s, m["critic_loss"]
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    state, losses = run(state, jax.random.PRNGKey(seed + 1))
+    return state, losses
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3"])
+def test_probe_two_step_chain_value(algo):
+    """s0 -(r=0)-> s1 -(r=1, terminal)->: Q(s1, .) = 1 and Q(s0, .) = gamma, whatever the action."""
+    gamma = 0.8
+    learner = Learner(LearnerConfig(algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3), OBS, ACT, hidden=(32, 32))
+    s0, s1 = jnp.eye(OBS)[0], jnp.eye(OBS)[1]
+
+    def batch_fn(key):
+        n = 64
+        first = jnp.arange(n) < n // 2
+        return {
+            "obs": jnp.where(first[:, None], s0, s1),
+            "action": jax.random.uniform(key, (n, ACT), minval=-1, maxval=1),
+            "reward": jnp.where(first, 0.0, 1.0),
+            "next_obs": jnp.where(first[:, None], s1, s1),
+            "terminated": jnp.where(first, 0.0, 1.0),
+        }
+
+    state, _ = _train(learner, batch_fn, 3000)
+    acts = jax.random.uniform(jax.random.PRNGKey(9), (16, ACT), minval=-1, maxval=1)
+    q0 = learner.q_values(state.critic, jnp.tile(s0, (16, 1)), acts)
+    q1 = learner.q_values(state.critic, jnp.tile(s1, (16, 1)), acts)
+    np.testing.assert_allclose(q1, 1.0, atol=0.03)
+    np.testing.assert_allclose(q0, gamma, atol=0.03)
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3"])
+def test_probe_bandit_policy_and_q(algo):
+    """One-step bandit r = -|a - a*|^2: Q(s, a) equals the reward and the actor converges to a*."""
+    best = jnp.array([0.5, -0.3])
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.99, tau=0.05, critic_lr=3e-3, actor_lr=1e-3), OBS, ACT, hidden=(32, 32))
+
+    def batch_fn(key):
+        obs = jnp.ones((128, OBS))
+        a = jax.random.uniform(key, (128, ACT), minval=-1, maxval=1)
+        return {"obs": obs, "action": a, "reward": -jnp.sum((a - best) ** 2, -1), "next_obs": obs, "terminated": jnp.ones(128)}
+
+    state, losses = _train(learner, batch_fn, 4000)
+    assert float(losses[-100:].mean()) < float(losses[:100].mean()) / 10
+    obs = jnp.ones((32, OBS))
+    pi = learner.policy(state.actor, obs)
+    np.testing.assert_allclose(pi, jnp.broadcast_to(best, pi.shape), atol=0.05)
+    a = jax.random.uniform(jax.random.PRNGKey(6), (32, ACT), minval=-1, maxval=1)
+    np.testing.assert_allclose(learner.q_values(state.critic, obs, a)[0], -jnp.sum((a - best) ** 2, -1), atol=0.05)
+
+
+def test_td3_delays_actor_and_targets():
+    learner = Learner(LearnerConfig(algo="td3", policy_delay=2), OBS, ACT, hidden=(8,))
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = _batch(jax.random.PRNGKey(1))
+    s1, m1 = learner.update(state, batch, jax.random.PRNGKey(2))
+    assert np.isnan(m1["actor_loss"])  # update 1: critic only
+    chex_equal = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), s1.actor, state.actor)
+    assert all(jax.tree.leaves(chex_equal))
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), s1.target_critic, state.target_critic)))
+    s2, m2 = learner.update(s1, batch, jax.random.PRNGKey(3))
+    assert np.isfinite(m2["actor_loss"])  # update 2: actor and targets
+    assert not all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), s2.actor, s1.actor)))
+
+
+def test_unknown_algo_is_refused():
+    with pytest.raises(ValueError, match=r"algo='sac'; allowed: \['ddpg', 'td3'\]"):
+        Learner(dataclasses.replace(LearnerConfig(), algo="sac"), OBS, ACT)
