@@ -34,6 +34,7 @@ class LearnerConfig:
     policy_delay: int = 1
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
+    preactivation_penalty: float = 0.0  # weight of mean(relu(|pre-tanh| - 2)^2) in the actor loss
 
 
 @struct.dataclass
@@ -105,8 +106,13 @@ class Learner:
         return loss, q[0]
 
     def actor_loss(self, actor_params, critic_params, obs):
-        q = self.q_values(critic_params, obs, self.policy(actor_params, obs))
-        return -jnp.mean(q[0])
+        action, pre = self.actor.apply({"params": actor_params}, obs, with_preactivation=True)
+        q = self.q_values(critic_params, obs, action)
+        loss = -jnp.mean(q[0])
+        if self.config.preactivation_penalty:
+            # Keeps the tanh out of deep saturation (|pre| > 2, tanh > 0.96) where its gradient vanishes.
+            loss = loss + self.config.preactivation_penalty * jnp.mean(jax.nn.relu(jnp.abs(pre) - 2.0) ** 2)
+        return loss
 
     # ------------------------------------------------------------------ update
     def update(self, state: LearnerState, batch, key):

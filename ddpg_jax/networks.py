@@ -18,19 +18,39 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 
+FINAL_INIT_SCALE = 3e-3
+"""The DDPG paper's initialisation of both output layers, U(-3e-3, 3e-3): the actor starts near
+zero instead of with saturated tanh units (whose gradient vanishes), the critic near Q = 0."""
+
+
+def _final_init(scale: float):
+    return nn.initializers.uniform(2 * scale) if scale > 0 else nn.initializers.lecun_normal()
+
+
+def _centered(init, scale):
+    def f(key, shape, dtype=jnp.float32):
+        return init(key, shape, dtype) - scale
+
+    return f if scale > 0 else init
+
+
 class Actor(nn.Module):
     """Deterministic policy obs -> action in [-max_action, max_action]."""
 
     action_size: int = 6
     hidden: Sequence[int] = (256, 256)
     max_action: float = 1.0
+    final_init_scale: float = FINAL_INIT_SCALE
 
     @nn.compact
-    def __call__(self, obs):
+    def __call__(self, obs, with_preactivation: bool = False):
         x = obs
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
-        return jnp.tanh(nn.Dense(self.action_size)(x)) * self.max_action
+        init = _centered(_final_init(self.final_init_scale), self.final_init_scale)
+        pre = nn.Dense(self.action_size, kernel_init=init, bias_init=init)(x)
+        action = jnp.tanh(pre) * self.max_action
+        return (action, pre) if with_preactivation else action
 
 
 class Critic(nn.Module):
@@ -65,4 +85,5 @@ class _QNetwork(nn.Module):
             if self.layer_norm:
                 x = nn.LayerNorm()(x)
             x = nn.relu(x)
-        return nn.Dense(1)(x)[..., 0]
+        init = _centered(_final_init(FINAL_INIT_SCALE), FINAL_INIT_SCALE)
+        return nn.Dense(1, kernel_init=init, bias_init=init)(x)[..., 0]

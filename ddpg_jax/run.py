@@ -75,7 +75,7 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
         saved = config_from_json(read_run_config(run_dir)["train"])
         if checkpoint.latest_step(run_dir) is None:
             raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")
-        if config.total_steps > saved.total_steps:
+        if config.total_steps > saved.total_steps:  # an explicit, longer --total-steps extends the run
             saved = dataclasses.replace(saved, total_steps=config.total_steps)
         return saved, True
     if has_run and not overwrite:
@@ -85,17 +85,29 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
         )
     if run_dir.exists() and not run_dir.is_dir():
         raise RunDirError(f"--out {run_dir} exists and is not a directory")
+    if has_run and overwrite:  # asked for: remove every artefact of the old run
+        import shutil
+
+        for name in (CONFIG_FILE, METRICS_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", *[p.name for p in run_dir.glob("eval*.json")]):
+            path = run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
     return config, False
 
 
 class Logger:
     """metrics.jsonl + TensorBoard (+ the rows kept in memory for plots)."""
 
-    def __init__(self, run_dir: Path, resume: bool):
+    def __init__(self, run_dir: Path, resume: bool, resume_chunk: int = 0):
         self.path = Path(run_dir) / METRICS_FILE
         self.rows: list[dict] = []
         if resume and self.path.is_file():
-            self.rows = [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+            # Rows logged after the restored checkpoint (a crash between log and save) are dropped.
+            rows = [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+            self.rows = [r for r in rows if r.get("chunk", 0) <= resume_chunk]
+            self.path.write_text("".join(json.dumps(r) + "\n" for r in self.rows))
         elif self.path.exists():
             self.path.unlink()
         try:
@@ -123,7 +135,9 @@ class Logger:
 
 def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None) -> dict:
     """Evaluate the actor on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin."""
-    backend = backend or trainer.config.backend
+    if backend is None:
+        # MJX on a CPU-only machine is slow for 1000 episodes: use the C MuJoCo twin there.
+        backend = "cpu" if trainer.config.backend == "mjx" and jax.default_backend() == "cpu" else trainer.config.backend
     env_cfg = eval_env_config(trainer.env_config)
     from ddpg_jax.envs.reach import ReachEnv
 
@@ -181,8 +195,9 @@ def run(
     resume then continues exactly.
     """
     out = Path(out)
-    config = config.validate()
+    config.validate()
     config, resuming = prepare_run_dir(out, config, resume, overwrite)
+    config = config.resolved().validate()
     trainer = Trainer(config)  # builds env and networks; nothing compiled yet
     out.mkdir(parents=True, exist_ok=True)
 
@@ -203,7 +218,7 @@ def run(
         }
     meta["train"] = dataclasses.asdict(config)
     (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
-    logger = Logger(out, resuming)
+    logger = Logger(out, resuming, chunk)
 
     transitions_per_chunk = config.chunk_steps * config.num_envs
     start_chunk, last_saved = chunk, chunk

@@ -26,6 +26,8 @@ from ddpg_jax.envs import task as task_lib
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
 PRESETS = ("default", "document")
+AUTO_TOTAL_STEPS_GPU = 30_000_000
+AUTO_TOTAL_STEPS_CPU = 4_096
 NOISE_TYPES = ("gaussian", "ou")
 
 
@@ -39,6 +41,8 @@ class TrainConfig:
     """Task: reach (fixed goal), track (moving goal) or pose (position and orientation)."""
     backend: str = "mjx"
     """Physics: mjx (the product) or kinematic (ideal servo, fast on a CPU)."""
+    sample_fraction: float = 1.0
+    """The task's start/goal sampling range as a fraction of each joint's range (1 = all of it)."""
     timeout_penalty: float = 0.0
     """The task's time-out penalty. The document's 50 makes the time-out a terminal outcome the
     observation cannot predict (time is not observed), which swamps the critic's loss; 0 makes
@@ -51,19 +55,20 @@ class TrainConfig:
     """Seed of everything random in the run."""
     num_envs: int = 8
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
-    total_steps: int = 40_000
-    """Training length in transitions (env steps x num_envs)."""
-    batch_size: int = 1024
+    total_steps: int = 0
+    """Training length in transitions (env steps x num_envs); 0 = auto: 30,000,000 on a GPU,
+    4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline)."""
+    batch_size: int = 2048
     """Minibatch size of each update."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rounded down to whole env steps)."""
-    gamma: float = 0.97
+    gamma: float = 0.95
     """Discount factor, in (0, 1)."""
-    tau: float = 0.05
+    tau: float = 0.01
     """Soft target update rate, in (0, 1]."""
     actor_lr: float = 3e-4
     """Actor Adam learning rate."""
-    critic_lr: float = 3e-4
+    critic_lr: float = 1e-3
     """Critic Adam learning rate."""
     max_grad_norm: float = 10.0
     """Global gradient-norm clip (0 = off)."""
@@ -71,13 +76,15 @@ class TrainConfig:
     """Rewards are multiplied by this before they enter the replay buffer (the env's reward and
     every logged return stay in the task's units); the document warns that large returns
     destabilise the critic."""
-    updates_per_step: float = 2.0
+    updates_per_step: float = 8.0
     """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps)."""
     policy_delay: int = 1
     """Critic updates per actor (and target) update."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of actor and critic (the document's 256 x 2)."""
-    critic_layer_norm: bool = False
+    preactivation_penalty: float = 1.0
+    """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh."""
+    critic_layer_norm: bool = True
     """LayerNorm before each critic ReLU (the actor, which is exported, keeps the document's layout)."""
     noise_type: str = "gaussian"
     """Exploration noise: gaussian or ou (Ornstein-Uhlenbeck)."""
@@ -97,7 +104,7 @@ class TrainConfig:
     """TD3 target policy smoothing noise std."""
     target_noise_clip: float = 0.5
     """TD3 target policy smoothing noise clip."""
-    warmup_steps: int = 8192
+    warmup_steps: int = 2048
     """Transitions of uniform random actions before learning starts."""
     chunk_steps: int = 50
     """Env steps per jitted chunk (one progress/log row per chunk)."""
@@ -111,6 +118,13 @@ class TrainConfig:
     """Save a checkpoint every this many chunks (and at the end and on Ctrl-C)."""
 
     # ------------------------------------------------------------------ derived
+    def resolved(self) -> "TrainConfig":
+        """A copy with ``total_steps=0`` (auto) replaced by the machine's default length."""
+        if self.total_steps != 0:
+            return self
+        gpu = jax.default_backend() != "cpu"
+        return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_GPU if gpu else AUTO_TOTAL_STEPS_CPU)
+
     @property
     def env_steps(self) -> int:
         return max(1, math.ceil(self.total_steps / self.num_envs))
@@ -132,6 +146,7 @@ class TrainConfig:
             algo=self.algo, gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             max_grad_norm=self.max_grad_norm, policy_delay=self.policy_delay,
             target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
+            preactivation_penalty=self.preactivation_penalty,
         )
 
     def validate(self) -> "TrainConfig":
@@ -151,7 +166,9 @@ class TrainConfig:
             bad("backend", "mjx or kinematic (the C MuJoCo backend is for evaluation and real time)")
         if self.noise_type not in NOISE_TYPES:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
-        for field in ("num_envs", "total_steps", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay"):
+        if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
+            bad("total_steps", "a positive integer (or 0 for the machine's default length)")
+        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 bad(field, "a positive integer")
@@ -159,10 +176,13 @@ class TrainConfig:
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 bad(field, "an integer >= 0")
-        if self.batch_size > self.buffer_size:
-            bad("batch_size", f"at most --buffer-size ({self.buffer_size})")
         if self.buffer_size < self.num_envs:
             bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
+        capacity = replay.slots_for(self.buffer_size, self.num_envs) * self.num_envs
+        if self.batch_size > capacity:
+            bad("batch_size", f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)")
+        if not 0 < self.sample_fraction <= 1:
+            bad("sample_fraction", "in (0, 1]")
         if not self.timeout_penalty >= 0:
             bad("timeout_penalty", "a number >= 0")
         if not 0.0 < self.gamma < 1.0:
@@ -198,7 +218,8 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             base,
             actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.005, batch_size=256, buffer_size=1_000_000,
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
-            max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0,
+            max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
+            critic_layer_norm=False,
         )
     return dataclasses.replace(base, **overrides)
 
@@ -226,8 +247,8 @@ class Trainer:
     """The compiled pieces of a run: env, learner, ``init`` and the jitted ``train_chunk``."""
 
     def __init__(self, config: TrainConfig):
-        self.config = config.validate()
-        self.env_config = make_config(config.task, timeout_penalty=config.timeout_penalty)
+        self.config = config = config.resolved().validate()
+        self.env_config = make_config(config.task, timeout_penalty=config.timeout_penalty, sample_fraction=config.sample_fraction)
         self.env = make_env_for(config, self.env_config)
         self.learner = Learner(config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm)
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)

@@ -116,7 +116,7 @@ def test_probe_bandit_policy_and_q(algo):
         a = jax.random.uniform(key, (128, ACT), minval=-1, maxval=1)
         return {"obs": obs, "action": a, "reward": -jnp.sum((a - best) ** 2, -1), "next_obs": obs, "terminated": jnp.ones(128)}
 
-    state, losses = _train(learner, batch_fn, 4000)
+    state, losses = _train(learner, batch_fn, 10000)
     assert float(losses[-100:].mean()) < float(losses[:100].mean()) / 10
     obs = jnp.ones((32, OBS))
     pi = learner.policy(state.actor, obs)

@@ -29,7 +29,6 @@ import numpy as np
 
 from ddpg_jax import mjcf
 from ddpg_jax.envs import task
-from ddpg_jax.envs.reach import ReachEnv, payload_wrench
 from ddpg_jax.envs.task import ReachConfig
 from ddpg_jax.robot import Robot
 
@@ -79,7 +78,8 @@ class CpuReachEnv:
     """
 
     # The metric names are the JAX env's (they depend on the config only).
-    metric_names = ReachEnv.metric_names
+    def metric_names(self) -> list[str]:
+        return task.metric_names(self.config)
 
     def __init__(self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None):
         self.robot = robot
@@ -200,8 +200,9 @@ class CpuReachEnv:
         ``min_goal_distance`` apart (the first of ``goal_candidates`` tries that is, else the
         farthest): the rule of ``ReachEnv.sample_start_goal``, with numpy's RNG."""
         rng = self.rng if rng is None else rng
-        q0 = rng.uniform(self.q_min, self.q_max)
-        cands = rng.uniform(self.q_min, self.q_max, (self.config.goal_candidates, 6))
+        lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
+        q0 = rng.uniform(lo, hi)
+        cands = rng.uniform(lo, hi, (self.config.goal_candidates, 6))
         start_pos, _ = self.tcp_pose(q0)
         gap = np.array([np.linalg.norm(self.tcp_pose(c)[0] - start_pos) for c in cands])
         ok = gap >= self.config.min_goal_distance
@@ -234,7 +235,7 @@ class CpuReachEnv:
         q0 = _vector("q0", q0, 6)
         goal_q = _vector("goal_q", goal_q, 6)
         if cfg.goal_mode == "moving":
-            path_end = self.rng.uniform(self.q_min, self.q_max) if path_end is None else _vector("path_end", path_end, 6)
+            path_end = self.rng.uniform(*task.sample_range(self.q_min, self.q_max, self.config)) if path_end is None else _vector("path_end", path_end, 6)
             if phase_rate is None:
                 chord = np.linalg.norm(self.tcp_pose(path_end)[0] - self.tcp_pose(goal_q)[0])
                 phase_rate = math.pi * cfg.goal_speed / max(chord, 1e-3) * cfg.control_dt
@@ -337,7 +338,7 @@ class CpuReachEnv:
         mass = self._payload_mass
         for _ in range(cfg.decimation):
             if mass > 0:
-                payload_wrench(self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np)
+                task.payload_wrench(self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np)
             mujoco.mj_step(m, d)
         finite = not any(w.number for w in self._warnings)
         finite = finite and bool(np.all(np.isfinite(self._qpos)) and np.all(np.isfinite(self._qvel)))

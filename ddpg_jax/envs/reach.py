@@ -18,10 +18,9 @@ from flax import struct
 
 from ddpg_jax import kinematics
 from ddpg_jax.envs import task
-from ddpg_jax.envs.task import ReachConfig
+from ddpg_jax.envs.task import ReachConfig, payload_wrench
 from ddpg_jax.robot import Robot
 
-GRAVITY = 9.81
 
 
 @struct.dataclass
@@ -106,7 +105,10 @@ class MJXPhysics:
     def init(self, q0):
         data = self._mjx.make_data(self.model)
         ctrl = q0 if self.position_mode else jnp.zeros_like(q0)
-        return data.replace(qpos=q0.astype(data.qpos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
+        data = data.replace(qpos=q0.astype(data.qpos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
+        if self.with_payload:  # the payload wrench of the first substep needs the flange pose
+            data = self._mjx.kinematics(self.model, data)
+        return data
 
     def step(self, data, ctrl, payload_mass):
         data = data.replace(ctrl=ctrl.astype(data.ctrl.dtype))
@@ -121,21 +123,6 @@ class MJXPhysics:
 
     def joints(self, data):
         return data.qpos, data.qvel
-
-
-def payload_wrench(xfrc, flange_pos, link_com, body, mass, xp):
-    """External wrench on the last link equal to a point mass's weight hanging at the flange.
-
-    MuJoCo applies ``xfrc_applied`` at the body's centre of mass, so the weight's moment about it,
-    (flange - com) x F, is added as torque.
-    """
-    force = xp.stack([xp.zeros_like(mass), xp.zeros_like(mass), -GRAVITY * mass])
-    torque = xp.cross(flange_pos - link_com, force)
-    wrench = xp.concatenate([force, torque])
-    if xp is jnp:
-        return xfrc.at[body].set(wrench.astype(xfrc.dtype))
-    xfrc[body] = wrench
-    return xfrc
 
 
 PHYSICS = {"mjx": MJXPhysics, "kinematic": KinematicPhysics}
@@ -175,11 +162,12 @@ class ReachEnv:
 
     # ---------------------------------------------------------------- sampling
     def sample_start_goal(self, key):
-        """A random in-limit start configuration and goal configuration whose TCPs are at least
+        """A random start configuration and goal configuration (within ``task.sample_range``) whose TCPs are at least
         ``min_goal_distance`` apart (the first of ``goal_candidates`` tries that is, else the farthest)."""
         k_start, k_goal = jax.random.split(key)
-        q0 = jax.random.uniform(k_start, (6,), jnp.float32, self.q_min, self.q_max)
-        cands = jax.random.uniform(k_goal, (self.config.goal_candidates, 6), jnp.float32, self.q_min, self.q_max)
+        lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
+        q0 = jax.random.uniform(k_start, (6,), jnp.float32, lo, hi)
+        cands = jax.random.uniform(k_goal, (self.config.goal_candidates, 6), jnp.float32, lo, hi)
         start_pos, _ = kinematics.tcp_pose(self.dh, q0)
         cand_pos, _ = kinematics.tcp_pose(self.dh, cands)
         gap = jnp.linalg.norm(cand_pos - start_pos, axis=-1)
@@ -200,7 +188,8 @@ class ReachEnv:
         q0 = jnp.asarray(q0, jnp.float32)
         goal_q = jnp.asarray(goal_q, jnp.float32)
         if self.config.goal_mode == "moving":
-            path_end = jax.random.uniform(k_path, (6,), jnp.float32, self.q_min, self.q_max)
+            lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
+            path_end = jax.random.uniform(k_path, (6,), jnp.float32, lo, hi)
             chord = jnp.linalg.norm(kinematics.tcp_pose(self.dh, path_end)[0] - kinematics.tcp_pose(self.dh, goal_q)[0])
             phase_rate = math.pi * self.config.goal_speed / jnp.maximum(chord, 1e-3) * self.config.control_dt
         else:
@@ -234,21 +223,7 @@ class ReachEnv:
         return task.observe(q, qdot, tcp_pos, tcp_rot, ts.goal_pos, ts.goal_rot, ts.prev_action, jnp)
 
     def metric_names(self) -> list[str]:
-        terms = ["distance", "action_change", "success", "timeout"]
-        if self.config.w_orientation:
-            terms.append("orientation")
-        if self.config.w_joint_range:
-            terms.append("joint_range")
-        return [f"reward/{t}" for t in terms] + [
-            "dist",
-            "rot_err",
-            "tcp_speed",
-            "is_success",
-            "nonfinite",
-            "episode_done",
-            "episode_return",
-            "episode_success",
-        ]
+        return task.metric_names(self.config)
 
     def step(self, state: EnvState, action) -> EnvState:
         """One control step: action rule, ``decimation`` physics steps, reward, flags, auto-reset."""

@@ -27,6 +27,7 @@ OBS_SIZE = sum(size for _, size, _, _ in OBS_LAYOUT)
 ACTION_SIZE = 6
 ORIENTATION_ERROR_CONVENTION = "rotvec(R_goal @ R_tcp.T): axis * angle, angle in [0, pi], base frame"
 
+GRAVITY = 9.81
 ACTION_MODES = ("position", "torque")
 GOAL_MODES = ("fixed", "moving")
 
@@ -50,6 +51,10 @@ class ReachConfig:
     """Moving goals: mean goal speed along the path's chord [m/s]."""
     min_goal_distance: float = 0.15
     """Goals are at least this far from the start TCP position [m]."""
+    sample_fraction: float = 1.0
+    """Starts and goals are drawn from this fraction of each joint's range, centred on its middle
+    (1 = the whole range). The UR5e's +-360 deg joints repeat every pose 2^6 times over; 0.25
+    (+-90 deg) learns several times faster (see the README's training notes)."""
     goal_candidates: int = 16
     """Random configurations tried per reset to meet ``min_goal_distance`` (the farthest is used if
     none does; with the shipped arms practically all resets meet it)."""
@@ -100,6 +105,7 @@ class ReachConfig:
             ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
             ("goal_speed", self.goal_speed >= 0, ">= 0"),
             ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
+            ("sample_fraction", 0 < self.sample_fraction <= 1, "in (0, 1]"),
             ("goal_candidates", isinstance(self.goal_candidates, int) and self.goal_candidates >= 1, "an integer >= 1"),
             ("success_radius", self.success_radius > 0, "> 0"),
             ("settle_speed", self.settle_speed > 0, "> 0"),
@@ -230,3 +236,37 @@ def episode_metrics(dist, rot_err, success_radius: float, xp) -> dict[str, Any]:
 def moving_goal_phase(t, phase_rate, xp):
     """Path parameter in [0, 1] of a moving goal at control step ``t``: 0.5 - 0.5 cos(rate * t)."""
     return 0.5 - 0.5 * xp.cos(phase_rate * t)
+
+
+def metric_names(config: ReachConfig) -> list[str]:
+    """Names of the per-step metrics every backend reports (reward terms first)."""
+    terms = ["distance", "action_change", "success", "timeout"]
+    if config.w_orientation:
+        terms.append("orientation")
+    if config.w_joint_range:
+        terms.append("joint_range")
+    return [f"reward/{t}" for t in terms] + [
+        "dist", "rot_err", "tcp_speed", "is_success", "nonfinite", "episode_done", "episode_return", "episode_success",
+    ]
+
+
+def payload_wrench(xfrc, flange_pos, link_com, body, mass, xp):
+    """External wrench on the last link equal to a point mass's weight hanging at the flange.
+
+    MuJoCo applies ``xfrc_applied`` at the body's centre of mass, so the weight's moment about it,
+    (flange - com) x F, is added as torque. Returns the updated (nbody, 6) array (a new one for jnp).
+    """
+    force = xp.stack([xp.zeros_like(mass), xp.zeros_like(mass), -GRAVITY * mass])
+    arm = flange_pos - link_com
+    torque = xp.stack([arm[1] * force[2] - arm[2] * force[1], arm[2] * force[0] - arm[0] * force[2], arm[0] * force[1] - arm[1] * force[0]])
+    wrench = xp.concatenate([force, torque])
+    if hasattr(xfrc, "at"):
+        return xfrc.at[body].set(wrench.astype(xfrc.dtype))
+    xfrc[body] = wrench
+    return xfrc
+
+
+def sample_range(q_min, q_max, config: ReachConfig):
+    """(low, high) of the joint range that starts and goals are drawn from."""
+    mid, half = 0.5 * (q_min + q_max), 0.5 * (q_max - q_min) * config.sample_fraction
+    return mid - half, mid + half

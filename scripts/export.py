@@ -1,0 +1,65 @@
+"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR [--out actor.pt] [--step N]
+
+Writes three files side by side (default RUN_DIR/actor.pt):
+
+  actor.pt    TorchScript (torch.jit.load), metadata inside as the extra file metadata.json
+  actor.pt2   torch.export program with a dynamic batch (torch.export.load), same metadata
+  actor.json  the metadata alone: robot and D-H table, MJCF, observation layout and scalings,
+              action rule and max_step, limits, timing, success radius, run id, evaluation
+
+Neither model file needs ddpg_jax or JAX to load. TorchScript is deprecated upstream: prefer the
+.pt2. Exit codes: 0 done, 2 bad input (no run directory, no or corrupt checkpoint, unwritable
+output), with a message saying what to do; existing files are never left half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    run_dir: tyro.conf.Positional[Path]
+    """A training run directory (holding config.json and checkpoints/)."""
+    out: Path | None = None
+    """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt."""
+    step: int | None = None
+    """Checkpoint step to export (default: the latest)."""
+
+
+def main(args: Args) -> int:
+    out = args.out if args.out is not None else args.run_dir / "actor.pt"
+    try:
+        from ddpg_jax import export as export_lib
+    except ImportError as err:  # torch is an optional dependency
+        print(f"error: the export needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'", file=sys.stderr)
+        return 2
+    from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.run import RunDirError
+
+    try:
+        export_lib.check_output(out)  # before anything heavy
+        result = export_lib.export_run(args.run_dir, out, step=args.step)
+    except (export_lib.ExportError, RunDirError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"error: could not write the export ({err}); existing files were left as they were; check --out and free space", file=sys.stderr)
+        return 2
+    meta = result.metadata
+    print(
+        f"exported {args.run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
+        f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e}"
+    )
+    print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
+    print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")
+    print(f"  {result.paths.sidecar}  metadata")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Args, description=__doc__)))

@@ -1,0 +1,155 @@
+"""The JAX reach env (MJX and kinematic backends): batching, auto-reset, flags, registry, NaN reset."""
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ddpg_jax.envs import OBS_SIZE, make_config, make_env, registered_names
+
+
+def test_registry_names_and_unknown_name_error():
+    names = registered_names()
+    assert {"ur5e-reach", "aubo_i5-reach", "ur5e-track", "ur5e-pose"} <= set(names)
+    with pytest.raises(ValueError, match=r"unknown environment 'ur10-reach'; known: \[.*'ur5e-reach'"):
+        make_env("ur10-reach", backend="kinematic")
+    with pytest.raises(ValueError, match=r"backend='gpu'; allowed"):
+        make_env("ur5e-reach", backend="gpu")
+    with pytest.raises(ValueError, match=r"unknown ReachConfig field\(s\) \['horizn'\]"):
+        make_config("reach", horizn=10)
+    with pytest.raises(ValueError, match=r"ReachConfig.decimation=0; allowed: an integer >= 1"):
+        make_config("reach", decimation=0)
+
+
+def test_defaults_are_the_documents():
+    cfg = make_config("reach")
+    assert cfg.physics_dt == pytest.approx(1 / 240) and cfg.decimation == 4 and cfg.horizon == 150
+    assert cfg.control_dt == pytest.approx(1 / 60)
+    assert (cfg.w_distance, cfg.w_action_change, cfg.success_bonus, cfg.timeout_penalty) == (3.0, 0.05, 100.0, 50.0)
+    assert cfg.success_radius == 0.02 and cfg.settle_speed == 0.05 and cfg.min_goal_distance == 0.15
+
+
+@pytest.fixture(scope="module")
+def kin_env():
+    cfg = make_config("reach", horizon=5)
+    return make_env("ur5e-reach", backend="kinematic", config=cfg)
+
+
+def test_batched_shapes_and_observation_size(kin_env):
+    assert kin_env.observation_size == OBS_SIZE == 24
+    state = jax.jit(jax.vmap(kin_env.reset))(jax.random.split(jax.random.PRNGKey(0), 8))
+    chex.assert_shape(state.obs, (8, 24))
+    chex.assert_type(state.obs, jnp.float32)
+    chex.assert_shape([state.reward, state.terminated, state.truncated], (8,))
+    # Every batched leaf has the env axis first (ready to shard along it).
+    for leaf in jax.tree.leaves(state):
+        assert leaf.shape[0] == 8
+
+
+def test_goals_are_far_enough_and_reachable(kin_env):
+    from ddpg_jax import kinematics
+
+    q0, goal_q = jax.jit(jax.vmap(kin_env.sample_start_goal))(jax.random.split(jax.random.PRNGKey(1), 256))
+    p0, _ = kinematics.tcp_pose(kin_env.dh, q0)
+    pg, _ = kinematics.tcp_pose(kin_env.dh, goal_q)
+    assert np.mean(np.linalg.norm(np.asarray(pg - p0), axis=-1) >= 0.15) >= 0.99
+    assert np.all((np.asarray(goal_q) >= kin_env.robot.q_min) & (np.asarray(goal_q) <= kin_env.robot.q_max))
+
+
+def test_autoreset_keeps_the_final_observation_and_truncation_path():
+    """Penalty off: the time-out is a truncation; final_obs is the pre-reset observation."""
+    cfg = make_config("reach", horizon=3, timeout_penalty=0.0)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg)
+    step = jax.jit(env.step)
+    state = env.reset(jax.random.PRNGKey(2))
+    action = jnp.full(6, 0.5)
+    for _ in range(2):
+        state = step(state, action)
+        assert float(state.truncated) == 0 and float(state.terminated) == 0
+    before = state
+    state = step(state, action)
+    assert float(state.truncated) == 1 and float(state.terminated) == 0
+    # The final observation is the one the time-out step produced (the arm moved), the new obs a fresh start.
+    expected_q = np.clip(np.asarray(before.obs[:6]) * np.pi + 0.5 * np.asarray(env.vel_max) / 60.0, env.robot.q_min, env.robot.q_max)
+    np.testing.assert_allclose(np.asarray(state.info["final_obs"][:6]) * np.pi, expected_q, atol=1e-5)
+    assert not np.allclose(state.info["final_obs"], state.obs)
+    np.testing.assert_array_equal(np.asarray(state.obs[18:]), 0.0)  # new episode: previous action zero
+    assert int(state.task.t) == 0
+    assert float(state.metrics["episode_done"]) == 1.0
+
+
+def test_timeout_with_penalty_is_terminal_and_penalised():
+    cfg = make_config("reach", horizon=2)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg)
+    state = env.reset(jax.random.PRNGKey(3))
+    state = env.step(state, jnp.zeros(6))
+    state = env.step(state, jnp.zeros(6))
+    assert float(state.terminated) == 1 and float(state.truncated) == 0
+    assert float(state.metrics["reward/timeout"]) == -50.0
+    np.testing.assert_allclose(float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6)
+
+
+def test_success_terminates_with_bonus_once():
+    env = make_env("ur5e-reach", backend="kinematic", config=make_config("reach"))
+    state = env.reset(jax.random.PRNGKey(4))
+    # Put the goal at the current TCP: the first (zero) action succeeds (at rest, in radius).
+    state = state.replace(task=state.task.replace(goal_pos=state.info["final_obs"][12:15] * 0 + _tcp(env, state), goal_rot=_rot(env, state)))
+    state = env.step(state, jnp.zeros(6))
+    assert float(state.terminated) == 1 and float(state.metrics["reward/success"]) == 100.0
+    assert float(state.metrics["episode_success"]) == 1.0
+
+
+def _tcp(env, state):
+    from ddpg_jax import kinematics
+
+    return kinematics.tcp_pose(env.dh, state.physics.q)[0]
+
+
+def _rot(env, state):
+    from ddpg_jax import kinematics
+
+    return kinematics.tcp_pose(env.dh, state.physics.q)[1]
+
+
+def test_evaluation_mode_runs_the_full_horizon():
+    cfg = dataclasses.replace(make_config("reach", horizon=4), terminate_on_success=False)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg, autoreset=False)
+    state = env.reset(jax.random.PRNGKey(5))
+    state = state.replace(task=state.task.replace(goal_pos=_tcp(env, state), goal_rot=_rot(env, state)))
+    for _ in range(3):
+        state = env.step(state, jnp.zeros(6))
+        assert float(state.terminated) == 0  # success does not end an evaluation episode
+        assert float(state.metrics["is_success"]) == 1.0
+
+
+def test_moving_goal_moves():
+    env = make_env("ur5e-track", backend="kinematic")
+    state = env.reset(jax.random.PRNGKey(6))
+    goals = []
+    step = jax.jit(env.step)
+    for _ in range(10):
+        state = step(state, jnp.zeros(6))
+        goals.append(np.asarray(state.task.goal_pos))
+    moves = np.linalg.norm(np.diff(goals, axis=0), axis=-1)
+    assert np.all(moves > 0) and np.all(moves < 0.1 * env.config.control_dt * 50)
+
+
+def test_mjx_nonfinite_state_resets_only_that_env_and_is_counted():
+    env = make_env("ur5e-reach", backend="mjx", config=make_config("reach"))
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    state = reset(jax.random.split(jax.random.PRNGKey(7), 8))
+    bad_qvel = state.physics.qvel.at[3].set(jnp.nan)
+    state = state.replace(physics=state.physics.replace(qvel=bad_qvel))
+    before = state.obs
+    state = step(state, jnp.zeros((8, 6)))
+    np.testing.assert_array_equal(np.asarray(state.metrics["nonfinite"]), [0, 0, 0, 1, 0, 0, 0, 0])
+    assert float(state.terminated[3]) == 1.0 and float(state.reward[3]) == 0.0
+    assert np.all(np.isfinite(np.asarray(state.obs))) and np.all(np.isfinite(np.asarray(state.physics.qvel)))
+    assert int(state.task.t[3]) == 0 and np.all(np.asarray(state.task.t)[[0, 1, 2, 4, 5, 6, 7]] == 1)
+    assert not np.allclose(np.asarray(state.obs[3]), np.asarray(before[3]))  # a fresh episode
+    # The held arms (zero action) barely move under the servo with gravity compensation.
+    np.testing.assert_allclose(np.asarray(state.obs[0, :6]), np.asarray(before[0, :6]), atol=1e-4)

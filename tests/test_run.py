@@ -1,0 +1,487 @@
+"""The training run: run directory, bit-exact resume, checkpoints, artefacts, Ctrl-C, the scripts.
+
+All runs use the kinematic backend, 8 envs and tiny networks, in one compiled shape (``SMALL``,
+the same as tests/test_train.py's), so the chunk program is compiled once and then served by the
+persistent compilation cache to every later ``run()`` (each builds its own Trainer) and to the
+Ctrl-C subprocess. The expensive runs are module fixtures shared by the tests below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from ddpg_jax import checkpoint
+from ddpg_jax.run import RunDirError, load_actor_params, load_policy, load_trainer_config, run
+from ddpg_jax.train import TrainConfig, Trainer
+
+REPO = Path(__file__).resolve().parents[1]
+
+# 4 chunks of 80 env steps (8 envs): learning starts at env step 11 (2 updates per env step), every
+# episode ends (150-step horizon) in chunk 2, and the 128-slot buffer wraps in chunk 2, so a stop
+# after 2 chunks has updates, auto-resets and a wrapped buffer. Keep in sync with tests/test_train.py.
+SMALL = dict(
+    backend="kinematic", num_envs=8, chunk_steps=80, batch_size=64, warmup_steps=80, buffer_size=1024,
+    total_steps=4 * 80 * 8, hidden=(32, 32), eval_episodes=8, checkpoint_every=0, noise_decay_fraction=0.5,
+    # Pinned (not left to the defaults) because the assertions depend on them.
+    algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
+    per_env_noise_min=0.1, ou_theta=0.15, seed=0,
+)
+CONFIG = TrainConfig(**SMALL)
+TRANSITIONS_PER_CHUNK = 80 * 8
+TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
+EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
+EVAL_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "hold_fraction", "first_reach_step", "jitter")
+
+
+def updates_after(env_steps: int) -> int:
+    return 2 * max(0, env_steps - 10)  # 2 updates per env step after the 10 warm-up env steps
+
+
+def to_numpy(tree):
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
+def assert_trees_equal(a, b, what="state"):
+    """Same structure, and every leaf identical (dtype, shape and value, bit for bit)."""
+    la, ta = jax.tree_util.tree_flatten_with_path(a)
+    lb, tb = jax.tree_util.tree_flatten_with_path(b)
+    assert ta == tb, f"{what}: different tree structure"
+    assert la, f"{what}: empty tree"
+    for (path, x), (_, y) in zip(la, lb):
+        name = f"{what}{jax.tree_util.keystr(path)}"
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {x.dtype}{x.shape} != {y.dtype}{y.shape}"
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), f"{name} differs"
+
+
+def read_rows(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def without(row: dict, keys) -> dict:
+    return {k: v for k, v in row.items() if k not in keys}
+
+
+def snapshot(root: Path) -> dict:
+    """Every path under ``root`` with, for files, its mtime and a hash of its bytes."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = str(p.relative_to(root))
+        out[rel] = (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest()) if p.is_file() else "dir"
+    return out
+
+
+def load_script(name: str):
+    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
+    module_name = f"_ddpg_jax_script_{name}"
+    if module_name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[module_name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[module_name]
+
+
+def _no_trainer(*args, **kwargs):
+    raise AssertionError("a Trainer was built (and would compile) for a run that must be refused")
+
+
+# ---------------------------------------------------------------------------------------- shared runs
+@dataclasses.dataclass
+class Runs:
+    split: Path  # run(max_chunks=2) then run(resume=True)
+    straight: Path  # one run(), 4 chunks
+    stopped: dict  # the first half of split
+    stopped_state: object
+    stopped_dir_had_eval: bool
+    stopped_latest_step: int | None
+    resumed: dict
+    straight_result: dict
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Runs:
+    base = tmp_path_factory.mktemp("runs")
+    split, straight = base / "split", base / "straight"
+    stopped = run(CONFIG, split, max_chunks=2, progress=False)
+    stopped_state = to_numpy(stopped["state"])
+    had_eval = (split / "eval.json").exists()
+    latest = checkpoint.latest_step(split)
+    resumed = run(CONFIG, split, resume=True, progress=False)
+    straight_result = run(CONFIG, straight, progress=False)
+    return Runs(split, straight, stopped, stopped_state, had_eval, latest, resumed, straight_result)
+
+
+# ---------------------------------------------------------------------------------------- resume
+def test_stop_after_two_chunks_has_updates_and_resets(runs):
+    rows = runs.stopped["rows"]
+    assert runs.stopped["stopped"] is True and "eval" not in runs.stopped
+    assert [r["chunk"] for r in rows] == [1, 2]
+    assert sum(r["episodes"] for r in rows) > 0, "the stop must come after episode auto-resets"
+    assert rows[-1]["updates"] == updates_after(160) > 0
+    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, "buffer wrapped"
+    assert runs.stopped_latest_step == 2, "a max_chunks stop saves a checkpoint"
+    assert not runs.stopped_dir_had_eval, "a stopped run is not evaluated"
+
+
+def test_checkpoint_restores_the_stopped_state_exactly(runs):
+    abstract = jax.eval_shape(Trainer(CONFIG).init)
+    restored, step = checkpoint.restore(runs.split, "state", abstract, step=2)
+    assert step == 2
+    assert_trees_equal(to_numpy(restored), runs.stopped_state, "restored state")
+
+
+def test_resume_is_bit_exact(runs):
+    a, b = runs.resumed["state"], runs.straight_result["state"]
+    assert int(a.env_steps) == 4 * 80 and int(a.learner.updates) == updates_after(4 * 80)
+    # The whole TrainingState: params, targets, optimiser states, replay buffer, env, keys, counters.
+    for field in ("learner", "buffer", "env", "noise", "noise_scale", "key", "env_steps"):
+        assert_trees_equal(to_numpy(getattr(a, field)), to_numpy(getattr(b, field)), f"state.{field}")
+    assert_trees_equal(to_numpy(a), to_numpy(b), "state")
+
+    rows_split, rows_straight = read_rows(runs.split), read_rows(runs.straight)
+    assert [r["chunk"] for r in rows_split] == [r["chunk"] for r in rows_straight] == [1, 2, 3, 4]
+    for ra, rb in zip(rows_split, rows_straight):
+        assert without(ra, TIMING_FIELDS) == without(rb, TIMING_FIELDS), f"chunk {ra['chunk']}"
+    assert [r["chunk"] for r in runs.resumed["rows"]] == [1, 2, 3, 4]
+    assert runs.resumed["stopped"] is False
+
+    ev_a, ev_b = (json.loads((d / "eval.json").read_text()) for d in (runs.split, runs.straight))
+    assert without(ev_a, EVAL_VOLATILE) == without(ev_b, EVAL_VOLATILE)
+    # The resumed run keeps its identity.
+    assert json.loads((runs.split / "config.json").read_text())["run_id"] == ev_a["run_id"]
+
+
+# ---------------------------------------------------------------------------------------- artefacts
+def test_run_directory_contents(runs):
+    d = runs.straight
+    meta = json.loads((d / "config.json").read_text())
+    assert {"train", "env", "robot", "run_id"} <= set(meta)
+    assert meta["train"] == json.loads(json.dumps(dataclasses.asdict(CONFIG)))
+    assert meta["env"]["horizon"] == 150 and isinstance(meta["robot"], dict) and meta["robot"]
+    assert load_trainer_config(d) == CONFIG
+
+    rows = read_rows(d)
+    assert len(rows) == CONFIG.num_chunks == 4
+    for i, r in enumerate(rows, start=1):
+        assert {"transitions", "updates", "utd", "chunk", "env_steps", "critic_loss", "actor_loss", "episode_return",
+                "success_rate", "noise_std", "wall_s", "transitions_per_s"} <= set(r)
+        assert r["transitions"] == i * TRANSITIONS_PER_CHUNK and r["env_steps"] == i * 80
+        assert r["updates"] == updates_after(i * 80)
+        assert r["utd"] == pytest.approx(r["updates"] * CONFIG.batch_size / r["transitions"])
+    assert rows == runs.straight_result["rows"]
+
+    events = list((d / "tb").glob("events.out.tfevents.*"))
+    assert events and all(e.stat().st_size > 0 for e in events)
+    assert checkpoint.latest_step(d) == 4 and (d / "checkpoints" / "4").is_dir()
+    png = d / "plots" / "training_curves.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    ev = json.loads((d / "eval.json").read_text())
+    for k in EVAL_KEYS:
+        assert isinstance(ev[k], float) and np.isfinite(ev[k]), (k, ev[k])
+    assert 0.0 <= ev["success_rate"] <= 1.0 and 0.0 <= ev["hold_fraction"] <= 1.0
+    assert 0.0 <= ev["first_reach_step"] <= 150 and ev["final_err"] >= 0 and ev["avg_err"] >= 0 and ev["jitter"] >= 0
+    assert ev["episodes"] == 8 and ev["backend"] == "kinematic" and ev["seed"] == CONFIG.eval_seed
+    assert ev["transitions"] == 4 * TRANSITIONS_PER_CHUNK and ev["updates"] == updates_after(320)
+    assert ev["run_id"] == meta["run_id"]
+    assert runs.straight_result["eval"]["success_rate"] == ev["success_rate"]
+
+
+def test_load_policy_matches_the_learner(runs):
+    state = runs.straight_result["state"]
+    params, config, step = load_actor_params(runs.straight)
+    assert step == 4 and config == CONFIG
+    assert_trees_equal(to_numpy(params), to_numpy(state.learner.actor), "actor params")
+
+    policy = load_policy(runs.straight)
+    learner = Trainer(CONFIG).learner
+    obs_env = np.asarray(state.env.obs)
+    obs_wide = 3.0 * np.asarray(jax.random.normal(jax.random.PRNGKey(0), (32, 24)), np.float32)
+    for obs in (obs_env, obs_wide):
+        action = np.asarray(policy(obs))
+        assert action.shape == (obs.shape[0], 6)
+        assert np.all(action >= -1.0) and np.all(action <= 1.0)
+        np.testing.assert_allclose(action, np.asarray(learner.policy(state.learner.actor, obs)), rtol=1e-6, atol=1e-6)
+
+
+def test_evaluate_script_writes_eval_kinematic(runs, capsys):
+    evaluate = load_script("evaluate")
+    rc = evaluate.main(evaluate.Args(run_dir=runs.straight, episodes=8, backend="kinematic"))
+    assert rc == 0
+    ev = json.loads((runs.straight / "eval_kinematic.json").read_text())
+    assert ev["checkpoint_step"] == 4 and ev["episodes"] == 8 and ev["backend"] == "kinematic"
+    train_ev = json.loads((runs.straight / "eval.json").read_text())
+    for k in EVAL_KEYS:  # the same pairs, the same policy, the same backend: the same numbers
+        assert ev[k] == pytest.approx(train_ev[k], rel=1e-6, abs=1e-7), k
+    assert "eval_kinematic.json" in capsys.readouterr().out
+
+
+def test_evaluate_script_refuses_bad_input(tmp_path, capsys):
+    evaluate = load_script("evaluate")
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=8, backend="kinematic")) == 2
+    assert "error:" in capsys.readouterr().err
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=0)) == 2
+    assert "--episodes=0" in capsys.readouterr().err
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=8, backend="gpu")) == 2
+    assert "--backend='gpu'" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------- refusals
+def test_existing_run_refused_and_untouched(runs, monkeypatch, capsys):
+    monkeypatch.setattr("ddpg_jax.run.Trainer", _no_trainer)
+    d = runs.straight
+    before = snapshot(d)
+    with pytest.raises(RunDirError) as err:
+        run(CONFIG, d, progress=False)
+    message = str(err.value)
+    assert str(d) in message and "--resume" in message and "--overwrite" in message
+    # Through the script: exit status 2 and the message on stderr.
+    script = load_script("train")
+    rc = script.main([*cli_args(SMALL), "--out", str(d), "--no-progress"])
+    assert rc == 2
+    err_text = capsys.readouterr().err
+    assert err_text.startswith("error: ") and "already holds a run" in err_text
+    assert snapshot(d) == before, "a refused run must not modify the directory"
+
+
+def test_resume_refused_without_a_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("ddpg_jax.run.Trainer", _no_trainer)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(RunDirError, match="holds no run to resume"):
+        run(CONFIG, empty, resume=True, progress=False)
+    assert list(empty.iterdir()) == []
+    missing = tmp_path / "missing"
+    with pytest.raises(RunDirError, match="holds no run to resume"):
+        run(CONFIG, missing, resume=True, progress=False)
+    assert not missing.exists()
+
+    script = load_script("train")
+    assert script.main([*cli_args(SMALL), "--out", str(empty), "--resume", "--no-progress"]) == 2
+    assert "error: --resume:" in capsys.readouterr().err
+    assert list(empty.iterdir()) == []
+
+
+def test_resume_refused_without_a_checkpoint(runs, tmp_path, monkeypatch):
+    monkeypatch.setattr("ddpg_jax.run.Trainer", _no_trainer)
+    d = tmp_path / "no_checkpoint"
+    d.mkdir()
+    shutil.copy(runs.straight / "config.json", d / "config.json")
+    before = snapshot(d)
+    with pytest.raises(RunDirError, match="no checkpoint yet"):
+        run(CONFIG, d, resume=True, progress=False)
+    assert snapshot(d) == before
+
+
+def test_out_that_is_a_file_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr("ddpg_jax.run.Trainer", _no_trainer)
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(RunDirError, match="is not a directory"):
+        run(CONFIG, f, progress=False)
+    assert f.read_text() == "x"
+
+
+@pytest.mark.parametrize(
+    "overrides,match",
+    [({"num_envs": 0}, r"--num-envs=0 is not allowed"), ({"updates_per_step": 1.5}, r"--updates-per-step=1.5"),
+     ({"gamma": 1.0}, r"--gamma=1.0 is not allowed: a number in \(0, 1\)"), ({"algo": "sac"}, r"--algo='sac'")],
+    ids=["num_envs", "updates_per_step", "gamma", "algo"],
+)
+def test_invalid_config_refused_before_the_run_dir(tmp_path, monkeypatch, overrides, match):
+    monkeypatch.setattr("ddpg_jax.run.Trainer", _no_trainer)
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=match):
+        run(dataclasses.replace(CONFIG, **overrides), out, progress=False)
+    assert not out.exists()
+
+
+def test_unknown_robot_refused_before_the_run_dir(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"unknown environment 'nosuchbot-reach'; known: \[.*'ur5e-reach'"):
+        run(dataclasses.replace(CONFIG, robot="nosuchbot"), out, progress=False)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------- overwrite / crash
+@pytest.fixture(scope="module")
+def overwritten(runs, tmp_path_factory):
+    """A copy of the finished 4-chunk run, overwritten by a new run that stops after 2 chunks."""
+    d = tmp_path_factory.mktemp("overwrite") / "run"
+    shutil.copytree(runs.straight, d)
+    old_id = json.loads((d / "config.json").read_text())["run_id"]
+    result = run(CONFIG, d, overwrite=True, max_chunks=2, progress=False)
+    return d, old_id, result
+
+
+def test_overwrite_starts_a_new_run(overwritten, runs):
+    d, old_id, result = overwritten
+    assert [r["chunk"] for r in read_rows(d)] == [1, 2]
+    assert json.loads((d / "config.json").read_text())["run_id"] != old_id
+    assert_trees_equal(to_numpy(result["state"]), runs.stopped_state, "overwritten run's state")
+    assert (d / "checkpoints" / "2").is_dir()
+
+
+def test_overwrite_removes_the_old_runs_artefacts(overwritten):
+    d, _, _ = overwritten
+    assert checkpoint.latest_step(d) == 2, "the old run's checkpoints survived --overwrite"
+    assert not (d / "eval.json").exists(), "the old run's eval.json survived --overwrite"
+    assert len(list((d / "tb").glob("events.out.tfevents.*"))) == 1, "the old run's TensorBoard events survived"
+
+
+@pytest.fixture(scope="module")
+def crashed(tmp_path_factory):
+    """A run that crashes in chunk 3 (after logging it, with a checkpoint at chunk 2), then resumed."""
+    d = tmp_path_factory.mktemp("crash") / "run"
+    config = dataclasses.replace(CONFIG, checkpoint_every=2)  # not part of the compiled program
+
+    def crash(row):
+        if row["chunk"] == 3:
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        run(config, d, on_chunk=crash, progress=False)
+    latest = checkpoint.latest_step(d)
+    resumed = run(config, d, resume=True, progress=False)
+    return d, latest, resumed
+
+
+def test_resume_after_a_crash_is_bit_exact(crashed, runs):
+    d, latest, resumed = crashed
+    assert latest == 2
+    assert_trees_equal(to_numpy(resumed["state"]), to_numpy(runs.straight_result["state"]), "state")
+
+
+def test_resume_after_a_crash_drops_rows_past_the_checkpoint(crashed, runs):
+    d, _, resumed = crashed
+    assert [r["chunk"] for r in read_rows(d)] == [1, 2, 3, 4]
+    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [without(r, TIMING_FIELDS) for r in read_rows(runs.straight)]
+
+
+# ---------------------------------------------------------------------------------------- the CLI on resume
+class _Captured(Exception):
+    """Raised by the stand-in Trainer: run() got as far as building one, with this config."""
+
+
+@pytest.fixture
+def trainer_config_of_cli(monkeypatch, capsys):
+    """Run scripts/train.py's main up to the Trainer and return the config run() would train with."""
+
+    def capture(config):
+        raise _Captured(config)
+
+    monkeypatch.setattr("ddpg_jax.run.Trainer", capture)
+    script = load_script("train")
+
+    def config_of(argv):
+        try:
+            rc = script.main([*argv, "--no-progress"])
+        except _Captured as got:
+            return got.args[0]
+        raise AssertionError(f"main returned {rc} before building a Trainer: {capsys.readouterr().err}")
+
+    return config_of
+
+
+def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli):
+    before = snapshot(runs.straight)
+    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)])
+    assert config == dataclasses.replace(CONFIG, total_steps=8 * TRANSITIONS_PER_CHUNK)
+    assert snapshot(runs.straight) == before
+
+
+def test_resume_without_a_length_keeps_the_saved_total(runs, monkeypatch):
+    def capture(config):
+        raise _Captured(config)
+
+    monkeypatch.setattr("ddpg_jax.run.Trainer", capture)
+    with pytest.raises(_Captured) as got:
+        run(dataclasses.replace(CONFIG, total_steps=0), runs.straight, resume=True, progress=False)
+    config = got.value.args[0]
+    assert config == CONFIG, f"resuming changed total_steps from {CONFIG.total_steps} to {config.total_steps}"
+
+
+def test_cli_plain_resume_keeps_the_saved_total(runs, trainer_config_of_cli):
+    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume"])
+    assert config == CONFIG, f"a plain --resume changed total_steps from {CONFIG.total_steps} to {config.total_steps}"
+
+
+def test_cli_default_total_steps_is_resolved(tmp_path, trainer_config_of_cli):
+    args = {k: v for k, v in SMALL.items() if k != "total_steps"}
+    config = trainer_config_of_cli([*cli_args(args), "--out", str(tmp_path / "run")])
+    assert config.total_steps > 0 and config == dataclasses.replace(CONFIG, total_steps=config.total_steps)
+
+
+# ---------------------------------------------------------------------------------------- Ctrl-C
+def cli_args(values: dict) -> list[str]:
+    args = []
+    for k, v in values.items():
+        flag = k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(f"--{flag}" if v else f"--no-{flag}")
+        else:
+            args += [f"--{flag}", *map(str, v)] if isinstance(v, tuple) else [f"--{flag}", str(v)]
+    return args
+
+
+# Many chunks of SMALL's shape. The noise schedule is the only part of the compiled program that
+# depends on total_steps (decay over noise_decay_fraction * env_steps = 160 env steps in both), so
+# 512x the steps with 1/512 the fraction (exact in binary) is the same program: the subprocess
+# loads it from the persistent compilation cache instead of compiling for ~20 s.
+CTRL_C = {**SMALL, "total_steps": SMALL["total_steps"] * 512, "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512}
+
+
+def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` first: the compiled program is cached
+    out = tmp_path / "ctrl_c"
+    stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    cmd = [sys.executable, str(REPO / "scripts" / "train.py"), *cli_args(CTRL_C), "--out", str(out)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "COLUMNS": "200"}
+    metrics = out / "metrics.jsonl"
+    with stdout.open("w") as fo, stderr.open("w") as fe:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=fo, stderr=fe, env=env, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 150  # imports, eager init and a cached compile: ~20 s
+            while time.monotonic() < deadline and proc.poll() is None:
+                if metrics.is_file() and metrics.read_text().count("\n") >= 1:
+                    break
+                time.sleep(0.1)
+            assert proc.poll() is None, f"train.py exited early ({proc.returncode}): {stderr.read_text()[-2000:]}"
+            assert metrics.is_file(), f"no chunk finished in time: {stderr.read_text()[-2000:]}"
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rc == 0, stderr.read_text()[-3000:]
+    assert "stopped early" in stdout.read_text()
+    rows = read_rows(out)
+    n = len(rows)
+    assert 1 <= n < TrainConfig(**CTRL_C).num_chunks
+    assert [r["chunk"] for r in rows] == list(range(1, n + 1))
+    assert checkpoint.latest_step(out) == n, "Ctrl-C saves a checkpoint of the last finished chunk"
+    assert not (out / "eval.json").exists()
+
+    # --resume continues from that checkpoint (one more chunk here).
+    config = load_trainer_config(out)
+    assert config == TrainConfig(**CTRL_C)
+    result = run(config, out, resume=True, max_chunks=1, progress=False)
+    assert [r["chunk"] for r in result["rows"]] == list(range(1, n + 2))
+    assert int(result["state"].env_steps) == (n + 1) * 80
+    assert result["rows"][-1]["updates"] == updates_after((n + 1) * 80)
+    assert checkpoint.latest_step(out) == n + 1

@@ -1,0 +1,390 @@
+"""The trainer: config validation, the noise schedule, determinism and the single trace of a chunk.
+
+Everything runs on the kinematic backend with 8 envs and tiny networks. Compiling a chunk costs
+10-20 s on a CPU, so the compiled trainers are module fixtures and only two chunk programs are
+built here: ``SMALL`` (Gaussian noise) and ``SMALL`` with OU noise. ``SMALL`` is the same shape
+as test_run.py's, so with the persistent compilation cache one file warms the other.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ddpg_jax.train import TrainConfig, Trainer, preset_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+# 4 chunks of 80 env steps (8 envs): warm-up is the first 10 env steps, updates start at env
+# step 11 (2 per env step), the 150-step horizon ends every episode in chunk 2, and the
+# 128-slot buffer wraps in chunk 2. Keep in sync with tests/test_run.py (same compiled program).
+SMALL = dict(
+    backend="kinematic", num_envs=8, chunk_steps=80, batch_size=64, warmup_steps=80, buffer_size=1024,
+    total_steps=4 * 80 * 8, hidden=(32, 32), eval_episodes=8, checkpoint_every=0, noise_decay_fraction=0.5,
+    # Pinned (not left to the defaults) because the assertions depend on them.
+    algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
+    per_env_noise_min=0.1, ou_theta=0.15, seed=0,
+)
+ENV_STEPS = 4 * 80  # config.env_steps
+DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
+WARMUP_ENV_STEPS = 80 // 8
+
+
+def small(**overrides) -> TrainConfig:
+    return TrainConfig(**{**SMALL, **overrides})
+
+
+def updates_after(env_steps: int, updates_per_step: int = 2) -> int:
+    """Critic updates after ``env_steps`` env steps of SMALL (learning starts after the warm-up)."""
+    return updates_per_step * max(0, env_steps - WARMUP_ENV_STEPS)
+
+
+def to_numpy(tree):
+    """A host copy of every leaf (the trainer donates its state, so keep copies, not views)."""
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
+def assert_trees_equal(a, b, what="state"):
+    """Same structure, and every leaf identical (dtype, shape and value, bit for bit)."""
+    la, ta = jax.tree_util.tree_flatten_with_path(a)
+    lb, tb = jax.tree_util.tree_flatten_with_path(b)
+    assert ta == tb, f"{what}: different tree structure"
+    for (path, x), (_, y) in zip(la, lb):
+        name = f"{what}{jax.tree_util.keystr(path)}"
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {x.dtype}{x.shape} != {y.dtype}{y.shape}"
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), f"{name} differs"
+
+
+def load_script(name: str):
+    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
+    module_name = f"_ddpg_jax_script_{name}"
+    if module_name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[module_name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[module_name]
+
+
+# ---------------------------------------------------------------------------------------- validation
+# (overrides, the flag named in the message, the allowed values the message must state)
+BAD_CONFIGS = [
+    *[({f: v}, f, "a positive integer") for f in ("num_envs", "batch_size", "buffer_size", "chunk_steps") for v in (0, -3)],
+    # total_steps=0 is being given the meaning "auto" (TrainConfig.resolved); negative is always refused.
+    *[({"total_steps": v}, "total_steps", "a positive integer") for v in (-1, -2560)],
+    ({"num_envs": 8.0}, "num_envs", "a positive integer"),
+    ({"chunk_steps": 2.5}, "chunk_steps", "a positive integer"),
+    ({"batch_size": True}, "batch_size", "a positive integer"),
+    ({"batch_size": 5000, "buffer_size": 4096}, "batch_size", "at most the replay capacity (4096 transitions"),
+    ({"buffer_size": 4, "batch_size": 4}, "buffer_size", "at least --num-envs (8)"),
+    ({"algo": "sac"}, "algo", "one of ['ddpg', 'td3']"),
+    ({"preset": "paper"}, "preset", "one of ['default', 'document']"),
+    ({"task": "push"}, "task", "one of ['pose', 'reach', 'track']"),
+    ({"backend": "gpu"}, "backend", "mjx or kinematic"),
+    ({"backend": "cpu"}, "backend", "mjx or kinematic"),
+    ({"noise_type": "pink"}, "noise_type", "one of ['gaussian', 'ou']"),
+    *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
+    *[({"gamma": v}, "gamma", "a number in (0, 1)") for v in (0.0, 1.0, -0.5, 1.2)],
+    *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, 0.0, -1.0, 2.0001)],
+    ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
+    ({"policy_delay": 0}, "policy_delay", "a positive integer"),
+    ({"eval_episodes": 0}, "eval_episodes", "a positive integer"),
+    ({"actor_lr": 0.0}, "actor_lr", "a positive number"),
+    ({"reward_scale": -1.0}, "reward_scale", "a positive number"),
+    ({"max_grad_norm": -1.0}, "max_grad_norm", "a number >= 0"),
+    ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
+    ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
+    ({"noise_decay_fraction": 0.0}, "noise_decay_fraction", "in (0, 1]"),
+    ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
+    ({"hidden": ()}, "hidden", "one or more positive layer widths"),
+    ({"hidden": (32, 0)}, "hidden", "one or more positive layer widths"),
+]
+
+
+def _case_id(case):
+    overrides = case[0]
+    return "-".join(f"{k}={v!r}" for k, v in overrides.items())
+
+
+@pytest.mark.parametrize("overrides,flag,allowed", BAD_CONFIGS, ids=[_case_id(c) for c in BAD_CONFIGS])
+def test_bad_config_refused_before_compiling(monkeypatch, overrides, flag, allowed):
+    config = small(**overrides)
+    expected_name = f"--{flag.replace('_', '-')}={getattr(config, flag)!r}"
+    with pytest.raises(ValueError) as err:
+        config.validate()
+    message = str(err.value)
+    assert expected_name in message, message
+    assert allowed in message, message
+
+    # The Trainer refuses it too, before building an env or compiling anything.
+    def no_compile(*a, **k):
+        raise AssertionError("compiled a program for an invalid config")
+
+    monkeypatch.setattr(jax, "jit", no_compile)
+    monkeypatch.setattr("ddpg_jax.train.make_env_for", no_compile)
+    with pytest.raises(ValueError, match="is not allowed"):
+        Trainer(config)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{}, {"tau": 1.0}, {"updates_per_step": 0.5}, {"updates_per_step": 0.25}, {"updates_per_step": 3.0},
+     {"batch_size": 1024}, {"warmup_steps": 0}, {"noise_end": 0.3}, {"per_env_noise_min": 0.0}, {"algo": "td3"},
+     {"task": "pose"}, {"backend": "mjx"}, {"max_grad_norm": 0.0}],
+    ids=lambda o: "-".join(f"{k}={v!r}" for k, v in o.items()) or "small",
+)
+def test_good_config_accepted(overrides):
+    config = small(**overrides)
+    assert config.validate() is config
+
+
+def test_update_schedule_properties():
+    assert (small(updates_per_step=2.0).update_every, small(updates_per_step=2.0).updates_per_event) == (1, 2)
+    assert (small(updates_per_step=0.25).update_every, small(updates_per_step=0.25).updates_per_event) == (4, 1)
+    assert small().env_steps == ENV_STEPS and small().num_chunks == 4
+    assert small(total_steps=1).env_steps == 1 and small(total_steps=1).num_chunks == 1
+
+
+def test_batch_above_rounded_capacity_refused():
+    config = small(batch_size=1028, buffer_size=1028)  # 128 slots x 8 envs = 1024 transitions
+    with pytest.raises(ValueError, match=r"--batch-size=1028 is not allowed"):
+        config.validate()
+
+
+def test_unknown_robot_lists_known_names(monkeypatch):
+    def no_compile(*a, **k):
+        raise AssertionError("compiled a program for an unknown robot")
+
+    monkeypatch.setattr(jax, "jit", no_compile)
+    with pytest.raises(ValueError) as err:
+        Trainer(small(robot="nosuchbot"))
+    message = str(err.value)
+    assert "nosuchbot" in message and "ur5e-reach" in message and "aubo_i5-reach" in message, message
+    with pytest.raises(ValueError, match="does not exist"):
+        Trainer(small(robot="/no/such/arm.toml"))
+
+
+def test_unknown_preset_refused():
+    with pytest.raises(ValueError, match=r"--preset='paper' is not allowed: one of \['default', 'document'\]"):
+        preset_config("paper")
+    doc = preset_config("document", backend="kinematic", total_steps=40_000)
+    assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
+    assert doc.validate() is doc
+
+
+def cli_args(values: dict) -> list[str]:
+    """``--flag value`` pairs of a TrainConfig-like dict (tuples as several values)."""
+    args = []
+    for k, v in values.items():
+        flag = k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(f"--{flag}" if v else f"--no-{flag}")
+        else:
+            args += [f"--{flag}", *map(str, v)] if isinstance(v, tuple) else [f"--{flag}", str(v)]
+    return args
+
+
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        ({"num_envs": 0}, "error: --num-envs=0 is not allowed: a positive integer"),
+        ({"updates_per_step": 1.5}, "error: --updates-per-step=1.5 is not allowed: an integer >= 1 or a fraction 1/k"),
+        ({"tau": 2.0}, "error: --tau=2.0 is not allowed: a number in (0, 1]"),
+        ({"batch_size": 8192, "buffer_size": 4096}, "error: --batch-size=8192 is not allowed: at most the replay capacity (4096 transitions"),
+        ({"robot": "nosuchbot"}, "error: unknown environment 'nosuchbot-reach'; known: ["),
+        ({"preset": "paper"}, "error: --preset='paper' is not allowed"),
+        ({"backend": "cpu"}, "error: --backend='cpu' is not allowed: mjx or kinematic"),
+    ],
+    ids=["num-envs", "updates-per-step", "tau", "batch", "robot", "preset", "backend"],
+)
+def test_train_script_refuses_bad_input(tmp_path, capsys, monkeypatch, overrides, message):
+    def no_trainer(*a, **k):
+        raise AssertionError("built a Trainer for a refused config")
+
+    if "robot" not in overrides:  # the unknown robot is found while the Trainer builds its env
+        monkeypatch.setattr("ddpg_jax.run.Trainer", no_trainer)
+    out = tmp_path / "run"
+    script = load_script("train")
+    rc = script.main([*cli_args({**SMALL, **overrides}), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err, err
+    assert not out.exists(), "a refused run must not create its run directory"
+
+
+# ---------------------------------------------------------------------------------------- trainers
+@pytest.fixture(scope="module")
+def trainer():
+    return Trainer(small())
+
+
+def _chunks(trainer: Trainer, seed: int, n: int = 2):
+    """States (host copies) after init and after each of ``n`` chunks, and each chunk's metrics."""
+    state = trainer.init(seed)
+    states, metrics = [to_numpy(state)], []
+    for _ in range(n):
+        state, m = trainer.train_chunk(state)
+        states.append(to_numpy(state))
+        metrics.append({k: np.asarray(v) for k, v in jax.device_get(m).items()})
+    return states, metrics
+
+
+@pytest.fixture(scope="module")
+def seed0(trainer):
+    return _chunks(trainer, 0)
+
+
+# ---------------------------------------------------------------------------------------- noise
+def test_noise_schedule_values(trainer):
+    cfg = trainer.config
+    std = lambda s: float(trainer.noise_std(jnp.asarray(s, jnp.int32)))  # noqa: E731
+    assert std(0) == pytest.approx(cfg.noise_start)
+    assert std(DECAY_STEPS / 4) == pytest.approx(0.3 - 0.26 * 0.25, abs=1e-6)
+    assert std(DECAY_STEPS / 2) == pytest.approx(0.5 * (cfg.noise_start + cfg.noise_end), abs=1e-6)
+    assert std(DECAY_STEPS) == pytest.approx(cfg.noise_end, abs=1e-6)
+    for after in (DECAY_STEPS + 1, ENV_STEPS, 10 * ENV_STEPS):
+        assert std(after) == pytest.approx(cfg.noise_end, abs=1e-6)
+    curve = np.asarray(trainer.noise_std(jnp.arange(2 * ENV_STEPS, dtype=jnp.int32)))
+    assert np.all(np.diff(curve) <= 1e-7), "the std never increases"
+    assert curve.min() == pytest.approx(cfg.noise_end, abs=1e-6) and curve.max() == pytest.approx(cfg.noise_start)
+
+
+def test_noise_schedule_follows_total_steps_and_fraction():
+    # The document preset over 40,000 transitions of 8 envs: 5,000 env steps, decay over 70 %.
+    t = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=40_000, noise_decay_fraction=0.7))
+    std = lambda s: float(t.noise_std(jnp.asarray(s, jnp.int32)))  # noqa: E731
+    assert std(0) == pytest.approx(0.3)
+    assert std(1750) == pytest.approx(0.17, abs=1e-6)
+    assert std(3500) == pytest.approx(0.04, abs=1e-6)
+    assert std(5000) == pytest.approx(0.04, abs=1e-6)
+
+
+def test_noise_std_metric_is_the_schedule(trainer, seed0):
+    _, metrics = seed0
+    for i, m in enumerate(metrics):
+        last_step = 80 * (i + 1) - 1  # the std of the chunk's last env step
+        assert float(m["noise_std"]) == pytest.approx(float(trainer.noise_std(jnp.int32(last_step))), abs=1e-6)
+
+
+def test_per_env_noise_factors(trainer, seed0):
+    lo = trainer.config.per_env_noise_min
+    states, metrics = seed0
+    for s in states:
+        assert s.noise_scale.shape == (8,)
+        assert np.all(s.noise_scale >= lo) and np.all(s.noise_scale <= 1.0), s.noise_scale
+    assert len(np.unique(states[0].noise_scale)) == 8, "each env draws its own factor"
+    # No episode ends in chunk 1 (horizon 150): the factors are kept; chunk 2 ends episodes: redrawn.
+    assert float(metrics[0]["episodes"]) == 0 and float(metrics[1]["episodes"]) > 0
+    np.testing.assert_array_equal(states[1].noise_scale, states[0].noise_scale)
+    assert not np.array_equal(states[2].noise_scale, states[1].noise_scale)
+
+    # Other bounds, and no per-env noise at all (eager draws; nothing compiled).
+    t = Trainer(small(per_env_noise_min=0.6))
+    for k in range(5):
+        scales = np.asarray(t._draw_scales(jax.random.PRNGKey(k)))
+        assert np.all(scales >= 0.6) and np.all(scales <= 1.0)
+    t_off = Trainer(small(per_env_noise=False))
+    np.testing.assert_array_equal(np.asarray(t_off.init(0).noise_scale), np.ones(8, np.float32))
+
+
+@pytest.fixture(scope="module")
+def ou_run():
+    t = Trainer(small(noise_type="ou"))
+    return t, _chunks(t, 0)
+
+
+def test_ou_noise_runs(ou_run, seed0):
+    t, (states, metrics) = ou_run
+    for i, m in enumerate(metrics):
+        for k, v in m.items():
+            assert np.isfinite(v) or k in ("episode_return", "success_rate"), (k, v)
+        assert int(m["updates"]) == updates_after(80 * (i + 1))
+        assert float(m["nonfinite"]) == 0
+    # Chunk 1 never resets: the OU process has run 80 steps; its spread exceeds the white noise of
+    # the same schedule (stationary std = sigma / sqrt(1 - (1 - theta)^2), about 1.9 sigma).
+    ou, white = states[1].noise, seed0[0][1].noise
+    assert np.all(np.isfinite(ou)) and np.any(ou != 0)
+    assert np.std(ou) > 1.4 * np.std(white), (np.std(ou), np.std(white))
+    # The exploration differs from the Gaussian run with the same seed.
+    assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(seed0[0][2].learner.actor)[0])
+
+
+# ---------------------------------------------------------------------------------------- learning
+def test_chunks_learn_and_reset(seed0):
+    states, metrics = seed0
+    for i, m in enumerate(metrics):
+        assert int(m["updates"]) == updates_after(80 * (i + 1))
+        assert int(states[i + 1].env_steps) == 80 * (i + 1)
+        assert int(states[i + 1].learner.updates) == updates_after(80 * (i + 1))
+        for k in ("critic_loss", "actor_loss", "q_mean", "reward", "dist"):
+            assert np.isfinite(m[k]), (k, m[k])
+        assert float(m["nonfinite"]) == 0
+    assert float(metrics[1]["episodes"]) > 0 and np.isfinite(metrics[1]["episode_return"])
+    assert 0.0 <= float(metrics[1]["success_rate"]) <= 1.0
+    # The buffer wrapped (128 slots, 160 env steps) and the learner moved away from its init.
+    assert int(states[2].buffer.filled) == 128 and int(states[2].buffer.cursor) == 160 % 128
+    assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(states[0].learner.actor)[0])
+    # The targets start equal to the online nets and then trail them.
+    assert_trees_equal(states[0].learner.target_actor, states[0].learner.actor, "init target_actor")
+    assert not np.array_equal(jax.tree.leaves(states[2].learner.target_critic)[0], jax.tree.leaves(states[2].learner.critic)[0])
+
+
+# ---------------------------------------------------------------------------------------- determinism
+def test_same_seed_same_state_two_inits(trainer, seed0):
+    states, metrics = _chunks(trainer, 0)
+    for i, (a, b) in enumerate(zip(states, seed0[0])):
+        assert_trees_equal(a, b, f"state after {i} chunks")
+    for a, b in zip(metrics, seed0[1]):
+        assert_trees_equal(a, b, "metrics")
+
+
+def test_same_seed_same_state_two_trainers(seed0):
+    states, metrics = _chunks(Trainer(small()), 0)
+    for i, (a, b) in enumerate(zip(states, seed0[0])):
+        assert_trees_equal(a, b, f"state after {i} chunks")
+    for a, b in zip(metrics, seed0[1]):
+        assert_trees_equal(a, b, "metrics")
+
+
+def test_config_seed_is_the_default_seed(trainer):
+    assert_trees_equal(to_numpy(trainer.init()), to_numpy(trainer.init(trainer.config.seed)))
+
+
+def test_different_seed_different_state(trainer, seed0):
+    states, metrics = _chunks(trainer, 1, n=1)
+    a, b = states[1], seed0[0][1]
+    assert not np.array_equal(a.key, b.key)
+    assert not np.array_equal(a.env.obs, b.env.obs)
+    assert not np.array_equal(a.buffer.action, b.buffer.action)
+    assert not np.array_equal(a.noise_scale, b.noise_scale)
+    for x, y in zip(jax.tree.leaves(a.learner.actor), jax.tree.leaves(b.learner.actor)):
+        assert not np.array_equal(x, y)
+    assert float(metrics[0]["reward"]) != float(seed0[1][0]["reward"])
+
+
+# ---------------------------------------------------------------------------------------- tracing
+def test_train_chunk_traced_once(trainer):
+    state = trainer.init(3)
+    for _ in range(3):
+        state, m = trainer.train_chunk(state)
+    jax.block_until_ready(m)
+    if not hasattr(trainer.train_chunk, "_cache_size"):
+        pytest.skip("this jax has no jit _cache_size (test_train_chunk_assert_max_traces still counts traces)")
+    assert trainer.train_chunk._cache_size() == 1, "train_chunk retraced: the carry's types changed between calls"
+
+
+def test_train_chunk_assert_max_traces(trainer):
+    chex.clear_trace_counter()
+    chunk = jax.jit(chex.assert_max_traces(trainer._train_chunk, n=1), donate_argnums=0)
+    state = trainer.init(4)
+    for _ in range(3):  # a second trace raises AssertionError
+        state, m = chunk(state)
+    assert int(jax.device_get(m["updates"])) == updates_after(3 * 80)
