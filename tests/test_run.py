@@ -30,42 +30,13 @@ from ddpg_jax.train import TrainConfig, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
-# 4 chunks of 80 env steps (8 envs): learning starts at env step 11 (2 updates per env step), every
-# episode ends (150-step horizon) in chunk 2, and the 128-slot buffer wraps in chunk 2, so a stop
-# after 2 chunks has updates, auto-resets and a wrapped buffer. Keep in sync with tests/test_train.py.
-SMALL = dict(
-    backend="kinematic", num_envs=8, chunk_steps=80, batch_size=64, warmup_steps=80, buffer_size=1024,
-    total_steps=4 * 80 * 8, hidden=(32, 32), eval_episodes=8, checkpoint_every=0, noise_decay_fraction=0.5,
-    # Pinned (not left to the defaults) because the assertions depend on them.
-    algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
-    per_env_noise_min=0.1, ou_theta=0.15, seed=0,
-)
+from _small_run import SMALL, assert_trees_equal, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+
 CONFIG = TrainConfig(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
 TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
 EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
 EVAL_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "hold_fraction", "first_reach_step", "jitter")
-
-
-def updates_after(env_steps: int) -> int:
-    return 2 * max(0, env_steps - 10)  # 2 updates per env step after the 10 warm-up env steps
-
-
-def to_numpy(tree):
-    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
-
-
-def assert_trees_equal(a, b, what="state"):
-    """Same structure, and every leaf identical (dtype, shape and value, bit for bit)."""
-    la, ta = jax.tree_util.tree_flatten_with_path(a)
-    lb, tb = jax.tree_util.tree_flatten_with_path(b)
-    assert ta == tb, f"{what}: different tree structure"
-    assert la, f"{what}: empty tree"
-    for (path, x), (_, y) in zip(la, lb):
-        name = f"{what}{jax.tree_util.keystr(path)}"
-        x, y = np.asarray(x), np.asarray(y)
-        assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {x.dtype}{x.shape} != {y.dtype}{y.shape}"
-        assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), f"{name} differs"
 
 
 def read_rows(run_dir: Path) -> list[dict]:

@@ -22,45 +22,14 @@ from ddpg_jax.train import TrainConfig, Trainer, preset_config
 
 REPO = Path(__file__).resolve().parents[1]
 
-# 4 chunks of 80 env steps (8 envs): warm-up is the first 10 env steps, updates start at env
-# step 11 (2 per env step), the 150-step horizon ends every episode in chunk 2, and the
-# 128-slot buffer wraps in chunk 2. Keep in sync with tests/test_run.py (same compiled program).
-SMALL = dict(
-    backend="kinematic", num_envs=8, chunk_steps=80, batch_size=64, warmup_steps=80, buffer_size=1024,
-    total_steps=4 * 80 * 8, hidden=(32, 32), eval_episodes=8, checkpoint_every=0, noise_decay_fraction=0.5,
-    # Pinned (not left to the defaults) because the assertions depend on them.
-    algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
-    per_env_noise_min=0.1, ou_theta=0.15, seed=0,
-)
+from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+
 ENV_STEPS = 4 * 80  # config.env_steps
 DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
-WARMUP_ENV_STEPS = 80 // 8
 
 
 def small(**overrides) -> TrainConfig:
     return TrainConfig(**{**SMALL, **overrides})
-
-
-def updates_after(env_steps: int, updates_per_step: int = 2) -> int:
-    """Critic updates after ``env_steps`` env steps of SMALL (learning starts after the warm-up)."""
-    return updates_per_step * max(0, env_steps - WARMUP_ENV_STEPS)
-
-
-def to_numpy(tree):
-    """A host copy of every leaf (the trainer donates its state, so keep copies, not views)."""
-    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
-
-
-def assert_trees_equal(a, b, what="state"):
-    """Same structure, and every leaf identical (dtype, shape and value, bit for bit)."""
-    la, ta = jax.tree_util.tree_flatten_with_path(a)
-    lb, tb = jax.tree_util.tree_flatten_with_path(b)
-    assert ta == tb, f"{what}: different tree structure"
-    for (path, x), (_, y) in zip(la, lb):
-        name = f"{what}{jax.tree_util.keystr(path)}"
-        x, y = np.asarray(x), np.asarray(y)
-        assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {x.dtype}{x.shape} != {y.dtype}{y.shape}"
-        assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), f"{name} differs"
 
 
 def load_script(name: str):
