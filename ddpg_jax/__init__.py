@@ -1,4 +1,8 @@
 """ddpg_jax: massively parallel DDPG/TD3 for six-axis arms in pure JAX and MJX."""
 
+from ddpg_jax.envs.gym import register_envs as _register_gym_envs
+
 __version__ = "0.1.0"
-from ddpg_jax.envs.gym import register_envs as _register_gym_envs; _register_gym_envs()  # ids ddpg_jax/<name>-v0; imports no jax
+
+# Gymnasium ids ddpg_jax/<robot>-<task>-v0 exist once the package is imported (cheap: no jax, no mujoco).
+_register_gym_envs()

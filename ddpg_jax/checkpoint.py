@@ -9,6 +9,7 @@ on a CPU-only machine.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +32,27 @@ def _manager(run_dir: Path, create: bool, max_to_keep: int = 3):
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "actor"))
 
 
+def _pack(tree: Any) -> dict:
+    """Leaves of ``tree`` by flat index, zero-size ones left out (orbax cannot save them; MJX's
+    ``Data.act`` is one when a model has no activations). :func:`_unpack` restores the structure."""
+    leaves = jax.tree.leaves(tree)
+    return {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if math.prod(leaf.shape) > 0}
+
+
+def _unpack(abstract: Any, packed: dict) -> Any:
+    import jax.numpy as jnp
+
+    leaves, treedef = jax.tree.flatten(abstract)
+    out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 else jnp.zeros(leaf.shape, leaf.dtype) for i, leaf in enumerate(leaves)]
+    return jax.tree.unflatten(treedef, out)
+
+
 def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: int = 3) -> Path:
     """Save ``state`` and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder."""
     import orbax.checkpoint as ocp
 
     mngr = _manager(run_dir, create=True, max_to_keep=max_to_keep)
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), actor=ocp.args.StandardSave(actor_params)), force=True)
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)), actor=ocp.args.StandardSave(_pack(actor_params))), force=True)
     mngr.wait_until_finished()
     mngr.close()
     return Path(run_dir) / CHECKPOINT_DIR / str(step)
@@ -73,9 +89,10 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
         mngr.close()
         raise CheckpointError(f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)")
     try:
-        restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_on_local_devices(abstract))}))
+        target = _pack(_on_local_devices(abstract))
+        restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))
     except Exception as err:  # orbax raises many types for unreadable data
         raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({type(err).__name__}: {err})") from err
     finally:
         mngr.close()
-    return restored[item], step
+    return _unpack(abstract, restored[item]), step

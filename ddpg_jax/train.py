@@ -252,11 +252,16 @@ class Trainer:
         self.env = make_env_for(config, self.env_config)
         self.learner = Learner(config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm)
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
+        self._init_jit = jax.jit(self._init)
 
     # ------------------------------------------------------------------ init
     def init(self, seed: int | None = None) -> TrainingState:
+        """The initial state (one jitted program, so the persistent compilation cache serves it)."""
+        key = jax.random.PRNGKey(self.config.seed if seed is None else seed)
+        return self._init_jit(key)
+
+    def _init(self, key) -> TrainingState:
         cfg = self.config
-        key = jax.random.PRNGKey(cfg.seed if seed is None else seed)
         key, k_learner, k_env, k_scale = jax.random.split(key, 4)
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
         state = TrainingState(
@@ -268,8 +273,9 @@ class Trainer:
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
         )
-        # Every leaf its own buffer: targets start equal to the online params, and the state is donated.
-        return jax.tree.map(lambda x: jnp.array(x, copy=True), state)
+        # Targets start equal to the online params; the jitted init returns every leaf in its own
+        # buffer, as donating the state to train_chunk requires.
+        return state
 
     def _draw_scales(self, key):
         cfg = self.config

@@ -456,3 +456,20 @@ def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` firs
     assert int(result["state"].env_steps) == (n + 1) * 80
     assert result["rows"][-1]["updates"] == updates_after((n + 1) * 80)
     assert checkpoint.latest_step(out) == n + 1
+
+
+def test_checkpoint_roundtrip_keeps_zero_size_leaves(tmp_path):
+    """MJX's Data has zero-size arrays (``act`` without activations); orbax cannot save those."""
+    import jax.numpy as jnp
+
+    state = {"act": jnp.zeros((8, 0)), "qpos": jnp.arange(48.0).reshape(8, 6), "n": jnp.int32(3)}
+    actor = {"Dense_0": {"kernel": jnp.ones((2, 3)), "bias": jnp.zeros(3)}}
+    checkpoint.save(tmp_path, 7, state, actor)
+    abstract = jax.eval_shape(lambda: state)
+    restored, step = checkpoint.restore(tmp_path, "state", abstract)
+    assert step == 7
+    assert restored["act"].shape == (8, 0)
+    np.testing.assert_array_equal(restored["qpos"], state["qpos"])
+    assert int(restored["n"]) == 3 and restored["n"].dtype == jnp.int32
+    actor_back, _ = checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: actor))
+    np.testing.assert_array_equal(actor_back["Dense_0"]["kernel"], 1.0)
