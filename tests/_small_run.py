@@ -3,8 +3,14 @@
 Both files use it so the chunk is compiled once (and loaded from the persistent cache after).
 """
 
+import importlib.util
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
 
 # 4 chunks of 80 env steps (8 envs): learning starts at env step 11 (2 updates per env step), every
 # episode ends (150-step horizon) in chunk 2, and the 128-slot buffer wraps in chunk 2, so a stop
@@ -40,3 +46,14 @@ def assert_trees_equal(a, b, what="state"):
         x, y = np.asarray(x), np.asarray(y)
         assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {x.dtype}{x.shape} != {y.dtype}{y.shape}"
         assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), f"{name} differs"
+
+
+def load_script(name: str):
+    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
+    module_name = f"_ddpg_jax_script_{name}"
+    if module_name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[module_name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[module_name]

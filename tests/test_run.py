@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.util
 import json
 import os
 import shutil
@@ -30,7 +29,7 @@ from ddpg_jax.train import TrainConfig, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
-from _small_run import SMALL, assert_trees_equal, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+from _small_run import SMALL, assert_trees_equal, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
 
 CONFIG = TrainConfig(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
@@ -54,17 +53,6 @@ def snapshot(root: Path) -> dict:
         rel = str(p.relative_to(root))
         out[rel] = (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest()) if p.is_file() else "dir"
     return out
-
-
-def load_script(name: str):
-    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
-    module_name = f"_ddpg_jax_script_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
 
 
 def _no_trainer(*args, **kwargs):

@@ -8,8 +8,6 @@ as test_run.py's, so with the persistent compilation cache one file warms the ot
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import chex
@@ -22,7 +20,7 @@ from ddpg_jax.train import TrainConfig, Trainer, preset_config
 
 REPO = Path(__file__).resolve().parents[1]
 
-from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+from _small_run import SMALL, assert_trees_equal, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
 
 ENV_STEPS = 4 * 80  # config.env_steps
 DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
@@ -30,17 +28,6 @@ DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
 
 def small(**overrides) -> TrainConfig:
     return TrainConfig(**{**SMALL, **overrides})
-
-
-def load_script(name: str):
-    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
-    module_name = f"_ddpg_jax_script_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
 
 
 # ---------------------------------------------------------------------------------------- validation

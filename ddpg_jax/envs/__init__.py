@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from ddpg_jax.envs.task import OBS_LAYOUT, OBS_SIZE, ReachConfig  # noqa: F401
+from ddpg_jax.envs.task import OBS_LAYOUT, OBS_SIZE, ReachConfig  # noqa: F401  (re-exported)
 from ddpg_jax.robot import list_robots, load_robot
 
 TASKS: dict[str, dict] = {
