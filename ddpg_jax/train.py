@@ -22,7 +22,6 @@ from flax import struct
 
 from ddpg_jax import replay
 from ddpg_jax.envs import make_config, make_env
-from ddpg_jax.envs import task as task_lib
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
 PRESETS = ("default", "document")
@@ -394,4 +393,4 @@ def update_to_data_ratio(updates: int, batch_size: int, transitions: int) -> flo
     return updates * batch_size / max(transitions, 1)
 
 
-__all__ = ["TrainConfig", "TrainingState", "Trainer", "preset_config", "task_lib"]
+__all__ = ["TrainConfig", "TrainingState", "Trainer", "preset_config"]

@@ -57,3 +57,15 @@ def load_script(name: str):
         sys.modules[module_name] = module
         spec.loader.exec_module(module)
     return sys.modules[module_name]
+
+
+def cli_args(values: dict) -> list[str]:
+    """``--flag value`` pairs of a TrainConfig-like dict (tuples as several values)."""
+    args = []
+    for k, v in values.items():
+        flag = k.replace("_", "-")
+        if isinstance(v, bool):
+            args.append(f"--{flag}" if v else f"--no-{flag}")
+        else:
+            args += [f"--{flag}", *map(str, v)] if isinstance(v, tuple) else [f"--{flag}", str(v)]
+    return args

@@ -29,7 +29,7 @@ from ddpg_jax.train import TrainConfig, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
-from _small_run import SMALL, assert_trees_equal, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+from _small_run import SMALL, assert_trees_equal, cli_args, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
 
 CONFIG = TrainConfig(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
@@ -387,17 +387,6 @@ def test_cli_default_total_steps_is_resolved(tmp_path, trainer_config_of_cli):
 
 
 # ---------------------------------------------------------------------------------------- Ctrl-C
-def cli_args(values: dict) -> list[str]:
-    args = []
-    for k, v in values.items():
-        flag = k.replace("_", "-")
-        if isinstance(v, bool):
-            args.append(f"--{flag}" if v else f"--no-{flag}")
-        else:
-            args += [f"--{flag}", *map(str, v)] if isinstance(v, tuple) else [f"--{flag}", str(v)]
-    return args
-
-
 # Many chunks of SMALL's shape. The noise schedule is the only part of the compiled program that
 # depends on total_steps (decay over noise_decay_fraction * env_steps = 160 env steps in both), so
 # 512x the steps with 1/512 the fraction (exact in binary) is the same program: the subprocess

@@ -20,7 +20,7 @@ from ddpg_jax.train import TrainConfig, Trainer, preset_config
 
 REPO = Path(__file__).resolve().parents[1]
 
-from _small_run import SMALL, assert_trees_equal, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
+from _small_run import SMALL, assert_trees_equal, cli_args, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
 
 ENV_STEPS = 4 * 80  # config.env_steps
 DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
@@ -134,18 +134,6 @@ def test_unknown_preset_refused():
     doc = preset_config("document", backend="kinematic", total_steps=40_000)
     assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
     assert doc.validate() is doc
-
-
-def cli_args(values: dict) -> list[str]:
-    """``--flag value`` pairs of a TrainConfig-like dict (tuples as several values)."""
-    args = []
-    for k, v in values.items():
-        flag = k.replace("_", "-")
-        if isinstance(v, bool):
-            args.append(f"--{flag}" if v else f"--no-{flag}")
-        else:
-            args += [f"--{flag}", *map(str, v)] if isinstance(v, tuple) else [f"--{flag}", str(v)]
-    return args
 
 
 @pytest.mark.parametrize(
