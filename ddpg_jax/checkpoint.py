@@ -5,6 +5,12 @@ Each checkpoint step holds two items: ``state`` (everything, for a bit-exact res
 returning, because the training loop donates the state's buffers to the next chunk. Restores
 always pass an abstract target placed on this process's devices, so a run saved on a GPU loads
 on a CPU-only machine.
+
+Several devices (ddpg_jax/parallel.py): orbax saves the global arrays (each shard written by the
+process that holds it), and a restore into an abstract state that carries the trainer's
+shardings (``parallel.abstract_state(trainer)``) lays them out for the mesh of this run, so a
+run saved on N devices resumes on M (the env axis is re-sharded; ``num_envs`` stays the same).
+Without shardings everything lands on one local device: export and evaluation work anywhere.
 """
 
 from __future__ import annotations
@@ -41,9 +47,17 @@ def _pack(tree: Any) -> dict:
 
 def _unpack(abstract: Any, packed: dict) -> Any:
     import jax.numpy as jnp
+    import numpy as np
 
     leaves, treedef = jax.tree.flatten(abstract)
-    out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 else jnp.zeros(leaf.shape, leaf.dtype) for i, leaf in enumerate(leaves)]
+
+    def empty(leaf):
+        sharding = getattr(leaf, "sharding", None)
+        if isinstance(sharding, jax.sharding.NamedSharding):  # a multi-device state: laid out like the rest
+            return jax.make_array_from_callback(leaf.shape, sharding, lambda index: np.zeros(leaf.shape, leaf.dtype)[index])
+        return jnp.zeros(leaf.shape, leaf.dtype)
+
+    out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 else empty(leaf) for i, leaf in enumerate(leaves)]
     return jax.tree.unflatten(treedef, out)
 
 
@@ -70,9 +84,16 @@ def latest_step(run_dir: Path) -> int | None:
 
 
 def _on_local_devices(abstract: Any) -> Any:
-    device = jax.local_devices()[0]
-    sharding = jax.sharding.SingleDeviceSharding(device)
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
+    """The abstract tree with a placement on this process's devices: a leaf's mesh sharding is
+    kept (a multi-device trainer's state), anything else goes to the first local device."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def place(x):
+        sharding = getattr(x, "sharding", None)
+        keep = isinstance(sharding, jax.sharding.NamedSharding)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding if keep else device)
+
+    return jax.tree.map(place, abstract)
 
 
 def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) -> tuple[Any, int]:
@@ -89,10 +110,10 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
         mngr.close()
         raise CheckpointError(f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)")
     try:
-        target = _pack(_on_local_devices(abstract))
-        restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(target)}))
+        placed = _on_local_devices(abstract)
+        restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed))}))
     except Exception as err:  # orbax raises many types for unreadable data
         raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({type(err).__name__}: {err})") from err
     finally:
         mngr.close()
-    return _unpack(abstract, restored[item]), step
+    return _unpack(placed, restored[item]), step

@@ -34,6 +34,7 @@ project's JAX kinematics.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -250,6 +251,59 @@ class DiagnosticsConfig:
     overall_ok_fraction: float = 0.9
     """The overall verdict is "ok" when at least this fraction of the episodes is."""
 
+    def validate(self) -> "DiagnosticsConfig":
+        """Raise ``ValueError`` naming the bad threshold and what is allowed; return self."""
+
+        def num(x) -> bool:
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        def integer(x) -> bool:
+            return isinstance(x, int) and not isinstance(x, bool)
+
+        rules: dict[str, tuple[Any, str]] = {
+            "jitter_factor": (lambda x: num(x) and x > 0, "> 0"),
+            "typical_action_floor": (lambda x: num(x) and x >= 0, ">= 0"),
+            "jitter_min_change": (lambda x: num(x) and x >= 0, ">= 0"),
+            "jitter_min_steps": (lambda x: integer(x) and x >= 1, "an integer >= 1"),
+            "chatter_min_change": (lambda x: num(x) and x >= 0, ">= 0"),
+            "chatter_rate": (lambda x: num(x) and 0 <= x <= 1, "in [0, 1]"),
+            "jump_factor": (lambda x: num(x) and x > 0, "> 0"),
+            "jump_window": (lambda x: integer(x) and x >= 1, "an integer >= 1"),
+            "jump_exclude": (lambda x: integer(x) and x >= 0, "an integer >= 0"),
+            "tcp_still_tol": (lambda x: num(x) and x >= 0, ">= 0 [m]"),
+            "jump_min": (lambda x: num(x) and x >= 0, ">= 0 [m]"),
+            "singular_manipulability": (lambda x: num(x) and x >= 0, ">= 0"),
+            "singular_cond": (lambda x: num(x) and x >= 1, ">= 1 (a condition number is at least 1)"),
+            "singular_window": (lambda x: integer(x) and x >= 0, "an integer >= 0"),
+            "oscillation_radius": (lambda x: num(x) and x > 0, "> 0 [m]"),
+            "oscillation_deadband": (lambda x: num(x) and x >= 0, ">= 0 [m]"),
+            "oscillation_min_crossings": (lambda x: integer(x) and x >= 1, "an integer >= 1"),
+            "joint_limit_margin": (lambda x: num(x) and 0 <= x < 0.5, "in [0, 0.5) (a fraction of the joint range)"),
+            "success_radius": (lambda x: num(x) and x > 0, "> 0 [m]"),
+            "converge_radius": (lambda x: num(x) and x > 0, "> 0 [m]"),
+            "detour_ratio": (lambda x: num(x) and x >= 1, ">= 1 (a path is never shorter than the straight line)"),
+            "min_judged_distance": (lambda x: num(x) and x >= 0, ">= 0 [m]"),
+            "sprint_avg_fraction": (lambda x: num(x) and x > 0, "> 0"),
+            "sprint_avg_err_abs": (lambda x: x is None or (num(x) and x > 0), "None (off) or > 0 [m]"),
+            "curve_min_points": (lambda x: integer(x) and x >= 3, "an integer >= 3"),
+            "curve_late_fraction": (lambda x: num(x) and 0 < x <= 1, "in (0, 1]"),
+            "curve_change": (lambda x: num(x) and x > 0, "> 0"),
+            "curve_flat": (lambda x: num(x) and x >= 0, ">= 0"),
+            "curve_sigmas": (lambda x: num(x) and x >= 0, ">= 0"),
+            "curve_success_gain": (lambda x: num(x) and x >= 0, ">= 0"),
+            "collapse_fraction": (lambda x: num(x) and x > 0, "> 0"),
+            "collapse_window": (lambda x: num(x) and 0 < x < 1, "in (0, 1)"),
+            "plateau_band": (lambda x: num(x) and x >= 0, ">= 0"),
+            "plateau_min_fraction": (lambda x: num(x) and 0 <= x < 1, "in [0, 1)"),
+            "overall_ok_fraction": (lambda x: num(x) and 0 <= x <= 1, "in [0, 1]"),
+        }
+        for f in dataclasses.fields(self):
+            ok, allowed = rules[f.name]
+            value = getattr(self, f.name)
+            if not ok(value):
+                raise ValueError(f"DiagnosticsConfig.{f.name}={value!r}; allowed: {allowed}")
+        return self
+
 
 class KinematicQuality(NamedTuple):
     """Per-step quality of a joint trajectory, each (T,) float64."""
@@ -260,23 +314,42 @@ class KinematicQuality(NamedTuple):
     """Condition number of the geometric Jacobian (inf = singular)."""
 
 
+@functools.cache
+def _quality_fn():
+    """The jitted (dh, q (N, n)) -> (manipulability (N,), cond (N,)), built on first use."""
+    import jax
+
+    from ddpg_jax import kinematics
+
+    def quality(dh, q):
+        jac = kinematics.geometric_jacobian(dh, q)
+        return kinematics.manipulability(jac), kinematics.condition_number(jac)
+
+    return jax.jit(quality)
+
+
 def kinematic_quality(dh, q) -> KinematicQuality:
     """Manipulability and condition number along a joint trajectory ``q`` of shape (T, n).
 
     Uses :func:`ddpg_jax.kinematics.geometric_jacobian`, :func:`~ddpg_jax.kinematics.manipulability`
     and :func:`~ddpg_jax.kinematics.condition_number`, in float64 so values near a singularity
-    keep their digits.
+    keep their digits. Jitted, with the rows padded to a power of two (at least 256) so that
+    trajectories of different lengths share a few compiled programs (one compile ~0.5 s on a
+    2-core CPU; the same maths op by op took ~1.3 s per new length).
     """
     import jax
     import jax.numpy as jnp
 
-    from ddpg_jax import kinematics
-
     q = np.asarray(q, dtype=np.float64)
+    n = len(q)
+    rows = max(256, 1 << max(n - 1, 0).bit_length())
+    padded = np.zeros((rows,) + q.shape[1:])
+    padded[:n] = q
     with jax.enable_x64(True):
-        jac = kinematics.geometric_jacobian(dh, jnp.asarray(q, jnp.float64))
-        m = np.asarray(kinematics.manipulability(jac), dtype=np.float64)
-        c = np.asarray(kinematics.condition_number(jac), dtype=np.float64)
+        dh64 = type(dh)(*(jnp.asarray(x, jnp.float64) for x in dh))
+        m, c = _quality_fn()(dh64, jnp.asarray(padded, jnp.float64))
+        m = np.asarray(m, dtype=np.float64)[:n]
+        c = np.asarray(c, dtype=np.float64)[:n]
     c = np.where(np.isfinite(c), c, np.inf)
     return KinematicQuality(manipulability=m, cond=c)
 
@@ -944,7 +1017,7 @@ def _steps(steps: Sequence[int], limit: int = 20) -> str:
     return text + (f", ... ({len(steps)} in all)" if len(steps) > limit else "")
 
 
-def _episode_markdown(i: int, ep: dict) -> list[str]:
+def _episode_markdown(i: int, ep: dict, out_dir: Path) -> list[str]:
     m, c = ep["metrics"], ep["checks"]
     name = ep.get("name", f"episode {i}")
     lines = [f"### {name}: {ep['verdict']}", ""]
@@ -1006,8 +1079,43 @@ def _episode_markdown(i: int, ep: dict) -> list[str]:
     if ep["remedies"]:
         lines += ["", "Remedies:", ""]
         lines += [f"- **{k}**: {v}" for k, v in ep["remedies"].items()]
+    if ep.get("plots"):
+        lines += [""] + [_image(p, out_dir) for p in ep["plots"]]
     lines.append("")
     return lines
+
+
+def _image(path: Any, out_dir: Path) -> str:
+    """A Markdown image link to ``path``, relative to ``out_dir`` when it lies inside it."""
+    rel = Path(path)
+    try:
+        rel = rel.resolve().relative_to(out_dir.resolve())
+    except ValueError:
+        pass
+    return f"![{rel.name}]({rel.as_posix()})"
+
+
+def _summary_table(episodes: Sequence[dict]) -> list[str]:
+    lines = [
+        "| episode | verdict | final_err [m] | avg_err [m] | first reach | failures | warnings |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, ep in enumerate(episodes):
+        m = ep["metrics"]
+        lines.append(
+            f"| {ep.get('name', f'episode {i}')} | {ep['verdict']} | {_fmt(m['final_err'])} | {_fmt(m['avg_err'])} | "
+            f"{m['first_reach_step']} | {', '.join(ep['failures']) or '-'} | {', '.join(ep['warnings']) or '-'} |"
+        )
+    return lines + [""]
+
+
+def _key_values(title: str, values: dict) -> list[str]:
+    lines = [f"## {title}", "", "| | |", "|---|---|"]
+    for k, v in values.items():
+        if isinstance(v, (dict, list)):
+            v = json.dumps(v)
+        lines.append(f"| {k} | {_fmt(v)} |")
+    return lines + [""]
 
 
 def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
@@ -1015,8 +1123,11 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
 
     ``result`` is an :func:`analyze_episode` dict, a list of them, or a dict with ``episodes``
     (list), optionally ``curves`` (:func:`analyze_curves`), ``overall`` (:func:`summarize`, computed
-    when absent), ``plots`` (list of PNG paths, linked from the Markdown) and any plain metadata.
-    Episodes may carry a ``name``. The JSON is plain (numpy types converted, NaN/inf -> null).
+    when absent), ``plots`` (list of PNG paths, linked from the Markdown), ``replay`` and
+    ``evaluation`` (flat dicts shown as key/value tables) and any plain metadata. Episodes may
+    carry a ``name`` and ``plots`` (PNG paths shown under the episode). The Markdown opens with the
+    overall verdict and a one-row-per-episode summary table. The JSON is plain (numpy types
+    converted, NaN/inf -> null).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -1032,6 +1143,12 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     if ov["failure_counts"]:
         lines.append("Failures and warnings: " + ", ".join(f"{k} x{n}" for k, n in ov["failure_counts"].items()) + ".")
     lines.append("")
+    if plain["episodes"]:
+        lines += _summary_table(plain["episodes"])
+    if isinstance(plain.get("replay"), dict):
+        lines += _key_values("Replay", plain["replay"])
+    if isinstance(plain.get("evaluation"), dict):
+        lines += _key_values("Evaluation (means over the episodes)", plain["evaluation"])
     if ov["remedies"]:
         lines += ["## Remedies", ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
     curves = plain.get("curves")
@@ -1044,18 +1161,10 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     if plain["episodes"]:
         lines += ["## Episodes", ""]
         for i, ep in enumerate(plain["episodes"]):
-            lines += _episode_markdown(i, ep)
+            lines += _episode_markdown(i, ep, out_dir)
     plots = plain.get("plots")
     if plots:
-        lines += ["## Plots", ""]
-        for p in plots:
-            rel = Path(p)
-            try:
-                rel = rel.resolve().relative_to(out_dir.resolve())
-            except ValueError:
-                pass
-            lines.append(f"![{rel.name}]({rel.as_posix()})")
-        lines.append("")
+        lines += ["## Plots", ""] + [_image(p, out_dir) for p in plots] + [""]
     md_path = out_dir / "report.md"
     md_path.write_text("\n".join(lines))
     return {"markdown": md_path, "json": json_path}

@@ -98,7 +98,9 @@ class Learner:
             noise = jnp.clip(cfg.target_noise * jax.random.normal(key, next_action.shape), -cfg.target_noise_clip, cfg.target_noise_clip)
             next_action = jnp.clip(next_action + noise, -1.0, 1.0)
         next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action), axis=0)
-        return batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * next_q
+        # n-step batches carry their own discount gamma^m (1 - terminated); 1-step ones do not.
+        discount = batch["discount"] if "discount" in batch else cfg.gamma * (1.0 - batch["terminated"])
+        return batch["reward"] + discount * next_q
 
     def critic_loss(self, critic_params, target, batch):
         q = self.q_values(critic_params, batch["obs"], batch["action"])
@@ -115,17 +117,27 @@ class Learner:
         return loss
 
     # ------------------------------------------------------------------ update
-    def update(self, state: LearnerState, batch, key):
-        """One critic update, and an actor + target update every ``policy_delay`` critic updates."""
+    def update(self, state: LearnerState, batch, key, axis_name: str | None = None):
+        """One critic update, and an actor + target update every ``policy_delay`` critic updates.
+
+        ``axis_name``: data parallelism. Each device along that mapped axis holds its own part of
+        the batch (equal sizes); the critic and actor gradients and the returned metrics are
+        averaged over the axis (``lax.pmean``), so every device applies the update of the whole
+        batch. For ``shard_map(check_vma=False)`` or ``pmap`` (with ``check_vma=True`` JAX already
+        sums the gradient of a replicated parameter; see ddpg_jax/parallel.py).
+        """
         cfg = self.config
+        mean = (lambda x: x) if axis_name is None else (lambda x: jax.lax.pmean(x, axis_name))
         target = jax.lax.stop_gradient(self.td_target(state, batch, key))
         (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch)
+        c_grads = mean(c_grads)
         c_updates, critic_opt = self.critic_tx.update(c_grads, state.critic_opt, state.critic)
         critic = optax.apply_updates(state.critic, c_updates)
         updates = state.updates + 1
 
         def actor_step(_):
             a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"])
+            a_loss, a_grads = mean((a_loss, a_grads))
             a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
             actor = optax.apply_updates(state.actor, a_updates)
             return actor, actor_opt, a_loss, soft_update(state.target_actor, actor, cfg.tau), soft_update(state.target_critic, critic, cfg.tau)
@@ -139,7 +151,7 @@ class Learner:
             actor, actor_opt, a_loss, t_actor, t_critic = jax.lax.cond(updates % cfg.policy_delay == 0, actor_step, skip, None)
         new = LearnerState(actor, critic, t_actor, t_critic, actor_opt, critic_opt, updates)
         metrics = {"critic_loss": c_loss, "actor_loss": jnp.asarray(a_loss, jnp.float32), "q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
-        return new, metrics
+        return new, mean(metrics)
 
 
 def soft_update(target, online, tau: float):

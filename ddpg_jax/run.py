@@ -24,7 +24,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from ddpg_jax import checkpoint, evaluation
+from ddpg_jax import checkpoint, evaluation, parallel
 from ddpg_jax.train import TrainConfig, Trainer, eval_env_config, update_to_data_ratio
 
 CONFIG_FILE = "config.json"
@@ -52,7 +52,9 @@ def _jsonable(x):
 
 def config_from_json(data: dict) -> TrainConfig:
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    values = {k: v for k, v in data.items() if k in fields}
+    # How a run was spread over devices is not part of it: whoever reads it (a resume, evaluation,
+    # export, the online learner) runs it on its own devices (--devices, default 1).
+    values = {k: v for k, v in data.items() if k in fields and k != "devices"}
     if "hidden" in values:
         values["hidden"] = tuple(values["hidden"])
     return TrainConfig(**values)
@@ -77,6 +79,8 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
             raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")
         if config.total_steps > saved.total_steps:  # an explicit, longer --total-steps extends the run
             saved = dataclasses.replace(saved, total_steps=config.total_steps)
+        # The device count is this call's, not the run's: a run saved on N devices resumes on M.
+        saved = dataclasses.replace(saved, devices=config.devices)
         return saved, True
     if has_run and not overwrite:
         raise RunDirError(
@@ -85,10 +89,10 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
         )
     if run_dir.exists() and not run_dir.is_dir():
         raise RunDirError(f"--out {run_dir} exists and is not a directory")
-    if has_run and overwrite:  # asked for: remove every artefact of the old run
+    if has_run and overwrite and parallel.is_main_process():  # asked for: remove every artefact of the old run
         import shutil
 
-        for name in (CONFIG_FILE, METRICS_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", *[p.name for p in run_dir.glob("eval*.json")]):
+        for name in (CONFIG_FILE, METRICS_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", "replay", *[p.name for p in run_dir.glob("eval*.json")]):
             path = run_dir / name
             if path.is_dir():
                 shutil.rmtree(path)
@@ -100,9 +104,12 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
 class Logger:
     """metrics.jsonl + TensorBoard (+ the rows kept in memory for plots)."""
 
-    def __init__(self, run_dir: Path, resume: bool, resume_chunk: int = 0):
+    def __init__(self, run_dir: Path, resume: bool, resume_chunk: int = 0, write: bool = True):
         self.path = Path(run_dir) / METRICS_FILE
         self.rows: list[dict] = []
+        self.write, self.tb = write, None
+        if not write:  # another process of a multi-host run writes the files
+            return
         if resume and self.path.is_file():
             # Rows logged after the restored checkpoint (a crash between log and save) are dropped.
             rows = [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
@@ -120,6 +127,8 @@ class Logger:
     def log(self, row: dict):
         row = _jsonable(row)
         self.rows.append(row)
+        if not self.write:
+            return
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         if self.tb is not None:
@@ -197,11 +206,13 @@ def run(
     out = Path(out)
     config.validate()
     config, resuming = prepare_run_dir(out, config, resume, overwrite)
+    parallel.sync("ddpg_jax.run: run directory checked")  # several processes: all read it before process 0 writes
+    main = parallel.is_main_process()  # process 0 writes logs, plots and the evaluation
     config = config.resolved().validate()
     trainer = Trainer(config)  # builds env and networks; nothing compiled yet
     out.mkdir(parents=True, exist_ok=True)
 
-    abstract = jax.eval_shape(trainer.init)
+    abstract = parallel.abstract_state(trainer)  # with the shardings of this run's devices
     if resuming:
         state, step = checkpoint.restore(out, "state", abstract)
         meta = read_run_config(out)
@@ -217,15 +228,16 @@ def run(
             "versions": {"jax": jax.__version__},
         }
     meta["train"] = dataclasses.asdict(config)
-    (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
-    logger = Logger(out, resuming, chunk)
+    if main:
+        (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
+    logger = Logger(out, resuming, chunk, write=main)
 
     transitions_per_chunk = config.chunk_steps * config.num_envs
     start_chunk, last_saved = chunk, chunk
     stopped = False
     t_start = time.perf_counter()
     first_chunk_s = None
-    bar = _Progress(config, enabled=progress, start=chunk)
+    bar = _Progress(config, enabled=progress and main, start=chunk)
     with _StopFlag() as flag, bar:
         while chunk < config.num_chunks:
             t0 = time.perf_counter()
@@ -246,8 +258,8 @@ def run(
                 transitions_per_s=transitions_per_chunk / dt,
                 utd=update_to_data_ratio(int(metrics["updates"]), config.batch_size, transitions),
             )
-            if config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
-                ev = final_evaluation(trainer, state.learner.actor, min(config.eval_episodes, 256), config.eval_seed)
+            if main and config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
+                ev = final_evaluation(trainer, _host(state.learner.actor), min(config.eval_episodes, 256), config.eval_seed)
                 row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
             logger.log(row)
             bar.update(row)
@@ -265,10 +277,11 @@ def run(
     logger.close()
 
     result: dict[str, Any] = {"config": config, "state": state, "rows": logger.rows, "stopped": stopped, "run_dir": out}
-    plot_curves(out, logger.rows)
-    if not stopped:
+    if main:
+        plot_curves(out, logger.rows)
+    if not stopped and main:
         t_eval = time.perf_counter()
-        ev = final_evaluation(trainer, state.learner.actor, config.eval_episodes, config.eval_seed)
+        ev = final_evaluation(trainer, _host(state.learner.actor), config.eval_episodes, config.eval_seed)
         ev["eval_s"] = time.perf_counter() - t_eval
         ev.update(
             run_id=meta["run_id"],
@@ -279,7 +292,17 @@ def run(
         )
         (out / EVAL_FILE).write_text(json.dumps(_jsonable(ev), indent=2))
         result["eval"] = ev
+        if config.replay_episodes:
+            from ddpg_jax import frozen_replay
+
+            outcome = frozen_replay.diagnose_run(out, params=_host(state.learner.actor), episodes=config.replay_episodes)
+            result["replay"] = outcome.verdict
     return result
+
+
+def _host(params):
+    """Host copies of (replicated) parameters: an evaluation runs on one device, whatever the mesh."""
+    return jax.device_get(params)
 
 
 def plot_curves(out: Path, rows: list[dict]) -> Path | None:
@@ -299,28 +322,40 @@ class _Progress:
         self.total = config.num_chunks
         self.start = start
         self.progress = None
+        self.lines = False  # one printed line per chunk instead of the live bar
 
     def __enter__(self):
         if self.enabled:
+            import importlib.util
+
+            from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+            console = Console()
+            if console.is_jupyter and importlib.util.find_spec("ipywidgets") is None:
+                self.lines = True  # rich's live bar needs ipywidgets in Jupyter
+                return self
             self.progress = Progress(
                 TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
-                TextColumn("{task.fields[stats]}"),
+                TextColumn("{task.fields[stats]}"), console=console,
             )
             self.progress.__enter__()
             self.task = self.progress.add_task("train", total=self.total, completed=self.start, stats="compiling...")
         return self
 
     def update(self, row: dict):
-        if self.progress is None:
+        if self.progress is None and not self.lines:
             return
+
         def f(v, fmt):
             return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
         stats = (
             f"{f(row['transitions_per_s'], ',.0f')} trans/s | return {f(row.get('episode_return'), '.1f')} | "
             f"success {f(row.get('success_rate'), '.0%')} | critic {f(row.get('critic_loss'), '.3g')} | actor {f(row.get('actor_loss'), '.3g')}"
         )
+        if self.lines:
+            print(f"train {row['chunk']}/{self.total} | {stats}", flush=True)
+            return
         self.progress.update(self.task, completed=row["chunk"], stats=stats)
 
     def __exit__(self, *exc):

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ddpg_jax import replay
+from ddpg_jax import parallel, replay
 from ddpg_jax.envs import make_config, make_env
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
@@ -57,11 +57,12 @@ class TrainConfig:
     total_steps: int = 0
     """Training length in transitions (env steps x num_envs); 0 = auto: 30,000,000 on a GPU,
     4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline)."""
-    batch_size: int = 2048
-    """Minibatch size of each update."""
+    batch_size: int = 8192
+    """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an
+    H100: an update of either size costs about the same there)."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rounded down to whole env steps)."""
-    gamma: float = 0.95
+    gamma: float = 0.97
     """Discount factor, in (0, 1)."""
     tau: float = 0.01
     """Soft target update rate, in (0, 1]."""
@@ -75,6 +76,9 @@ class TrainConfig:
     """Rewards are multiplied by this before they enter the replay buffer (the env's reward and
     every logged return stay in the task's units); the document warns that large returns
     destabilise the critic."""
+    n_step: int = 5
+    """Returns summed over this many env steps before bootstrapping (1 = one-step TD); windows
+    stop at episode ends and never cross the replay buffer's write cursor."""
     updates_per_step: float = 8.0
     """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps)."""
     policy_delay: int = 1
@@ -111,10 +115,18 @@ class TrainConfig:
     """Start/goal pairs of the final evaluation (exploration off, fixed horizon)."""
     eval_seed: int = 12345
     """Seed of the evaluation set (the same pairs for every run)."""
+    replay_episodes: int = 8
+    """Episodes of the frozen-policy replay and diagnostics written to RUN_DIR/replay/ at the end
+    (C MuJoCo, the evaluation's first pairs; 0 = none). ``scripts/replay.py`` does more."""
     eval_every: int = 0
     """Evaluate every this many chunks during training (0 = only at the end)."""
     checkpoint_every: int = 20
     """Save a checkpoint every this many chunks (and at the end and on Ctrl-C)."""
+    devices: int | str = 1
+    """Devices to train on, data parallel (ddpg_jax/parallel.py): a count or "all". The envs and
+    their replay shards split over the devices (--num-envs and --batch-size must be multiples of
+    the count), parameters stay replicated; 1 = the one-device program. Not part of the run: a
+    resume may use another count."""
 
     # ------------------------------------------------------------------ derived
     def resolved(self) -> "TrainConfig":
@@ -167,17 +179,24 @@ class TrainConfig:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
         if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
             bad("total_steps", "a positive integer (or 0 for the machine's default length)")
-        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay"):
+        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay", "n_step"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 bad(field, "a positive integer")
-        for field in ("warmup_steps", "eval_every", "checkpoint_every"):
+        for field in ("warmup_steps", "eval_every", "checkpoint_every", "replay_episodes"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 bad(field, "an integer >= 0")
         if self.buffer_size < self.num_envs:
             bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
         capacity = replay.slots_for(self.buffer_size, self.num_envs) * self.num_envs
+        devices = parallel.resolve_devices(self.devices)  # refuses a bad --devices itself
+        if self.num_envs % devices:
+            bad("num_envs", f"a multiple of --devices ({devices}): every device steps num_envs / devices envs")
+        if self.batch_size % devices:
+            bad("batch_size", f"a multiple of --devices ({devices}): every device samples batch_size / devices per update")
+        if self.n_step > capacity // self.num_envs:
+            bad("n_step", f"at most the replay buffer's {capacity // self.num_envs} env steps per env (--buffer-size / --num-envs)")
         if self.batch_size > capacity:
             bad("batch_size", f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)")
         if not 0 < self.sample_fraction <= 1:
@@ -218,7 +237,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.005, batch_size=256, buffer_size=1_000_000,
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
-            critic_layer_norm=False,
+            critic_layer_norm=False, n_step=1,
         )
     return dataclasses.replace(base, **overrides)
 
@@ -252,6 +271,15 @@ class Trainer:
         self.learner = Learner(config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm)
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
         self._init_jit = jax.jit(self._init)
+        # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/parallel.py).
+        self.devices = parallel.resolve_devices(config.devices)
+        self.axis_name = None  # the mesh axis inside the per-device program (parallel.per_device_trainer)
+        self.mesh = parallel.make_mesh(self.devices)
+        self.state_shardings = None  # one device: wherever jit puts the state
+        if self.mesh is not None:
+            self.state_shardings = parallel.state_shardings(self)
+            self.train_chunk = parallel.sharded_chunk(self)
+            self._init_jit = parallel.sharded_init(self, self._init_jit)
 
     # ------------------------------------------------------------------ init
     def init(self, seed: int | None = None) -> TrainingState:
@@ -276,11 +304,13 @@ class Trainer:
         # buffer, as donating the state to train_chunk requires.
         return state
 
-    def _draw_scales(self, key):
+    def _draw_scales(self, key, num_envs: int | None = None):
+        """(num_envs,) per-env noise factors (default: all the run's envs; a device draws its own)."""
         cfg = self.config
+        num_envs = cfg.num_envs if num_envs is None else num_envs
         if not cfg.per_env_noise:
-            return jnp.ones((cfg.num_envs,), jnp.float32)
-        return jax.random.uniform(key, (cfg.num_envs,), jnp.float32, cfg.per_env_noise_min, 1.0)
+            return jnp.ones((num_envs,), jnp.float32)
+        return jax.random.uniform(key, (num_envs,), jnp.float32, cfg.per_env_noise_min, 1.0)
 
     # ------------------------------------------------------------------ schedule
     def noise_std(self, env_steps):
@@ -294,6 +324,8 @@ class Trainer:
     def _env_step(self, ts: TrainingState, _):
         cfg = self.config
         key, k_noise, k_warm, k_scale, k_update = jax.random.split(ts.key, 5)
+        # On several devices each draws its own noise and minibatches; the carried key stays replicated.
+        k_noise, k_warm, k_scale, k_update = parallel.device_keys((k_noise, k_warm, k_scale, k_update), self.axis_name)
         obs = ts.env.obs
         std = self.noise_std(ts.env_steps)
         eps = jax.random.normal(k_noise, ts.noise.shape)
@@ -308,9 +340,9 @@ class Trainer:
 
         env_state = jax.vmap(self.env.step)(ts.env, action)
         done = (env_state.terminated + env_state.truncated) > 0
-        buffer = replay.insert(ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated)
+        buffer = replay.insert(ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated, env_state.truncated)
         noise = jnp.where(done[:, None], 0.0, noise)
-        noise_scale = jnp.where(done, self._draw_scales(k_scale), ts.noise_scale)
+        noise_scale = jnp.where(done, self._draw_scales(k_scale, ts.noise_scale.shape[0]), ts.noise_scale)
 
         ts = ts.replace(env=env_state, buffer=buffer, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
         learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.size() >= cfg.batch_size)
@@ -330,12 +362,17 @@ class Trainer:
             "learned": learn.astype(jnp.float32),
             **lmetrics,
         }
+        if self.axis_name is not None:  # per-device sums and means -> those of all envs
+            step_metrics = parallel.global_step_metrics(step_metrics, self.axis_name)
         return ts, step_metrics
 
     def _updates(self, learner: LearnerState, buffer, key):
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            batch = replay.sample(buffer, k_batch, self.config.batch_size)
+            if self.config.n_step == 1:
+                batch = replay.sample(buffer, k_batch, self.config.batch_size)
+            else:
+                batch = replay.sample_n_step(buffer, k_batch, self.config.batch_size, self.config.n_step, self.config.gamma)
             return self.learner.update(carry, batch, k_target)
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))

@@ -7,6 +7,10 @@ the logged update-to-data ratio (utd) is updates x batch size / transitions.
 The default (8 envs, 40,000 transitions) runs on a CPU-only machine in a few minutes; on a GPU,
 scale with --num-envs 1024 (or more) and --total-steps. --preset document reproduces the
 source document's hyper-parameter table. Ctrl-C saves a checkpoint and exits; --resume continues.
+
+Several devices: --devices all (or a count) splits the envs and the replay buffer over the
+devices, data parallel. Several hosts: start this script once per host with --distributed (SLURM,
+Open MPI, Kubernetes detected) or --coordinator-address HOST:PORT --num-processes N --process-id I.
 """
 
 from __future__ import annotations
@@ -46,6 +50,15 @@ def main(argv: list[str] | None = None) -> int:
         """Replace a run already in --out."""
         progress: bool = True
         """Show the progress bar."""
+        distributed: bool = False
+        """Multi-host: call jax.distributed.initialize first (every host runs this script; SLURM, Open
+        MPI and Kubernetes jobs are detected, elsewhere give the three flags below)."""
+        coordinator_address: str | None = None
+        """Multi-host: HOST:PORT of process 0's coordinator (implies --distributed; or JAX_COORDINATOR_ADDRESS)."""
+        num_processes: int | None = None
+        """Multi-host: number of processes (implies --distributed)."""
+        process_id: int | None = None
+        """Multi-host: this process's index in [0, --num-processes)."""
 
     preset = _preset_from_argv(argv)
     try:
@@ -58,12 +71,21 @@ def main(argv: list[str] | None = None) -> int:
     config = TrainConfig(**{k: v for k, v in dataclasses.asdict(args).items() if k in names})
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
+        if args.distributed or args.coordinator_address is not None or args.num_processes is not None:
+            from ddpg_jax import parallel
+
+            parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
+            if args.out is None:
+                raise ValueError("--out is required with --distributed: one run folder that every host sees")
         config.validate()
         result = run(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
     except (ValueError, RunDirError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print_summary(result)
+    import jax
+
+    if jax.process_index() == 0:
+        print_summary(result)
     return 0
 
 

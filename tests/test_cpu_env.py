@@ -162,14 +162,16 @@ def test_metric_names_match_the_jax_env(ur5e):
 
 # ------------------------------------------------------------------------------ success and time-out
 def test_success_needs_radius_and_settle_speed(ur5e):
-    # At the goal but moving fast (joint 1 at 2 rad/s): within a wide radius, not settled.
+    # At the goal but moving fast (joint 1 at 0.5 rad/s, the TCP at ~0.4 m/s): within a wide
+    # radius, not settled.
     env = cpu_env(ur5e, success_radius=0.1)
     env.reset_to(ZERO, ZERO)
-    env.set_state(ZERO, [2.0, 0, 0, 0, 0, 0])
+    env.set_state(ZERO, [0.5, 0, 0, 0, 0, 0])
     _, reward, terminated, _, info = env.step(ZERO)
     assert info["dist"] < 0.1 and info["tcp_speed"] > 0.05
     assert not info["is_success"] and not terminated and info["metrics"]["reward/success"] == 0.0
-    for _ in range(30):  # the servo brakes it; success as soon as it is slow and still near
+    for _ in range(60):  # zero actions hold the measured q: the servo's damping brakes the arm;
+        # success as soon as it is slow and still near
         _, reward, terminated, _, info = env.step(ZERO)
         if terminated:
             break
@@ -214,11 +216,12 @@ def test_a_success_counts_for_the_whole_episode(ur5e):
     env = cpu_env(ur5e, terminate_on_success=False, horizon=20)
     env.reset_to(ZERO, ZERO)
     push = np.array([1.0, 0, 0, 0, 0, 0])
-    actions = [ZERO] + [push] * 6 + [-push] * 6 + [ZERO] * 7
-    log = [env.step(a) for a in actions]
+    log = [env.step(a) for a in [ZERO] + [push] * 6]
+    env.set_state(ZERO, np.zeros(6), t=env.t)  # put back at the goal, at rest, same episode
+    log += [env.step(ZERO) for _ in range(13)]
     success = [info["is_success"] for *_, info in log]
     assert max(info["dist"] for *_, info in log) > 0.04
-    assert success[0] and not any(success[1:13]) and success[-1]  # reached, left, back
+    assert success[0] and not any(success[1:7]) and success[-1]  # reached, left, back
     assert sum(info["metrics"]["reward/success"] for *_, info in log) == 100.0
     *_, terminated, truncated, info = log[-1]
     assert (terminated, truncated) == (False, True) and info["metrics"]["reward/timeout"] == 0.0

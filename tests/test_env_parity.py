@@ -198,8 +198,10 @@ def test_mjx_and_c_mujoco_trajectories_agree(rollouts, name):
 def test_scenarios_do_what_they_say(rollouts, ur5e):
     sc = rollouts["scenarios"]
     _, limit = rollouts["cpu"][LANES["limit"]]
-    assert limit["q"][:, 0].max() <= ur5e.q_max[0] + 1e-3  # pushed at the limit, held there
-    assert limit["q"][-1, 0] > ur5e.q_max[0] - 1e-3
+    # Pushed at the limit, held there: the target is clipped to the limit, and the lightly damped
+    # servo arriving at full speed overshoots it by ~2 mrad before MuJoCo's soft limit stops it.
+    assert limit["q"][:, 0].max() <= ur5e.q_max[0] + 5e-3
+    assert abs(limit["q"][-1, 0] - ur5e.q_max[0]) < 1e-3
     _, reach = rollouts["cpu"][LANES["reach"]]
     first = int(np.argmax(reach["metrics"]["is_success"]))
     assert 2 < first < T - 1 and reach["terminated"][first] and not reach["terminated"][:first].any()

@@ -517,6 +517,10 @@ def test_torch_is_imported_only_by_the_export_module():
     for path in (REPO / "ddpg_jax").rglob("*.py"):
         if path.name == "export.py" and path.parent.name == "ddpg_jax":
             continue
+        if path.name == "frozen_replay.py" and path.parent.name == "ddpg_jax":
+            continue  # replays an exported actor.pt: imports torch lazily, on that path only (issue 7)
+        if path.name == "realtime.py" and path.parent.name == "ddpg_jax":
+            continue  # runs an exported actor.pt in the real-time loop: imports torch lazily, inside its functions (issue 6)
         for node in ast.walk(ast.parse(path.read_text())):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             offenders += [f"{path.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] == "torch"]

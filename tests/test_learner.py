@@ -57,6 +57,17 @@ def test_td_target_and_losses_exact(algo):
     np.testing.assert_allclose(a_loss, -np.mean(np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], pi))[0]), rtol=1e-5)
 
 
+def test_n_step_batches_bring_their_own_discount():
+    learner = Learner(LearnerConfig(gamma=0.9), OBS, ACT, hidden=(16, 16))
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = _batch(jax.random.PRNGKey(1))
+    discount = jnp.linspace(0.0, 0.9**3, 64)
+    y = learner.td_target(state, {**batch, "discount": discount}, jax.random.PRNGKey(2))
+    next_a = learner.actor.apply({"params": state.target_actor}, batch["next_obs"])
+    q_next = learner.critic.apply({"params": state.target_critic}, batch["next_obs"], next_a)[0]
+    np.testing.assert_allclose(y, batch["reward"] + discount * q_next, rtol=1e-6, atol=1e-6)
+
+
 def test_soft_update():
     target = {"w": jnp.ones(3)}
     online = {"w": jnp.full(3, 3.0)}

@@ -40,6 +40,16 @@ def test_short_run_beats_zero_action_policy(trained):
     assert trained["eval"]["avg_err"] < summarize(jax.device_get(zero(None)))["avg_err"]
 
 
+def test_run_ends_with_a_frozen_policy_replay(trained):
+    """run() replays the final policy on C MuJoCo and writes the diagnostics report."""
+    import json
+
+    report = json.loads((trained["run_dir"] / "replay" / "report.json").read_text())
+    assert len(report["episodes"]) == 8
+    assert trained["replay"] == report["overall"]["verdict"]
+    assert (trained["run_dir"] / "replay" / "report.md").exists()
+
+
 def test_training_logged_updates_and_episodes(trained):
     rows = trained["rows"]
     assert rows[-1]["updates"] > 5000 and rows[-1]["transitions"] == 48_000

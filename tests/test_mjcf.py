@@ -49,13 +49,38 @@ def test_held_target_stays_still(shipped_robot):
 
 
 def test_servo_reaches_a_step_target(ur5e):
+    """An absolute 0.05 rad step settles within 2 s (the gains are light on damping: the env's
+    re-based targets use the servo as a speed controller, see robots/ur5e/ur5e.toml)."""
     model = load_model(ur5e)
     data = mujoco.MjData(model)
     target = np.full(6, 0.05)
     data.ctrl[:] = target
-    for _ in range(240):
+    for _ in range(480):
         mujoco.mj_step(model, data)
-    np.testing.assert_allclose(data.qpos, target, atol=2e-3)
+    np.testing.assert_allclose(data.qpos, target, atol=1e-3)
+    assert np.max(np.abs(data.qvel)) < 1e-2
+
+
+def test_servo_follows_the_action_rule(ur5e):
+    """Full actions re-based on the measured q every control step move each joint at >= 75% of
+    its speed limit once under way (the old kd = 150 gains crawled at 23%); a full-step error asks for
+    at most the rated torque (kp = effort / max_step), so moving one way the servo never clips."""
+    from ddpg_jax.envs.task import ReachConfig, max_step, servo_target
+
+    cfg = ReachConfig()
+    model = load_model(ur5e, timestep=cfg.physics_dt)
+    data = mujoco.MjData(model)
+    step = max_step(ur5e.vel_max, cfg)
+    action = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+    moved = []
+    for _ in range(30):
+        q = data.qpos.copy()
+        data.ctrl[:] = servo_target(q, action, ur5e.q_min, ur5e.q_max, ur5e.vel_max, cfg, np)
+        for _ in range(cfg.decimation):
+            mujoco.mj_step(model, data)
+            assert np.all(np.abs(data.actuator_force) <= ur5e.effort_max * (1 + 1e-9))
+        moved.append((data.qpos - q) / (action * step))
+    assert np.min(moved[10:]) > 0.75, np.min(moved[10:])
 
 
 def test_variants_compile(ur5e):

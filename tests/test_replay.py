@@ -69,3 +69,57 @@ def test_insert_touches_one_slot_row():
     hlo = jax.jit(replay.insert).lower(buf, **_row(0, 4)).as_text()
     assert "dynamic_update_slice" in hlo or "dynamic-update-slice" in hlo
     assert "rotate" not in hlo and "concatenate" not in hlo
+
+
+def _ring(num_envs=2, steps=7, capacity_slots=5, gamma=0.5):
+    """A buffer written for ``steps`` env steps; reward of (step, env) = step + 10 env; env 0's
+    episode ends at step 2 by truncation and env 1's at step 3 by termination."""
+    buf = replay.init(capacity=capacity_slots * num_envs, num_envs=num_envs, obs_size=3, action_size=2)
+    for step in range(steps):
+        row = _row(step, num_envs)
+        row["reward"] = step + 10.0 * jnp.arange(num_envs, dtype=jnp.float32)
+        row["terminated"] = jnp.array([0.0, 1.0 if step == 3 else 0.0])
+        row["truncated"] = jnp.array([1.0 if step == 2 else 0.0, 0.0])
+        buf = replay.insert(buf, **row)
+    return buf
+
+
+def _expected_n_step(step, env, n, gamma, steps_written):
+    """Hand-computed n-step return of the window starting at (step, env) in _ring's data."""
+    total, m = 0.0, 0
+    for i in range(n):
+        s = step + i
+        total += gamma**i * (s + 10.0 * env)
+        m += 1
+        ended = (env == 0 and s == 2) or (env == 1 and s == 3)
+        if ended:
+            break
+    last = step + m - 1
+    terminated = 1.0 if (env == 1 and last == 3) else 0.0
+    return total, gamma**m * (1.0 - terminated), last
+
+
+def test_n_step_windows_sum_stop_at_episode_ends_and_stay_behind_the_cursor():
+    gamma, n = 0.5, 3
+    buf = _ring(gamma=gamma)  # 5 slots, steps 0..6 written: steps 2..6 remain, oldest at the cursor
+    batch = jax.jit(replay.sample_n_step, static_argnums=(2, 3, 4))(buf, jax.random.PRNGKey(0), 4000, n, gamma)
+    starts = np.asarray(batch["obs"][:, 0])  # obs tag = 100 step + env
+    step, env = (starts // 100).astype(int), (starts % 100).astype(int)
+    # Windows start on the kept rows (steps 2..6) and end by the newest one (step 6): starts 2..4.
+    assert set(step.tolist()) == {2, 3, 4}
+    for k in range(0, 4000, 97):
+        want_r, want_disc, last = _expected_n_step(step[k], env[k], n, gamma, 7)
+        assert float(batch["reward"][k]) == want_r
+        assert float(batch["discount"][k]) == want_disc
+        np.testing.assert_array_equal(np.asarray(batch["next_obs"][k]), [100.0 * last + env[k] + 0.5] * 3)
+    np.testing.assert_array_equal(np.asarray(batch["action"][:, 0]), starts)
+
+
+def test_one_step_windows_equal_plain_transitions():
+    buf = _ring()
+    batch = replay.sample_n_step(buf, jax.random.PRNGKey(3), 512, 1, 0.9)
+    tag = np.asarray(batch["obs"][:, 0])
+    step, env = tag // 100, tag % 100
+    np.testing.assert_array_equal(np.asarray(batch["reward"]), step + 10.0 * env)
+    np.testing.assert_allclose(np.asarray(batch["discount"]), 0.9 * (1.0 - np.asarray(batch["terminated"])))
+    np.testing.assert_array_equal(np.asarray(batch["next_obs"][:, 0]), tag + 0.5)

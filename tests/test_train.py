@@ -52,6 +52,8 @@ BAD_CONFIGS = [
     *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, 0.0, -1.0, 2.0001)],
     ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
     ({"policy_delay": 0}, "policy_delay", "a positive integer"),
+    ({"n_step": 0}, "n_step", "a positive integer"),
+    ({"n_step": 9, "buffer_size": 64, "batch_size": 64}, "n_step", "at most the replay buffer's 8 env steps per env"),
     ({"eval_episodes": 0}, "eval_episodes", "a positive integer"),
     ({"actor_lr": 0.0}, "actor_lr", "a positive number"),
     ({"reward_scale": -1.0}, "reward_scale", "a positive number"),

@@ -44,11 +44,11 @@
     </body>
   </worldbody>
   <actuator>
-    <position name="shoulder" joint="shoulder" kp="2000.0" kv="150.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
-    <position name="upper_arm" joint="upper_arm" kp="2000.0" kv="150.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
-    <position name="forearm" joint="forearm" kp="2000.0" kv="150.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
-    <position name="wrist_1" joint="wrist_1" kp="500.0" kv="20.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
-    <position name="wrist_2" joint="wrist_2" kp="500.0" kv="20.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
-    <position name="wrist_3" joint="wrist_3" kp="500.0" kv="20.0" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
+    <position name="shoulder" joint="shoulder" kp="3440.0" kv="28.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
+    <position name="upper_arm" joint="upper_arm" kp="3440.0" kv="28.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
+    <position name="forearm" joint="forearm" kp="3440.0" kv="28.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-150.0 150.0"/>
+    <position name="wrist_1" joint="wrist_1" kp="535.0" kv="4.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
+    <position name="wrist_2" joint="wrist_2" kp="535.0" kv="4.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
+    <position name="wrist_3" joint="wrist_3" kp="535.0" kv="4.5" ctrlrange="-3.0543261909900767 3.0543261909900767" forcerange="-28.0 28.0"/>
   </actuator>
 </mujoco>

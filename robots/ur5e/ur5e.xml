@@ -44,11 +44,11 @@
     </body>
   </worldbody>
   <actuator>
-    <position name="shoulder_pan" joint="shoulder_pan" kp="2000.0" kv="150.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
-    <position name="shoulder_lift" joint="shoulder_lift" kp="2000.0" kv="150.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
-    <position name="elbow" joint="elbow" kp="2000.0" kv="150.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
-    <position name="wrist_1" joint="wrist_1" kp="500.0" kv="20.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
-    <position name="wrist_2" joint="wrist_2" kp="500.0" kv="20.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
-    <position name="wrist_3" joint="wrist_3" kp="500.0" kv="20.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
+    <position name="shoulder_pan" joint="shoulder_pan" kp="2865.0" kv="24.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
+    <position name="shoulder_lift" joint="shoulder_lift" kp="2865.0" kv="24.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
+    <position name="elbow" joint="elbow" kp="2865.0" kv="24.0" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-150.0 150.0"/>
+    <position name="wrist_1" joint="wrist_1" kp="535.0" kv="4.5" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
+    <position name="wrist_2" joint="wrist_2" kp="535.0" kv="4.5" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
+    <position name="wrist_3" joint="wrist_3" kp="535.0" kv="4.5" ctrlrange="-6.283185307179586 6.283185307179586" forcerange="-28.0 28.0"/>
   </actuator>
 </mujoco>

@@ -1,0 +1,310 @@
+"""The real-time loop (issue 6): an exported actor drives the C MuJoCo arm paced to the wall clock,
+optionally fine-tuned online by a learner thread; offscreen rendering of the recorded run.
+
+One small kinematic training run (tests/_small_run.py's SMALL, one chunk, compiled programs shared
+through the persistent cache) is exported in a module fixture, as tests/test_export.py does. The
+paced run's report is checked against independent recomputations from its recorded trace: the
+deadline count from the cycle times, the tracking error from D-H forward kinematics
+(ddpg_jax.kinematics) of the recorded joint angles, the reached goals from the recorded distances
+and speeds, and the physics by replaying the recorded actions through CpuReachEnv.step.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from _small_run import SMALL, load_script  # noqa: E402
+
+from ddpg_jax import online, realtime as rt  # noqa: E402
+from ddpg_jax.envs.cpu import CpuReachEnv  # noqa: E402
+
+PACED_S = 2.0
+LEARN_S = 3.0
+MAX_CYCLE_WITH_LEARNING_S = 1.0 / 60.0
+"""Stated bound: with the learner thread running, no cycle's own work takes longer than one control
+period (16.7 ms at 60 Hz); the measured worst on this 2-core machine under other load was ~6 ms."""
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    from ddpg_jax.run import run
+    from ddpg_jax.train import preset_config
+
+    out = tmp_path_factory.mktemp("realtime_run") / "run"
+    run(preset_config("default", **SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
+    return out
+
+
+@pytest.fixture(scope="module")
+def actor_path(run_dir, tmp_path_factory):
+    from ddpg_jax.export import export_run
+
+    out = tmp_path_factory.mktemp("realtime_actor") / "actor.pt"
+    export_run(run_dir, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def paced(actor_path, tmp_path_factory):
+    """A 2-second paced run over a sequence of random goals, and its saved report."""
+    switch, gc_enabled = sys.getswitchinterval(), gc.isenabled()
+    actor = rt.load_actor(actor_path)
+    result = rt.run(actor, rt.RealtimeConfig(duration_s=PACED_S), rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.4, seed=3))
+    out = tmp_path_factory.mktemp("realtime_report")
+    paths = rt.save_report(result, out)
+    assert sys.getswitchinterval() == switch and gc.isenabled() == gc_enabled  # process settings restored
+    return result, paths
+
+
+# ------------------------------------------------------------------------------------------------
+# The paced run and its report
+# ------------------------------------------------------------------------------------------------
+
+
+def test_paced_run_report(paced):
+    result, paths = paced
+    report = json.loads(paths["report"].read_text())
+    trace = np.load(paths["trace"])
+    period = 1.0 / 60.0
+    assert report["control_rate_hz"] == pytest.approx(60.0) and float(trace["period"]) == pytest.approx(period)
+    n = report["cycles"]
+    assert n == round(PACED_S / period) == trace["start"].size
+    for key in ("cycle_ms", "inference_ms"):
+        s = report[key]
+        assert 0 < s["p50"] <= s["p99"] <= s["max"], (key, s)
+    cycle = trace["end"] - trace["start"]
+    np.testing.assert_allclose([report["cycle_ms"][k] for k in ("p50", "p99")], np.percentile(cycle, [50, 99]) * 1e3, rtol=1e-9)
+    assert report["cycle_ms"]["max"] == pytest.approx(cycle.max() * 1e3, rel=1e-9)
+    assert np.all(trace["infer"] < cycle)
+    # Paced: deadlines one period apart, no cycle starts early, and the run took wall-clock time.
+    if report["reanchors"] == 0:
+        np.testing.assert_allclose(np.diff(trace["scheduled"]), period, rtol=0, atol=1e-9)
+    assert np.all(trace["start"] >= trace["scheduled"])
+    assert trace["end"][-1] >= (n - 1) * period
+    # Missed deadlines, recomputed: wake-up lateness + the cycle's work beyond one period.
+    late = trace["start"] - trace["scheduled"]
+    assert report["missed_deadlines"] == int(np.sum(late + cycle > period))
+    assert report["missed_fraction"] == pytest.approx(report["missed_deadlines"] / n)
+    # The report in memory is the one on disk.
+    assert report["cycle_ms"] == pytest.approx(result.report["cycle_ms"]) and report["missed_deadlines"] == result.report["missed_deadlines"]
+    assert paths["plot"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and paths["plot"].stat().st_size > 20_000
+
+
+def test_tracking_error_matches_forward_kinematics(paced):
+    import jax
+
+    from ddpg_jax import kinematics
+
+    result, paths = paced
+    report = json.loads(paths["report"].read_text())
+    trace = np.load(paths["trace"])
+    dh = result.arm.robot.dh
+    tcp, _ = jax.jit(lambda q: kinematics.tcp_pose(dh, q))(trace["qpos"].astype(np.float32))
+    dist = np.linalg.norm(np.asarray(tcp, np.float64) - trace["goal_pos"], axis=1)
+    np.testing.assert_allclose(trace["dist"], dist, rtol=0, atol=2e-5)  # float32 FK against MuJoCo's site
+    te = report["tracking_error_m"]
+    assert te["mean"] == pytest.approx(dist.mean(), abs=2e-5) and te["max"] == pytest.approx(dist.max(), abs=2e-5)
+    assert te["p50"] == pytest.approx(np.percentile(dist, 50), abs=2e-5) and te["final"] == pytest.approx(dist[-1], abs=2e-5)
+    assert te["within_success_radius"] == pytest.approx(np.mean(dist < 0.02), abs=1.5 / dist.size)
+    # Goals: a new one at least every 0.4 s (time-out); reached ones recomputed from distance and speed.
+    goals = report["goals"]
+    assert goals["goals_total"] == len(np.unique(trace["segment"])) >= 4
+    cfg = result.arm.env_config
+    for ev in goals["per_goal"]:
+        in_seg = trace["segment"] == ev["segment"]
+        reached = bool(np.any((trace["dist"][in_seg] < cfg.success_radius) & (trace["tcp_speed"][in_seg] < cfg.settle_speed)))
+        assert ev["reached"] == reached, ev
+        assert ev["min_dist_m"] == pytest.approx(trace["dist"][in_seg].min())
+        np.testing.assert_allclose(trace["goal_pos"][in_seg], np.tile(ev["goal"], (int(in_seg.sum()), 1)))
+    assert report["goals_reached"] == sum(ev["reached"] for ev in goals["per_goal"])
+    assert float(np.max(np.abs(trace["qpos"][-1] - trace["qpos"][0]))) > 0.02  # the arm moved
+
+
+def test_loop_physics_is_cpu_env_step(paced):
+    """Replaying the recorded actions through CpuReachEnv.step gives the recorded joint angles."""
+    result, _ = paced
+    env = CpuReachEnv(result.arm.robot, result.arm.env.config)
+    start = np.asarray(result.report["goals"]["start_q"])
+    env.reset_to(start, start)
+    qs = []
+    for action in result.trace["action"]:
+        env.step(action)
+        qs.append(env.q)
+    np.testing.assert_allclose(np.asarray(qs), result.trace["qpos"], rtol=0, atol=1e-9)
+
+
+def test_observation_equals_cpu_env(actor_path):
+    """The observation built from the metadata equals CpuReachEnv's (task.observe) for the same state."""
+    import mujoco
+
+    def rotation(axis, angle):
+        quat, mat = np.zeros(4), np.zeros(9)
+        mujoco.mju_axisAngle2Quat(quat, axis / np.linalg.norm(axis), angle)
+        mujoco.mju_quat2Mat(mat, quat)
+        return mat.reshape(3, 3)
+
+    actor = rt.load_actor(actor_path)
+    arm = rt.RealtimeArm(actor.metadata)
+    env = CpuReachEnv(arm.robot, arm.env.config)
+    rng = np.random.default_rng(0)
+    angles = []
+    for i in range(400):
+        q = rng.uniform(arm.q_min, arm.q_max)
+        qdot = rng.uniform(-1, 1, 6) * env.vel_max
+        prev = rng.uniform(-1, 1, 6).astype(np.float32)
+        env.reset_to(q, rng.uniform(arm.q_min, arm.q_max))
+        if i % 4 == 0:  # rotation errors of given angles, down to 0 and up to pi
+            angle = [0.0, 1e-9, 1e-4, 0.5, 2.0, 3.1, math.pi - 1e-7][i // 4 % 7]
+            env.set_goal(env.goal_pos, rotation(rng.standard_normal(3), angle) @ env.tcp_pose(q)[1])
+        want = env.set_state(q, qdot, prev_action=prev)
+        arm.set_state(q, qdot)
+        got = arm.observe(env.goal_pos, env.goal_rot, prev)
+        assert got.dtype == np.float32 and got.shape == (24,)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5, err_msg=f"state {i}")
+        angles.append(np.linalg.norm(want[15:18]))
+    assert max(angles) > 3.0 and min(angles) < 1e-6
+
+
+# ------------------------------------------------------------------------------------------------
+# Online learning
+# ------------------------------------------------------------------------------------------------
+
+
+def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path):
+    from ddpg_jax.export import export_run
+    from ddpg_jax.run import load_policy, read_run_config
+
+    actor = rt.load_actor(actor_path)
+    initial = [w.detach().numpy().copy() for w, _ in actor.linears]
+    config = online.OnlineConfig(batch_size=32, updates_per_call=2, updates_per_transition=1.0)
+    learner = online.OnlineLearner(run_dir, config, out_dir=tmp_path / "finetuned").prepare()
+    np.testing.assert_array_equal(learner.published.layers[0][0], initial[0])  # version 0 = the checkpoint = the export
+    result = rt.run(actor, rt.RealtimeConfig(duration_s=LEARN_S), rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.5),
+                    learner=learner)
+    report = result.report
+    st = report["learning"]
+    n = report["cycles"]
+    # Every queued entry was consumed and ended a stored transition, except the first one and one per goal change.
+    assert st["transitions_received"] == n and st["queue_left"] == 0
+    assert st["transitions_stored"] + st["entries_dropped"] + 1 == n
+    assert st["entries_dropped"] >= len(np.unique(result.trace["segment"])) - 1
+    assert st["updates"] >= 4 * config.updates_per_call and st["updates"] <= n * config.updates_per_transition
+    assert st["weight_swaps"] >= 1 and int(result.trace["swap"].sum()) == st["weight_swaps"] and st["error"] is None
+    assert any(not np.array_equal(w.detach().numpy(), w0) for (w, _), w0 in zip(actor.linears, initial))  # new weights in use
+    # The control loop never waited for the learner: its longest cycle stays under the stated bound.
+    assert report["cycle_ms"]["max"] < MAX_CYCLE_WITH_LEARNING_S * 1e3, report["cycle_ms"]
+    assert report["applied"].get("reniced_threads", 0) >= 1
+    # The fine-tuned run: a new run directory that load_policy and export_run read.
+    saved = learner.save()
+    meta = read_run_config(saved)
+    assert meta["run_id"] != read_run_config(run_dir)["run_id"] and meta["finetune"]["online_updates"] == st["updates"]
+    obs = np.random.default_rng(1).standard_normal((64, 24)).astype(np.float32)
+    x = obs
+    layers = learner.published.layers
+    for i, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        x = np.maximum(x, 0) if i < len(layers) - 1 else np.tanh(x)
+    np.testing.assert_allclose(np.asarray(load_policy(saved)(obs)), x, rtol=0, atol=1e-5)
+    exported = export_run(saved, tmp_path / "finetuned.pt")
+    assert exported.metadata["run"]["run_id"] == meta["run_id"]
+    np.testing.assert_array_equal(rt.load_actor(exported.paths.torchscript).linears[0][0].detach().numpy(), layers[0][0])
+
+
+def test_transition_labels_follow_the_task_rules():
+    """Reward, termination and episode bookkeeping of the learner's labeller, with known numbers."""
+    from ddpg_jax.envs.task import ReachConfig
+
+    cfg = ReachConfig(horizon=3, timeout_penalty=0.0)
+    lab = online.TransitionLabeler(cfg, -np.pi * np.ones(6), np.pi * np.ones(6), reach=1.0, reward_scale=2.0)
+
+    def obs(err, prev):
+        o = np.zeros(24, np.float32)
+        o[12:15] = [err, 0, 0]
+        o[18:24] = prev
+        return o
+
+    a = np.full(6, 0.5, np.float32)
+    assert lab.feed(obs(0.3, 0), a, 0.0, 0) is None  # the first entry ends nothing
+    o0, a0, r, o1, term = lab.feed(obs(0.1, a), a, 0.0, 0)
+    assert term == 0.0 and r == pytest.approx(2.0 * (-3.0 * 0.1 - 0.05 * np.linalg.norm(a - 0)))
+    _, _, r, _, term = lab.feed(obs(0.01, a), a, 0.01, 0)  # within 2 cm and slow: success, terminal
+    assert term == 1.0 and r == pytest.approx(2.0 * (-3.0 * 0.01 + 100.0))
+    assert lab.feed(obs(0.01, a), a, 0.0, 0) is None  # the episode is over for this goal
+    assert lab.feed(obs(0.5, a), a, 0.0, 1) is None  # a new goal: no transition across the change
+    for _ in range(2):
+        assert lab.feed(obs(0.5, a), a, 0.0, 1)[4] == 0.0
+    assert lab.feed(obs(0.5, a), a, 0.0, 1)[4] == 0.0 and lab.truncated == 1  # t = horizon: truncation (bootstrap)
+    assert (lab.successes, lab.terminal, lab.dropped) == (1, 1, 2)
+
+
+# ------------------------------------------------------------------------------------------------
+# Rendering, the script, bad input
+# ------------------------------------------------------------------------------------------------
+
+
+def test_render_video_draws_the_goal(paced, tmp_path):
+    from ddpg_jax import render
+
+    problem = render.gl_status()
+    if problem:
+        pytest.skip(problem)
+    import imageio_ffmpeg
+
+    result, _ = paced
+    q = result.trace["qpos"][::20][:6]
+    goal = np.tile(result.arm.tcp_pose(q[-1])[0], (len(q), 1))  # a goal at the final TCP: in view
+    out = render.render_video(result.arm.robot, q, goal, tmp_path / "clip.mp4", fps=10, width=160, height=120, goal_radius=0.08)
+    # Decode with the same ffmpeg (close_fds=False: posix_spawn, not a fork of this multithreaded process).
+    raw = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(out), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
+                         capture_output=True, check=True, close_fds=False).stdout
+    assert len(raw) == len(q) * 120 * 160 * 3  # every frame, at 160 x 120
+    frames = np.frombuffer(raw, np.uint8).reshape(len(q), 120, 160, 3)
+    green = (frames[..., 1].astype(int) > frames[..., 0] + 60) & (frames[..., 1].astype(int) > frames[..., 2] + 60)
+    assert green.sum(axis=(1, 2)).min() > 20  # the goal sphere in every frame
+    assert np.abs(frames[0].astype(int) - frames[-1]).sum() > 0  # the arm moved
+    with pytest.raises(ValueError, match="qpos has shape"):
+        render.render_video(result.arm.robot, q[:, :5], goal, tmp_path / "bad.mp4", fps=10)
+    assert not (tmp_path / "bad.mp4").exists()
+
+
+def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
+    script = load_script("realtime")
+    out = tmp_path / "report"
+    rc = script.main(script.Args(actor=actor_path, duration=0.5, mode="circle", radius=0.05, out=out, quiet=True))
+    text = capsys.readouterr().out
+    assert rc == 0 and "missed deadlines" in text and "laps" in text
+    report = json.loads((out / "realtime.json").read_text())
+    assert report["goals"]["mode"] == "circle" and report["cycles"] == 30
+    for args, expect in (
+        (dict(actor=tmp_path / "missing.pt"), "no such file"),
+        (dict(actor=actor_path, mode="circle", radius=3.0), "no reachable circle"),
+        (dict(actor=actor_path, mode="fixed", goal=(5.0, 0.0, 0.0)), "out of reach"),
+        (dict(actor=actor_path, duration=-1.0), "--duration -1.0 is not allowed"),
+        (dict(actor=actor_path, record=tmp_path / "video.avi"), "must end in .mp4 or .gif"),
+        (dict(actor=actor_path, learn=tmp_path), "no config.json"),
+    ):
+        rc = script.main(script.Args(**{"out": tmp_path / "bad", "quiet": True, **args}))
+        err = capsys.readouterr().err
+        assert rc == 2 and err.startswith("error:") and expect in err, (args, err)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(rt.RealtimeError, match="gc_mode='sometimes' is not allowed: one of .*between-goals") as info:
+        rt.RealtimeConfig(gc_mode="sometimes").validate()
+    assert info.value.field == "gc_mode"
+    with pytest.raises(rt.RealtimeError, match="mode='spiral' is not allowed: one of .*circle"):
+        rt.GoalConfig(mode="spiral").validate()
+    with pytest.raises(rt.RealtimeError, match="is for mode 'fixed'"):
+        rt.GoalConfig(mode="random", goal=(0.3, 0.2, 0.4)).validate()
+    with pytest.raises(online.OnlineError, match="batch_size=0 is not allowed: a positive integer"):
+        online.OnlineConfig(batch_size=0).validate()
