@@ -339,7 +339,7 @@ def test_compare_bad_input_exits_2(capsys):
 def test_run_all_plan_and_commands(tmp_path):
     args = run_all.parse_args(["--tiny", "--skip", "env_throughput", "--extra", "compare=--budget-s 5 --target 0.5", "--out-dir", str(tmp_path)])
     names = [s.name for s in run_all.plan(args)]
-    assert names == ["train_throughput", "inference_latency", "compare", "realtime_loop"]
+    assert names == ["train_throughput", "inference_latency", "compare", "realtime_loop", "multidevice"]
     cmd = run_all.command(next(s for s in run_all.STEPS if s.name == "compare"), args)
     assert cmd[1].endswith("benchmarks/compare.py") and "--backend" in cmd and cmd[-4:] == ["--budget-s", "5", "--target", "0.5"]
     assert cmd[cmd.index("--out-dir") + 1] == str(tmp_path.resolve())
