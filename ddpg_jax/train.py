@@ -27,6 +27,7 @@ from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 PRESETS = ("default", "document")
 AUTO_TOTAL_STEPS_GPU = 30_000_000
 AUTO_TOTAL_STEPS_CPU = 4_096
+AUTO_BATCH_CPU = 256
 NOISE_TYPES = ("gaussian", "ou")
 
 
@@ -56,7 +57,8 @@ class TrainConfig:
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
     """Training length in transitions (env steps x num_envs); 0 = auto: 30,000,000 on a GPU,
-    4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline)."""
+    4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline, which also takes batch
+    256 when --batch-size is left at its default)."""
     batch_size: int = 8192
     """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an
     H100: an update of either size costs about the same there)."""
@@ -130,11 +132,15 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ derived
     def resolved(self) -> "TrainConfig":
-        """A copy with ``total_steps=0`` (auto) replaced by the machine's default length."""
+        """A copy with ``total_steps=0`` (auto) replaced by the machine's default length (and, on a
+        CPU-only machine, the default batch by the smoke run's)."""
         if self.total_steps != 0:
             return self
-        gpu = jax.default_backend() != "cpu"
-        return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_GPU if gpu else AUTO_TOTAL_STEPS_CPU)
+        if jax.default_backend() != "cpu":
+            return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_GPU)
+        # The CPU smoke run: the default batch of 8192 costs ~0.3 s an update on 2 cores.
+        batch = min(self.batch_size, AUTO_BATCH_CPU) if self.batch_size == TrainConfig.batch_size else self.batch_size
+        return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_CPU, batch_size=batch)
 
     @property
     def env_steps(self) -> int:
@@ -345,7 +351,9 @@ class Trainer:
         noise_scale = jnp.where(done, self._draw_scales(k_scale, ts.noise_scale.shape[0]), ts.noise_scale)
 
         ts = ts.replace(env=env_state, buffer=buffer, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
-        learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.size() >= cfg.batch_size)
+        # Learning starts after the warm-up (minibatches are drawn with replacement, so a batch may
+        # exceed the rows written so far) once an n-step window fits in the buffer.
+        learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.filled >= cfg.n_step)
         learner, lmetrics = jax.lax.cond(learn, self._updates, self._no_updates, ts.learner, buffer, k_update)
         ts = ts.replace(learner=learner)
 

@@ -334,3 +334,13 @@ def test_train_chunk_assert_max_traces(trainer):
     for _ in range(3):  # a second trace raises AssertionError
         state, m = chunk(state)
     assert int(jax.device_get(m["updates"])) == updates_after(3 * 80)
+
+
+def test_auto_length_on_a_cpu_is_a_smoke_run():
+    """total_steps=0 on a CPU-only machine: 4,096 transitions and, at the default batch, batch 256."""
+    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_TOTAL_STEPS_CPU, TrainConfig
+
+    auto = TrainConfig().resolved()
+    assert (auto.total_steps, auto.batch_size) == (AUTO_TOTAL_STEPS_CPU, AUTO_BATCH_CPU) == (4096, 256)
+    assert TrainConfig(batch_size=512).resolved().batch_size == 512
+    assert TrainConfig(total_steps=800).resolved() == TrainConfig(total_steps=800)
