@@ -49,7 +49,6 @@ import dataclasses
 import datetime as _dt
 import io
 import json
-import math
 import os
 import tempfile
 import warnings
@@ -60,7 +59,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ddpg_jax import mjcf
+from ddpg_jax import mjcf, utils
 from ddpg_jax.envs import task
 from ddpg_jax.robot import Robot, robot_from_table
 
@@ -242,21 +241,6 @@ def _floats(x) -> list[float]:
     return [float(v) for v in np.asarray(x, dtype=np.float64).ravel()]
 
 
-def _clean(x):
-    """JSON-safe copy: numpy scalars to numbers, non-finite floats to None, tuples to lists."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def observation_layout() -> list[dict]:
     """:data:`task.OBS_LAYOUT` with each part's slice: name, size, scale, description, start, stop."""
     rows, start = [], 0
@@ -412,7 +396,7 @@ def build_metadata(
         meta["files"] = {"torchscript": files.torchscript.name, "torch_export": files.program.name, "sidecar": files.sidecar.name}
     if check is not None:
         meta["export_check"] = dict(check)
-    return _clean(meta)
+    return utils.json_safe(meta)
 
 
 def _package_version() -> str:

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from ddpg_jax import utils
 from ddpg_jax.envs import task
 
 ONLINE_FILE = "online.json"
@@ -523,23 +524,9 @@ class OnlineLearner:
                 "note": "checkpoint step = the source run's (training chunks); online updates are counted here",
             },
         )
-        (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
-        (out / ONLINE_FILE).write_text(json.dumps(_jsonable({**stats, "metrics": self.metrics_history}), indent=2))
+        (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
+        (out / ONLINE_FILE).write_text(json.dumps(utils.json_safe({**stats, "metrics": self.metrics_history}), indent=2))
         return out
-
-
-def _jsonable(x: Any):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 __all__ = [

@@ -61,7 +61,7 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from ddpg_jax import mjcf
+from ddpg_jax import mjcf, utils
 from ddpg_jax.envs import task
 from ddpg_jax.envs.cpu import CpuReachEnv
 from ddpg_jax.robot import Robot, RobotTableError, robot_from_table
@@ -1152,20 +1152,6 @@ def _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, g
 # ------------------------------------------------------------------------------------------------
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def check_out_dir(out: str | os.PathLike) -> Path:
     """The report folder: created if missing (its parent must exist); raises :class:`RealtimeError`."""
     out = Path(out)
@@ -1186,7 +1172,7 @@ def save_report(result: RealtimeResult, out_dir: str | os.PathLike) -> dict[str,
     paths = {"report": out / REPORT_FILE, "plot": out / PLOT_FILE, "trace": out / TRACE_FILE}
     np.savez(paths["trace"], period=result.arm.control_dt, **result.trace)
     report = dict(result.report, files={k: p.name for k, p in paths.items()})
-    paths["report"].write_text(json.dumps(_jsonable(report), indent=2) + "\n")
+    paths["report"].write_text(json.dumps(utils.json_safe(report), indent=2) + "\n")
     plot_report(result, paths["plot"])
     return paths
 

@@ -24,7 +24,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from ddpg_jax import checkpoint, evaluation, parallel
+from ddpg_jax import checkpoint, evaluation, parallel, utils
 from ddpg_jax.train import TrainConfig, Trainer, eval_env_config, update_to_data_ratio
 
 CONFIG_FILE = "config.json"
@@ -34,20 +34,6 @@ EVAL_FILE = "eval.json"
 
 class RunDirError(ValueError):
     """The run directory cannot be used as asked; the message says how to proceed."""
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, np.integer)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def config_from_json(data: dict) -> TrainConfig:
@@ -125,7 +111,7 @@ class Logger:
             self.tb = None
 
     def log(self, row: dict):
-        row = _jsonable(row)
+        row = utils.json_safe(row)
         self.rows.append(row)
         if not self.write:
             return
@@ -229,7 +215,7 @@ def run(
         }
     meta["train"] = dataclasses.asdict(config)
     if main:
-        (out / CONFIG_FILE).write_text(json.dumps(_jsonable(meta), indent=2))
+        (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
     logger = Logger(out, resuming, chunk, write=main)
 
     transitions_per_chunk = config.chunk_steps * config.num_envs
@@ -290,7 +276,7 @@ def run(
             train_wall_s=time.perf_counter() - t_start,
             first_chunk_s=first_chunk_s,
         )
-        (out / EVAL_FILE).write_text(json.dumps(_jsonable(ev), indent=2))
+        (out / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
         result["eval"] = ev
         if config.replay_episodes:
             from ddpg_jax import frozen_replay

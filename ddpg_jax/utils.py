@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
+from typing import Any
 
 
 def default_cache_dir() -> Path:
@@ -35,3 +37,21 @@ def quiet_mjx_import():
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx  # noqa: F401
     return mjx
+
+
+def json_safe(x: Any) -> Any:
+    """JSON-safe copy: numpy scalars to numbers, non-finite floats to None (JSON has no NaN),
+    tuples to lists, paths to strings, dict keys to strings."""
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
