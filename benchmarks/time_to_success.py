@@ -30,7 +30,8 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
-    cfg = preset_config(overrides.pop("preset", "default"), **overrides)
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}  # JSON lists -> widths
+    cfg = preset_config(fields.pop("preset", "default"), **fields)
     trainer = Trainer(cfg)
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
     evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)

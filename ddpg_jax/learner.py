@@ -56,13 +56,21 @@ def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformat
 class Learner:
     """Networks, optimisers and the update of DDPG / TD3."""
 
-    def __init__(self, config: LearnerConfig, obs_size: int, action_size: int, hidden=(256, 256), critic_layer_norm: bool = False):
+    def __init__(
+        self, config: LearnerConfig, obs_size: int, action_size: int, hidden=(256, 256), critic_layer_norm: bool = False,
+        critic_hidden=None, critic_joint_angles: tuple[int, int, float] | None = None,
+    ):
+        """``hidden``: the actor's widths (and the critic's unless ``critic_hidden`` is given);
+        ``critic_joint_angles``: see :class:`ddpg_jax.networks.Critic`."""
         if config.algo not in ALGOS:
             raise ValueError(f"algo={config.algo!r}; allowed: {list(ALGOS)}")
         self.config = config
         self.obs_size, self.action_size = obs_size, action_size
         self.actor = Actor(action_size=action_size, hidden=tuple(hidden))
-        self.critic = Critic(hidden=tuple(hidden), num_critics=2 if config.algo == "td3" else 1, layer_norm=critic_layer_norm)
+        self.critic = Critic(
+            hidden=tuple(critic_hidden or hidden), num_critics=2 if config.algo == "td3" else 1,
+            layer_norm=critic_layer_norm, joint_angles=critic_joint_angles,
+        )
         self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
 

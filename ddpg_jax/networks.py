@@ -3,7 +3,8 @@
 Actor: Linear(obs, 256)-ReLU-Linear(256, 256)-ReLU-Linear(256, 6)-Tanh, times ``max_action``.
 Critic: concat(obs, action) -> 256 -> 256 -> 1 with ReLU; ``num_critics`` independent copies
 (2 for TD3's clipped double Q) evaluated in one vmapped call; optionally LayerNorm before each
-ReLU (the critic only: the exported actor keeps the document's layout).
+ReLU and sin/cos features of the joint angles next to the observation (the critic only: it is
+never exported, while the exported actor keeps the document's layout).
 
 Parameter layout (the export reads it): actor params ``{"Dense_0": {"kernel": (in, out),
 "bias": (out,)}, "Dense_1": ..., "Dense_<depth>": ...}``; ``max_action`` is a constructor
@@ -59,9 +60,17 @@ class Critic(nn.Module):
     hidden: Sequence[int] = (256, 256)
     num_critics: int = 1
     layer_norm: bool = False
+    joint_angles: tuple[int, int, float] | None = None
+    """``(start, stop, scale)``: obs[..., start:stop] * scale are joint angles [rad] whose sin and
+    cos are appended to the critic's input (a revolute joint's effect on the arm is periodic in
+    its angle; the UR5e's +-360 deg ranges cover every period twice). None: the obs as it is."""
 
     @nn.compact
     def __call__(self, obs, action):
+        if self.joint_angles is not None:
+            start, stop, scale = self.joint_angles
+            q = obs[..., start:stop] * scale
+            obs = jnp.concatenate([obs, jnp.sin(q), jnp.cos(q)], axis=-1)
         q_net = nn.vmap(
             _QNetwork,
             variable_axes={"params": 0},

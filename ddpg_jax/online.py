@@ -132,15 +132,6 @@ def actor_layers_numpy(params) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
 # ------------------------------------------------------------------------------------------------
 
 
-def _slice(name: str) -> tuple[slice, float]:
-    start = 0
-    for part, size, scale, _ in task.OBS_LAYOUT:
-        if part == name:
-            return slice(start, start + size), scale
-        start += size
-    raise KeyError(name)
-
-
 class TransitionLabeler:
     """Pairs the control thread's per-cycle entries into labelled transitions with the task's rules.
 
@@ -156,10 +147,10 @@ class TransitionLabeler:
         self.q_min, self.q_max = np.asarray(q_min, np.float64), np.asarray(q_max, np.float64)
         self.reach = float(reach)
         self.reward_scale = float(reward_scale)
-        self._q, self._q_scale = _slice("q")
-        self._pos, self._pos_scale = _slice("tcp_pos_error")
-        self._rot, self._rot_scale = _slice("tcp_rot_error")
-        self._pa, self._pa_scale = _slice("prev_action")
+        self._q, self._q_scale = task.obs_slice("q")
+        self._pos, self._pos_scale = task.obs_slice("tcp_pos_error")
+        self._rot, self._rot_scale = task.obs_slice("tcp_rot_error")
+        self._pa, self._pa_scale = task.obs_slice("prev_action")
         self._prev = None
         self._t = 0
         self._reached = False

@@ -51,7 +51,6 @@ import gc
 import json
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -865,28 +864,6 @@ class RealtimeResult:
     goals: GoalPlan
 
 
-class _StopFlag:
-    """Ctrl-C ends the loop after the current cycle (a second one interrupts)."""
-
-    def __init__(self):
-        self.stop = False
-        self._previous = None
-
-    def __enter__(self):
-        def handler(signum, frame):
-            if self.stop:
-                raise KeyboardInterrupt
-            self.stop = True
-
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, handler)
-        return self
-
-    def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-
-
 def _percentiles(x: np.ndarray, scale: float = 1e3) -> dict[str, float | None]:
     if x.size == 0:
         return {k: None for k in ("p50", "p90", "p99", "p99_9", "max", "mean")}
@@ -972,7 +949,7 @@ def run(
         learner.start()
     try:
         keep = (learner.thread_id,) if learner is not None and learner.thread_id else ()
-        with _StopFlag() as stop, loop_settings(config, learner is not None, notes, keep) as applied, torch.inference_mode():
+        with utils.StopFlag() as stop, loop_settings(config, learner is not None, notes, keep) as applied, torch.inference_mode():
             t0 = clock() + 0.002
             base = t0  # deadlines: base + (k - k_base) * period
             k_base = 0

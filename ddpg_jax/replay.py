@@ -5,7 +5,9 @@ of ``num_envs`` transitions at the modular index ``cursor`` (a ``dynamic_update_
 never O(capacity)). The env axis is axis 1, so the buffer shards along it like the env state.
 Sampling is uniform with replacement over the written rows only; :func:`sample_n_step` draws
 n-step windows of consecutive env steps of one env instead (the window never crosses the write
-cursor, so it never mixes the newest and the oldest rows).
+cursor, so it never mixes the newest and the oldest rows). :func:`sample_hindsight` draws the same
+windows and relabels a fraction of them with a goal the arm reached later in the same episode
+(hindsight experience replay, Andrychowicz et al. 2017), from the stored TCP position and speed.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
-STORED = FIELDS + ("truncated",)
+STORED = FIELDS + ("truncated", "achieved", "tcp_speed")
 
 
 @struct.dataclass
@@ -26,6 +28,8 @@ class ReplayBuffer:
     next_obs: jax.Array  # (slots, num_envs, obs_size) float32: the pre-reset observation
     terminated: jax.Array  # (slots, num_envs) float32: 1 = do not bootstrap
     truncated: jax.Array  # (slots, num_envs) float32: 1 = the episode ended here without terminating
+    achieved: jax.Array  # (slots, num_envs, 3) float32: TCP position of next_obs [m] (hindsight goals)
+    tcp_speed: jax.Array  # (slots, num_envs) float32: TCP speed of next_obs [m/s] (hindsight success)
     cursor: jax.Array  # () int32: next slot to write
     filled: jax.Array  # () int32: slots written so far, at most ``slots``
 
@@ -62,20 +66,28 @@ def init(capacity: int, num_envs: int, obs_size: int, action_size: int) -> Repla
         next_obs=z(obs_size),
         terminated=z(),
         truncated=z(),
+        achieved=z(3),
+        tcp_speed=z(),
         cursor=jnp.zeros((), jnp.int32),
         filled=jnp.zeros((), jnp.int32),
     )
 
 
-def insert(buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None) -> ReplayBuffer:
+def insert(buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None, achieved=None, tcp_speed=None) -> ReplayBuffer:
     """Write one env step's ``num_envs`` transitions at the cursor and advance it modulo ``slots``.
 
     ``next_obs`` is the observation before any auto-reset (the kept final observation);
     ``truncated`` (default: none) marks episodes that ended without terminating, which an n-step
-    window must not run past.
+    window must not run past; ``achieved`` and ``tcp_speed`` (default: zeros) are the TCP position
+    and speed of ``next_obs``, which :func:`sample_hindsight` needs.
     """
     truncated = jnp.zeros_like(buf.reward[0]) if truncated is None else truncated
-    row = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs, "terminated": terminated, "truncated": truncated}
+    achieved = jnp.zeros_like(buf.achieved[0]) if achieved is None else achieved
+    tcp_speed = jnp.zeros_like(buf.reward[0]) if tcp_speed is None else tcp_speed
+    row = {
+        "obs": obs, "action": action, "reward": reward, "next_obs": next_obs, "terminated": terminated,
+        "truncated": truncated, "achieved": achieved, "tcp_speed": tcp_speed,
+    }
     updates = {
         name: jax.lax.dynamic_update_index_in_dim(getattr(buf, name), jnp.asarray(value, jnp.float32), buf.cursor, 0)
         for name, value in row.items()
@@ -106,25 +118,90 @@ def sample_n_step(buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float)
     step) with m the number of rewards summed: the TD target is reward + discount * Q'(next_obs).
     With ``n == 1`` this is :func:`sample`'s transition with discount gamma (1 - terminated).
     """
+    start, env = _window_starts(buf, key, batch_size, n)
+    idx = (start[:, None] + jnp.arange(n)[None, :]) % buf.slots  # (batch, n)
+    rows = lambda field: getattr(buf, field)[idx, env[:, None]]  # noqa: E731
+    terminated = rows("terminated")
+    return _n_step_batch(buf, start, env, idx, rows("reward"), terminated, jnp.maximum(terminated, rows("truncated")), gamma)
+
+
+def _window_starts(buf: ReplayBuffer, key, batch_size: int, n: int):
+    """Uniform (start slot, env) pairs of n-step windows that do not cross the write cursor."""
     k_slot, k_env = jax.random.split(key)
-    slots = buf.slots
     windows = jnp.maximum(buf.filled - (n - 1), 1)
-    oldest = (buf.cursor - buf.filled) % slots
-    start = (oldest + jax.random.randint(k_slot, (batch_size,), 0, windows)) % slots
+    oldest = (buf.cursor - buf.filled) % buf.slots
+    start = (oldest + jax.random.randint(k_slot, (batch_size,), 0, windows)) % buf.slots
     env = jax.random.randint(k_env, (batch_size,), 0, buf.num_envs)
-    idx = (start[:, None] + jnp.arange(n)[None, :]) % slots  # (batch, n)
-    rewards = buf.reward[idx, env[:, None]]
-    ended = jnp.maximum(buf.terminated[idx, env[:, None]], buf.truncated[idx, env[:, None]])
+    return start, env
+
+
+def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_obs_shift=None):
+    """The n-step batch of windows ``idx`` (batch, n) given each step's reward, terminal flag and
+    episode-end flag; ``next_obs_shift`` is added to both observations (relabelled goals)."""
+    batch_size, n = idx.shape
     # Step i counts while no earlier step of the window ended its episode.
     alive = jnp.cumprod(jnp.concatenate([jnp.ones((batch_size, 1)), 1.0 - ended[:, :-1]], axis=1), axis=1)
     powers = gamma ** jnp.arange(n, dtype=jnp.float32)
     m = jnp.sum(alive, axis=1).astype(jnp.int32)  # rewards summed, in [1, n]
-    last = jnp.take_along_axis(idx, (m - 1)[:, None], axis=1)[:, 0]
+    last_col = (m - 1)[:, None]
+    last = jnp.take_along_axis(idx, last_col, axis=1)[:, 0]
+    last_terminated = jnp.take_along_axis(terminated, last_col, axis=1)[:, 0]
+    obs, next_obs = buf.obs[start, env], buf.next_obs[last, env]
+    if next_obs_shift is not None:
+        obs, next_obs = obs + next_obs_shift, next_obs + next_obs_shift
     return {
-        "obs": buf.obs[start, env],
+        "obs": obs,
         "action": buf.action[start, env],
         "reward": jnp.sum(alive * powers * rewards, axis=1),
-        "next_obs": buf.next_obs[last, env],
-        "terminated": buf.terminated[last, env],
-        "discount": gamma ** m.astype(jnp.float32) * (1.0 - buf.terminated[last, env]),
+        "next_obs": next_obs,
+        "terminated": last_terminated,
+        "discount": gamma ** m.astype(jnp.float32) * (1.0 - last_terminated),
     }
+
+
+def sample_hindsight(
+    buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float, fraction: float, horizon: int,
+    pos_slice: slice, goal_terms, pos_scale: float = 1.0,
+) -> dict[str, jax.Array]:
+    """:func:`sample_n_step`'s windows, a ``fraction`` of them relabelled with a hindsight goal.
+
+    A relabelled window's new goal is the TCP position ``achieved`` after a step ``k`` steps
+    after the window's start, ``k`` uniform in [0, horizon) and cut to the step that ended the
+    episode (the episode's final position) and to the newest row (the "future" strategy). For
+    every step of the window the observations' goal offsets ``pos_slice`` (TCP minus goal in metres times
+    ``pos_scale``) are moved to the new goal and the reward becomes ``r - goal_terms(d_old, v) + goal_terms(d_new, v)`` with ``v``
+    the stored TCP speed: ``goal_terms(dist, speed) -> (goal-dependent reward, success)``, in the
+    buffer's reward units (``ddpg_jax.envs.task.goal_terms`` times the reward scale). Success for
+    the new goal terminates the window; the original episode's end still stops it (as a
+    truncation when the new goal was not reached there). The rest are :func:`sample_n_step`'s.
+    """
+    k_window, k_her, k_future = jax.random.split(key, 3)
+    start, env = _window_starts(buf, k_window, batch_size, n)
+    slots = buf.slots
+    # The new goal: the achieved position of a later step of the same episode.
+    future = (start[:, None] + jnp.arange(horizon)[None, :]) % slots  # (batch, horizon)
+    f_ended = jnp.maximum(buf.terminated[future, env[:, None]], buf.truncated[future, env[:, None]]) > 0
+    episode_end = jnp.where(jnp.any(f_ended, axis=1), jnp.argmax(f_ended, axis=1), horizon - 1)
+    newest = (buf.cursor - 1 - start) % slots
+    k = jnp.minimum(jax.random.randint(k_future, (batch_size,), 0, horizon), jnp.minimum(episode_end, newest))
+    new_goal = buf.achieved[(start + k) % slots, env]  # (batch, 3)
+    relabel = jax.random.uniform(k_her, (batch_size,)) < fraction
+
+    idx = (start[:, None] + jnp.arange(n)[None, :]) % slots
+    rows = lambda field: getattr(buf, field)[idx, env[:, None]]  # noqa: E731
+    achieved, speed = rows("achieved"), rows("tcp_speed")  # (batch, n, 3), (batch, n)
+    old_offset = rows("next_obs")[..., pos_slice] / pos_scale  # achieved - old goal [m]
+    d_old = jnp.linalg.norm(old_offset, axis=-1)
+    d_new = jnp.linalg.norm(achieved - new_goal[:, None], axis=-1)
+    old_terms, _ = goal_terms(d_old, speed)
+    new_terms, new_success = goal_terms(d_new, speed)
+    rel = relabel[:, None]
+    terminated, truncated = rows("terminated"), rows("truncated")
+    rewards = jnp.where(rel, rows("reward") - old_terms + new_terms, rows("reward"))
+    new_terminated = jnp.where(rel, new_success.astype(jnp.float32), terminated)
+    ended = jnp.where(rel, jnp.maximum(new_terminated, jnp.maximum(terminated, truncated)), jnp.maximum(terminated, truncated))
+    # The old goal (constant over a fixed-goal episode) -> the new one, in every observation's offset.
+    old_goal = achieved[:, 0] - old_offset[:, 0]
+    shift = jnp.zeros((batch_size, buf.obs.shape[-1]), jnp.float32)
+    shift = shift.at[:, pos_slice].set(jnp.where(rel, (old_goal - new_goal) * pos_scale, 0.0))
+    return _n_step_batch(buf, start, env, idx, rewards, new_terminated, ended, gamma, next_obs_shift=shift)

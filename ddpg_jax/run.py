@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import signal
 import time
 import uuid
 from pathlib import Path
@@ -41,8 +40,9 @@ def config_from_json(data: dict) -> TrainConfig:
     # How a run was spread over devices is not part of it: whoever reads it (a resume, evaluation,
     # export, the online learner) runs it on its own devices (--devices, default 1).
     values = {k: v for k, v in data.items() if k in fields and k != "devices"}
-    if "hidden" in values:
-        values["hidden"] = tuple(values["hidden"])
+    for name in ("hidden", "critic_hidden"):
+        if name in values:
+            values[name] = tuple(values[name])
     return TrainConfig(**values)
 
 
@@ -151,30 +151,6 @@ def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: in
     return summary
 
 
-class _StopFlag:
-    """First Ctrl-C: finish the chunk, checkpoint, exit cleanly. Second: interrupt at once."""
-
-    def __init__(self):
-        self.stop = False
-        self._previous = None
-
-    def __enter__(self):
-        def handler(signum, frame):
-            if self.stop:
-                raise KeyboardInterrupt
-            self.stop = True
-
-        try:
-            self._previous = signal.signal(signal.SIGINT, handler)
-        except ValueError:  # not the main thread
-            self._previous = None
-        return self
-
-    def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-
-
 def run(
     config: TrainConfig,
     out: Path,
@@ -224,7 +200,7 @@ def run(
     t_start = time.perf_counter()
     first_chunk_s = None
     bar = _Progress(config, enabled=progress and main, start=chunk)
-    with _StopFlag() as flag, bar:
+    with utils.StopFlag() as flag, bar:
         while chunk < config.num_chunks:
             t0 = time.perf_counter()
             state, metrics = trainer.train_chunk(state)

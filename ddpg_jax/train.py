@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ddpg_jax import parallel, replay
-from ddpg_jax.envs import make_config, make_env
+from ddpg_jax.envs import make_config, make_env, task
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
 PRESETS = ("default", "document")
@@ -91,6 +91,16 @@ class TrainConfig:
     """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh."""
     critic_layer_norm: bool = True
     """LayerNorm before each critic ReLU (the actor, which is exported, keeps the document's layout)."""
+    critic_hidden: tuple[int, ...] = ()
+    """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
+    may be wider than the document's actor."""
+    critic_joint_features: bool = False
+    """The critic also sees sin and cos of the joint angles (it is never exported)."""
+    hindsight_fraction: float = 0.0
+    """Fraction of each minibatch relabelled with a goal the arm reached later in the same episode
+    (hindsight experience replay, "future" goals; reach task with fixed goals only). 0 = off."""
+    hindsight_window: int = 50
+    """Hindsight goals come from at most this many env steps after the sampled one."""
     noise_type: str = "gaussian"
     """Exploration noise: gaussian or ou (Ornstein-Uhlenbeck)."""
     noise_start: float = 0.3
@@ -229,7 +239,23 @@ class TrainConfig:
             bad("per_env_noise_min", "in [0, 1]")
         if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
             bad("hidden", "one or more positive layer widths")
+        if any((not isinstance(h, int)) or h <= 0 for h in self.critic_hidden):
+            bad("critic_hidden", "positive layer widths (or none: the same as --hidden)")
+        if not 0 <= self.hindsight_fraction <= 1:
+            bad("hindsight_fraction", "in [0, 1]")
+        if isinstance(self.hindsight_window, bool) or not isinstance(self.hindsight_window, int) or self.hindsight_window <= 0:
+            bad("hindsight_window", "a positive integer")
+        if self.hindsight_fraction > 0:
+            from ddpg_jax.envs import task
+
+            why = task.relabel_unsupported(self.env_config())
+            if why:
+                bad("hindsight_fraction", f"0 for this task: hindsight goals do not support {why}")
         return self
+
+    def env_config(self):
+        """The training task's ReachConfig (auto-reset episodes that end on success)."""
+        return make_config(self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction)
 
 
 def preset_config(preset: str = "default", **overrides) -> TrainConfig:
@@ -272,9 +298,14 @@ class Trainer:
 
     def __init__(self, config: TrainConfig):
         self.config = config = config.resolved().validate()
-        self.env_config = make_config(config.task, timeout_penalty=config.timeout_penalty, sample_fraction=config.sample_fraction)
+        self.env_config = config.env_config()
         self.env = make_env_for(config, self.env_config)
-        self.learner = Learner(config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm)
+        q_slice, q_scale = task.obs_slice("q")
+        self.learner = Learner(
+            config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm,
+            critic_hidden=config.critic_hidden or None,
+            critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
+        )
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
         self._init_jit = jax.jit(self._init)
         # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/parallel.py).
@@ -346,7 +377,10 @@ class Trainer:
 
         env_state = jax.vmap(self.env.step)(ts.env, action)
         done = (env_state.terminated + env_state.truncated) > 0
-        buffer = replay.insert(ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated, env_state.truncated)
+        buffer = replay.insert(
+            ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated,
+            env_state.truncated, env_state.info["achieved"], env_state.metrics["tcp_speed"],
+        )
         noise = jnp.where(done[:, None], 0.0, noise)
         noise_scale = jnp.where(done, self._draw_scales(k_scale, ts.noise_scale.shape[0]), ts.noise_scale)
 
@@ -377,11 +411,7 @@ class Trainer:
     def _updates(self, learner: LearnerState, buffer, key):
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            if self.config.n_step == 1:
-                batch = replay.sample(buffer, k_batch, self.config.batch_size)
-            else:
-                batch = replay.sample_n_step(buffer, k_batch, self.config.batch_size, self.config.n_step, self.config.gamma)
-            return self.learner.update(carry, batch, k_target)
+            return self.learner.update(carry, self.sample(buffer, k_batch), k_target)
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
         return learner, {
@@ -389,6 +419,25 @@ class Trainer:
             "actor_loss": jnp.nanmean(metrics["actor_loss"]),
             "q_mean": jnp.mean(metrics["q_mean"]),
         }
+
+    def sample(self, buffer, key):
+        """One minibatch: 1-step, n-step, or n-step with hindsight goals."""
+        cfg = self.config
+        if cfg.hindsight_fraction > 0:
+            pos_slice, pos_scale = task.obs_slice("tcp_pos_error")
+            reach, env_cfg = self.env.reach, self.env_config
+
+            def goal_terms(dist, speed):
+                terms, success = task.goal_terms(dist, speed, reach, env_cfg, jnp)
+                return cfg.reward_scale * terms, success
+
+            return replay.sample_hindsight(
+                buffer, key, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.hindsight_fraction, cfg.hindsight_window,
+                pos_slice, goal_terms, pos_scale,
+            )
+        if cfg.n_step == 1:
+            return replay.sample(buffer, key, cfg.batch_size)
+        return replay.sample_n_step(buffer, key, cfg.batch_size, cfg.n_step, cfg.gamma)
 
     def _no_updates(self, learner, buffer, key):
         nan = jnp.full((), jnp.nan, jnp.float32)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -55,3 +57,27 @@ def json_safe(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+class StopFlag:
+    """Ctrl-C as a request: the first sets ``stop`` (the loop finishes its cycle or chunk, saves
+    and exits cleanly), a second raises ``KeyboardInterrupt`` at once. Installed only from the main
+    thread (elsewhere ``stop`` just stays False); the previous handler is restored on exit."""
+
+    def __init__(self):
+        self.stop = False
+        self._previous = None
+
+    def __enter__(self) -> "StopFlag":
+        def handler(signum, frame):
+            if self.stop:
+                raise KeyboardInterrupt
+            self.stop = True
+
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)

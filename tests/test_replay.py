@@ -123,3 +123,97 @@ def test_one_step_windows_equal_plain_transitions():
     np.testing.assert_array_equal(np.asarray(batch["reward"]), step + 10.0 * env)
     np.testing.assert_allclose(np.asarray(batch["discount"]), 0.9 * (1.0 - np.asarray(batch["terminated"])))
     np.testing.assert_array_equal(np.asarray(batch["next_obs"][:, 0]), tag + 0.5)
+
+
+# ------------------------------------------------------------------ hindsight goals
+_W_DIST, _BONUS, _RADIUS, _SETTLE = 3.0, 100.0, 0.02, 0.05
+
+
+def _goal_terms_np(dist, speed):
+    success = (dist < _RADIUS) & (speed < _SETTLE)
+    return -_W_DIST * dist + _BONUS * success, success
+
+
+def _hindsight_ring():
+    """One env, 12 steps in two episodes (steps 0-5 truncated at 5; steps 6-11, still running).
+
+    The TCP moves along x: after step t it is at achieved[t] = (0.015 t, 0, 0); episode 1's goal is
+    (1, 0, 0), episode 2's (2, 0, 0). Rewards follow the task's rule (distance, bonus) plus a
+    goal-independent -0.1 (the action-change term); one step (1.5 cm) is inside the success radius, two are not; the TCP is slow (below the settle speed) at
+    steps 3, 4 and 9 only. obs[3] tags the step.
+    """
+    buf = replay.init(capacity=12, num_envs=1, obs_size=4, action_size=1)
+    for t in range(12):
+        goal = np.array([1.0, 0, 0]) if t <= 5 else np.array([2.0, 0, 0])
+        before = np.array([0.015 * (t - 1), 0, 0]) if t not in (0, 6) else np.array([0.015 * t - 0.005, 0, 0])
+        after = np.array([0.015 * t, 0, 0])
+        speed = 0.01 if t in (3, 4, 9) else 1.0
+        terms, _ = _goal_terms_np(np.linalg.norm(after - goal), speed)
+        buf = replay.insert(
+            buf,
+            obs=jnp.asarray([[*(before - goal), t]], jnp.float32),
+            action=jnp.zeros((1, 1)),
+            reward=jnp.asarray([terms - 0.1], jnp.float32),
+            next_obs=jnp.asarray([[*(after - goal), t + 0.5]], jnp.float32),
+            terminated=jnp.zeros(1),
+            truncated=jnp.asarray([1.0 if t == 5 else 0.0]),
+            achieved=jnp.asarray([after], jnp.float32),
+            tcp_speed=jnp.asarray([speed], jnp.float32),
+        )
+    return buf
+
+
+def _goal_terms_jnp(dist, speed):
+    success = (dist < _RADIUS) & (speed < _SETTLE)
+    return -_W_DIST * dist + _BONUS * success.astype(jnp.float32), success
+
+
+def test_hindsight_goals_come_from_the_same_episode_and_relabel_obs_reward_and_termination():
+    gamma, n, horizon = 0.9, 3, 4
+    buf = _hindsight_ring()
+    sample = jax.jit(lambda b, key: replay.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp))
+    batch = jax.device_get(sample(buf, jax.random.PRNGKey(0)))
+    achieved = np.asarray(buf.achieved[:, 0])
+    seen_terminal = seen_truncated_cut = 0
+    for k in range(3000):
+        s = int(batch["obs"][k, 3])
+        episode_last = 5 if s <= 5 else 11
+        before = achieved[s - 1] if s not in (0, 6) else np.array([0.015 * s - 0.005, 0, 0])
+        new_goal = before - batch["obs"][k, :3]
+        # The goal is where the TCP was after a step s .. s + horizon - 1 of the same episode.
+        j = int(round(new_goal[0] / 0.015))
+        np.testing.assert_allclose(new_goal, achieved[j], atol=1e-6)
+        assert s <= j <= min(s + horizon - 1, episode_last, 11)
+        # The n-step return for that goal, computed by hand.
+        total, m, terminal = 0.0, 0, False
+        for i in range(n):
+            t = s + i
+            terms, success = _goal_terms_np(np.linalg.norm(achieved[t] - new_goal), 0.01 if t in (3, 4, 9) else 1.0)
+            total += gamma**i * (terms - 0.1)
+            m += 1
+            if success:
+                terminal = True
+                break
+            if t == episode_last:
+                break
+        assert abs(float(batch["reward"][k]) - total) < 1e-3, (s, j)
+        assert float(batch["terminated"][k]) == float(terminal)
+        assert abs(float(batch["discount"][k]) - gamma**m * (1.0 - terminal)) < 1e-6
+        np.testing.assert_allclose(batch["next_obs"][k, :3], achieved[s + m - 1] - new_goal, atol=1e-6)
+        assert float(batch["next_obs"][k, 3]) == s + m - 1 + 0.5
+        seen_terminal += terminal
+        seen_truncated_cut += (not terminal) and s + m - 1 == 5 and m < n
+    assert seen_terminal > 100 and seen_truncated_cut > 10  # both endings occur in the sample
+
+
+def test_hindsight_fraction_zero_is_the_plain_n_step_sample():
+    buf = _hindsight_ring()
+    batch = replay.sample_hindsight(buf, jax.random.PRNGKey(1), 512, 3, 0.9, 0.0, 4, slice(0, 3), _goal_terms_jnp)
+    starts = np.asarray(batch["obs"][:, 3]).astype(int)
+    for k in range(0, 512, 7):
+        s = starts[k]
+        m = min(3, (5 if s <= 5 else 11) - s + 1)
+        want = sum(0.9**i * float(buf.reward[s + i, 0]) for i in range(m))
+        assert abs(float(batch["reward"][k]) - want) < 1e-4
+        np.testing.assert_allclose(np.asarray(batch["obs"][k]), np.asarray(buf.obs[s, 0]))
+    np.testing.assert_array_equal(np.asarray(batch["terminated"]), 0.0)

@@ -64,6 +64,12 @@ BAD_CONFIGS = [
     ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
     ({"hidden": ()}, "hidden", "one or more positive layer widths"),
     ({"hidden": (32, 0)}, "hidden", "one or more positive layer widths"),
+    ({"critic_hidden": (64, -1)}, "critic_hidden", "positive layer widths"),
+    *[({"hindsight_fraction": v}, "hindsight_fraction", "in [0, 1]") for v in (-0.1, 1.5)],
+    ({"hindsight_window": 0}, "hindsight_window", "a positive integer"),
+    ({"hindsight_fraction": 0.5, "task": "track"}, "hindsight_fraction", "0 for this task: hindsight goals do not support moving goals"),
+    ({"hindsight_fraction": 0.5, "task": "pose"}, "hindsight_fraction", "do not support orientation goals"),
+    ({"hindsight_fraction": 0.5, "timeout_penalty": 50.0}, "hindsight_fraction", "a terminal time-out penalty"),
 ]
 
 
@@ -96,7 +102,8 @@ def test_bad_config_refused_before_compiling(monkeypatch, overrides, flag, allow
     "overrides",
     [{}, {"tau": 1.0}, {"updates_per_step": 0.5}, {"updates_per_step": 0.25}, {"updates_per_step": 3.0},
      {"batch_size": 1024}, {"warmup_steps": 0}, {"noise_end": 0.3}, {"per_env_noise_min": 0.0}, {"algo": "td3"},
-     {"task": "pose"}, {"backend": "mjx"}, {"max_grad_norm": 0.0}],
+     {"task": "pose"}, {"backend": "mjx"}, {"max_grad_norm": 0.0}, {"hindsight_fraction": 1.0, "critic_hidden": (8,)},
+     {"critic_joint_features": True}],
     ids=lambda o: "-".join(f"{k}={v!r}" for k, v in o.items()) or "small",
 )
 def test_good_config_accepted(overrides):
@@ -243,8 +250,27 @@ def test_per_env_noise_factors(trainer, seed0):
 
 @pytest.fixture(scope="module")
 def ou_run():
-    t = Trainer(small(noise_type="ou"))
+    """The second compiled program: OU noise, with hindsight goals and a wider critic that also
+    sees sin/cos of the joint angles (one program covers the options that change the update)."""
+    t = Trainer(small(noise_type="ou", hindsight_fraction=0.5, critic_joint_features=True, critic_hidden=(48, 40)))
     return t, _chunks(t, 0)
+
+
+def test_hindsight_and_critic_options_run(ou_run):
+    t, (states, metrics) = ou_run
+    critic = states[2].learner.critic
+    # obs (24) + sin, cos of 6 joint angles (12) + action (6) -> 48 -> 40 -> 1; the actor keeps --hidden.
+    chex.assert_shape(critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"], (1, 42, 48))
+    assert [x.shape for x in jax.tree.leaves(states[2].learner.actor) if x.ndim == 2] == [(24, 32), (32, 32), (32, 6)]
+    assert all(np.isfinite(m["critic_loss"]) and np.isfinite(m["actor_loss"]) for m in metrics)
+    # Hindsight goals are positions the arm reached soon after: half the minibatch is relabelled,
+    # so its lower quartile of goal distances falls well below the stored episodes' (0.18 vs 0.45
+    # m when written; the exact relabelling is tested in test_replay.py).
+    buf = states[2].buffer
+    batch = jax.device_get(t.sample(jax.tree.map(jnp.asarray, buf), jax.random.PRNGKey(3)))
+    stored = np.linalg.norm(buf.next_obs[: buf.filled, :, 12:15], axis=-1)
+    sampled = np.linalg.norm(batch["obs"][:, 12:15], axis=-1)
+    assert np.percentile(sampled, 25) < 0.6 * np.percentile(stored, 25)
 
 
 def test_ou_noise_runs(ou_run, seed0):
@@ -281,6 +307,19 @@ def test_chunks_learn_and_reset(seed0):
     # The targets start equal to the online nets and then trail them.
     assert_trees_equal(states[0].learner.target_actor, states[0].learner.actor, "init target_actor")
     assert not np.array_equal(jax.tree.leaves(states[2].learner.target_critic)[0], jax.tree.leaves(states[2].learner.critic)[0])
+
+
+def test_buffer_stores_the_tcp_position_and_speed_of_next_obs(trainer, seed0):
+    from ddpg_jax import kinematics
+
+    buf = seed0[0][2].buffer
+    q = buf.next_obs[..., :6] * np.pi
+    tcp, _ = kinematics.tcp_pose(trainer.env.dh, jnp.asarray(q))
+    np.testing.assert_allclose(buf.achieved, np.asarray(tcp), atol=2e-5)
+    qdot = buf.next_obs[..., 6:12] * 2 * np.pi
+    jac = kinematics.geometric_jacobian(trainer.env.dh, jnp.asarray(q))[..., :3, :]
+    speed = np.linalg.norm(np.einsum("...ij,...j->...i", np.asarray(jac), qdot), axis=-1)
+    np.testing.assert_allclose(buf.tcp_speed, speed, rtol=1e-3, atol=1e-4)
 
 
 # ---------------------------------------------------------------------------------------- determinism

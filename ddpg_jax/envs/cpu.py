@@ -41,17 +41,7 @@ _BAD_STATE_WARNINGS = (
 )
 
 
-def _obs_slice(name: str) -> tuple[slice, float]:
-    """Where part ``name`` of the observation lies in :data:`task.OBS_LAYOUT`, and its scale."""
-    start = 0
-    for part, size, scale, _ in task.OBS_LAYOUT:
-        if part == name:
-            return slice(start, start + size), scale
-        start += size
-    raise KeyError(name)
-
-
-_ROT_SLICE, _ROT_SCALE = _obs_slice("tcp_rot_error")
+_ROT_SLICE, _ROT_SCALE = task.obs_slice("tcp_rot_error")
 
 
 def _vector(name: str, value, size: int) -> np.ndarray:

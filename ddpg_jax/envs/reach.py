@@ -51,7 +51,8 @@ class EnvState:
     terminated: jax.Array  # () float32, 1 = terminal (do not bootstrap)
     truncated: jax.Array  # () float32, 1 = time limit without terminal outcome (bootstrap)
     metrics: dict  # named float32 scalars: reward terms, distance, success, ...
-    info: dict  # "final_obs": (24,) observation before auto-reset (the bootstrap target)
+    info: dict  # "final_obs": (24,) observation before auto-reset (the bootstrap target);
+    #             "achieved": (3,) TCP position of that observation [m] (hindsight goals)
 
 
 @struct.dataclass
@@ -215,7 +216,7 @@ class ReachEnv:
         obs = self._observe(q, qdot, ts)
         zero = jnp.zeros((), jnp.float32)
         metrics = {name: zero for name in self.metric_names()}
-        return EnvState(phys, ts, obs, zero, zero, zero, metrics, {"final_obs": obs})
+        return EnvState(phys, ts, obs, zero, zero, zero, metrics, {"final_obs": obs, "achieved": kinematics.tcp_pose(self.dh, q)[0]})
 
     # ---------------------------------------------------------------- step
     def _observe(self, q, qdot, ts):
@@ -281,7 +282,7 @@ class ReachEnv:
             episode_return=f32(jnp.where(done, episode_return, 0.0)),
             episode_success=f32(done & ts.reached),
         )
-        new = EnvState(phys, ts, obs, f32(reward), f32(terminated), f32(truncated & ~terminated), metrics, {"final_obs": obs})
+        new = EnvState(phys, ts, obs, f32(reward), f32(terminated), f32(truncated & ~terminated), metrics, {"final_obs": obs, "achieved": tcp_pos})
         if not self.autoreset:
             return new
         key, k_reset = jax.random.split(ts.key)

@@ -24,6 +24,17 @@ OBS_LAYOUT: tuple[tuple[str, int, float, str], ...] = (
     ("prev_action", 6, 1.0, "previous normalised action in [-1, 1]"),
 )
 OBS_SIZE = sum(size for _, size, _, _ in OBS_LAYOUT)
+
+
+def obs_slice(name: str) -> tuple[slice, float]:
+    """Where part ``name`` of the observation lies in :data:`OBS_LAYOUT`, and its scale."""
+    start = 0
+    for part, size, scale, _ in OBS_LAYOUT:
+        if part == name:
+            return slice(start, start + size), scale
+        start += size
+    raise KeyError(f"{name!r} is not part of the observation; parts: {[p for p, *_ in OBS_LAYOUT]}")
+
 ACTION_SIZE = 6
 ORIENTATION_ERROR_CONVENTION = "rotvec(R_goal @ R_tcp.T): axis * angle, angle in [0, pi], base frame"
 
@@ -166,11 +177,11 @@ def joint_range_penalty(q, q_min, q_max, margin, xp):
 def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, config: ReachConfig, xp):
     """Named, weighted reward terms (each already multiplied by its weight); their sum is the reward."""
     change = xp.linalg.norm(action - prev_action, axis=-1)
-    d, c, o = dist, change, rot_err
+    c, o = change, rot_err
     if config.normalize_terms:
-        d, c, o = dist / reach, change / (2.0 * math.sqrt(ACTION_SIZE)), rot_err / math.pi
+        c, o = change / (2.0 * math.sqrt(ACTION_SIZE)), rot_err / math.pi
     terms = {
-        "distance": -config.w_distance * d,
+        "distance": distance_term(dist, reach, config),
         "action_change": -config.w_action_change * c,
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
@@ -180,6 +191,37 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
     if config.w_joint_range:
         terms["joint_range"] = -config.w_joint_range * joint_range_penalty(q, q_min, q_max, config.joint_range_margin, xp)
     return terms
+
+
+def distance_term(dist, reach, config: ReachConfig):
+    """The weighted distance term, -w_distance * dist (dist / reach with ``normalize_terms``)."""
+    return -config.w_distance * (dist / reach if config.normalize_terms else dist)
+
+
+def relabel_unsupported(config: ReachConfig) -> str | None:
+    """Why transitions of this task cannot be relabelled with another goal position, or None.
+
+    Relabelling (hindsight goals, ``goal_terms``) recomputes only the goal-dependent terms from a
+    stored TCP position and speed: the goal must be a fixed position whose orientation no term or
+    success test uses, and a time-out must not be terminal.
+    """
+    if config.goal_mode != "fixed":
+        return "moving goals (the goal path is not stored)"
+    if config.pose_task or config.w_orientation:
+        return "orientation goals (pose task or an orientation term)"
+    if config.timeout_penalty:
+        return "a terminal time-out penalty (timeout_penalty > 0)"
+    if not config.terminate_on_success:
+        return "episodes that do not end on success"
+    return None
+
+
+def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
+    """(goal-dependent part of the reward, success) of a step that ends ``dist`` from a position
+    goal at ``tcp_speed``: the distance term plus the success bonus. The reward of the same step
+    for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
+    success = (dist < config.success_radius) & (tcp_speed < config.settle_speed)
+    return distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32), success
 
 
 def is_success(dist, rot_err, tcp_speed, config: ReachConfig, xp):
