@@ -278,8 +278,11 @@ def test_moving_goal_moves_smoothly_along_reachable_poses(ur5e):
     path_end = np.array([1.0, -0.8, 0.9, -1.2, 0.6, -0.4])
     env.reset_to(ZERO, goal_q, path_end=path_end)
     chord = np.linalg.norm(env.tcp_pose(path_end)[0] - env.tcp_pose(goal_q)[0])
-    rate = math.pi * 0.1 / chord * env.config.control_dt  # default goal_speed 0.1 m/s
-    assert env.phase_rate == pytest.approx(rate, rel=1e-12)
+    fine = goal_q + (path_end - goal_q) * np.linspace(0, 1, 2001)[:, None]
+    length = np.sum(np.linalg.norm(np.diff(np.asarray(kinematics.tcp_pose(ur5e.dh, fine)[0]), axis=0), axis=1))
+    rate = env.phase_rate
+    # The goal covers the TCP path in pi / rate steps at the default 0.1 m/s on average.
+    assert length / (math.pi / rate * env.config.control_dt) == pytest.approx(0.1, rel=1e-3)
     steps = int(math.pi / rate)  # the path's far end is reached at t = pi / rate
     goals, rots = [env.goal_pos], [env.goal_rot]
     for _ in range(steps):
@@ -298,6 +301,9 @@ def test_moving_goal_moves_smoothly_along_reachable_poses(ur5e):
     step_len = np.linalg.norm(np.diff(goals, axis=0), axis=1)
     assert np.linalg.norm(goals[-1] - goals[0]) > 0.5 * chord
     np.testing.assert_allclose(goals[-1], env.tcp_pose(path_end)[0], atol=0.01)
+    # Its speed: 0.1 m/s on average over the path, at most pi/2 times that (the cosine phase).
+    speed = step_len / env.config.control_dt
+    assert np.mean(speed) == pytest.approx(0.1, rel=0.02) and np.max(speed) < 0.1 * math.pi / 2 * 1.02
     assert step_len[0] < 1e-3 and step_len.max() < 0.02 and np.abs(np.diff(step_len)).max() < 5e-4
 
 

@@ -235,7 +235,7 @@ def test_saturating_servos_stay_within_a_bound(rollouts, name):
 
 def test_moving_goal_paths_agree(ur5e):
     """Kinematic ``ReachEnv`` (no MJX compile) vs ``CpuReachEnv`` on the track task's goal path."""
-    cfg = ReachConfig(goal_mode="moving", goal_speed=0.3)
+    cfg = ReachConfig(goal_mode="moving", goal_speed=3.0)  # fast enough to move well within T steps from rest
     env = ReachEnv(ur5e, cfg, backend="kinematic", autoreset=False)
     rng = np.random.default_rng(1)
     q0, goal_q = (rng.uniform(-math.pi, math.pi, 6).astype(np.float32) for _ in range(2))

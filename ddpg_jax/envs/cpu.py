@@ -218,7 +218,7 @@ class CpuReachEnv:
 
         Moving goals (``goal_mode="moving"``) follow the joint-space path from ``goal_q`` to
         ``path_end`` (default: uniform in the limits) at ``phase_rate`` rad per control step
-        (default: the JAX env's rule, pi * goal_speed / chord * control_dt). ``payload_mass`` [kg]
+        (default: the JAX env's rule, ``task.goal_phase_rate``: goal_speed on average along the TCP path). ``payload_mass`` [kg]
         defaults to uniform in [0, payload_mass_max]. Returns the observation.
         """
         cfg = self.config
@@ -227,8 +227,8 @@ class CpuReachEnv:
         if cfg.goal_mode == "moving":
             path_end = self.rng.uniform(*task.sample_range(self.q_min, self.q_max, self.config)) if path_end is None else _vector("path_end", path_end, 6)
             if phase_rate is None:
-                chord = np.linalg.norm(self.tcp_pose(path_end)[0] - self.tcp_pose(goal_q)[0])
-                phase_rate = math.pi * cfg.goal_speed / max(chord, 1e-3) * cfg.control_dt
+                path_pos = np.array([self.tcp_pose(q)[0] for q in task.goal_path_configs(goal_q, path_end, np)])
+                phase_rate = float(task.goal_phase_rate(path_pos, cfg, np))
         else:
             if path_end is not None or (phase_rate is not None and phase_rate != 0.0):
                 raise ValueError(

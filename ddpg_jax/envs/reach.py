@@ -191,8 +191,8 @@ class ReachEnv:
         if self.config.goal_mode == "moving":
             lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
             path_end = jax.random.uniform(k_path, (6,), jnp.float32, lo, hi)
-            chord = jnp.linalg.norm(kinematics.tcp_pose(self.dh, path_end)[0] - kinematics.tcp_pose(self.dh, goal_q)[0])
-            phase_rate = math.pi * self.config.goal_speed / jnp.maximum(chord, 1e-3) * self.config.control_dt
+            path_pos, _ = kinematics.tcp_pose(self.dh, task.goal_path_configs(goal_q, path_end, jnp))
+            phase_rate = task.goal_phase_rate(path_pos, self.config, jnp)
         else:
             path_end = goal_q
             phase_rate = jnp.zeros((), jnp.float32)

@@ -59,7 +59,8 @@ class ReachConfig:
     goal_mode: str = "fixed"
     """``"fixed"``: one goal per episode; ``"moving"``: the goal moves along a smooth reachable path."""
     goal_speed: float = 0.1
-    """Moving goals: mean goal speed along the path's chord [m/s]."""
+    """Moving goals: mean TCP speed of the goal along its path [m/s] (the path's length is
+    measured at ``GOAL_PATH_SAMPLES`` points; the goal starts and ends at rest)."""
     min_goal_distance: float = 0.15
     """Goals are at least this far from the start TCP position [m]."""
     sample_fraction: float = 1.0
@@ -273,6 +274,25 @@ def episode_metrics(dist, rot_err, success_radius: float, xp) -> dict[str, Any]:
         "first_reach_step": first,
         "hold_fraction": xp.where(reached, held, 0.0),
     }
+
+
+GOAL_PATH_SAMPLES = 64
+"""Segments over which a moving goal's TCP path length is measured."""
+
+
+def goal_path_configs(path_start, path_end, xp):
+    """(GOAL_PATH_SAMPLES + 1, 6) joint configurations evenly along a goal's joint-space path."""
+    s = xp.linspace(0.0, 1.0, GOAL_PATH_SAMPLES + 1)[:, None]
+    return path_start + (path_end - path_start) * s
+
+
+def goal_phase_rate(path_positions, config: ReachConfig, xp):
+    """Phase advance per control step that moves the goal at ``goal_speed`` on average along the
+    TCP path through ``path_positions`` (the TCP positions of :func:`goal_path_configs`): the
+    phase 0.5 - 0.5 cos(rate t) covers the path in pi / rate steps. A joint-space path can wind
+    the TCP around the base several times, so its length, not the chord, sets the speed."""
+    length = xp.sum(xp.linalg.norm(path_positions[1:] - path_positions[:-1], axis=-1))
+    return math.pi * config.goal_speed / xp.maximum(length, 1e-3) * config.control_dt
 
 
 def moving_goal_phase(t, phase_rate, xp):
