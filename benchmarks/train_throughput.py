@@ -2,6 +2,7 @@
 
     python benchmarks/train_throughput.py                       # 256 1024 4096 16384 on the GPU
     python benchmarks/train_throughput.py --num-envs 8 --chunks 2 --chunk-steps 5   # CPU smoke
+    python benchmarks/train_throughput.py --overrides '{"critic_hidden": [512, 512]}'  # a variant
 
 For each size: the default preset's jitted chunk (``chunk_steps`` env steps with their updates) is
 compiled and run once (compile time reported apart), then timed over ``chunks`` chunks after the
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -63,8 +65,12 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=3)
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    p.add_argument("--overrides", type=json.loads, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
+    if not isinstance(args.overrides, dict):
+        p.error(f"--overrides={args.overrides!r}: a JSON object of TrainConfig fields is allowed")
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in args.overrides.items()}
     from ddpg_jax import utils
 
     utils.enable_compilation_cache()
@@ -74,13 +80,13 @@ def main(argv=None) -> int:
     rows = []
     for n in args.num_envs:
         try:
-            row = measure(n, args.chunks, args.chunk_steps, {"backend": args.backend})
+            row = measure(n, args.chunks, args.chunk_steps, {"backend": args.backend, **overrides})
         except Exception as err:  # e.g. out of memory at the largest size: record and go on
             row = {"num_envs": n, "error": f"{type(err).__name__}: {str(err)[:200]}"}
         rows.append(row)
         print(row, flush=True)
-    path = save_results("train_throughput", {"backend": args.backend, "rows": rows}, args.out_dir, info=info)
-    print(f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset)\n")
+    path = save_results("train_throughput", {"backend": args.backend, "overrides": args.overrides, "rows": rows}, args.out_dir, info=info)
+    print(f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset{' + ' + json.dumps(args.overrides) if args.overrides else ''})\n")
     print(markdown_table(rows, [("envs", "num_envs"), ("env steps/s", "env_steps_per_s"), ("transitions/s", "transitions_per_s"),
                                 ("updates/s", "updates_per_s"), ("compile + 1st chunk [s]", "compile_plus_first_chunk_s")]))
     print(f"saved {path}")

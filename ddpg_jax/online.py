@@ -200,7 +200,13 @@ class TransitionLabeler:
 
 
 class HostReplay:
-    """A circular replay of single transitions in numpy (host) arrays."""
+    """A circular replay of single transitions in numpy (host) arrays, sampled as n-step windows.
+
+    A stored transition *continues* the one before it when its observation is that one's next
+    observation and that one was not terminal (goal changes and episode ends break the chain);
+    :meth:`sample` sums rewards over up to ``n`` consecutive transitions of one chain, as the
+    training run's replay does (``ddpg_jax.replay.sample_n_step``), and never crosses the cursor.
+    """
 
     def __init__(self, capacity: int, obs_size: int = task.OBS_SIZE, action_size: int = task.ACTION_SIZE):
         self.capacity = int(capacity)
@@ -209,20 +215,38 @@ class HostReplay:
         self.reward = np.zeros(capacity, np.float32)
         self.next_obs = np.zeros((capacity, obs_size), np.float32)
         self.terminated = np.zeros(capacity, np.float32)
+        self.continues = np.zeros(capacity, bool)
         self.cursor = 0
         self.size = 0
 
     def add(self, obs, action, reward, next_obs, terminated) -> None:
         i = self.cursor
+        prev = (i - 1) % self.capacity
+        self.continues[i] = self.size > 0 and not self.terminated[prev] and np.array_equal(self.next_obs[prev], obs)
         self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.terminated[i] = obs, action, reward, next_obs, terminated
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, calls: int, batch: int) -> dict[str, np.ndarray]:
-        """(calls, batch, ...) transitions drawn uniformly with replacement."""
-        idx = rng.integers(0, self.size, (calls, batch))
-        return {"obs": self.obs[idx], "action": self.action[idx], "reward": self.reward[idx], "next_obs": self.next_obs[idx],
-                "terminated": self.terminated[idx]}
+    def sample(self, rng: np.random.Generator, calls: int, batch: int, n: int = 1, gamma: float = 0.99) -> dict[str, np.ndarray]:
+        """(calls, batch, ...) n-step transitions, starts uniform with replacement; ``discount`` =
+        gamma^m (1 - terminated) of the m rewards summed (the learner's TD target uses it)."""
+        oldest = (self.cursor - self.size) % self.capacity
+        start = (oldest + rng.integers(0, self.size, (calls, batch))) % self.capacity
+        offsets = np.arange(n)
+        idx = (start[..., None] + offsets) % self.capacity  # (calls, batch, n)
+        # Step j > 0 counts while every step up to it continues its predecessor and is stored.
+        stored = ((start - oldest) % self.capacity)[..., None] + offsets < self.size
+        follows = np.where(offsets == 0, True, self.continues[idx] & stored)
+        alive = np.cumprod(follows, axis=-1).astype(np.float32)
+        m = alive.sum(-1).astype(np.int64)
+        last = np.take_along_axis(idx, (m - 1)[..., None], axis=-1)[..., 0]
+        terminated = self.terminated[last]
+        return {
+            "obs": self.obs[start], "action": self.action[start],
+            "reward": np.sum(alive * gamma ** offsets.astype(np.float32) * self.reward[idx], axis=-1, dtype=np.float32),
+            "next_obs": self.next_obs[last], "terminated": terminated,
+            "discount": (gamma ** m * (1.0 - terminated)).astype(np.float32),
+        }
 
 
 # ------------------------------------------------------------------------------------------------
@@ -344,7 +368,7 @@ class OnlineLearner:
         spec = {
             "obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32), "action": jax.ShapeDtypeStruct((k, b, task.ACTION_SIZE), f32),
             "reward": jax.ShapeDtypeStruct((k, b), f32), "next_obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32),
-            "terminated": jax.ShapeDtypeStruct((k, b), f32),
+            "terminated": jax.ShapeDtypeStruct((k, b), f32), "discount": jax.ShapeDtypeStruct((k, b), f32),
         }
         t1 = time.perf_counter()
         self._update = jax.jit(updates).lower(self.state, spec, np.int32(0)).compile()
@@ -442,7 +466,7 @@ class OnlineLearner:
                 if self.replay.size < start_after or allowed < cfg.updates_per_call:
                     continue
                 t0 = time.perf_counter()
-                batches = self.replay.sample(self._rng, cfg.updates_per_call, cfg.batch_size)
+                batches = self.replay.sample(self._rng, cfg.updates_per_call, cfg.batch_size, self.train_config.n_step, self.train_config.gamma)
                 self.state, metrics = self._update(self.state, batches, np.int32(self.calls))
                 self.updates += cfg.updates_per_call
                 self.calls += 1

@@ -308,3 +308,27 @@ def test_config_errors_name_the_field():
         rt.GoalConfig(mode="random", goal=(0.3, 0.2, 0.4)).validate()
     with pytest.raises(online.OnlineError, match="batch_size=0 is not allowed: a positive integer"):
         online.OnlineConfig(batch_size=0).validate()
+
+
+def test_online_replay_sums_n_steps_along_one_chain_only():
+    """Chains 0-1-2 (2 terminal) and 3-4; 5 starts after a goal change (its obs is not 4's next_obs)."""
+    rep = online.HostReplay(8, obs_size=1, action_size=1)
+    o = lambda v: np.array([v], np.float32)  # noqa: E731
+    steps = [(0, 1, 0), (1, 2, 0), (2, 3, 1), (10, 11, 0), (11, 12, 0), (20, 21, 0)]  # (obs, next_obs, terminated)
+    for k, (a, b, term) in enumerate(steps):
+        rep.add(o(a), o(k), float(k + 1), o(b), float(term))
+    np.testing.assert_array_equal(rep.continues[:6], [False, True, True, False, True, False])
+    gamma = 0.5
+    batch = rep.sample(np.random.default_rng(0), 4, 256, n=3, gamma=gamma)
+    # Expected per start k: rewards k+1, ... along the chain, cut at the terminal step or the chain's end.
+    chain_end = {0: 2, 1: 2, 2: 2, 3: 4, 4: 4, 5: 5}
+    for k_obs, k_act, r, d, nxt in zip(*(batch[f].reshape(-1) for f in ("obs", "action", "reward", "discount", "next_obs"))):
+        k = int(k_act)
+        last = min(k + 2, chain_end[k])
+        m = last - k + 1
+        assert r == pytest.approx(sum(gamma**i * (k + 1 + i) for i in range(m)))
+        assert d == pytest.approx(gamma**m * (1.0 - steps[last][2]))
+        assert nxt == steps[last][1] and k_obs == steps[k][0]
+    one = rep.sample(np.random.default_rng(1), 1, 64, n=1, gamma=gamma)
+    np.testing.assert_allclose(one["reward"], one["action"][..., 0] + 1)
+    np.testing.assert_allclose(one["discount"], gamma * (1 - one["terminated"]))
