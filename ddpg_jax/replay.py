@@ -167,13 +167,14 @@ def sample_hindsight(
 
     A relabelled window's new goal is the TCP position ``achieved`` after a step ``k`` steps
     after the window's start, ``k`` uniform in [0, horizon) and cut to the step that ended the
-    episode (the episode's final position) and to the newest row (the "future" strategy). For
-    every step of the window the observations' goal offsets ``pos_slice`` (TCP minus goal in metres times
-    ``pos_scale``) are moved to the new goal and the reward becomes ``r - goal_terms(d_old, v) + goal_terms(d_new, v)`` with ``v``
-    the stored TCP speed: ``goal_terms(dist, speed) -> (goal-dependent reward, success)``, in the
-    buffer's reward units (``ddpg_jax.envs.task.goal_terms`` times the reward scale). Success for
-    the new goal terminates the window; the original episode's end still stops it (as a
-    truncation when the new goal was not reached there). The rest are :func:`sample_n_step`'s.
+    episode (the episode's final position) and to the newest row (the "future" strategy). In
+    every step of the window the observations' goal offsets ``pos_slice`` (TCP minus goal [m],
+    times ``pos_scale``) move to the new goal, and the reward becomes
+    ``r - goal_terms(d_old, v) + goal_terms(d_new, v)`` with ``v`` the stored TCP speed, where
+    ``goal_terms(dist, speed) -> (goal-dependent reward, success)`` is in the buffer's reward
+    units (``ddpg_jax.envs.task.goal_terms`` times the reward scale). Success for the new goal
+    terminates the window; the original episode's end still stops it (as a truncation unless the
+    new goal was reached there). The other windows are :func:`sample_n_step`'s.
     """
     k_window, k_her, k_future = jax.random.split(key, 3)
     start, env = _window_starts(buf, k_window, batch_size, n)

@@ -94,8 +94,10 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = ()
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
-    critic_joint_features: bool = False
-    """The critic also sees sin and cos of the joint angles (it is never exported)."""
+    critic_joint_features: bool = True
+    """The critic also sees sin and cos of the joint angles (it is never exported). A joint's effect
+    is periodic in its angle and the UR5e's +-360 deg ranges hold every period twice: with them the
+    critic learnt faster in every A/B run (README, training notes). --preset document: off."""
     hindsight_fraction: float = 0.0
     """Fraction of each minibatch relabelled with a goal the arm reached later in the same episode
     (hindsight experience replay, "future" goals; reach task with fixed goals only). 0 = off."""
@@ -269,7 +271,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.005, batch_size=256, buffer_size=1_000_000,
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
-            critic_layer_norm=False, n_step=1,
+            critic_layer_norm=False, n_step=1, critic_joint_features=False,
         )
     return dataclasses.replace(base, **overrides)
 

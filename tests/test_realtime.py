@@ -261,7 +261,11 @@ def test_render_video_draws_the_goal(paced, tmp_path):
 
     result, _ = paced
     q = result.trace["qpos"][::20][:6]
-    goal = np.tile(result.arm.tcp_pose(q[-1])[0], (len(q), 1))  # a goal at the final TCP: in view
+    # A goal outside the arm's reach on the camera's side (azimuth 135 deg): in view, and never
+    # hidden behind a link, whatever pose the (barely trained) actor drove the arm into.
+    dh = result.arm.robot.dh
+    reach = float(np.abs(dh.a).sum() + np.abs(dh.d).sum())
+    goal = np.tile([0.78 * reach, -0.78 * reach, 0.3 * reach], (len(q), 1))
     out = render.render_video(result.arm.robot, q, goal, tmp_path / "clip.mp4", fps=10, width=160, height=120, goal_radius=0.08)
     # Decode with the same ffmpeg (close_fds=False: posix_spawn, not a fork of this multithreaded process).
     raw = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(out), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
