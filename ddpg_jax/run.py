@@ -40,6 +40,8 @@ def config_from_json(data: dict) -> TrainConfig:
     # How a run was spread over devices is not part of it: whoever reads it (a resume, evaluation,
     # export, the online learner) runs it on its own devices (--devices, default 1).
     values = {k: v for k, v in data.items() if k in fields and k != "devices"}
+    # Runs saved before the critic's joint features existed had a critic without them.
+    values.setdefault("critic_joint_features", False)
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])

@@ -248,8 +248,6 @@ class TrainConfig:
         if isinstance(self.hindsight_window, bool) or not isinstance(self.hindsight_window, int) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
         if self.hindsight_fraction > 0:
-            from ddpg_jax.envs import task
-
             why = task.relabel_unsupported(self.env_config())
             if why:
                 bad("hindsight_fraction", f"0 for this task: hindsight goals do not support {why}")

@@ -450,3 +450,12 @@ def test_checkpoint_roundtrip_keeps_zero_size_leaves(tmp_path):
     assert int(restored["n"]) == 3 and restored["n"].dtype == jnp.int32
     actor_back, _ = checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: actor))
     np.testing.assert_array_equal(actor_back["Dense_0"]["kernel"], 1.0)
+
+
+def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
+    from ddpg_jax.run import config_from_json
+
+    old = {k: v for k, v in dataclasses.asdict(CONFIG).items() if k != "critic_joint_features"}
+    assert config_from_json(old).critic_joint_features is False  # the critic such a run trained
+    assert config_from_json({**old, "critic_joint_features": True}).critic_joint_features is True
+    assert config_from_json({**old, "critic_hidden": [64, 32]}).critic_hidden == (64, 32)

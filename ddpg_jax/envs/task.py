@@ -24,6 +24,8 @@ OBS_LAYOUT: tuple[tuple[str, int, float, str], ...] = (
     ("prev_action", 6, 1.0, "previous normalised action in [-1, 1]"),
 )
 OBS_SIZE = sum(size for _, size, _, _ in OBS_LAYOUT)
+ACTION_SIZE = 6
+ORIENTATION_ERROR_CONVENTION = "rotvec(R_goal @ R_tcp.T): axis * angle, angle in [0, pi], base frame"
 
 
 def obs_slice(name: str) -> tuple[slice, float]:
@@ -35,8 +37,6 @@ def obs_slice(name: str) -> tuple[slice, float]:
         start += size
     raise KeyError(f"{name!r} is not part of the observation; parts: {[p for p, *_ in OBS_LAYOUT]}")
 
-ACTION_SIZE = 6
-ORIENTATION_ERROR_CONVENTION = "rotvec(R_goal @ R_tcp.T): axis * angle, angle in [0, pi], base frame"
 
 GRAVITY = 9.81
 ACTION_MODES = ("position", "torque")
