@@ -174,7 +174,8 @@ def sample_hindsight(
     ``goal_terms(dist, speed) -> (goal-dependent reward, success)`` is in the buffer's reward
     units (``ddpg_jax.envs.task.goal_terms`` times the reward scale). Success for the new goal
     terminates the window; the original episode's end still stops it (as a truncation unless the
-    new goal was reached there). The other windows are :func:`sample_n_step`'s.
+    new goal was reached there), and a terminal step that was no success (the env's non-finite
+    reset) keeps its reward and stays terminal. The other windows are :func:`sample_n_step`'s.
     """
     k_window, k_her, k_future = jax.random.split(key, 3)
     start, env = _window_starts(buf, k_window, batch_size, n)
@@ -194,15 +195,18 @@ def sample_hindsight(
     old_offset = rows("next_obs")[..., pos_slice] / pos_scale  # achieved - old goal [m]
     d_old = jnp.linalg.norm(old_offset, axis=-1)
     d_new = jnp.linalg.norm(achieved - new_goal[:, None], axis=-1)
-    old_terms, _ = goal_terms(d_old, speed)
+    old_terms, old_success = goal_terms(d_old, speed)
     new_terms, new_success = goal_terms(d_new, speed)
-    rel = relabel[:, None]
     terminated, truncated = rows("terminated"), rows("truncated")
+    # A terminal step that was no success is the env's non-finite reset (reward 0, terminal):
+    # it stays as it was under any goal.
+    broken = (terminated > 0) & ~old_success
+    rel = relabel[:, None] & ~broken
     rewards = jnp.where(rel, rows("reward") - old_terms + new_terms, rows("reward"))
     new_terminated = jnp.where(rel, new_success.astype(jnp.float32), terminated)
-    ended = jnp.where(rel, jnp.maximum(new_terminated, jnp.maximum(terminated, truncated)), jnp.maximum(terminated, truncated))
+    ended = jnp.maximum(new_terminated, jnp.maximum(terminated, truncated))
     # The old goal (constant over a fixed-goal episode) -> the new one, in every observation's offset.
     old_goal = achieved[:, 0] - old_offset[:, 0]
     shift = jnp.zeros((batch_size, buf.obs.shape[-1]), jnp.float32)
-    shift = shift.at[:, pos_slice].set(jnp.where(rel, (old_goal - new_goal) * pos_scale, 0.0))
+    shift = shift.at[:, pos_slice].set(jnp.where(relabel[:, None], (old_goal - new_goal) * pos_scale, 0.0))
     return _n_step_batch(buf, start, env, idx, rewards, new_terminated, ended, gamma, next_obs_shift=shift)

@@ -217,3 +217,29 @@ def test_hindsight_fraction_zero_is_the_plain_n_step_sample():
         assert abs(float(batch["reward"][k]) - want) < 1e-4
         np.testing.assert_allclose(np.asarray(batch["obs"][k]), np.asarray(buf.obs[s, 0]))
     np.testing.assert_array_equal(np.asarray(batch["terminated"]), 0.0)
+
+
+def test_hindsight_leaves_a_non_finite_reset_terminal_with_its_zero_reward():
+    """Step 1 is the env's non-finite reset (terminal, reward 0, no success); step 2 starts anew."""
+    buf = replay.init(capacity=3, num_envs=1, obs_size=4, action_size=1)
+    goal = np.array([1.0, 0, 0])
+    for t, (reward, term) in enumerate([(None, 0.0), (0.0, 1.0), (None, 0.0)]):
+        after = np.array([0.1 * t, 0, 0])
+        terms, _ = _goal_terms_np(np.linalg.norm(after - goal), 1.0)
+        buf = replay.insert(
+            buf, obs=jnp.asarray([[*(after - [0.1, 0, 0] - goal), t]], jnp.float32), action=jnp.zeros((1, 1)),
+            reward=jnp.asarray([terms if reward is None else reward], jnp.float32),
+            next_obs=jnp.asarray([[*(after - goal), t + 0.5]], jnp.float32), terminated=jnp.asarray([term]),
+            truncated=jnp.zeros(1), achieved=jnp.asarray([after], jnp.float32), tcp_speed=jnp.ones(1),
+        )
+    batch = jax.device_get(replay.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp))
+    starts = batch["obs"][:, 3].astype(int)
+    assert set(starts.tolist()) == {0, 1}
+    for k in range(256):
+        new_goal = np.array([0.1 * starts[k] - 0.1, 0, 0]) - batch["obs"][k, :3]
+        if starts[k] == 0:  # relabelled step 0, then the broken step as it was: terminal, reward 0
+            want = -_W_DIST * np.linalg.norm(np.zeros(3) - new_goal)
+        else:  # the broken step alone
+            want = 0.0
+        assert abs(float(batch["reward"][k]) - want) < 1e-5
+        assert float(batch["terminated"][k]) == 1.0 and float(batch["discount"][k]) == 0.0
