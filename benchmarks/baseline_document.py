@@ -444,6 +444,7 @@ def train(config: BaselineConfig, *, t_origin: float | None = None, log: Callabl
     t_seg = clock()
     state = env.reset()
     times["reset"] += clock() - t_seg
+    train_s += times["reset"]  # the first reset is training time too (the split counts it)
     step = 0
     while step < config.total_steps:
         t0 = clock()
