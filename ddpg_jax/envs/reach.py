@@ -213,16 +213,13 @@ class ReachEnv:
         )
         phys = self.physics.init(q0)
         q, qdot = self.physics.joints(phys)
-        obs = self._observe(q, qdot, ts)
+        tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q)
+        obs = task.observe(q, qdot, tcp_pos, tcp_rot, ts.goal_pos, ts.goal_rot, ts.prev_action, jnp)
         zero = jnp.zeros((), jnp.float32)
         metrics = {name: zero for name in self.metric_names()}
-        return EnvState(phys, ts, obs, zero, zero, zero, metrics, {"final_obs": obs, "achieved": kinematics.tcp_pose(self.dh, q)[0]})
+        return EnvState(phys, ts, obs, zero, zero, zero, metrics, {"final_obs": obs, "achieved": tcp_pos})
 
     # ---------------------------------------------------------------- step
-    def _observe(self, q, qdot, ts):
-        tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q)
-        return task.observe(q, qdot, tcp_pos, tcp_rot, ts.goal_pos, ts.goal_rot, ts.prev_action, jnp)
-
     def metric_names(self) -> list[str]:
         return task.metric_names(self.config)
 

@@ -221,7 +221,7 @@ def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
     """(goal-dependent part of the reward, success) of a step that ends ``dist`` from a position
     goal at ``tcp_speed``: the distance term plus the success bonus. The reward of the same step
     for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
-    success = (dist < config.success_radius) & (tcp_speed < config.settle_speed)
+    success = is_success(dist, xp.zeros_like(dist), tcp_speed, config, xp)  # position goals: no orientation test
     return distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32), success
 
 
