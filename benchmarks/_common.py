@@ -24,6 +24,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 DEFAULT_OUT_DIR = "benchmarks/results"
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+"""XLA_FLAGS of the CPU latency benchmarks run as scripts: one thread, as a real-time consumer uses."""
 _PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "numpy")
 
 
@@ -164,6 +166,19 @@ def time_fn(fn: Callable, *args, repeats: int = 5, warmup: int = 1, **kwargs) ->
         "warmup_s": warm,
         "output": out,
     }
+
+
+def config_from_args(parser, cls, args):
+    """The frozen config ``cls`` built from the same-named ``args`` fields and validated; a
+    ``ValueError`` from its ``validate()`` becomes the parser's usage error (exit 2)."""
+    import dataclasses
+
+    config = cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+    try:
+        config.validate()
+    except ValueError as err:
+        parser.error(str(err))
+    return config
 
 
 def _cell(v: Any) -> str:

@@ -558,12 +558,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[BaselineConfig, argparse.
     args = p.parse_args(argv)
     if args.tag and _common.slugify(args.tag).replace("-", "_") != args.tag:
         p.error(f"--tag={args.tag!r}: use lower-case letters, digits and '_' only")
-    config = BaselineConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(BaselineConfig)})
-    try:
-        config.validate()
-    except ValueError as err:
-        p.error(str(err))
-    return config, args
+    return _common.config_from_args(p, BaselineConfig, args), args
 
 
 def result_name(tag: str = "") -> str:

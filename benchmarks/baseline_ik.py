@@ -414,12 +414,7 @@ def parse_args(argv: list[str] | None = None):
         p.error(f"--episodes={args.episodes} is not allowed: a positive integer")
     if not 0 < args.sample_fraction <= 1:
         p.error(f"--sample-fraction={args.sample_fraction} is not allowed: in (0, 1]")
-    config = IKConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(IKConfig)})
-    try:
-        config.validate()
-    except ValueError as err:
-        p.error(str(err))
-    return config, args
+    return _common.config_from_args(p, IKConfig, args), args
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

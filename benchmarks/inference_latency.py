@@ -43,7 +43,6 @@ except ImportError:  # pragma: no cover - script mode
 
 TARGET_P99_US = 100.0
 PERCENTILES = (50, 90, 99, 99.9)
-_SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -237,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("XLA_FLAGS", _SINGLE_THREAD_XLA)
+    os.environ.setdefault("XLA_FLAGS", _common.SINGLE_THREAD_XLA)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     main()
     sys.exit(0)

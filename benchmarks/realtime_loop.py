@@ -42,7 +42,6 @@ except ImportError:  # pragma: no cover - script mode
 TARGET_UNPACED_P99_MS = 1.0
 TARGET_MISSED_240_NO_LEARN = 0.001
 TARGET_MISSED_60_LEARN = 0.01
-_SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -217,7 +216,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("XLA_FLAGS", _SINGLE_THREAD_XLA)
+    os.environ.setdefault("XLA_FLAGS", _common.SINGLE_THREAD_XLA)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     main()
     sys.exit(0)

@@ -9,7 +9,6 @@ leading axis of every batched leaf is the env axis, ready to shard over devices)
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
