@@ -44,7 +44,6 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -54,14 +53,10 @@ from ddpg_jax.envs import task
 ONLINE_FILE = "online.json"
 
 
-class OnlineError(ValueError):
+class OnlineError(utils.FieldError):
     """Online learning cannot be done as asked; the message says what is wrong and how to fix it.
 
     Errors of an :class:`OnlineConfig` field carry ``field``, ``value`` and ``allowed``."""
-
-    def __init__(self, message: str, field: str | None = None, value: Any = None, allowed: str | None = None):
-        super().__init__(message)
-        self.field, self.value, self.allowed = field, value, allowed
 
 
 @dataclasses.dataclass(frozen=True)

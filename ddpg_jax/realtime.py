@@ -88,15 +88,11 @@ PLOT_FILE = "realtime.png"
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 
-class RealtimeError(ValueError):
+class RealtimeError(utils.FieldError):
     """The real-time run cannot be done as asked; the message says what is wrong and how to fix it.
 
     Errors of a config field carry ``field`` (its name), ``value`` and ``allowed``, so a script can
     name its own flag for it."""
-
-    def __init__(self, message: str, field: str | None = None, value: Any = None, allowed: str | None = None):
-        super().__init__(message)
-        self.field, self.value, self.allowed = field, value, allowed
 
 
 # ------------------------------------------------------------------------------------------------

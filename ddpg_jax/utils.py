@@ -81,3 +81,12 @@ class StopFlag:
     def __exit__(self, *exc):
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
+
+
+class FieldError(ValueError):
+    """Bad input; errors of a config field carry ``field`` (its name), ``value`` and ``allowed``
+    so a script can name its own flag for it."""
+
+    def __init__(self, message: str, field: str | None = None, value: Any = None, allowed: str | None = None):
+        super().__init__(message)
+        self.field, self.value, self.allowed = field, value, allowed
