@@ -96,11 +96,50 @@ def _on_local_devices(abstract: Any) -> Any:
     return jax.tree.map(place, abstract)
 
 
+def saved_shapes(run_dir: Path, step: int, item: str) -> dict[str, tuple[int, ...]] | None:
+    """Shapes of the arrays of a saved item by packed key (orbax's metadata; nothing is read), or
+    None where the metadata cannot be read (then the restore itself reports the problem)."""
+    import logging
+
+    import orbax.checkpoint as ocp
+
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.ERROR)  # reading an item's metadata alone warns that the step's metadata file is elsewhere
+    try:
+        meta = ocp.StandardCheckpointer().metadata((Path(run_dir) / CHECKPOINT_DIR / str(step) / item).absolute())
+        tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
+        return {str(k): tuple(v.shape) for k, v in tree.items()}
+    except Exception:  # noqa: BLE001 (any unreadable metadata: leave the verdict to the restore)
+        return None
+    finally:
+        absl.setLevel(level)
+
+
+def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]]) -> str | None:
+    """None when ``saved`` (from :func:`saved_shapes`) has the packed layout of ``abstract``; else
+    a sentence with the array counts and the first differing arrays, named by their tree path."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(abstract)
+    expected = {f"{i:05d}": tuple(leaf.shape) for i, (_, leaf) in enumerate(flat) if math.prod(leaf.shape) > 0}
+    if expected == saved:
+        return None
+
+    def name(key: str) -> str:  # arrays are saved by position: name the position and what this version keeps there
+        i = int(key)
+        return f"array {i} ({jax.tree_util.keystr(flat[i][0])} here)" if i < len(flat) else f"array {i}"
+
+    diffs = [f"{name(k)}: saved {saved.get(k, 'nothing')}, expected {expected.get(k, 'nothing')}"
+             for k in sorted(set(expected) | set(saved)) if expected.get(k) != saved.get(k)]
+    return f"{len(saved)} arrays saved, {len(expected)} expected; first differences: " + "; ".join(diffs[:3])
+
+
 def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) -> tuple[Any, int]:
     """Restore ``item`` ("state" or "actor") into the structure of ``abstract`` (from ``jax.eval_shape``).
 
     Returns (restored tree, step). Raises :class:`CheckpointError` with a clear message when the
-    run has no checkpoint or it cannot be read (corrupt, or another architecture).
+    run has no checkpoint, when the checkpoint's arrays are laid out otherwise than ``abstract``
+    (another architecture, or a ``TrainingState`` of another ddpg_jax version: checked on the
+    metadata before anything is read), or when it cannot be read (corrupt).
     """
     import orbax.checkpoint as ocp
 
@@ -109,6 +148,16 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
     if step is None:
         mngr.close()
         raise CheckpointError(f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)")
+    saved = saved_shapes(run_dir, step, item)
+    difference = None if saved is None else layout_difference(abstract, saved)
+    if difference is not None:
+        mngr.close()
+        what = ("training state (networks, optimisers, replay buffer, envs)" if item == "state" else "actor")
+        hint = (" Resuming and online fine-tuning need a run saved by this version with this config; evaluation, "
+                "export and replay read only the actor and may still work." if item == "state" else
+                " The run's config.json does not describe the saved actor (edited, or another version).")
+        raise CheckpointError(f"checkpoint {step} of {run_dir} holds a {what} laid out otherwise than this version of "
+                              f"ddpg_jax builds from the run's config ({difference}).{hint}")
     try:
         placed = _on_local_devices(abstract)
         restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed))}))

@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     from ddpg_jax import utils
 
     utils.enable_compilation_cache()
+    from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.run import RunDirError, run
     from ddpg_jax.train import TrainConfig, preset_config
 
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError("--out is required with --distributed: one run folder that every host sees")
         config.validate()
         result = run(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
-    except (ValueError, RunDirError) as err:
+    except (ValueError, RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     import jax

@@ -459,3 +459,24 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
     assert config_from_json(old).critic_joint_features is False  # the critic such a run trained
     assert config_from_json({**old, "critic_joint_features": True}).critic_joint_features is True
     assert config_from_json({**old, "critic_hidden": [64, 32]}).critic_hidden == (64, 32)
+
+
+def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
+    """A checkpoint whose arrays are laid out otherwise (an older TrainingState, another critic) is
+    refused from its metadata with the counts and the differing arrays, and stays on disk."""
+    import jax.numpy as jnp
+
+    saved = {"buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))}, "critic": jnp.ones((30, 4)), "empty": jnp.zeros((0,))}
+    checkpoint.save(tmp_path, 3, saved, {"w": jnp.ones(2)})
+    back, step = checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: saved))
+    assert step == 3 and float(back["critic"].sum()) == 120.0
+    older = {"buffer": {"obs": jnp.zeros((8, 24))}, "critic": jnp.ones((42, 4)), "empty": jnp.zeros((0,))}
+    with pytest.raises(checkpoint.CheckpointError) as err:
+        checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: older))
+    msg = str(err.value)
+    assert "checkpoint 3 of" in msg and "3 arrays saved, 2 expected" in msg
+    assert "array 1 (['critic'] here): saved (8, 24), expected (42, 4)" in msg and "array 2 (['empty'] here): saved (30, 4), expected nothing" in msg
+    assert "evaluation, export and replay read only the actor" in msg
+    with pytest.raises(checkpoint.CheckpointError, match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)"):
+        checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: {"w": jnp.ones(3)}))
+    assert checkpoint.latest_step(tmp_path) == 3  # nothing removed
