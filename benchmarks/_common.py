@@ -168,6 +168,25 @@ def time_fn(fn: Callable, *args, repeats: int = 5, warmup: int = 1, **kwargs) ->
     }
 
 
+def json_object(text: str) -> dict:
+    """argparse ``type`` of a JSON object of config fields, e.g. ``'{"batch_size": 1024}'``."""
+    import argparse
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object of field: value pairs")
+    return value
+
+
+def config_fields(overrides: dict) -> dict:
+    """JSON config overrides as dataclass field values: lists (widths such as ``hidden`` and
+    ``critic_hidden``) become tuples, as the frozen, hashable configs hold them."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+
+
 def config_from_args(parser, cls, args):
     """The frozen config ``cls`` built from the same-named ``args`` fields and validated; a
     ``ValueError`` from its ``validate()`` becomes the parser's usage error (exit 2)."""

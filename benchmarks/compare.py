@@ -51,16 +51,6 @@ DEFAULT_LONG_RUN_GLOB = "benchmarks/results/baseline_document_long-*.json"
 
 
 # ------------------------------------------------------------------------------------ arguments
-def _json_dict(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object of field: value pairs")
-    return value
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     g = p.add_argument_group("ddpg_jax")
@@ -70,13 +60,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g.add_argument("--budget-s", type=float, default=180.0, help="training wall-clock budget [s] (compile included, evaluation excluded)")
     g.add_argument("--eval-every", type=int, default=10, help="evaluate every this many chunks")
     g.add_argument("--eval-episodes", type=int, default=1000, help="pairs of ddpg_jax's periodic evaluation (its own backend)")
-    g.add_argument("--ddpg-overrides", type=_json_dict, default={}, help="JSON object of TrainConfig fields over the default preset")
+    g.add_argument("--ddpg-overrides", type=_common.json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     b = p.add_argument_group("document baseline")
     b.add_argument("--baseline-budget-s", type=float, default=60.0, help="training wall-clock of the baseline here [s]")
     b.add_argument("--baseline-eval-every", type=int, default=5000, help="evaluate every this many transitions")
     b.add_argument("--baseline-eval-episodes", type=int, default=50, help="pairs of its periodic evaluation")
     b.add_argument("--baseline-device", default="auto", help="torch device: auto, cpu, cuda[:N]")
-    b.add_argument("--baseline-overrides", type=_json_dict, default={}, help="JSON object of BaselineConfig fields")
+    b.add_argument("--baseline-overrides", type=_common.json_object, default={}, help="JSON object of BaselineConfig fields")
     b.add_argument("--baseline-curve", default="auto",
                    help=f"JSON of a long baseline run for its steps to the target; 'auto' = newest {DEFAULT_LONG_RUN_GLOB}, 'none' = skip")
     i = p.add_argument_group("IK baseline")
@@ -141,14 +131,12 @@ def ddpg_config(args):
     """ddpg_jax's TrainConfig: the default preset at ``--num-envs`` with the overrides (validated)."""
     from ddpg_jax.train import TrainConfig, preset_config
 
-    overrides = dict(args.ddpg_overrides)
+    overrides = _common.config_fields(args.ddpg_overrides)
     preset = overrides.pop("preset", "default")
     fields = set(TrainConfig.__dataclass_fields__)
     bad = set(overrides) - fields
     if bad:
         raise ValueError(f"--ddpg-overrides: unknown TrainConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}")
-    if "hidden" in overrides:
-        overrides["hidden"] = tuple(overrides["hidden"])
     base = {"num_envs": args.num_envs, "backend": args.backend, "robot": args.robot, "eval_episodes": args.eval_episodes}
     return preset_config(preset, **{**base, **overrides}).resolved().validate()
 

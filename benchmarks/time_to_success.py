@@ -22,6 +22,8 @@ from pathlib import Path
 T_PROCESS = time.perf_counter()
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks._common import config_fields  # noqa: E402
+
 
 def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float) -> dict:
     import jax
@@ -30,7 +32,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
-    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}  # JSON lists -> widths
+    fields = config_fields(overrides)
     cfg = preset_config(fields.pop("preset", "default"), **fields)
     trainer = Trainer(cfg)
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)

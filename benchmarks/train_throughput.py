@@ -21,6 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks._common import config_fields, json_object  # noqa: E402
+
 
 def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict) -> dict:
     import jax
@@ -65,12 +67,10 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=3)
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
-    p.add_argument("--overrides", type=json.loads, default={}, help="JSON object of TrainConfig fields over the default preset")
+    p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
-    if not isinstance(args.overrides, dict):
-        p.error(f"--overrides={args.overrides!r}: a JSON object of TrainConfig fields is allowed")
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in args.overrides.items()}
+    overrides = config_fields(args.overrides)
     from ddpg_jax import utils
 
     utils.enable_compilation_cache()

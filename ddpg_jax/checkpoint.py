@@ -120,7 +120,7 @@ def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]]) -> str |
     """None when ``saved`` (from :func:`saved_shapes`) has the packed layout of ``abstract``; else
     a sentence with the array counts and the first differing arrays, named by their tree path."""
     flat, _ = jax.tree_util.tree_flatten_with_path(abstract)
-    expected = {f"{i:05d}": tuple(leaf.shape) for i, (_, leaf) in enumerate(flat) if math.prod(leaf.shape) > 0}
+    expected = {key: tuple(leaf.shape) for key, leaf in _pack(abstract).items()}
     if expected == saved:
         return None
 
