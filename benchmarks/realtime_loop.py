@@ -67,14 +67,13 @@ def make_run(run_dir: Path, decimation: int) -> Path:
 
     from ddpg_jax import checkpoint
     from ddpg_jax import export as export_lib
-    from ddpg_jax.envs import make_config
     from ddpg_jax.robot import load_robot
     from ddpg_jax.train import TrainConfig, Trainer
 
     config = TrainConfig(backend="kinematic", buffer_size=20_000, total_steps=80_000).resolved().validate()
     trainer = Trainer(config)
     state = trainer.init()
-    env = make_config(config.task, timeout_penalty=config.timeout_penalty, sample_fraction=config.sample_fraction, decimation=decimation)
+    env = dataclasses.replace(config.env_config(), decimation=decimation)
     run_config = {
         "run_id": f"bench-dec{decimation}",
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -83,9 +82,10 @@ def make_run(run_dir: Path, decimation: int) -> Path:
         "robot": load_robot(config.robot).to_table(),
     }
     run_dir.mkdir(parents=True)
-    checkpoint.save(run_dir, 0, state, state.learner.actor)
+    actor = trainer.learner.plain_actor_params(state.learner.actor)
+    checkpoint.save(run_dir, 0, state, actor)
     (run_dir / "config.json").write_text(json.dumps(run_config, indent=2))
-    result = export_lib.export_params(state.learner.actor, run_dir / "actor.pt", run_config=run_config, step=0)
+    result = export_lib.export_params(actor, run_dir / "actor.pt", run_config=run_config, step=0)
     return result.paths.torchscript
 
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ddpg_jax.networks import Actor, Critic
+from ddpg_jax.networks import Actor, Critic, fold_input_scale
 
 ALGOS = ("ddpg", "td3")
 
@@ -59,17 +59,22 @@ class Learner:
     def __init__(
         self, config: LearnerConfig, obs_size: int, action_size: int, hidden=(256, 256), critic_layer_norm: bool = False,
         critic_hidden=None, critic_joint_angles: tuple[int, int, float] | None = None,
+        input_scale: tuple[float, ...] | None = None,
     ):
         """``hidden``: the actor's widths (and the critic's unless ``critic_hidden`` is given);
-        ``critic_joint_angles``: see :class:`ddpg_jax.networks.Critic`."""
+        ``critic_joint_angles``: see :class:`ddpg_jax.networks.Critic`; ``input_scale``: per-feature
+        factors both networks apply to the observation (None: none). The actor that leaves
+        training (checkpoint item ``actor``, export) is :meth:`plain_actor_params`, on the plain observation."""
         if config.algo not in ALGOS:
             raise ValueError(f"algo={config.algo!r}; allowed: {list(ALGOS)}")
         self.config = config
         self.obs_size, self.action_size = obs_size, action_size
-        self.actor = Actor(action_size=action_size, hidden=tuple(hidden))
+        self.input_scale = None if input_scale is None else tuple(float(x) for x in input_scale)
+        self.actor = Actor(action_size=action_size, hidden=tuple(hidden), input_scale=self.input_scale)
+        self.plain_actor = Actor(action_size=action_size, hidden=tuple(hidden))
         self.critic = Critic(
             hidden=tuple(critic_hidden or hidden), num_critics=2 if config.algo == "td3" else 1,
-            layer_norm=critic_layer_norm, joint_angles=critic_joint_angles,
+            layer_norm=critic_layer_norm, joint_angles=critic_joint_angles, input_scale=self.input_scale,
         )
         self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
@@ -92,7 +97,17 @@ class Learner:
 
     # ------------------------------------------------------------------ pieces
     def policy(self, actor_params, obs):
+        """The training actor (``LearnerState.actor`` params) on an observation."""
         return self.actor.apply({"params": actor_params}, obs)
+
+    def plain_actor_params(self, actor_params):
+        """``LearnerState.actor`` as params of the plain document-layout :class:`Actor` (input scale
+        folded into the first layer): what checkpoints save as ``actor`` and the export writes."""
+        return fold_input_scale(actor_params, self.input_scale)
+
+    def plain_policy(self, plain_params, obs):
+        """The plain actor (:meth:`plain_actor_params`) on an observation."""
+        return self.plain_actor.apply({"params": plain_params}, obs)
 
     def q_values(self, critic_params, obs, action):
         """(num_critics, batch) Q-values."""

@@ -9,6 +9,12 @@ never exported, while the exported actor keeps the document's layout).
 Parameter layout (the export reads it): actor params ``{"Dense_0": {"kernel": (in, out),
 "bias": (out,)}, "Dense_1": ..., "Dense_<depth>": ...}``; ``max_action`` is a constructor
 argument, not a parameter.
+
+Input scale: both networks may multiply the observation by a fixed per-feature ``input_scale``
+before their first layer (the trainer's ``pos_error_gain``: the TCP position error, in metres in the
+observation, is a few centimetres where precision matters). For the actor the scale is folded into
+the first layer's kernel by :func:`fold_input_scale`, which gives the plain document-layout actor
+on the unscaled observation; with power-of-two scales the fold is exact.
 """
 
 from __future__ import annotations
@@ -35,6 +41,20 @@ def _centered(init, scale):
     return f if scale > 0 else init
 
 
+def _scaled(obs, input_scale):
+    return obs if input_scale is None else obs * jnp.asarray(input_scale, obs.dtype)
+
+
+def fold_input_scale(actor_params, input_scale):
+    """The params of the plain :class:`Actor` (no ``input_scale``) computing the same function:
+    ``Dense_0``'s kernel rows multiplied by the scale. ``input_scale`` None returns the params as they are."""
+    if input_scale is None:
+        return actor_params
+    first = actor_params["Dense_0"]
+    scale = jnp.asarray(input_scale, first["kernel"].dtype)[:, None]
+    return {**actor_params, "Dense_0": {**first, "kernel": first["kernel"] * scale}}
+
+
 class Actor(nn.Module):
     """Deterministic policy obs -> action in [-max_action, max_action]."""
 
@@ -42,10 +62,12 @@ class Actor(nn.Module):
     hidden: Sequence[int] = (256, 256)
     max_action: float = 1.0
     final_init_scale: float = FINAL_INIT_SCALE
+    input_scale: tuple[float, ...] | None = None
+    """Per-feature factors applied to the observation first (None: none); see :func:`fold_input_scale`."""
 
     @nn.compact
     def __call__(self, obs, with_preactivation: bool = False):
-        x = obs
+        x = _scaled(obs, self.input_scale)
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
         init = _centered(_final_init(self.final_init_scale), self.final_init_scale)
@@ -64,13 +86,17 @@ class Critic(nn.Module):
     """``(start, stop, scale)``: obs[..., start:stop] * scale are joint angles [rad] whose sin and
     cos are appended to the critic's input (a revolute joint's effect on the arm is periodic in
     its angle; the UR5e's +-360 deg ranges cover every period twice). None: the obs as it is."""
+    input_scale: tuple[float, ...] | None = None
+    """Per-feature factors applied to the observation (not to the joint features; None: none)."""
 
     @nn.compact
     def __call__(self, obs, action):
+        features = []
         if self.joint_angles is not None:
             start, stop, scale = self.joint_angles
             q = obs[..., start:stop] * scale
-            obs = jnp.concatenate([obs, jnp.sin(q), jnp.cos(q)], axis=-1)
+            features = [jnp.sin(q), jnp.cos(q)]
+        obs = jnp.concatenate([_scaled(obs, self.input_scale), *features], axis=-1)
         q_net = nn.vmap(
             _QNetwork,
             variable_axes={"params": 0},

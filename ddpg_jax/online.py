@@ -397,7 +397,7 @@ class OnlineLearner:
     def _publish(self) -> None:
         import jax
 
-        layers = actor_layers_numpy(jax.device_get(self.state.actor))
+        layers = actor_layers_numpy(jax.device_get(self.learner.plain_actor_params(self.state.actor)))
         version = 0 if self.published is None else self.published.version + 1
         wall = 0.0 if self._t_start is None else time.perf_counter() - self._t_start
         self.published = PublishedWeights(version, layers, self.updates, self.stored, wall)
@@ -520,7 +520,7 @@ class OnlineLearner:
         out = check_learn_out(self.out_dir)
         out.mkdir(parents=True, exist_ok=True)
         state = self._train_state.replace(learner=self.state)
-        checkpoint.save(out, self.step, state, state.learner.actor)
+        checkpoint.save(out, self.step, state, self.learner.plain_actor_params(state.learner.actor))
         stats = self.stats()
         meta = dict(self.run_config)
         meta.update(

@@ -42,6 +42,9 @@ def config_from_json(data: dict) -> TrainConfig:
     values = {k: v for k, v in data.items() if k in fields and k != "devices"}
     # Runs saved before the critic's joint features existed had a critic without them.
     values.setdefault("critic_joint_features", False)
+    # ... networks that saw the position error unscaled, and the document's reward.
+    values.setdefault("pos_error_gain", 1.0)
+    values.setdefault("w_precision", 0.0)
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])
@@ -131,7 +134,8 @@ class Logger:
 
 
 def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None) -> dict:
-    """Evaluate the actor on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin."""
+    """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
+    ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin."""
     if backend is None:
         # MJX on a CPU-only machine is slow for 1000 episodes: use the C MuJoCo twin there.
         backend = "cpu" if trainer.config.backend == "mjx" and jax.default_backend() == "cpu" else trainer.config.backend
@@ -141,11 +145,11 @@ def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: in
     if backend == "cpu":
         probe = ReachEnv(trainer.env.robot, env_cfg, backend="kinematic", autoreset=False)
         _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
-        policy = jax.jit(trainer.learner.policy)
+        policy = jax.jit(trainer.learner.plain_policy)
         per_episode = evaluation.evaluate_cpu(trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q))
     else:
         env = ReachEnv(trainer.env.robot, env_cfg, backend=backend, autoreset=False)
-        evaluate = evaluation.make_jax_evaluator(env, trainer.learner.policy, num_episodes, seed)
+        evaluate = evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, num_episodes, seed)
         per_episode = jax.device_get(evaluate(actor_params))
     summary = evaluation.summarize(per_episode)
     summary["backend"] = backend
@@ -174,6 +178,11 @@ def run(
     main = parallel.is_main_process()  # process 0 writes logs, plots and the evaluation
     config = config.resolved().validate()
     trainer = Trainer(config)  # builds env and networks; nothing compiled yet
+
+    def actor_of(state):
+        """The actor that leaves training: the plain document-layout params (input scale folded)."""
+        return trainer.learner.plain_actor_params(state.learner.actor)
+
     out.mkdir(parents=True, exist_ok=True)
 
     abstract = parallel.abstract_state(trainer)  # with the shardings of this run's devices
@@ -223,7 +232,7 @@ def run(
                 utd=update_to_data_ratio(int(metrics["updates"]), config.batch_size, transitions),
             )
             if main and config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
-                ev = final_evaluation(trainer, _host(state.learner.actor), min(config.eval_episodes, 256), config.eval_seed)
+                ev = final_evaluation(trainer, _host(actor_of(state)), min(config.eval_episodes, 256), config.eval_seed)
                 row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
             logger.log(row)
             bar.update(row)
@@ -231,13 +240,13 @@ def run(
                 on_chunk(row)
             done_here = max_chunks is not None and chunk - start_chunk >= max_chunks
             if flag.stop or done_here or (config.checkpoint_every and chunk % config.checkpoint_every == 0):
-                checkpoint.save(out, chunk, state, state.learner.actor)
+                checkpoint.save(out, chunk, state, actor_of(state))
                 last_saved = chunk
             if flag.stop or done_here:
                 stopped = True
                 break
     if last_saved != chunk:
-        checkpoint.save(out, chunk, state, state.learner.actor)
+        checkpoint.save(out, chunk, state, actor_of(state))
     logger.close()
 
     result: dict[str, Any] = {"config": config, "state": state, "rows": logger.rows, "stopped": stopped, "run_dir": out}
@@ -245,7 +254,7 @@ def run(
         plot_curves(out, logger.rows)
     if not stopped and main:
         t_eval = time.perf_counter()
-        ev = final_evaluation(trainer, _host(state.learner.actor), config.eval_episodes, config.eval_seed)
+        ev = final_evaluation(trainer, _host(actor_of(state)), config.eval_episodes, config.eval_seed)
         ev["eval_s"] = time.perf_counter() - t_eval
         ev.update(
             run_id=meta["run_id"],
@@ -259,7 +268,7 @@ def run(
         if config.replay_episodes:
             from ddpg_jax import frozen_replay
 
-            outcome = frozen_replay.diagnose_run(out, params=_host(state.learner.actor), episodes=config.replay_episodes)
+            outcome = frozen_replay.diagnose_run(out, params=_host(actor_of(state)), episodes=config.replay_episodes)
             result["replay"] = outcome.verdict
     return result
 

@@ -47,6 +47,11 @@ class TrainConfig:
     """The task's time-out penalty. The document's 50 makes the time-out a terminal outcome the
     observation cannot predict (time is not observed), which swamps the critic's loss; 0 makes
     it a truncation that bootstraps (the default preset). --preset document uses 50."""
+    w_precision: float = 2.0
+    """The task's precision term, reward -= w_precision * log(1 + dist / 1 cm) (the task's
+    ``w_precision``; 0 = the document's reward). The document's -3 dist changes by 0.03 per step
+    between 1 and 2 cm, less than the critic's error, so the arm parked a few centimetres short;
+    this term's slope there is 50-100x larger (README, training notes). --preset document: 0."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -94,6 +99,12 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = ()
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
+    pos_error_gain: float = 4.0
+    """Both networks see the observation's TCP position error (metres) times this, so the last
+    centimetres to the goal move their first layer as much as decimetres would (the observation,
+    and the exported actor's input, stay the document's: the export folds the gain into the first
+    layer, exactly for powers of two). 4 against 1 on the CPU proxy: README, training notes.
+    --preset document: 1."""
     critic_joint_features: bool = True
     """The critic also sees sin and cos of the joint angles (it is never exported). A joint's effect
     is periodic in its angle and the UR5e's +-360 deg ranges hold every period twice: with them the
@@ -221,11 +232,13 @@ class TrainConfig:
             bad("sample_fraction", "in (0, 1]")
         if not self.timeout_penalty >= 0:
             bad("timeout_penalty", "a number >= 0")
+        if not self.w_precision >= 0:
+            bad("w_precision", "a number >= 0 (0 = the document's reward)")
         if not 0.0 < self.gamma < 1.0:
             bad("gamma", "a number in (0, 1)")
         if not 0.0 < self.tau <= 1.0:
             bad("tau", "a number in (0, 1]")
-        for field in ("actor_lr", "critic_lr", "reward_scale"):
+        for field in ("actor_lr", "critic_lr", "reward_scale", "pos_error_gain"):
             if not getattr(self, field) > 0:
                 bad(field, "a positive number")
         if self.max_grad_norm < 0:
@@ -255,7 +268,9 @@ class TrainConfig:
 
     def env_config(self):
         """The training task's ReachConfig (auto-reset episodes that end on success)."""
-        return make_config(self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction)
+        return make_config(
+            self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
+        )
 
 
 def preset_config(preset: str = "default", **overrides) -> TrainConfig:
@@ -269,7 +284,8 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.005, batch_size=256, buffer_size=1_000_000,
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
-            critic_layer_norm=False, n_step=1, critic_joint_features=False,
+            critic_layer_norm=False, n_step=1, critic_joint_features=False, pos_error_gain=1.0,
+            w_precision=0.0,
         )
     return dataclasses.replace(base, **overrides)
 
@@ -305,6 +321,7 @@ class Trainer:
             config.learner_config(), self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm,
             critic_hidden=config.critic_hidden or None,
             critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
+            input_scale=network_input_scale(config.pos_error_gain),
         )
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
         self._init_jit = jax.jit(self._init)
@@ -476,6 +493,17 @@ def make_env_for(config: TrainConfig, env_config=None):
     if Path(config.robot).suffix == ".toml":
         return make_env(config.robot, backend=config.backend, task=config.task, config=env_config)
     return make_env(f"{config.robot}-{config.task}", backend=config.backend, config=env_config)
+
+
+def network_input_scale(pos_error_gain: float) -> tuple[float, ...] | None:
+    """Per-feature factors of the networks' input: ``pos_error_gain`` on the TCP position error,
+    1 elsewhere (None when the gain is 1)."""
+    if pos_error_gain == 1.0:
+        return None
+    scale = [1.0] * task.OBS_SIZE
+    pos = task.obs_slice("tcp_pos_error")[0]
+    scale[pos] = [float(pos_error_gain)] * (pos.stop - pos.start)
+    return tuple(scale)
 
 
 def eval_env_config(env_config):

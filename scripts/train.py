@@ -4,8 +4,9 @@ Units: one env step is one vectorised step of all --num-envs environments (= num
 transitions); --total-steps counts transitions; --updates-per-step is critic updates per env step;
 the logged update-to-data ratio (utd) is updates x batch size / transitions.
 
-The default (8 envs, 40,000 transitions) runs on a CPU-only machine in a few minutes; on a GPU,
-scale with --num-envs 1024 (or more) and --total-steps. --preset document reproduces the
+The default on a CPU-only machine (8 envs, 4,096 transitions, batch 256) is a smoke run of the
+whole pipeline that ends in a few minutes; on a GPU (30 M transitions by default), scale with
+--num-envs 1024 (or more) and --total-steps. --preset document reproduces the
 source document's hyper-parameter table. Ctrl-C saves a checkpoint and exits; --resume continues.
 
 Several devices: --devices all (or a count) splits the envs and the replay buffer over the

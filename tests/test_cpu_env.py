@@ -131,9 +131,10 @@ def test_reward_terms_with_known_values(ur5e):
 def test_optional_and_normalised_terms(ur5e):
     half = 0.5 * (ur5e.q_max - ur5e.q_min)
     q_edge = ur5e.q_max - 0.05 * half  # 0.95 of the half range: excess (0.95 - 0.9) / 0.1 = 0.5
-    env = cpu_env(ur5e, w_orientation=2.0, w_joint_range=1.0, normalize_terms=True)
-    assert env.metric_names()[:6] == [
-        "reward/distance", "reward/action_change", "reward/success", "reward/timeout", "reward/orientation", "reward/joint_range",
+    env = cpu_env(ur5e, w_orientation=2.0, w_joint_range=1.0, normalize_terms=True, w_precision=1.5, precision_scale=0.02)
+    assert env.metric_names()[:7] == [
+        "reward/distance", "reward/action_change", "reward/success", "reward/timeout", "reward/precision", "reward/orientation",
+        "reward/joint_range",
     ]
     env.reset_to(q_edge, q_edge)
     _, _, _, _, info = env.step(ZERO)
@@ -145,14 +146,29 @@ def test_optional_and_normalised_terms(ur5e):
     assert set(m) == set(env.metric_names())
     assert m["reward/orientation"] == pytest.approx(-2.0 * (math.pi / 2) / math.pi, abs=1e-5)
     assert m["reward/distance"] == pytest.approx(-3.0 * info["dist"] / reach, abs=1e-9)
+    assert m["reward/precision"] == pytest.approx(-1.5 * math.log(1.0 + info["dist"] / 0.02), abs=1e-6)
     assert m["reward/action_change"] == pytest.approx(-0.05 * math.sqrt(6) / (2 * math.sqrt(6)), abs=1e-7)
     assert m["reward/joint_range"] == 0.0
+
+
+def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
+    """Hindsight relabelling swaps ``task.goal_terms``: the step's reward less them is what does not
+    depend on the goal (here the action-change term), precision term included."""
+    from ddpg_jax.envs import task
+
+    env = cpu_env(ur5e, w_precision=1.0)
+    env.reset_to(ZERO, QUARTER_TURN)
+    env.set_state(ZERO, ZERO, prev_action=[0.5, 0, 0, 0, 0, 0])
+    _, reward, _, _, info = env.step(ZERO)
+    terms, success = task.goal_terms(np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np)
+    assert not success and info["metrics"]["reward/precision"] < -1.0
+    assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
 
 
 def test_metric_names_match_the_jax_env(ur5e):
     from ddpg_jax.envs.reach import ReachEnv
 
-    for overrides in ({}, {"w_orientation": 1.0}, {"w_joint_range": 0.5, "w_orientation": 1.0}):
+    for overrides in ({}, {"w_orientation": 1.0}, {"w_joint_range": 0.5, "w_orientation": 1.0, "w_precision": 1.0}):
         cfg = dataclasses.replace(ReachConfig(), **overrides)
         env = CpuReachEnv(ur5e, cfg)
         env.reset_to(ZERO, QUARTER_TURN)

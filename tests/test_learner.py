@@ -153,3 +153,42 @@ def test_td3_delays_actor_and_targets():
 def test_unknown_algo_is_refused():
     with pytest.raises(ValueError, match=r"algo='sac'; allowed: \['ddpg', 'td3'\]"):
         Learner(dataclasses.replace(LearnerConfig(), algo="sac"), OBS, ACT)
+
+
+def test_input_scale_scales_both_networks_and_folds_exactly_into_the_plain_actor():
+    """The training actor and critic see obs * input_scale; the plain actor (what checkpoints and the
+    export hold) computes the same actions bit for bit on the unscaled observation (power-of-two scale)."""
+    from ddpg_jax.networks import Actor, Critic
+
+    scale = (1.0, 4.0, 4.0, 1.0)
+    learner = Learner(LearnerConfig(), OBS, ACT, hidden=(16, 16), critic_layer_norm=True, input_scale=scale)
+    state = learner.init(jax.random.PRNGKey(3))
+    batch = _batch(jax.random.PRNGKey(4))
+    obs, act = batch["obs"], batch["action"]
+    scaled = obs * jnp.asarray(scale)
+    raw_actor = Actor(action_size=ACT, hidden=(16, 16))
+    np.testing.assert_array_equal(learner.policy(state.actor, obs), raw_actor.apply({"params": state.actor}, scaled))
+    raw_critic = Critic(hidden=(16, 16), layer_norm=True)
+    np.testing.assert_array_equal(learner.q_values(state.critic, obs, act), raw_critic.apply({"params": state.critic}, scaled, act))
+
+    plain = learner.plain_actor_params(state.actor)
+    assert jax.tree.map(jnp.shape, plain) == jax.tree.map(jnp.shape, state.actor)  # the document's layout
+    np.testing.assert_array_equal(learner.plain_policy(plain, obs), learner.policy(state.actor, obs))
+    np.testing.assert_array_equal(plain["Dense_0"]["kernel"][1], 4.0 * state.actor["Dense_0"]["kernel"][1])
+    np.testing.assert_array_equal(plain["Dense_0"]["kernel"][0], state.actor["Dense_0"]["kernel"][0])
+    # Without a scale the plain actor is the training actor.
+    unscaled = Learner(LearnerConfig(), OBS, ACT, hidden=(16, 16))
+    s0 = unscaled.init(jax.random.PRNGKey(3))
+    assert unscaled.plain_actor_params(s0.actor) is s0.actor
+
+
+def test_trainer_scales_only_the_position_error():
+    from ddpg_jax.envs import task
+    from ddpg_jax.train import network_input_scale
+
+    assert network_input_scale(1.0) is None
+    scale = np.asarray(network_input_scale(4.0))
+    pos = task.obs_slice("tcp_pos_error")[0]
+    assert scale.shape == (task.OBS_SIZE,)
+    np.testing.assert_array_equal(scale[pos], 4.0)
+    np.testing.assert_array_equal(np.delete(scale, np.arange(pos.start, pos.stop)), 1.0)

@@ -118,7 +118,8 @@ def test_run_saved_on_four_devices_resumes_on_one(checks, tmp_path):
     for kept, logged in zip(report["runs"]["four"]["rows"], rows[:2]):  # the 4-device rows are kept
         assert logged["updates"] == kept["updates"] and logged["critic_loss"] == pytest.approx(kept["critic_loss"])
     assert all(math.isfinite(r["critic_loss"]) for r in rows[2:])
-    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.learner.actor), _saved_actor(out)))
+    moved = jax.tree.leaves(Trainer(TrainConfig(**SMALL)).learner.plain_actor_params(state.learner.actor))
+    assert not all(np.array_equal(a, b) for a, b in zip(moved, _saved_actor(out)))
     ev = json.loads((run_dir / "eval.json").read_text())
     assert ev["episodes"] == 8 and math.isfinite(ev["final_err"]) and ev["updates"] == updates_after(320)
     assert json.loads((run_dir / "config.json").read_text())["train"]["devices"] == 1
@@ -137,7 +138,7 @@ def test_policy_and_export_of_a_four_device_run_on_one_device(checks, tmp_path):
         assert len(leaf.sharding.device_set) == 1
     obs = np.random.default_rng(0).normal(size=(5, 24)).astype(np.float32)
     trainer = Trainer(TrainConfig(**SMALL))
-    np.testing.assert_allclose(np.asarray(load_policy(out / "four")(obs)), np.asarray(jax.jit(trainer.learner.policy)(params, obs)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(load_policy(out / "four")(obs)), np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)), rtol=1e-6, atol=1e-7)
 
     pytest.importorskip("torch")
     from ddpg_jax import export

@@ -165,10 +165,12 @@ def test_load_policy_matches_the_learner(runs):
     state = runs.straight_result["state"]
     params, config, step = load_actor_params(runs.straight)
     assert step == 4 and config == CONFIG
-    assert_trees_equal(to_numpy(params), to_numpy(state.learner.actor), "actor params")
+    learner = Trainer(CONFIG).learner
+    # The checkpoint holds the plain actor: the position-error gain folded into its first layer.
+    assert learner.input_scale is not None
+    assert_trees_equal(to_numpy(params), to_numpy(learner.plain_actor_params(state.learner.actor)), "actor params")
 
     policy = load_policy(runs.straight)
-    learner = Trainer(CONFIG).learner
     obs_env = np.asarray(state.env.obs)
     obs_wide = 3.0 * np.asarray(jax.random.normal(jax.random.PRNGKey(0), (32, 24)), np.float32)
     for obs in (obs_env, obs_wide):
@@ -459,6 +461,16 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
     assert config_from_json(old).critic_joint_features is False  # the critic such a run trained
     assert config_from_json({**old, "critic_joint_features": True}).critic_joint_features is True
     assert config_from_json({**old, "critic_hidden": [64, 32]}).critic_hidden == (64, 32)
+
+
+def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
+    from ddpg_jax.run import config_from_json
+
+    old = {k: v for k, v in dataclasses.asdict(CONFIG).items() if k not in ("pos_error_gain", "w_precision")}
+    assert config_from_json(old).pos_error_gain == 1.0
+    assert config_from_json(old).env_config().w_precision == 0.0
+    new = config_from_json({**old, "pos_error_gain": 4.0, "w_precision": 1.0})
+    assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
 
 
 def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):

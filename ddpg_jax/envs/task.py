@@ -92,6 +92,12 @@ class ReachConfig:
     timeout_penalty: float = 50.0
     """Subtracted at time-out without success. Non-zero: time-out is terminal (no bootstrap);
     zero: time-out is a truncation that bootstraps from the kept final observation."""
+    w_precision: float = 0.0
+    """Weight of the precision term, reward -= w_precision * log(1 + dist / precision_scale): steep
+    in the last centimetres, where -w_distance * dist barely changes, bounded far away (0 = off; the
+    trainer's default preset uses 2, see the README's training notes)."""
+    precision_scale: float = 0.01
+    """Distance [m] where the precision term turns from linear (closer) to logarithmic (farther)."""
     w_orientation: float = 0.0
     """Weight of the orientation term, reward -= w_orientation * angle(R_goal R_tcp^T)."""
     w_joint_range: float = 0.0
@@ -125,6 +131,8 @@ class ReachConfig:
             ("payload_mass_max", self.payload_mass_max >= 0, ">= 0"),
             ("joint_range_margin", 0 < self.joint_range_margin <= 1, "in (0, 1]"),
             ("timeout_penalty", self.timeout_penalty >= 0, ">= 0 (a penalty is subtracted)"),
+            ("w_precision", self.w_precision >= 0, ">= 0 (a penalty is subtracted)"),
+            ("precision_scale", self.precision_scale > 0, "> 0"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -187,6 +195,8 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
     }
+    if config.w_precision:
+        terms["precision"] = precision_term(dist, config, xp)
     if config.w_orientation:
         terms["orientation"] = -config.w_orientation * o
     if config.w_joint_range:
@@ -197,6 +207,11 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
 def distance_term(dist, reach, config: ReachConfig):
     """The weighted distance term, -w_distance * dist (dist / reach with ``normalize_terms``)."""
     return -config.w_distance * (dist / reach if config.normalize_terms else dist)
+
+
+def precision_term(dist, config: ReachConfig, xp):
+    """The weighted precision term, -w_precision * log(1 + dist / precision_scale)."""
+    return -config.w_precision * xp.log1p(dist / config.precision_scale)
 
 
 def relabel_unsupported(config: ReachConfig) -> str | None:
@@ -219,10 +234,13 @@ def relabel_unsupported(config: ReachConfig) -> str | None:
 
 def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
     """(goal-dependent part of the reward, success) of a step that ends ``dist`` from a position
-    goal at ``tcp_speed``: the distance term plus the success bonus. The reward of the same step
-    for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
+    goal at ``tcp_speed``: the distance and precision terms plus the success bonus. The reward of the
+    same step for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
     success = is_success(dist, xp.zeros_like(dist), tcp_speed, config, xp)  # position goals: no orientation test
-    return distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32), success
+    terms = distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32)
+    if config.w_precision:
+        terms = terms + precision_term(dist, config, xp)
+    return terms, success
 
 
 def is_success(dist, rot_err, tcp_speed, config: ReachConfig, xp):
@@ -303,6 +321,8 @@ def moving_goal_phase(t, phase_rate, xp):
 def metric_names(config: ReachConfig) -> list[str]:
     """Names of the per-step metrics every backend reports (reward terms first)."""
     terms = ["distance", "action_change", "success", "timeout"]
+    if config.w_precision:
+        terms.append("precision")
     if config.w_orientation:
         terms.append("orientation")
     if config.w_joint_range:
