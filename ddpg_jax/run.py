@@ -342,7 +342,8 @@ def load_trainer_config(run_dir: Path) -> TrainConfig:
 
 
 def load_actor_params(run_dir: Path, step: int | None = None):
-    """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's device."""
+    """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's
+    device. The params are the plain document-layout actor's (any position-error gain folded in)."""
     from ddpg_jax.learner import Learner, LearnerConfig
     from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
 

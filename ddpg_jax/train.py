@@ -50,8 +50,9 @@ class TrainConfig:
     w_precision: float = 2.0
     """The task's precision term, reward -= w_precision * log(1 + dist / 1 cm) (the task's
     ``w_precision``; 0 = the document's reward). The document's -3 dist changes by 0.03 per step
-    between 1 and 2 cm, less than the critic's error, so the arm parked a few centimetres short;
-    this term's slope there is 50-100x larger (README, training notes). --preset document: 0."""
+    between 1 and 2 cm, far less than the critic's error, so the arm parked a few centimetres
+    short; with weight 2 this term's slope there is 67-100 per metre against 3 (README, training
+    notes). --preset document: 0."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -100,11 +101,11 @@ class TrainConfig:
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
     pos_error_gain: float = 4.0
-    """Both networks see the observation's TCP position error (metres) times this, so the last
-    centimetres to the goal move their first layer as much as decimetres would (the observation,
-    and the exported actor's input, stay the document's: the export folds the gain into the first
-    layer, exactly for powers of two). 4 against 1 on the CPU proxy: README, training notes.
-    --preset document: 1."""
+    """Both networks see the observation's TCP position error (metres) times this: a few
+    centimetres weigh this much more in their first layer, and Adam moves those input weights this
+    much faster. The observation, and the exported actor's input, stay the document's: the export
+    folds the gain into the first layer (exactly, for powers of two). 4 against 1 on the CPU proxy:
+    README, training notes. --preset document: 1."""
     critic_joint_features: bool = True
     """The critic also sees sin and cos of the joint angles (it is never exported). A joint's effect
     is periodic in its angle and the UR5e's +-360 deg ranges hold every period twice: with them the
