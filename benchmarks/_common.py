@@ -27,6 +27,15 @@ DEFAULT_OUT_DIR = "benchmarks/results"
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 """XLA_FLAGS of the CPU latency benchmarks run as scripts: one thread, as a real-time consumer uses."""
 _PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "numpy")
+REPO = Path(__file__).resolve().parent.parent
+
+
+def shown_path(path: str | Path) -> str:
+    """``path`` relative to the repository when it lies inside it (tables that go into the README), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
 
 
 def _version(package: str) -> str | None:

@@ -116,10 +116,7 @@ def load_long_run(spec: str, error=None) -> dict | None:
         (error or _raise)(f"--baseline-curve={spec!r} could not be read: {err}")
     if not str(record.get("benchmark", "")).startswith("baseline_document"):
         (error or _raise)(f"--baseline-curve={spec!r} is a {record.get('benchmark')!r} record, not a baseline_document one")
-    try:  # shown in tables that go into the README: relative to the repository when inside it
-        record["path"] = str(Path(spec).resolve().relative_to(_REPO))
-    except ValueError:
-        record["path"] = str(spec)
+    record["path"] = _common.shown_path(spec)
     return record
 
 

@@ -324,14 +324,6 @@ def device_of(results: dict[str, dict]) -> dict:
     return _common.device_info()
 
 
-def _shown_path(path: Path) -> str:
-    """``path`` relative to the repository when it lies inside it (the table goes into the README)."""
-    try:
-        return str(path.resolve().relative_to(_REPO))
-    except ValueError:
-        return str(path)
-
-
 def collect(out_dir: Path, steps: list[dict], since: float | None, device: str | None = None) -> tuple[Path, Path, dict]:
     """Read the steps' JSON, write ``<device>-<date>.json`` and ``.md``; returns both paths and the record."""
     chosen = {s["name"] for s in steps}
@@ -340,7 +332,7 @@ def collect(out_dir: Path, steps: list[dict], since: float | None, device: str |
     results = {name: json.loads(path.read_text()) for name, path in paths.items()}
     for s in steps:
         step = next(x for x in STEPS if x.name == s["name"])
-        s["results"] = [_shown_path(paths[n]) for n in paths if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)]
+        s["results"] = [_common.shown_path(paths[n]) for n in paths if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)]
     summary = summarize(results)
     info = device_of(results)
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
