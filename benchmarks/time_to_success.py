@@ -25,28 +25,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks._common import config_fields  # noqa: E402
 
 
-def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float) -> dict:
+def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float,
+                  overlap: bool = False) -> dict:
     import jax
 
+    from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
+    def clock():
+        return time.perf_counter() - t_origin
+
+    phases = {"imported_s": clock()}
     fields = config_fields(overrides)
     cfg = preset_config(fields.pop("preset", "default"), **fields)
     trainer = Trainer(cfg)
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
     evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)
-    state = trainer.init()
+    train_chunk = trainer.train_chunk
+    phases["built_s"] = clock()
+    if overlap:  # the three programs compile at once, from their input shapes
+        key = jax.random.PRNGKey(cfg.seed)
+        shapes = jax.eval_shape(trainer._init_jit, key)
+        compiled = utils.compile_concurrently({
+            "init": (trainer._init_jit, (key,)), "chunk": (trainer.train_chunk, (shapes,)),
+            "eval": (evaluate, (shapes.learner.actor,)),
+        })
+        phases["compiled_s"] = clock()
+        state = compiled["init"](key)
+        train_chunk, evaluate = compiled["chunk"], compiled["eval"]
+    else:
+        state = trainer.init()
+    jax.block_until_ready(state)
+    phases["init_s"] = clock()
     curve, reached = [], None
     chunk = 0
-    while chunk < cfg.num_chunks and time.perf_counter() - t_origin < budget_s:
-        state, m = trainer.train_chunk(state)
+    while chunk < cfg.num_chunks and clock() < budget_s:
+        state, m = train_chunk(state)
         chunk += 1
+        if chunk == 1:
+            jax.block_until_ready(m)
+            phases["first_chunk_s"] = clock()
         if chunk % eval_every == 0 or chunk == cfg.num_chunks:
+            t_eval = clock()
             ev = summarize(jax.device_get(evaluate(state.learner.actor)))
+            if "first_eval_s" not in phases:
+                phases["first_eval_s"] = clock() - t_eval  # the evaluator's compile (unless overlapped) and one run
             point = {
-                "wall_s": time.perf_counter() - t_origin, "chunk": chunk,
+                "wall_s": clock(), "chunk": chunk,
                 "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
                 "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
             }
@@ -55,8 +82,9 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
             if ev["success_rate"] >= target and reached is None:
                 reached = point
                 break
+    print("PHASES", json.dumps(phases), flush=True)
     return {"config": {**overrides, "preset": cfg.preset}, "target": target, "reached": reached, "curve": curve,
-            "best_success": max((p["success_rate"] for p in curve), default=0.0)}
+            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
 
 
 def plot(results: list[dict], path: Path) -> None:
@@ -92,6 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("--total-steps", type=int, default=50_000_000)
     p.add_argument("--sweep", type=Path, default=None, help="JSON list of override dicts, run one after another")
     p.add_argument("--cold", action="store_true", help="use an empty compilation cache (the honest cold-start figure)")
+    p.add_argument("--overlap", action="store_true",
+                   help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     from ddpg_jax import utils
@@ -105,7 +135,7 @@ def main(argv=None) -> int:
     for i, extra in enumerate(sweep):
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
         label = extra.pop("label", None) if isinstance(extra, dict) else None
-        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin)
+        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap)
         res["label"] = label or json.dumps(extra)
         res["clock_includes_process_start"] = i == 0
         results.append(res)

@@ -45,6 +45,7 @@ def config_from_json(data: dict) -> TrainConfig:
     # ... networks that saw the position error unscaled, and the document's reward.
     values.setdefault("pos_error_gain", 1.0)
     values.setdefault("w_precision", 0.0)
+    values.setdefault("w_action_change", 0.05)  # the task's weight before it was a trainer field
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])

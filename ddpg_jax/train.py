@@ -53,6 +53,9 @@ class TrainConfig:
     between 1 and 2 cm, far less than the critic's error, so the arm parked a few centimetres
     short; with weight 2 this term's slope there is 67-100 per metre against 3 (README, training
     notes). --preset document: 0."""
+    w_action_change: float = 0.05
+    """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
+    0.05): larger values buy smoother actions (lower evaluation jitter) at some speed of learning."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -235,6 +238,8 @@ class TrainConfig:
             bad("timeout_penalty", "a number >= 0")
         if not self.w_precision >= 0:
             bad("w_precision", "a number >= 0 (0 = the document's reward)")
+        if not self.w_action_change >= 0:
+            bad("w_action_change", "a number >= 0 (the document's is 0.05)")
         if not 0.0 < self.gamma < 1.0:
             bad("gamma", "a number in (0, 1)")
         if not 0.0 < self.tau <= 1.0:
@@ -271,6 +276,7 @@ class TrainConfig:
         """The training task's ReachConfig (auto-reset episodes that end on success)."""
         return make_config(
             self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
+            w_action_change=self.w_action_change,
         )
 
 

@@ -31,6 +31,23 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path:
     return cache
 
 
+def compile_concurrently(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
+    """Compile several jitted programs at once: ``{name: (jitted, args)} -> {name: Compiled}``.
+
+    Each program is lowered (traced) on this thread, one after the other, and handed to a worker
+    thread to compile while the next one lowers: XLA compiles outside the GIL, so a cold start pays
+    roughly the longest compile instead of their sum where the machine has cores to spare. ``args``
+    may be ``jax.ShapeDtypeStruct`` trees (``jax.eval_shape``), so a program can compile before
+    its inputs exist. A ``Compiled`` takes exactly the shapes it was built for and keeps the jitted
+    function's donation.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=max(1, len(jobs))) as pool:
+        futures = {name: pool.submit(fn.lower(*args).compile) for name, (fn, args) in jobs.items()}
+        return {name: future.result() for name, future in futures.items()}
+
+
 def quiet_mjx_import():
     """Import ``mujoco.mjx`` without its "Failed to import warp" lines on stdout (harmless)."""
     import contextlib

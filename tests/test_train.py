@@ -59,6 +59,7 @@ BAD_CONFIGS = [
     ({"reward_scale": -1.0}, "reward_scale", "a positive number"),
     ({"max_grad_norm": -1.0}, "max_grad_norm", "a number >= 0"),
     ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
+    ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
     ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
     ({"noise_decay_fraction": 0.0}, "noise_decay_fraction", "in (0, 1]"),
     ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
