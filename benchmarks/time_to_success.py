@@ -7,7 +7,9 @@ Trains with the default preset (or the overrides given) and evaluates the determ
 on the fixed 1000-pair evaluation set (the env issue's semantics) every ``--eval-every`` chunks;
 the clock starts at process start, so compilation is included (pass --cold to use an empty
 compilation cache). Stops at ``--target`` success or after ``--budget-s``. Saves the success-vs-
-wall-clock curve as JSON and PNG.
+wall-clock curve as JSON and PNG, with the start-up's phases (seconds from the clock's start to:
+imports done, programs built, the programs compiled with ``--overlap``, the initial state, the
+first chunk; and the first evaluation's own seconds, its compile included unless overlapped).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     fields = config_fields(overrides)
     cfg = preset_config(fields.pop("preset", "default"), **fields)
     trainer = Trainer(cfg)
+    cfg = trainer.config  # resolved: total_steps 0 = the machine's default length
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
     evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)
     train_chunk = trainer.train_chunk
@@ -83,7 +86,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
                 reached = point
                 break
     print("PHASES", json.dumps(phases), flush=True)
-    return {"config": {**overrides, "preset": cfg.preset}, "target": target, "reached": reached, "curve": curve,
+    return {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
             "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
 
 
@@ -117,7 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("--target", type=float, default=0.95)
     p.add_argument("--eval-every", type=int, default=10)
     p.add_argument("--eval-episodes", type=int, default=1000)
-    p.add_argument("--total-steps", type=int, default=50_000_000)
+    p.add_argument("--total-steps", type=int, default=0,
+                   help="the run's length in transitions, which sets the noise schedule (0 = the trainer's default, as scripts/train.py)")
     p.add_argument("--sweep", type=Path, default=None, help="JSON list of override dicts, run one after another")
     p.add_argument("--cold", action="store_true", help="use an empty compilation cache (the honest cold-start figure)")
     p.add_argument("--overlap", action="store_true",
