@@ -134,23 +134,72 @@ class Logger:
             self.tb.close()
 
 
-def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None) -> dict:
-    """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
-    ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin."""
-    if backend is None:
-        # MJX on a CPU-only machine is slow for 1000 episodes: use the C MuJoCo twin there.
-        backend = "cpu" if trainer.config.backend == "mjx" and jax.default_backend() == "cpu" else trainer.config.backend
-    env_cfg = eval_env_config(trainer.env_config)
-    from ddpg_jax.envs.reach import ReachEnv
+def evaluation_backend(trainer: Trainer, backend: str | None = None) -> str:
+    """Where a run's evaluation runs: as trained (MJX / kinematic), except MJX on a CPU-only machine,
+    which is slow for 1000 episodes: the C MuJoCo twin (``"cpu"``) there."""
+    if backend is not None:
+        return backend
+    return "cpu" if trainer.config.backend == "mjx" and jax.default_backend() == "cpu" else trainer.config.backend
 
+
+class Evaluators:
+    """A run's jitted evaluators, one per (backend, episodes, seed), built and compiled once.
+
+    ``precompile`` compiles one on a background thread from the actor's shapes, so the final
+    evaluation's compile overlaps training instead of following it (a GPU run: the host thread
+    only waits for the device while a chunk runs).
+    """
+
+    def __init__(self, trainer: Trainer):
+        self.trainer = trainer
+        self._built: dict[tuple, Any] = {}
+        self._pending: dict[tuple, Any] = {}
+
+    def get(self, backend: str, num_episodes: int, seed: int):
+        key = (backend, num_episodes, seed)
+        if key in self._pending:
+            self._built[key] = self._pending.pop(key).result()  # a compile error surfaces here
+        if key not in self._built:
+            self._built[key] = self._build(*key)
+        return self._built[key]
+
+    def precompile(self, backend: str, num_episodes: int, seed: int) -> None:
+        key = (backend, num_episodes, seed)
+        if key in self._built or key in self._pending or backend == "cpu":
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        learner = self.trainer.learner
+        shapes = jax.eval_shape(lambda k: learner.plain_actor_params(learner.init(k).actor), jax.random.PRNGKey(0))
+        evaluate = self._build(*key)
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ddpg_jax-eval-compile")
+        self._pending[key] = pool.submit(lambda: evaluate.lower(shapes).compile())
+        pool.shutdown(wait=False)
+
+    def _build(self, backend: str, num_episodes: int, seed: int):
+        from ddpg_jax.envs.reach import ReachEnv
+
+        trainer = self.trainer
+        env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=backend, autoreset=False)
+        return evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, num_episodes, seed)
+
+
+def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None,
+                     evaluators: Evaluators | None = None) -> dict:
+    """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
+    ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin
+    (:func:`evaluation_backend`). ``evaluators`` keeps the jitted evaluators of repeated calls."""
+    backend = evaluation_backend(trainer, backend)
+    env_cfg = eval_env_config(trainer.env_config)
     if backend == "cpu":
+        from ddpg_jax.envs.reach import ReachEnv
+
         probe = ReachEnv(trainer.env.robot, env_cfg, backend="kinematic", autoreset=False)
         _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
         policy = jax.jit(trainer.learner.plain_policy)
         per_episode = evaluation.evaluate_cpu(trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q))
     else:
-        env = ReachEnv(trainer.env.robot, env_cfg, backend=backend, autoreset=False)
-        evaluate = evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, num_episodes, seed)
+        evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
         per_episode = jax.device_get(evaluate(actor_params))
     summary = evaluation.summarize(per_episode)
     summary["backend"] = backend
@@ -185,6 +234,11 @@ def run(
         return trainer.learner.plain_actor_params(state.learner.actor)
 
     out.mkdir(parents=True, exist_ok=True)
+    evaluators = Evaluators(trainer)
+    if main and jax.default_backend() != "cpu":  # on a CPU the compile would take cores from training
+        evaluators.precompile(evaluation_backend(trainer), config.eval_episodes, config.eval_seed)
+        if config.eval_every:
+            evaluators.precompile(evaluation_backend(trainer), min(config.eval_episodes, 256), config.eval_seed)
 
     abstract = parallel.abstract_state(trainer)  # with the shardings of this run's devices
     if resuming:
@@ -233,7 +287,8 @@ def run(
                 utd=update_to_data_ratio(int(metrics["updates"]), config.batch_size, transitions),
             )
             if main and config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
-                ev = final_evaluation(trainer, _host(actor_of(state)), min(config.eval_episodes, 256), config.eval_seed)
+                ev = final_evaluation(trainer, _host(actor_of(state)), min(config.eval_episodes, 256), config.eval_seed,
+                                      evaluators=evaluators)
                 row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
             logger.log(row)
             bar.update(row)
@@ -255,7 +310,7 @@ def run(
         plot_curves(out, logger.rows)
     if not stopped and main:
         t_eval = time.perf_counter()
-        ev = final_evaluation(trainer, _host(actor_of(state)), config.eval_episodes, config.eval_seed)
+        ev = final_evaluation(trainer, _host(actor_of(state)), config.eval_episodes, config.eval_seed, evaluators=evaluators)
         ev["eval_s"] = time.perf_counter() - t_eval
         ev.update(
             run_id=meta["run_id"],

@@ -192,6 +192,26 @@ def test_evaluate_script_writes_eval_kinematic(runs, capsys):
     assert "eval_kinematic.json" in capsys.readouterr().out
 
 
+def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
+    """Evaluators.precompile compiles on a thread from the actor's shapes (a GPU run overlaps it
+    with training); its evaluation equals the run's own final evaluation, and each evaluator is
+    built once."""
+    from ddpg_jax.run import Evaluators, final_evaluation
+
+    trainer = Trainer(CONFIG)
+    params, _, _ = load_actor_params(runs.straight)
+    evaluators = Evaluators(trainer)
+    evaluators.precompile("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
+    evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
+    assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
+    ev = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators)
+    train_ev = json.loads((runs.straight / "eval.json").read_text())
+    for k in EVAL_KEYS:
+        assert ev[k] == train_ev[k], k
+    first = evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
+    assert not evaluators._pending and evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed) is first
+
+
 def test_evaluate_script_refuses_bad_input(tmp_path, capsys):
     evaluate = load_script("evaluate")
     assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=8, backend="kinematic")) == 2
