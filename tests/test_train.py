@@ -384,3 +384,22 @@ def test_auto_length_on_a_cpu_is_a_smoke_run():
     assert (auto.total_steps, auto.batch_size) == (AUTO_TOTAL_STEPS_CPU, AUTO_BATCH_CPU) == (4096, 256)
     assert TrainConfig(batch_size=512).resolved().batch_size == 512
     assert TrainConfig(total_steps=800).resolved() == TrainConfig(total_steps=800)
+
+
+def test_compile_concurrently_builds_each_program_from_its_shapes():
+    """utils.compile_concurrently (benchmarks/time_to_success.py --overlap): every program compiles
+    from shapes alone, gives the jitted function's numbers, and takes only the shapes it was built for."""
+    from ddpg_jax import utils
+
+    double = jax.jit(lambda x: 2.0 * x)
+    matmul = jax.jit(lambda a, b: a @ b)
+    x = jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3)
+    compiled = utils.compile_concurrently({
+        "double": (double, (jax.ShapeDtypeStruct((2, 3), jnp.float32),)),
+        "matmul": (matmul, (x, x.T)),
+    })
+    assert set(compiled) == {"double", "matmul"}
+    np.testing.assert_array_equal(np.asarray(compiled["double"](x)), 2.0 * np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(compiled["matmul"](x, x.T)), np.asarray(x) @ np.asarray(x).T)
+    with pytest.raises((TypeError, ValueError)):
+        compiled["double"](jnp.ones((3, 3), jnp.float32))
