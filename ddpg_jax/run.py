@@ -13,6 +13,7 @@ Run directory layout::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -169,12 +170,16 @@ class Evaluators:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        learner = self.trainer.learner
-        shapes = jax.eval_shape(lambda k: learner.plain_actor_params(learner.init(k).actor), jax.random.PRNGKey(0))
-        evaluate = self._build(*key)
+        evaluate, shapes = self._build(*key), self._actor_shapes
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ddpg_jax-eval-compile")
         self._pending[key] = pool.submit(lambda: evaluate.lower(shapes).compile())
         pool.shutdown(wait=False)
+
+    @functools.cached_property
+    def _actor_shapes(self):
+        """Shapes of the plain actor's params (traced once, whatever the number of evaluators)."""
+        learner = self.trainer.learner
+        return jax.eval_shape(lambda k: learner.plain_actor_params(learner.init(k).actor), jax.random.PRNGKey(0))
 
     def _build(self, backend: str, num_episodes: int, seed: int):
         from ddpg_jax.envs.reach import ReachEnv
