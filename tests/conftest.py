@@ -34,3 +34,18 @@ def shipped_robot(request):
     from ddpg_jax.robot import load_robot
 
     return load_robot(request.param)
+
+
+# The slowest files first (their cold-cache seconds on the 2-core CI machine, largest first), so the
+# two xdist workers (``--dist loadfile``: whole files, handed out in collection order) do not end
+# with one of them alone on a long file. The rest keep their order after these.
+SLOW_FILES = (
+    "test_learning.py", "test_run.py", "test_train.py", "test_benchmarks_env.py", "test_export.py",
+    "test_reach_env.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_frozen_replay.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    order = {id(item): i for i, item in enumerate(items)}
+    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)), order[id(item)]))

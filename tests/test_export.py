@@ -58,6 +58,7 @@ def run_dir(tmp_path_factory):
     config = preset_config(
         "default", backend="kinematic", num_envs=8, total_steps=800, chunk_steps=10, batch_size=64,
         warmup_steps=80, eval_episodes=8, checkpoint_every=5,
+        replay_episodes=0,  # the end-of-run replay is tested in test_learning.py and test_frozen_replay.py
     )  # fmt: skip
     run(config, out=out, progress=False)
     return out

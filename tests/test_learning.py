@@ -2,9 +2,9 @@
 
 The assertion is real and the seed fixed: the run uses the real pipeline (``run``), the real
 evaluator and the shipped UR5e, with starts and goals drawn from the central quarter of each
-joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 48,000 transitions,
-~12,000 updates, ~90 s) learns measurably: it reached final_err 0.40 m against the zero-action
-policy's 0.87 m when this test was written.
+joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 32,000 transitions,
+7,800 updates, about a minute) learns measurably: it reached final_err 0.28 m against the
+zero-action policy's 0.87 m (24,000 transitions gave 0.48 m, 48,000 0.28 m).
 """
 
 import jax
@@ -17,7 +17,7 @@ from ddpg_jax.run import run
 from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
 CONFIG = dict(
-    backend="kinematic", num_envs=8, total_steps=48_000, batch_size=256, updates_per_step=2,
+    backend="kinematic", num_envs=8, total_steps=32_000, batch_size=256, updates_per_step=2,
     warmup_steps=800, chunk_steps=100, sample_fraction=0.25, hidden=(128, 128), eval_episodes=64,
     checkpoint_every=0, seed=0,
 )
@@ -52,6 +52,6 @@ def test_run_ends_with_a_frozen_policy_replay(trained):
 
 def test_training_logged_updates_and_episodes(trained):
     rows = trained["rows"]
-    assert rows[-1]["updates"] > 5000 and rows[-1]["transitions"] == 48_000
+    assert rows[-1]["updates"] > 5000 and rows[-1]["transitions"] == CONFIG["total_steps"]
     assert sum(r["episodes"] for r in rows) >= 8 * 10  # auto-resets happened
-    assert rows[-1]["utd"] == pytest.approx(rows[-1]["updates"] * 256 / 48_000)
+    assert rows[-1]["utd"] == pytest.approx(rows[-1]["updates"] * 256 / CONFIG["total_steps"])
