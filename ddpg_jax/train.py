@@ -56,6 +56,10 @@ class TrainConfig:
     w_action_change: float = 0.05
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
     0.05): larger values buy smoother actions (lower evaluation jitter) at some speed of learning."""
+    terminate_on_success: bool = True
+    """Training episodes end on success (reached and settled), as the document's. False: they run
+    the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
+    which the evaluation scores at its last step (the task's ``terminate_on_success``)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -282,10 +286,10 @@ class TrainConfig:
         return self
 
     def env_config(self):
-        """The training task's ReachConfig (auto-reset episodes that end on success)."""
+        """The training task's ReachConfig (auto-reset episodes, by default ending on success)."""
         return make_config(
             self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
-            w_action_change=self.w_action_change,
+            w_action_change=self.w_action_change, terminate_on_success=self.terminate_on_success,
         )
 
 

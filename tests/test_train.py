@@ -8,6 +8,7 @@ as test_run.py's, so with the persistent compilation cache one file warms the ot
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import chex
@@ -72,6 +73,7 @@ BAD_CONFIGS = [
     ({"hindsight_fraction": 0.5, "task": "track"}, "hindsight_fraction", "0 for this task: hindsight goals do not support moving goals"),
     ({"hindsight_fraction": 0.5, "task": "pose"}, "hindsight_fraction", "do not support orientation goals"),
     ({"hindsight_fraction": 0.5, "timeout_penalty": 50.0}, "hindsight_fraction", "a terminal time-out penalty"),
+    ({"hindsight_fraction": 0.5, "terminate_on_success": False}, "hindsight_fraction", "episodes that do not end on success"),
 ]
 
 
@@ -111,6 +113,16 @@ def test_bad_config_refused_before_compiling(monkeypatch, overrides, flag, allow
 def test_good_config_accepted(overrides):
     config = small(**overrides)
     assert config.validate() is config
+
+
+def test_terminate_on_success_reaches_the_training_task_only():
+    assert small().env_config().terminate_on_success is True  # the document's, and every older run's
+    config = small(terminate_on_success=False)
+    assert config.env_config().terminate_on_success is False
+    assert config.env_config() == dataclasses.replace(small().env_config(), terminate_on_success=False)
+    from ddpg_jax.train import eval_env_config
+
+    assert eval_env_config(config.env_config()) == eval_env_config(small().env_config())  # evaluation unchanged
 
 
 def test_update_schedule_properties():
