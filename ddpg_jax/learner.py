@@ -35,6 +35,7 @@ class LearnerConfig:
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
     preactivation_penalty: float = 0.0  # weight of mean(relu(|pre-tanh| - 2)^2) in the actor loss
+    smoothness_penalty: float = 0.0  # weight of mean |mu(s) - mu(s1)|^2 over consecutive states s, s1 in the actor loss
 
 
 @struct.dataclass
@@ -130,13 +131,21 @@ class Learner:
         loss = jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0))
         return loss, q[0]
 
-    def actor_loss(self, actor_params, critic_params, obs):
+    def actor_loss(self, actor_params, critic_params, obs, next_obs1=None):
+        """-mean Q(s, mu(s)), plus the optional penalties: pre-activations beyond |2|, and with
+        ``smoothness_penalty`` the temporal smoothness term mean_b sum_j (mu(s) - mu(s1))^2 over
+        each state s and its successor s1 (``next_obs1``, the same episode's next observation;
+        CAPS, Mysore et al. 2021), which penalises a policy that flips its action from one step
+        to the next, as one that oscillates about the goal does."""
         action, pre = self.actor.apply({"params": actor_params}, obs, with_preactivation=True)
         q = self.q_values(critic_params, obs, action)
         loss = -jnp.mean(q[0])
         if self.config.preactivation_penalty:
             # Keeps the tanh out of deep saturation (|pre| > 2, tanh > 0.96) where its gradient vanishes.
             loss = loss + self.config.preactivation_penalty * jnp.mean(jax.nn.relu(jnp.abs(pre) - 2.0) ** 2)
+        if self.config.smoothness_penalty:
+            following = self.actor.apply({"params": actor_params}, next_obs1)
+            loss = loss + self.config.smoothness_penalty * jnp.mean(jnp.sum((action - following) ** 2, axis=-1))
         return loss
 
     # ------------------------------------------------------------------ update
@@ -159,7 +168,8 @@ class Learner:
         updates = state.updates + 1
 
         def actor_step(_):
-            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"])
+            next_obs1 = batch["next_obs1"] if cfg.smoothness_penalty else None
+            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1)
             a_loss, a_grads = mean((a_loss, a_grads))
             a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
             actor = optax.apply_updates(state.actor, a_updates)

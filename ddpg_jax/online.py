@@ -239,7 +239,7 @@ class HostReplay:
         return {
             "obs": self.obs[start], "action": self.action[start],
             "reward": np.sum(alive * gamma ** offsets.astype(np.float32) * self.reward[idx], axis=-1, dtype=np.float32),
-            "next_obs": self.next_obs[last], "terminated": terminated,
+            "next_obs": self.next_obs[last], "next_obs1": self.next_obs[start], "terminated": terminated,
             "discount": (gamma ** m * (1.0 - terminated)).astype(np.float32),
         }
 

@@ -104,7 +104,9 @@ def sample(buf: ReplayBuffer, key, batch_size: int) -> dict[str, jax.Array]:
     k_slot, k_env = jax.random.split(key)
     slot = jax.random.randint(k_slot, (batch_size,), 0, jnp.maximum(buf.filled, 1))
     env = jax.random.randint(k_env, (batch_size,), 0, buf.num_envs)
-    return {name: getattr(buf, name)[slot, env] for name in FIELDS}
+    batch = {name: getattr(buf, name)[slot, env] for name in FIELDS}
+    batch["next_obs1"] = batch["next_obs"]  # the state after the first step (here the only one)
+    return batch
 
 
 def sample_n_step(buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float) -> dict[str, jax.Array]:
@@ -146,14 +148,15 @@ def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_
     last_col = (m - 1)[:, None]
     last = jnp.take_along_axis(idx, last_col, axis=1)[:, 0]
     last_terminated = jnp.take_along_axis(terminated, last_col, axis=1)[:, 0]
-    obs, next_obs = buf.obs[start, env], buf.next_obs[last, env]
+    obs, next_obs, next_obs1 = buf.obs[start, env], buf.next_obs[last, env], buf.next_obs[start, env]
     if next_obs_shift is not None:
-        obs, next_obs = obs + next_obs_shift, next_obs + next_obs_shift
+        obs, next_obs, next_obs1 = obs + next_obs_shift, next_obs + next_obs_shift, next_obs1 + next_obs_shift
     return {
         "obs": obs,
         "action": buf.action[start, env],
         "reward": jnp.sum(alive * powers * rewards, axis=1),
         "next_obs": next_obs,
+        "next_obs1": next_obs1,  # the observation after the window's first step (the smoothness term)
         "terminated": last_terminated,
         "discount": gamma ** m.astype(jnp.float32) * (1.0 - last_terminated),
     }
@@ -220,7 +223,7 @@ def shift_turns(batch: dict[str, jax.Array], key, probability: float, q_slice: s
     kinematics and dynamics, the reward and every other part of the observation are periodic in
     each angle; only the servo's clip at the range's ends is not. Each joint of each sampled
     transition moves, with ``probability``, to the angle a turn away that lies in [low, high] (where
-    there is one; otherwise it stays), in ``obs`` and ``next_obs`` by the same amount, so a window's
+    there is one; otherwise it stays), in ``obs`` and ``next_obs`` (and ``next_obs1``) by the same amount, so a window's
     motion is unchanged. Actor and critic so learn one behaviour for both copies of each pose
     instead of learning each copy from its own data. [low, high] is the range the episodes' starts
     and goals come from (the joint's whole range unless ``--sample-fraction`` narrows it): a copy
@@ -233,4 +236,5 @@ def shift_turns(batch: dict[str, jax.Array], key, probability: float, q_slice: s
     shift = jnp.where(q + turn <= high, turn, jnp.where(q - turn >= low, -turn, 0.0))
     flip = jax.random.uniform(key, q.shape) < probability
     delta = jnp.zeros_like(obs).at[..., q_slice].set(jnp.where(flip, shift * q_scale, 0.0))
-    return {**batch, "obs": obs + delta, "next_obs": batch["next_obs"] + delta}
+    moved = {name: batch[name] + delta for name in ("next_obs", "next_obs1") if name in batch}
+    return {**batch, "obs": obs + delta, **moved}

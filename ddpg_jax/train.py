@@ -102,6 +102,10 @@ class TrainConfig:
     """Hidden widths of actor and critic (the document's 256 x 2)."""
     preactivation_penalty: float = 1.0
     """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh."""
+    smoothness_penalty: float = 0.0
+    """Weight of the actor's temporal smoothness term, mean |mu(s) - mu(s')|^2 over consecutive
+    states (CAPS): it penalises a policy that flips its action from step to step, as one that
+    oscillates about the goal instead of settling does (0 = off; README, training notes)."""
     critic_layer_norm: bool = True
     """LayerNorm before each critic ReLU (the actor, which is exported, keeps the document's layout)."""
     critic_hidden: tuple[int, ...] = ()
@@ -201,7 +205,7 @@ class TrainConfig:
             algo=self.algo, gamma=self.gamma, tau=self.tau, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             max_grad_norm=self.max_grad_norm, policy_delay=self.policy_delay,
             target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
-            preactivation_penalty=self.preactivation_penalty,
+            preactivation_penalty=self.preactivation_penalty, smoothness_penalty=self.smoothness_penalty,
         )
 
     def validate(self) -> "TrainConfig":
@@ -260,6 +264,8 @@ class TrainConfig:
                 bad(field, "a positive number")
         if self.max_grad_norm < 0:
             bad("max_grad_norm", "a number >= 0 (0 = no clipping)")
+        if not self.smoothness_penalty >= 0:
+            bad("smoothness_penalty", "a number >= 0 (0 = off)")
         ups = self.updates_per_step
         if not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6):
             bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25")

@@ -57,6 +57,27 @@ def test_td_target_and_losses_exact(algo):
     np.testing.assert_allclose(a_loss, -np.mean(np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], pi))[0]), rtol=1e-5)
 
 
+def test_smoothness_term_is_the_mean_squared_action_change_and_moves_the_actor():
+    base = Learner(LearnerConfig(), OBS, ACT, hidden=(16, 16))
+    smooth = Learner(LearnerConfig(smoothness_penalty=3.0), OBS, ACT, hidden=(16, 16))
+    state = base.init(jax.random.PRNGKey(0))
+    batch = _batch(jax.random.PRNGKey(1))
+    next_obs1 = batch["obs"] + 0.5 * jax.random.normal(jax.random.PRNGKey(3), batch["obs"].shape)
+    plain = base.actor_loss(state.actor, state.critic, batch["obs"])
+    with_term = smooth.actor_loss(state.actor, state.critic, batch["obs"], next_obs1)
+    a0 = np.asarray(base.actor.apply({"params": state.actor}, batch["obs"]), np.float64)
+    a1 = np.asarray(base.actor.apply({"params": state.actor}, next_obs1), np.float64)
+    change = np.mean(np.sum((a0 - a1) ** 2, axis=-1))
+    assert change > 0
+    np.testing.assert_allclose(float(with_term) - float(plain), 3.0 * change, rtol=1e-4)
+    # The update reads the batch's next_obs1 and the term changes the actor's step; the critic's is the same.
+    after_base, _ = jax.jit(base.update)(state, batch, jax.random.PRNGKey(4))
+    after_smooth, _ = jax.jit(smooth.update)(state, {**batch, "next_obs1": next_obs1}, jax.random.PRNGKey(4))
+    assert not np.allclose(np.asarray(after_base.actor["Dense_0"]["kernel"]), np.asarray(after_smooth.actor["Dense_0"]["kernel"]))
+    np.testing.assert_array_equal(np.asarray(after_base.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"]),
+                                  np.asarray(after_smooth.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"]))
+
+
 def test_n_step_batches_bring_their_own_discount():
     learner = Learner(LearnerConfig(gamma=0.9), OBS, ACT, hidden=(16, 16))
     state = learner.init(jax.random.PRNGKey(0))

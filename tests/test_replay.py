@@ -113,6 +113,8 @@ def test_n_step_windows_sum_stop_at_episode_ends_and_stay_behind_the_cursor():
         assert float(batch["discount"][k]) == want_disc
         np.testing.assert_array_equal(np.asarray(batch["next_obs"][k]), [100.0 * last + env[k] + 0.5] * 3)
     np.testing.assert_array_equal(np.asarray(batch["action"][:, 0]), starts)
+    # next_obs1 (the smoothness term's successor) is the first step's next observation, not the last's.
+    np.testing.assert_array_equal(np.asarray(batch["next_obs1"][:, 0]), starts + 0.5)
 
 
 def test_one_step_windows_equal_plain_transitions():
@@ -123,6 +125,10 @@ def test_one_step_windows_equal_plain_transitions():
     np.testing.assert_array_equal(np.asarray(batch["reward"]), step + 10.0 * env)
     np.testing.assert_allclose(np.asarray(batch["discount"]), 0.9 * (1.0 - np.asarray(batch["terminated"])))
     np.testing.assert_array_equal(np.asarray(batch["next_obs"][:, 0]), tag + 0.5)
+    np.testing.assert_array_equal(np.asarray(batch["next_obs1"]), np.asarray(batch["next_obs"]))
+    plain = replay.sample(buf, jax.random.PRNGKey(3), 512)
+    assert set(plain) == set(batch) - {"discount"}
+    np.testing.assert_array_equal(np.asarray(plain["next_obs1"]), np.asarray(plain["next_obs"]))
 
 
 # ------------------------------------------------------------------ hindsight goals
@@ -254,7 +260,7 @@ def _turn_batch(num=4096, seed=0):
     q = jax.random.uniform(k_q, (num, 6), jnp.float32, q_min, q_max)
     obs = jnp.concatenate([q / np.pi, jax.random.normal(k_rest, (num, 18))], axis=1)
     step = 0.05 * jax.random.normal(k_step, obs.shape)
-    batch = {"obs": obs, "next_obs": obs + step, "action": jnp.ones((num, 6)), "reward": jnp.arange(num, dtype=jnp.float32)}
+    batch = {"obs": obs, "next_obs": obs + step, "next_obs1": obs + 0.5 * step, "action": jnp.ones((num, 6)), "reward": jnp.arange(num, dtype=jnp.float32)}
     return batch, q_min, q_max
 
 
@@ -270,7 +276,8 @@ def test_turn_shift_moves_joint_angles_a_whole_turn_inside_the_range():
     assert not turned[:, 5].any()  # a +-pi joint has no second copy of its angle
     assert abs(turned[:, :5].mean() - 0.5) < 0.02  # each joint with a second copy turns with probability 0.5
     # The same turn in both observations: the window's motion and everything else are kept.
-    np.testing.assert_allclose(np.asarray(out["next_obs"] - out["obs"]), np.asarray(batch["next_obs"] - batch["obs"]), atol=2e-6)
+    for name in ("next_obs", "next_obs1"):
+        np.testing.assert_allclose(np.asarray(out[name] - out["obs"]), np.asarray(batch[name] - batch["obs"]), atol=2e-6)
     np.testing.assert_array_equal(np.asarray(out["obs"][:, 6:]), np.asarray(batch["obs"][:, 6:]))
     for name in ("action", "reward"):
         np.testing.assert_array_equal(np.asarray(out[name]), np.asarray(batch[name]))

@@ -59,6 +59,7 @@ BAD_CONFIGS = [
     ({"actor_lr": 0.0}, "actor_lr", "a positive number"),
     ({"reward_scale": -1.0}, "reward_scale", "a positive number"),
     ({"max_grad_norm": -1.0}, "max_grad_norm", "a number >= 0"),
+    ({"smoothness_penalty": -1.0}, "smoothness_penalty", "a number >= 0"),
     ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
     ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
     ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
