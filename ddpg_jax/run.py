@@ -48,6 +48,7 @@ def config_from_json(data: dict) -> TrainConfig:
     values.setdefault("w_precision", 0.0)
     values.setdefault("w_action_change", 0.05)  # the task's weight before it was a trainer field
     values.setdefault("turn_augmentation", 0.0)  # ... and minibatches without turned joint angles
+    values.setdefault("smoothness_penalty", 0.0)  # ... and an actor loss without the smoothness term
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])
