@@ -102,11 +102,11 @@ class TrainConfig:
     """Hidden widths of actor and critic (the document's 256 x 2)."""
     preactivation_penalty: float = 1.0
     """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh."""
-    smoothness_penalty: float = 1.0
+    smoothness_penalty: float = 0.0
     """Weight of the actor's temporal smoothness term, mean |mu(s) - mu(s')|^2 over consecutive
     states (CAPS): it penalises a policy that flips its action from step to step, as one that
-    oscillates about the goal instead of settling does (0 = off; --preset document: 0; README,
-    training notes)."""
+    oscillates about the goal instead of settling does. 0 = off (the default: 1 helped on the CPU
+    proxy but learnt slower on the GPU; README, training notes)."""
     critic_layer_norm: bool = True
     """LayerNorm before each critic ReLU (the actor, which is exported, keeps the document's layout)."""
     critic_hidden: tuple[int, ...] = ()
@@ -312,7 +312,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
             critic_layer_norm=False, n_step=1, critic_joint_features=False, pos_error_gain=1.0,
-            w_precision=0.0, turn_augmentation=0.0, smoothness_penalty=0.0,
+            w_precision=0.0, turn_augmentation=0.0,
         )
     return dataclasses.replace(base, **overrides)
 

@@ -3,9 +3,8 @@
 The assertion is real and the seed fixed: the run uses the real pipeline (``run``), the real
 evaluator and the shipped UR5e, with starts and goals drawn from the central quarter of each
 joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 32,000 transitions,
-7,800 updates, about a minute) learns measurably: it reached final_err 0.33 m against the
-zero-action policy's 0.87 m (0.28 m before the actor's smoothness term became the default; with
-it off, 24,000 transitions gave 0.48 m and 48,000 0.28 m).
+7,800 updates, about a minute) learns measurably: it reached final_err 0.28 m against the
+zero-action policy's 0.87 m (24,000 transitions gave 0.48 m, 48,000 0.28 m).
 """
 
 import jax

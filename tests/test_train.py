@@ -158,7 +158,7 @@ def test_unknown_preset_refused():
     doc = preset_config("document", backend="kinematic", total_steps=40_000)
     assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
     assert doc.turn_augmentation == 0.0 and preset_config("default").turn_augmentation == 0.5
-    assert doc.smoothness_penalty == 0.0 and preset_config("default").smoothness_penalty == 1.0
+    assert doc.smoothness_penalty == 0.0 and preset_config("default").smoothness_penalty == 0.0
     assert doc.validate() is doc
 
 
