@@ -59,7 +59,8 @@ class TrainConfig:
     terminate_on_success: bool = True
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
-    which the evaluation scores at its last step (the task's ``terminate_on_success``)."""
+    which the evaluation scores at its last step (the task's ``terminate_on_success``; it learnt
+    slower on the CPU proxy, see the README's training notes)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
