@@ -363,6 +363,7 @@ class OnlineLearner:
         spec = {
             "obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32), "action": jax.ShapeDtypeStruct((k, b, task.ACTION_SIZE), f32),
             "reward": jax.ShapeDtypeStruct((k, b), f32), "next_obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32),
+            "next_obs1": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32),  # HostReplay.sample's keys, in full
             "terminated": jax.ShapeDtypeStruct((k, b), f32), "discount": jax.ShapeDtypeStruct((k, b), f32),
         }
         t1 = time.perf_counter()
