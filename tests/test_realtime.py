@@ -197,6 +197,7 @@ def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path)
     assert st["transitions_received"] == n and st["queue_left"] == 0
     assert st["transitions_stored"] + st["entries_dropped"] + 1 == n
     assert st["entries_dropped"] >= len(np.unique(result.trace["segment"])) - 1
+    assert st["error"] is None, st["error"]  # the learning thread's own failure, if any, named
     assert st["updates"] >= 4 * config.updates_per_call and st["updates"] <= n * config.updates_per_transition
     assert st["weight_swaps"] >= 1 and int(result.trace["swap"].sum()) == st["weight_swaps"] and st["error"] is None
     assert any(not np.array_equal(w.detach().numpy(), w0) for (w, _), w0 in zip(actor.linears, initial))  # new weights in use
