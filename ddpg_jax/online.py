@@ -243,6 +243,14 @@ class HostReplay:
             "discount": (gamma ** m * (1.0 - terminated)).astype(np.float32),
         }
 
+    def batch_spec(self, calls: int, batch: int) -> dict:
+        """Shapes and dtypes of :meth:`sample`'s output, for compiling an update ahead of time."""
+        import jax
+
+        rows = {"obs": self.obs, "action": self.action, "reward": self.reward, "next_obs": self.next_obs,
+                "next_obs1": self.next_obs, "terminated": self.terminated, "discount": self.reward}
+        return {name: jax.ShapeDtypeStruct((calls, batch, *a.shape[1:]), a.dtype) for name, a in rows.items()}
+
 
 # ------------------------------------------------------------------------------------------------
 # The learner
@@ -359,13 +367,7 @@ class OnlineLearner:
             new, metrics = jax.lax.scan(body, learner_state, (batches, keys))
             return new, {name: jnp.nanmean(v) for name, v in metrics.items()}
 
-        f32 = jnp.float32
-        spec = {
-            "obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32), "action": jax.ShapeDtypeStruct((k, b, task.ACTION_SIZE), f32),
-            "reward": jax.ShapeDtypeStruct((k, b), f32), "next_obs": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32),
-            "next_obs1": jax.ShapeDtypeStruct((k, b, task.OBS_SIZE), f32),  # HostReplay.sample's keys, in full
-            "terminated": jax.ShapeDtypeStruct((k, b), f32), "discount": jax.ShapeDtypeStruct((k, b), f32),
-        }
+        spec = self.replay.batch_spec(k, b)
         t1 = time.perf_counter()
         self._update = jax.jit(updates).lower(self.state, spec, np.int32(0)).compile()
         # The first execution allocates and initialises more than later ones: do it now (result discarded).

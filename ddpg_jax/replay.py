@@ -17,6 +17,8 @@ import jax.numpy as jnp
 from flax import struct
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+OBS_KEYS = ("obs", "next_obs", "next_obs1")
+"""A batch's observations: a shift of the state (a relabelled goal, a turned joint) moves all of them."""
 STORED = FIELDS + ("truncated", "achieved", "tcp_speed")
 
 
@@ -148,15 +150,17 @@ def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_
     last_col = (m - 1)[:, None]
     last = jnp.take_along_axis(idx, last_col, axis=1)[:, 0]
     last_terminated = jnp.take_along_axis(terminated, last_col, axis=1)[:, 0]
-    obs, next_obs, next_obs1 = buf.obs[start, env], buf.next_obs[last, env], buf.next_obs[start, env]
+    observations = {
+        "obs": buf.obs[start, env],
+        "next_obs": buf.next_obs[last, env],
+        "next_obs1": buf.next_obs[start, env],  # the observation after the window's first step (the smoothness term)
+    }
     if next_obs_shift is not None:
-        obs, next_obs, next_obs1 = obs + next_obs_shift, next_obs + next_obs_shift, next_obs1 + next_obs_shift
+        observations = {name: observations[name] + next_obs_shift for name in OBS_KEYS}
     return {
-        "obs": obs,
+        **observations,
         "action": buf.action[start, env],
         "reward": jnp.sum(alive * powers * rewards, axis=1),
-        "next_obs": next_obs,
-        "next_obs1": next_obs1,  # the observation after the window's first step (the smoothness term)
         "terminated": last_terminated,
         "discount": gamma ** m.astype(jnp.float32) * (1.0 - last_terminated),
     }
@@ -236,5 +240,4 @@ def shift_turns(batch: dict[str, jax.Array], key, probability: float, q_slice: s
     shift = jnp.where(q + turn <= high, turn, jnp.where(q - turn >= low, -turn, 0.0))
     flip = jax.random.uniform(key, q.shape) < probability
     delta = jnp.zeros_like(obs).at[..., q_slice].set(jnp.where(flip, shift * q_scale, 0.0))
-    moved = {name: batch[name] + delta for name in ("next_obs", "next_obs1") if name in batch}
-    return {**batch, "obs": obs + delta, **moved}
+    return {**batch, **{name: batch[name] + delta for name in OBS_KEYS if name in batch}}

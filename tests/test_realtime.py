@@ -334,6 +334,10 @@ def test_online_replay_sums_n_steps_along_one_chain_only():
         assert r == pytest.approx(sum(gamma**i * (k + 1 + i) for i in range(m)))
         assert d == pytest.approx(gamma**m * (1.0 - steps[last][2]))
         assert nxt == steps[last][1] and k_obs == steps[k][0]
+    # What the online learner compiles its update for is exactly what sample() returns.
+    spec = rep.batch_spec(4, 256)
+    assert set(spec) == set(batch)
+    assert all((batch[k].shape, batch[k].dtype) == (spec[k].shape, spec[k].dtype) for k in spec)
     one = rep.sample(np.random.default_rng(1), 1, 64, n=1, gamma=gamma)
     np.testing.assert_allclose(one["reward"], one["action"][..., 0] + 1)
     np.testing.assert_allclose(one["discount"], gamma * (1 - one["terminated"]))
