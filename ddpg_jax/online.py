@@ -180,7 +180,7 @@ class TransitionLabeler:
         first = success and not self._reached
         terminated, truncated, timeout_fail = task.outcome(np.bool_(success or self._reached), t, cfg, np)
         terms = task.reward_terms(dist, rot_err, action0, prev_action, q1, self.q_min, self.q_max, self.reach,
-                                  float(first), float(timeout_fail), cfg, np)
+                                  float(first), float(timeout_fail), tcp_speed1, cfg, np)
         reward = float(sum(float(v) for v in terms.values())) * self.reward_scale
         self._reached = self._reached or success
         self._t = t

@@ -49,6 +49,7 @@ def config_from_json(data: dict) -> TrainConfig:
     values.setdefault("w_action_change", 0.05)  # the task's weight before it was a trainer field
     values.setdefault("turn_augmentation", 0.0)  # ... and minibatches without turned joint angles
     values.setdefault("smoothness_penalty", 0.0)  # ... and an actor loss without the smoothness term
+    values.setdefault("w_settle", 0.0)  # ... and a reward without the settle term
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])

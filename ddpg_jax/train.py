@@ -53,6 +53,10 @@ class TrainConfig:
     between 1 and 2 cm, far less than the critic's error, so the arm parked a few centimetres
     short; with weight 2 this term's slope there is 67-100 per metre against 3 (README, training
     notes). --preset document: 0."""
+    w_settle: float = 0.0
+    """The task's settle term, reward -= w_settle * tcp_speed * exp(-dist / 5 cm) (the task's
+    ``w_settle``; 0 = off): speed costs near the goal, so the arm brakes into it instead of passing
+    through it or circling it, the failure of the GPU policies (README, training notes)."""
     w_action_change: float = 0.05
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
     0.05): larger values buy smoother actions (lower evaluation jitter) at some speed of learning."""
@@ -255,6 +259,8 @@ class TrainConfig:
             bad("timeout_penalty", "a number >= 0")
         if not self.w_precision >= 0:
             bad("w_precision", "a number >= 0 (0 = the document's reward)")
+        if not self.w_settle >= 0:
+            bad("w_settle", "a number >= 0 (0 = off)")
         if not self.w_action_change >= 0:
             bad("w_action_change", "a number >= 0 (the document's is 0.05)")
         if not 0.0 < self.gamma < 1.0:
@@ -297,7 +303,7 @@ class TrainConfig:
         """The training task's ReachConfig (auto-reset episodes, by default ending on success)."""
         return make_config(
             self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
-            w_action_change=self.w_action_change, terminate_on_success=self.terminate_on_success,
+            w_action_change=self.w_action_change, w_settle=self.w_settle, terminate_on_success=self.terminate_on_success,
         )
 
 
@@ -313,7 +319,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
             critic_layer_norm=False, n_step=1, critic_joint_features=False, pos_error_gain=1.0,
-            w_precision=0.0, turn_augmentation=0.0,
+            w_precision=0.0, w_settle=0.0, turn_augmentation=0.0,
         )
     return dataclasses.replace(base, **overrides)
 

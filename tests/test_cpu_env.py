@@ -151,24 +151,50 @@ def test_optional_and_normalised_terms(ur5e):
     assert m["reward/joint_range"] == 0.0
 
 
+def test_settle_term_charges_speed_near_the_goal_only(ur5e):
+    """-w_settle * tcp_speed * exp(-dist / settle_scale): the same joint speed costs at the goal
+    and next to nothing 1.2 m from it; at rest it costs nothing."""
+    env = cpu_env(ur5e, w_settle=4.0, settle_scale=0.05)
+    assert "reward/settle" in env.metric_names()
+    env.reset_to(ZERO, ZERO)
+    env.set_state(ZERO, [0.5, 0, 0, 0, 0, 0])  # at the goal, joint 1 at 0.5 rad/s: the TCP at ~0.4 m/s
+    _, reward, _, _, info = env.step(ZERO)
+    m = info["metrics"]
+    assert info["tcp_speed"] > 0.05 and info["dist"] < 0.05
+    assert m["reward/settle"] == pytest.approx(-4.0 * info["tcp_speed"] * math.exp(-info["dist"] / 0.05), rel=1e-6)
+    assert m["reward/settle"] < -0.1
+    assert reward == pytest.approx(sum(v for k, v in m.items() if k.startswith("reward/")), abs=1e-12)
+    env.reset_to(ZERO, QUARTER_TURN)
+    env.set_state(ZERO, [0.5, 0, 0, 0, 0, 0])  # the same motion 1.2 m from the goal
+    _, _, _, _, info = env.step(ZERO)
+    assert info["tcp_speed"] > 0.05 and -1e-9 < info["metrics"]["reward/settle"] <= 0.0
+    env.reset_to(ZERO, ZERO)  # at rest at the goal
+    _, _, _, _, info = env.step(ZERO)
+    assert info["metrics"]["reward/settle"] == pytest.approx(0.0, abs=1e-3)
+    with pytest.raises(ValueError, match="w_settle"):
+        cpu_env(ur5e, w_settle=-1.0)
+
+
 def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
     """Hindsight relabelling swaps ``task.goal_terms``: the step's reward less them is what does not
     depend on the goal (here the action-change term), precision term included."""
     from ddpg_jax.envs import task
 
-    env = cpu_env(ur5e, w_precision=1.0)
-    env.reset_to(ZERO, QUARTER_TURN)
-    env.set_state(ZERO, ZERO, prev_action=[0.5, 0, 0, 0, 0, 0])
-    _, reward, _, _, info = env.step(ZERO)
-    terms, success = task.goal_terms(np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np)
-    assert not success and info["metrics"]["reward/precision"] < -1.0
-    assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
+    env = cpu_env(ur5e, w_precision=1.0, w_settle=2.0)
+    for goal, speed in ((QUARTER_TURN, ZERO), (ZERO, [0.5, 0, 0, 0, 0, 0])):  # far and still; at the goal, moving
+        env.reset_to(ZERO, goal)
+        env.set_state(ZERO, speed, prev_action=[0.5, 0, 0, 0, 0, 0])
+        _, reward, _, _, info = env.step(ZERO)
+        terms, success = task.goal_terms(np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np)
+        assert not success and info["metrics"]["reward/precision"] < -0.1
+        assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
+    assert info["metrics"]["reward/settle"] < -0.1  # the moving step's settle term is in goal_terms
 
 
 def test_metric_names_match_the_jax_env(ur5e):
     from ddpg_jax.envs.reach import ReachEnv
 
-    for overrides in ({}, {"w_orientation": 1.0}, {"w_joint_range": 0.5, "w_orientation": 1.0, "w_precision": 1.0}):
+    for overrides in ({}, {"w_orientation": 1.0}, {"w_joint_range": 0.5, "w_orientation": 1.0, "w_precision": 1.0, "w_settle": 1.0}):
         cfg = dataclasses.replace(ReachConfig(), **overrides)
         env = CpuReachEnv(ur5e, cfg)
         env.reset_to(ZERO, QUARTER_TURN)

@@ -30,7 +30,9 @@ from ddpg_jax.envs.reach import ReachEnv
 from ddpg_jax.envs.task import ReachConfig
 
 N, T = 8, 20
-CONFIG = ReachConfig(payload_mass_max=2.0)  # payload path compiled in; mass set per lane
+# Payload path compiled in (mass set per lane); the precision and settle terms on, so that every
+# backend's terms are compared.
+CONFIG = ReachConfig(payload_mass_max=2.0, w_precision=2.0, w_settle=1.0)
 LANES = {
     "smooth": 0,  # slow sinusoidal actions from rest: no servo saturates
     "smooth_payload": 1,  # the same kind with 1 kg at the flange

@@ -486,7 +486,7 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
 def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
     from ddpg_jax.run import config_from_json
 
-    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty")
+    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle")
     old = {k: v for k, v in dataclasses.asdict(CONFIG).items() if k not in added}
     assert config_from_json(old).pos_error_gain == 1.0
     assert config_from_json(old).env_config().w_precision == 0.0
@@ -494,6 +494,8 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert config_from_json(old).turn_augmentation == 0.0  # a resume goes on without turned minibatches
     assert config_from_json(old).smoothness_penalty == 0.0  # ... and without the actor's smoothness term
     assert config_from_json({**old, "smoothness_penalty": 1.0}).learner_config().smoothness_penalty == 1.0
+    assert config_from_json(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
+    assert config_from_json({**old, "w_settle": 2.0}).env_config().w_settle == 2.0
     new = config_from_json({**old, "pos_error_gain": 4.0, "w_precision": 1.0, "w_action_change": 0.5, "turn_augmentation": 0.5})
     assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
     assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5

@@ -62,6 +62,7 @@ BAD_CONFIGS = [
     ({"smoothness_penalty": -1.0}, "smoothness_penalty", "a number >= 0"),
     ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
     ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
+    ({"w_settle": -1.0}, "w_settle", "a number >= 0 (0 = off)"),
     ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
     ({"noise_decay_fraction": 0.0}, "noise_decay_fraction", "in (0, 1]"),
     ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
@@ -116,6 +117,15 @@ def test_good_config_accepted(overrides):
     assert config.validate() is config
 
 
+def test_settle_term_reaches_the_training_and_evaluation_task():
+    from ddpg_jax.train import eval_env_config
+
+    assert small().env_config().w_settle == 0.0
+    config = small(w_settle=2.0)
+    assert config.env_config() == dataclasses.replace(small().env_config(), w_settle=2.0)
+    assert eval_env_config(config.env_config()).w_settle == 2.0  # the evaluation's reward is the training one's
+
+
 def test_terminate_on_success_reaches_the_training_task_only():
     assert small().env_config().terminate_on_success is True  # the document's, and every older run's
     config = small(terminate_on_success=False)
@@ -159,6 +169,7 @@ def test_unknown_preset_refused():
     assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
     assert doc.turn_augmentation == 0.0 and preset_config("default").turn_augmentation == 0.5
     assert doc.smoothness_penalty == 0.0 and preset_config("default").smoothness_penalty == 0.0
+    assert doc.w_settle == 0.0 and doc.env_config().w_settle == 0.0  # the document's reward
     assert doc.validate() is doc
 
 

@@ -358,7 +358,7 @@ class CpuReachEnv:
         terminated, truncated, timeout_fail = task.outcome(success_now | self._reached, t, cfg, np)
         terms = task.reward_terms(
             dist, rot_err, action, self._prev_action, q1, self.q_min, self.q_max, self.reach,
-            float(first_success), float(timeout_fail), cfg, np,
+            float(first_success), float(timeout_fail), tcp_speed, cfg, np,
         )
         terms = {k: float(v) for k, v in terms.items()}  # float64 (a float32 term would make the sum float32)
         reward = sum(terms.values())

@@ -252,7 +252,7 @@ class ReachEnv:
         terminated, truncated, timeout_fail = task.outcome(success_now | ts.reached, t, cfg, jnp)
         terms = task.reward_terms(
             dist, rot_err, action, ts.prev_action, q1, self.q_min, self.q_max, self.reach,
-            first_success.astype(jnp.float32), timeout_fail.astype(jnp.float32), cfg, jnp,
+            first_success.astype(jnp.float32), timeout_fail.astype(jnp.float32), tcp_speed, cfg, jnp,
         )
         reward = sum(terms.values())
         ts = ts.replace(goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=ts.reached | success_now)

@@ -98,6 +98,12 @@ class ReachConfig:
     trainer's default preset uses 2, see the README's training notes)."""
     precision_scale: float = 0.01
     """Distance [m] where the precision term turns from linear (closer) to logarithmic (farther)."""
+    w_settle: float = 0.0
+    """Weight of the settle term, reward -= w_settle * tcp_speed * exp(-dist / settle_scale): the
+    TCP's speed [m/s] costs near the goal and hardly at all far from it, so the arm learns to brake
+    into the goal instead of passing through it (0 = off)."""
+    settle_scale: float = 0.05
+    """Distance [m] over which the settle term fades: full weight at the goal, 1/e at this distance."""
     w_orientation: float = 0.0
     """Weight of the orientation term, reward -= w_orientation * angle(R_goal R_tcp^T)."""
     w_joint_range: float = 0.0
@@ -133,6 +139,8 @@ class ReachConfig:
             ("timeout_penalty", self.timeout_penalty >= 0, ">= 0 (a penalty is subtracted)"),
             ("w_precision", self.w_precision >= 0, ">= 0 (a penalty is subtracted)"),
             ("precision_scale", self.precision_scale > 0, "> 0"),
+            ("w_settle", self.w_settle >= 0, ">= 0 (a penalty is subtracted)"),
+            ("settle_scale", self.settle_scale > 0, "> 0"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -183,7 +191,7 @@ def joint_range_penalty(q, q_min, q_max, margin, xp):
     return xp.sum(excess**2, axis=-1)
 
 
-def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, config: ReachConfig, xp):
+def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, tcp_speed, config: ReachConfig, xp):
     """Named, weighted reward terms (each already multiplied by its weight); their sum is the reward."""
     change = xp.linalg.norm(action - prev_action, axis=-1)
     c, o = change, rot_err
@@ -197,6 +205,8 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
     }
     if config.w_precision:
         terms["precision"] = precision_term(dist, config, xp)
+    if config.w_settle:
+        terms["settle"] = settle_term(dist, tcp_speed, config, xp)
     if config.w_orientation:
         terms["orientation"] = -config.w_orientation * o
     if config.w_joint_range:
@@ -212,6 +222,11 @@ def distance_term(dist, reach, config: ReachConfig):
 def precision_term(dist, config: ReachConfig, xp):
     """The weighted precision term, -w_precision * log(1 + dist / precision_scale)."""
     return -config.w_precision * xp.log1p(dist / config.precision_scale)
+
+
+def settle_term(dist, tcp_speed, config: ReachConfig, xp):
+    """The weighted settle term, -w_settle * tcp_speed * exp(-dist / settle_scale)."""
+    return -config.w_settle * tcp_speed * xp.exp(-dist / config.settle_scale)
 
 
 def relabel_unsupported(config: ReachConfig) -> str | None:
@@ -234,12 +249,14 @@ def relabel_unsupported(config: ReachConfig) -> str | None:
 
 def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
     """(goal-dependent part of the reward, success) of a step that ends ``dist`` from a position
-    goal at ``tcp_speed``: the distance and precision terms plus the success bonus. The reward of the
+    goal at ``tcp_speed``: the distance, precision and settle terms plus the success bonus. The reward of the
     same step for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
     success = is_success(dist, xp.zeros_like(dist), tcp_speed, config, xp)  # position goals: no orientation test
     terms = distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32)
     if config.w_precision:
         terms = terms + precision_term(dist, config, xp)
+    if config.w_settle:
+        terms = terms + settle_term(dist, tcp_speed, config, xp)
     return terms, success
 
 
@@ -323,6 +340,8 @@ def metric_names(config: ReachConfig) -> list[str]:
     terms = ["distance", "action_change", "success", "timeout"]
     if config.w_precision:
         terms.append("precision")
+    if config.w_settle:
+        terms.append("settle")
     if config.w_orientation:
         terms.append("orientation")
     if config.w_joint_range:
