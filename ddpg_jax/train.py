@@ -25,7 +25,7 @@ from ddpg_jax.envs import make_config, make_env, task
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
 PRESETS = ("default", "document")
-AUTO_TOTAL_STEPS_GPU = 30_000_000
+AUTO_TOTAL_STEPS_GPU = 8_000_000  # ~100 s at 1,024 envs on an H100, compile included (README, benchmarks)
 AUTO_TOTAL_STEPS_CPU = 4_096
 AUTO_BATCH_CPU = 256
 NOISE_TYPES = ("gaussian", "ou")
@@ -74,8 +74,9 @@ class TrainConfig:
     num_envs: int = 8
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
-    """Training length in transitions (env steps x num_envs); 0 = auto: 30,000,000 on a GPU,
-    4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline, which also takes batch
+    """Training length in transitions (env steps x num_envs); it also sets the noise schedule's
+    length. 0 = auto: 8,000,000 on a GPU (at 1,024 envs on an H100 65.7% success in 106 s from a
+    cold start, where the earlier 30 M schedule had 23% at 8 M), 4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline, which also takes batch
     256 when --batch-size is left at its default)."""
     batch_size: int = 8192
     """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an

@@ -422,14 +422,18 @@ def test_train_chunk_assert_max_traces(trainer):
     assert int(jax.device_get(m["updates"])) == updates_after(3 * 80)
 
 
-def test_auto_length_on_a_cpu_is_a_smoke_run():
-    """total_steps=0 on a CPU-only machine: 4,096 transitions and, at the default batch, batch 256."""
-    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_TOTAL_STEPS_CPU, TrainConfig
+def test_auto_length_on_a_cpu_is_a_smoke_run_and_on_a_gpu_the_tuned_schedule(monkeypatch):
+    """total_steps=0 on a CPU-only machine: 4,096 transitions and, at the default batch, batch 256;
+    on a GPU 8 M transitions at the default batch (the schedule the README's 2-minute run used)."""
+    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_TOTAL_STEPS_CPU, AUTO_TOTAL_STEPS_GPU, TrainConfig
 
     auto = TrainConfig().resolved()
     assert (auto.total_steps, auto.batch_size) == (AUTO_TOTAL_STEPS_CPU, AUTO_BATCH_CPU) == (4096, 256)
     assert TrainConfig(batch_size=512).resolved().batch_size == 512
     assert TrainConfig(total_steps=800).resolved() == TrainConfig(total_steps=800)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    gpu = TrainConfig(num_envs=1024).resolved()
+    assert (gpu.total_steps, gpu.batch_size) == (AUTO_TOTAL_STEPS_GPU, 8192) == (8_000_000, 8192)
 
 
 def test_compile_concurrently_builds_each_program_from_its_shapes():
