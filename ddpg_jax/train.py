@@ -55,8 +55,9 @@ class TrainConfig:
     notes). --preset document: 0."""
     w_settle: float = 0.0
     """The task's settle term, reward -= w_settle * tcp_speed * exp(-dist / 5 cm) (the task's
-    ``w_settle``; 0 = off): speed costs near the goal, so the arm brakes into it instead of passing
-    through it or circling it, the failure of the GPU policies (README, training notes)."""
+    ``w_settle``; 0 = off): speed costs near the goal, aimed at the GPU policies circling it. It
+    lost on the CPU proxy (weights 1 and 4: the arm stopped short) and on the GPU (weight 1), so
+    it is off (README, training notes)."""
     w_action_change: float = 0.05
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
     0.05): larger values buy smoother actions (lower evaluation jitter) at some speed of learning."""
@@ -75,9 +76,10 @@ class TrainConfig:
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
     """Training length in transitions (env steps x num_envs); it also sets the noise schedule's
-    length. 0 = auto: 8,000,000 on a GPU (at 1,024 envs on an H100 65.7% success in 106 s from a
-    cold start, where the earlier 30 M schedule had 23% at 8 M), 4,096 on a CPU-only machine (a smoke-sized run of the whole pipeline, which also takes batch
-    256 when --batch-size is left at its default)."""
+    length. 0 = auto: 8,000,000 on a GPU (at 1,024 envs on an H100: 65.7% success in 106 s from a
+    cold start, where the earlier 30 M schedule had 23% at 8 M), 4,096 on a CPU-only machine (a
+    smoke-sized run of the whole pipeline, which also takes batch 256 when --batch-size is left at
+    its default)."""
     batch_size: int = 8192
     """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an
     H100: an update of either size costs about the same there)."""
