@@ -25,7 +25,9 @@ from ddpg_jax.envs import make_config, make_env, task
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
 
 PRESETS = ("default", "document")
-AUTO_TOTAL_STEPS_GPU = 8_000_000  # ~100 s at 1,024 envs on an H100, compile included (README, benchmarks)
+# The auto length on a GPU in env steps: 8 M transitions at 1,024 envs, ~100 s on an H100 with the compiles
+# (README, benchmarks); more envs bring more data to the same number of updates.
+AUTO_ENV_STEPS_GPU = 7_813
 AUTO_TOTAL_STEPS_CPU = 4_096
 AUTO_BATCH_CPU = 256
 NOISE_TYPES = ("gaussian", "ou")
@@ -76,10 +78,10 @@ class TrainConfig:
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
     """Training length in transitions (env steps x num_envs); it also sets the noise schedule's
-    length. 0 = auto: 8,000,000 on a GPU (at 1,024 envs on an H100: 65.7% success in 106 s from a
-    cold start, where the earlier 30 M schedule had 23% at 8 M), 4,096 on a CPU-only machine (a
-    smoke-sized run of the whole pipeline, which also takes batch 256 when --batch-size is left at
-    its default)."""
+    length. 0 = auto: on a GPU 7,813 env steps, 8 M transitions at 1,024 envs (there, on an H100,
+    65.7% success in 106 s from a cold start, where the earlier 30 M schedule had 23% at 8 M); on
+    a CPU-only machine 4,096 transitions (a smoke-sized run of the whole pipeline, which also takes
+    batch 256 when --batch-size is left at its default)."""
     batch_size: int = 8192
     """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an
     H100: an update of either size costs about the same there)."""
@@ -188,7 +190,7 @@ class TrainConfig:
         if self.total_steps != 0:
             return self
         if jax.default_backend() != "cpu":
-            return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_GPU)
+            return dataclasses.replace(self, total_steps=AUTO_ENV_STEPS_GPU * self.num_envs)
         # The CPU smoke run: the default batch of 8192 costs ~0.3 s an update on 2 cores.
         batch = min(self.batch_size, AUTO_BATCH_CPU) if self.batch_size == TrainConfig.batch_size else self.batch_size
         return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_CPU, batch_size=batch)

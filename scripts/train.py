@@ -5,8 +5,9 @@ transitions); --total-steps counts transitions; --updates-per-step is critic upd
 the logged update-to-data ratio (utd) is updates x batch size / transitions.
 
 The default on a CPU-only machine (8 envs, 4,096 transitions, batch 256) is a smoke run of the
-whole pipeline that ends in a few minutes; on a GPU (8 M transitions by default), scale with
---num-envs 1024 (or more) and --total-steps. --preset document reproduces the
+whole pipeline that ends in a few minutes. On a GPU the default length is 7,813 env steps (8 M
+transitions at --num-envs 1024, about 2 minutes on an H100); scale with --num-envs 1024 (or
+more) and --total-steps. --preset document reproduces the
 source document's hyper-parameter table. Ctrl-C saves a checkpoint and exits; --resume continues.
 
 Several devices: --devices all (or a count) splits the envs and the replay buffer over the

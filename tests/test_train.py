@@ -424,8 +424,9 @@ def test_train_chunk_assert_max_traces(trainer):
 
 def test_auto_length_on_a_cpu_is_a_smoke_run_and_on_a_gpu_the_tuned_schedule(monkeypatch):
     """total_steps=0 on a CPU-only machine: 4,096 transitions and, at the default batch, batch 256;
-    on a GPU 8 M transitions at the default batch (the schedule the README's 2-minute run used)."""
-    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_TOTAL_STEPS_CPU, AUTO_TOTAL_STEPS_GPU, TrainConfig
+    on a GPU 7,813 env steps at the default batch: 8 M transitions at 1,024 envs (the schedule of the
+    README's 2-minute run), a short run with a few envs, more data with more."""
+    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_ENV_STEPS_GPU, AUTO_TOTAL_STEPS_CPU, TrainConfig
 
     auto = TrainConfig().resolved()
     assert (auto.total_steps, auto.batch_size) == (AUTO_TOTAL_STEPS_CPU, AUTO_BATCH_CPU) == (4096, 256)
@@ -433,7 +434,10 @@ def test_auto_length_on_a_cpu_is_a_smoke_run_and_on_a_gpu_the_tuned_schedule(mon
     assert TrainConfig(total_steps=800).resolved() == TrainConfig(total_steps=800)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     gpu = TrainConfig(num_envs=1024).resolved()
-    assert (gpu.total_steps, gpu.batch_size) == (AUTO_TOTAL_STEPS_GPU, 8192) == (8_000_000, 8192)
+    assert (gpu.total_steps, gpu.batch_size, gpu.env_steps) == (8_000_512, 8192, AUTO_ENV_STEPS_GPU) == (8_000_512, 8192, 7_813)
+    assert gpu.num_chunks == 157  # as the README's run of --total-steps 8000000 (whole chunks of 50 env steps)
+    assert TrainConfig(num_envs=4096).resolved().total_steps == 4 * gpu.total_steps
+    assert TrainConfig(num_envs=8).resolved().total_steps == 8 * 7_813
 
 
 def test_compile_concurrently_builds_each_program_from_its_shapes():
