@@ -203,10 +203,7 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
     }
-    if config.w_precision:
-        terms["precision"] = precision_term(dist, config, xp)
-    if config.w_settle:
-        terms["settle"] = settle_term(dist, tcp_speed, config, xp)
+    terms.update(shaping_terms(dist, tcp_speed, config, xp))
     if config.w_orientation:
         terms["orientation"] = -config.w_orientation * o
     if config.w_joint_range:
@@ -227,6 +224,17 @@ def precision_term(dist, config: ReachConfig, xp):
 def settle_term(dist, tcp_speed, config: ReachConfig, xp):
     """The weighted settle term, -w_settle * tcp_speed * exp(-dist / settle_scale)."""
     return -config.w_settle * tcp_speed * xp.exp(-dist / config.settle_scale)
+
+
+def shaping_terms(dist, tcp_speed, config: ReachConfig, xp) -> dict[str, Any]:
+    """The optional goal-dependent terms that are switched on (precision, settle), in reward order:
+    one list for the reward (:func:`reward_terms`) and its relabelling (:func:`goal_terms`)."""
+    terms = {}
+    if config.w_precision:
+        terms["precision"] = precision_term(dist, config, xp)
+    if config.w_settle:
+        terms["settle"] = settle_term(dist, tcp_speed, config, xp)
+    return terms
 
 
 def relabel_unsupported(config: ReachConfig) -> str | None:
@@ -253,10 +261,8 @@ def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
     same step for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
     success = is_success(dist, xp.zeros_like(dist), tcp_speed, config, xp)  # position goals: no orientation test
     terms = distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32)
-    if config.w_precision:
-        terms = terms + precision_term(dist, config, xp)
-    if config.w_settle:
-        terms = terms + settle_term(dist, tcp_speed, config, xp)
+    for term in shaping_terms(dist, tcp_speed, config, xp).values():
+        terms = terms + term
     return terms, success
 
 
