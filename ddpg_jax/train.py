@@ -79,7 +79,7 @@ class TrainConfig:
     total_steps: int = 0
     """Training length in transitions (env steps x num_envs); it also sets the noise schedule's
     length. 0 = auto: on a GPU 7,813 env steps, 8 M transitions at 1,024 envs (there, on an H100,
-    65.7% success in 106 s from a cold start, where the earlier 30 M schedule had 23% at 8 M); on
+    65.7% success in 106 s from a cold start; the earlier 30 M and 50 M schedules had 14-23% at 8.2 M); on
     a CPU-only machine 4,096 transitions (a smoke-sized run of the whole pipeline, which also takes
     batch 256 when --batch-size is left at its default)."""
     batch_size: int = 8192
