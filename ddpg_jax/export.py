@@ -525,7 +525,7 @@ def export_params(
     text = metadata_json(meta)
     ts_bytes = torchscript_bytes(module, text)
     pt2_bytes = program_bytes(module, text)
-    diffs = [eager_diff]
+    diffs = {"eager torch module": eager_diff}
     with tempfile.TemporaryDirectory() as tmp:  # read both archives back before anything is written
         for name, data, loader in (("actor.pt", ts_bytes, load_torchscript), ("actor.pt2", pt2_bytes, load_program)):
             p = Path(tmp) / name
@@ -533,10 +533,12 @@ def export_params(
             loaded, loaded_meta = loader(p)
             if loaded_meta != meta:
                 raise ExportError(f"the metadata read back from the {p.suffix} archive differs from what was written (a torch bug?)")
-            diffs.append(float(np.max(np.abs(_torch_actions(loaded, obs) - reference))))
-    max_diff = max(diffs)
+            diffs[f"{name} read back"] = float(np.max(np.abs(_torch_actions(loaded, obs) - reference)))
+    max_diff = max(diffs.values())
     if not max_diff <= atol:
-        raise ExportError(f"the exported actor disagrees with the JAX policy by {max_diff:.3g} (> {atol:g}); nothing was written")
+        each = ", ".join(f"{k} {v:.3g}" for k, v in diffs.items())
+        raise ExportError(f"the exported actor disagrees with the JAX policy by {max_diff:.3g} (> {atol:g}; largest |difference| "
+                          f"over {obs.shape[0]} inputs: {each}); nothing was written")
     write_files({paths.torchscript: ts_bytes, paths.program: pt2_bytes, paths.sidecar: text.encode()})
     return ExportResult(paths, meta, max_diff)
 

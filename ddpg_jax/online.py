@@ -49,6 +49,7 @@ import numpy as np
 
 from ddpg_jax import utils
 from ddpg_jax.envs import task
+from ddpg_jax.returns import n_step_return
 
 ONLINE_FILE = "online.json"
 
@@ -200,7 +201,8 @@ class HostReplay:
     A stored transition *continues* the one before it when its observation is that one's next
     observation and that one was not terminal (goal changes and episode ends break the chain);
     :meth:`sample` sums rewards over up to ``n`` consecutive transitions of one chain, as the
-    training run's replay does (``ddpg_jax.replay.sample_n_step``), and never crosses the cursor.
+    training run's replay does (``ddpg_jax.returns.n_step_return``, shared with ``ddpg_jax.replay.sample_n_step``), and
+    never crosses the cursor.
     """
 
     def __init__(self, capacity: int, obs_size: int = task.OBS_SIZE, action_size: int = task.ACTION_SIZE):
@@ -231,16 +233,13 @@ class HostReplay:
         idx = (start[..., None] + offsets) % self.capacity  # (calls, batch, n)
         # Step j > 0 counts while every step up to it continues its predecessor and is stored.
         stored = ((start - oldest) % self.capacity)[..., None] + offsets < self.size
-        follows = np.where(offsets == 0, True, self.continues[idx] & stored)
-        alive = np.cumprod(follows, axis=-1).astype(np.float32)
-        m = alive.sum(-1).astype(np.int64)
-        last = np.take_along_axis(idx, (m - 1)[..., None], axis=-1)[..., 0]
-        terminated = self.terminated[last]
+        cut = ~(self.continues[idx[..., 1:]] & stored[..., 1:])
+        reward, last_col, terminated, discount = n_step_return(self.reward[idx], self.terminated[idx], cut, gamma, np)
+        last = np.take_along_axis(idx, last_col, axis=-1)[..., 0]
         return {
-            "obs": self.obs[start], "action": self.action[start],
-            "reward": np.sum(alive * gamma ** offsets.astype(np.float32) * self.reward[idx], axis=-1, dtype=np.float32),
+            "obs": self.obs[start], "action": self.action[start], "reward": reward,
             "next_obs": self.next_obs[last], "next_obs1": self.next_obs[start], "terminated": terminated,
-            "discount": (gamma ** m * (1.0 - terminated)).astype(np.float32),
+            "discount": discount,
         }
 
     def batch_spec(self, calls: int, batch: int) -> dict:

@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ddpg_jax.returns import n_step_return
+
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 OBS_KEYS = ("obs", "next_obs", "next_obs1")
 """A batch's observations: a shift of the state (a relabelled goal, a turned joint) moves all of them."""
@@ -142,14 +144,8 @@ def _window_starts(buf: ReplayBuffer, key, batch_size: int, n: int):
 def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_obs_shift=None):
     """The n-step batch of windows ``idx`` (batch, n) given each step's reward, terminal flag and
     episode-end flag; ``next_obs_shift`` is added to both observations (relabelled goals)."""
-    batch_size, n = idx.shape
-    # Step i counts while no earlier step of the window ended its episode.
-    alive = jnp.cumprod(jnp.concatenate([jnp.ones((batch_size, 1)), 1.0 - ended[:, :-1]], axis=1), axis=1)
-    powers = gamma ** jnp.arange(n, dtype=jnp.float32)
-    m = jnp.sum(alive, axis=1).astype(jnp.int32)  # rewards summed, in [1, n]
-    last_col = (m - 1)[:, None]
+    reward, last_col, last_terminated, discount = n_step_return(rewards, terminated, ended[:, :-1], gamma, jnp)
     last = jnp.take_along_axis(idx, last_col, axis=1)[:, 0]
-    last_terminated = jnp.take_along_axis(terminated, last_col, axis=1)[:, 0]
     observations = {
         "obs": buf.obs[start, env],
         "next_obs": buf.next_obs[last, env],
@@ -160,9 +156,9 @@ def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_
     return {
         **observations,
         "action": buf.action[start, env],
-        "reward": jnp.sum(alive * powers * rewards, axis=1),
+        "reward": reward,
         "terminated": last_terminated,
-        "discount": gamma ** m.astype(jnp.float32) * (1.0 - last_terminated),
+        "discount": discount,
     }
 
 
