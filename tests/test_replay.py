@@ -299,3 +299,20 @@ def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
     central = {**batch, "obs": batch["obs"].at[:, :6].multiply(0.25), "next_obs": batch["next_obs"].at[:, :6].multiply(0.25)}
     quarter = replay.shift_turns(central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max)
     np.testing.assert_array_equal(np.asarray(quarter["obs"]), np.asarray(central["obs"]))
+
+
+def test_n_step_return_is_the_same_in_numpy_and_jax():
+    """The shared n-step sum (device replay and the online learner's host replay): exact values, both namespaces."""
+    from ddpg_jax.returns import n_step_return
+
+    rewards = np.array([[1.0, 2.0, 4.0], [1.0, 2.0, 4.0], [1.0, 2.0, 4.0]], np.float32)
+    terminated = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    cut = np.array([[0, 0], [0, 1], [1, 0]], np.float32)  # row 1 ends after its terminal step 1, row 2 after step 0
+    gamma = 0.5
+    for xp in (np, jnp):
+        reward, last, last_term, discount = (np.asarray(v) for v in n_step_return(xp.asarray(rewards), xp.asarray(terminated), xp.asarray(cut), gamma, xp))
+        np.testing.assert_array_equal(reward, [1 + 1 + 1, 1 + 1, 1])
+        np.testing.assert_array_equal(last[:, 0], [2, 1, 0])
+        np.testing.assert_array_equal(last_term, [0, 1, 0])
+        np.testing.assert_array_equal(discount, [gamma**3, 0.0, gamma])
+        assert reward.dtype == discount.dtype == np.float32
