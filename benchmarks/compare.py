@@ -191,7 +191,7 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
         last = chunk == config.num_chunks or train_s >= budget_s
         if chunk % eval_every == 0 or last:
             t1 = time.perf_counter()
-            ev = summarize(jax.device_get(evaluate(state.learner.actor)))
+            ev = summarize(jax.device_get(evaluate(trainer.policy_actor(state))))
             eval_s += time.perf_counter() - t1
             point = {
                 "chunk": chunk, "transitions": chunk * per_chunk, "train_s": train_s, "wall_s": time.perf_counter() - t_start,
@@ -212,7 +212,7 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
     return {
         "config": dataclasses.asdict(config),
         "trainer": trainer,
-        "params": state.learner.actor,
+        "params": trainer.policy_actor(state),
         "stop_reason": stop,
         "chunks": chunk,
         "transitions": chunk * per_chunk,

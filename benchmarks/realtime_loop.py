@@ -82,7 +82,7 @@ def make_run(run_dir: Path, decimation: int) -> Path:
         "robot": load_robot(config.robot).to_table(),
     }
     run_dir.mkdir(parents=True)
-    actor = trainer.learner.plain_actor_params(state.learner.actor)
+    actor = trainer.learner.plain_actor_params(trainer.policy_actor(state))
     checkpoint.save(run_dir, 0, state, actor)
     (run_dir / "config.json").write_text(json.dumps(run_config, indent=2))
     result = export_lib.export_params(actor, run_dir / "actor.pt", run_config=run_config, step=0)

@@ -10,10 +10,9 @@ compilation cache). Stops at ``--target`` success or after ``--budget-s``. Saves
 wall-clock curve as JSON and PNG, with the start-up's phases (seconds from the clock's start to:
 imports done, programs built, the programs compiled (``--overlap``, the default), the initial
 state, the first chunk; and the first evaluation's own seconds, its compile included with
-``--no-overlap``). ``--actor-ema W`` also evaluates, at every point, an exponential moving
-average of the actor's weights over the chunks (the newest chunk's actor weighs W), a second
-curve from the same run, to see whether averaging steadies a policy whose success swings between
-evaluations.
+``--no-overlap``). The curve is the policy that leaves training (with ``--policy-ema``, the
+default, the averaged actor); where that is an average, every point also evaluates the actor
+itself (``actor`` in the JSON, a dashed line in the plot), to show what the averaging buys.
 """
 
 from __future__ import annotations
@@ -32,14 +31,12 @@ from benchmarks._common import config_fields  # noqa: E402
 
 
 def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float,
-                  overlap: bool = False, actor_ema: float = 0.0) -> dict:
+                  overlap: bool = False) -> dict:
     import jax
-    import jax.numpy as jnp
 
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.learner import soft_update
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
     def clock():
@@ -70,18 +67,15 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     phases["init_s"] = clock()
     curve, reached = [], None
     chunk = 0
-    ema, ema_step = None, jax.jit(lambda e, a: soft_update(e, a, actor_ema))
     while chunk < cfg.num_chunks and clock() < budget_s:
         state, m = train_chunk(state)
         chunk += 1
         if chunk == 1:
             jax.block_until_ready(m)
             phases["first_chunk_s"] = clock()
-        if actor_ema:  # new arrays, not views of the state the next chunk takes over (donates)
-            ema = jax.tree.map(jnp.copy, state.learner.actor) if ema is None else ema_step(ema, state.learner.actor)
         if chunk % eval_every == 0 or chunk == cfg.num_chunks:
             t_eval = clock()
-            ev = summarize(jax.device_get(evaluate(state.learner.actor)))
+            ev = summarize(jax.device_get(evaluate(trainer.policy_actor(state))))
             if "first_eval_s" not in phases:
                 phases["first_eval_s"] = clock() - t_eval  # the evaluator's compile (unless overlapped) and one run
             point = {
@@ -89,9 +83,9 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
                 "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
                 "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
             }
-            if ema is not None:
-                ev_ema = summarize(jax.device_get(evaluate(ema)))
-                point["ema"] = {k: ev_ema[k] for k in ("success_rate", "final_err", "avg_err", "jitter")}
+            if state.policy is not None:  # the averaged policy above; the actor itself too
+                ev_actor = summarize(jax.device_get(evaluate(state.learner.actor)))
+                point["actor"] = {k: ev_actor[k] for k in ("success_rate", "final_err", "avg_err", "jitter")}
             curve.append(point)
             print(json.dumps(point), flush=True)
             if ev["success_rate"] >= target and reached is None:
@@ -100,9 +94,9 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     print("PHASES", json.dumps(phases), flush=True)
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
-    if actor_ema:
-        out["actor_ema"] = actor_ema
-        out["best_ema_success"] = max((p["ema"]["success_rate"] for p in curve), default=0.0)
+    if cfg.policy_ema > 0:
+        out["policy_ema"] = cfg.policy_ema
+        out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
     return out
 
 
@@ -117,9 +111,9 @@ def plot(results: list[dict], path: Path) -> None:
         xs = [p["wall_s"] for p in r["curve"]]
         ys = [p["success_rate"] for p in r["curve"]]
         (line,) = ax.plot(xs, ys, marker="o", ms=3, label=r.get("label", json.dumps(r["config"]))[:60])
-        if r.get("actor_ema"):
-            ax.plot(xs, [p["ema"]["success_rate"] for p in r["curve"]], ls="--", color=line.get_color(), lw=1,
-                    label=f"  its actor EMA (newest chunk {r['actor_ema']:g})")
+        if r.get("policy_ema"):
+            ax.plot(xs, [p["actor"]["success_rate"] for p in r["curve"]], ls="--", color=line.get_color(), lw=1,
+                    label=f"  its actor itself (the solid line: its average, --policy-ema {r['policy_ema']:g})")
     ax.axhline(r["target"], color="gray", ls="--", lw=1)
     ax.set_xlabel("wall clock from process start [s]")
     ax.set_ylabel("evaluation success rate")
@@ -147,13 +141,8 @@ def main(argv=None) -> int:
                    help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently; "
                         "it saved about 13 s of a cold start on an H100, see the README); "
                         "--no-overlap compiles each at its first call")
-    p.add_argument("--actor-ema", type=float, default=0.0,
-                   help="also evaluate an exponential moving average of the actor over the chunks, the newest chunk's "
-                        "actor weighing this much (0 = off; e.g. 0.2, about the last 5 chunks)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
-    if not 0.0 <= args.actor_ema < 1.0:
-        p.error(f"--actor-ema={args.actor_ema!r} is not allowed: a weight in [0, 1) (0 = off)")
     from ddpg_jax import utils
 
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
@@ -165,8 +154,7 @@ def main(argv=None) -> int:
     for i, extra in enumerate(sweep):
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
         label = extra.pop("label", None) if isinstance(extra, dict) else None
-        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap,
-                            args.actor_ema)
+        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap)
         res["label"] = label or json.dumps(extra)
         res["clock_includes_process_start"] = i == 0
         results.append(res)

@@ -763,7 +763,7 @@ def diagnose_run(
     """End-of-training replay of a run into ``RUN_DIR/replay/`` (replacing an older replay there).
 
     For ``ddpg_jax.run.run`` after the final evaluation: ``params`` (the in-memory plain actor,
-    ``trainer.learner.plain_actor_params(state.learner.actor)``) skips reading the checkpoint back; the pairs are the run's
+    ``trainer.learner.plain_actor_params(trainer.policy_actor(state))``) skips reading the checkpoint back; the pairs are the run's
     ``eval_seed``'s. The report links the run's own ``plots/training_curves.png`` instead of
     drawing it again. Raises :class:`ReplayError` on a run directory that cannot be replayed.
     """

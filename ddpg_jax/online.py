@@ -342,7 +342,9 @@ class OnlineLearner:
         except checkpoint.CheckpointError as err:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
         self._train_state, self.step = state, int(step)
-        self.state = state.learner
+        # Fine-tuning starts from the policy the run deployed (and exported): its averaged actor
+        # where it kept one (--policy-ema), so version 0 is the exported actor.
+        self.state = state.learner if state.policy is None else state.learner.replace(actor=state.policy)
         self.start_updates = int(jax.device_get(self.state.updates))
         robot = robot_from_table(dict(self.run_config["robot"]))
         self.labeler = TransitionLabeler(self.env_config, robot.q_min, robot.q_max, float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum()),
@@ -522,6 +524,8 @@ class OnlineLearner:
         out = check_learn_out(self.out_dir)
         out.mkdir(parents=True, exist_ok=True)
         state = self._train_state.replace(learner=self.state)
+        if state.policy is not None:  # the fine-tuned run deploys the fine-tuned actor
+            state = state.replace(policy=self.state.actor)
         checkpoint.save(out, self.step, state, self.learner.plain_actor_params(state.learner.actor))
         stats = self.stats()
         meta = dict(self.run_config)

@@ -111,6 +111,7 @@ def state_specs(abstract_state: Any, num_envs: int) -> Any:
         "noise": env_axis(0),
         "noise_scale": env_axis(0),
         "buffer": buffer_spec,
+        "policy": lambda path, leaf: P(),  # the averaged actor (parameters: replicated)
     }
     specs = {}
     for field in dataclasses.fields(abstract_state):

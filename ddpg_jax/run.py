@@ -50,6 +50,7 @@ def config_from_json(data: dict) -> TrainConfig:
     values.setdefault("turn_augmentation", 0.0)  # ... and minibatches without turned joint angles
     values.setdefault("smoothness_penalty", 0.0)  # ... and an actor loss without the smoothness term
     values.setdefault("w_settle", 0.0)  # ... and a reward without the settle term
+    values.setdefault("policy_ema", 0.0)  # ... and the actor itself as the policy (no averaged copy in the state)
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])
@@ -239,7 +240,7 @@ def run(
 
     def actor_of(state):
         """The actor that leaves training: the plain document-layout params (input scale folded)."""
-        return trainer.learner.plain_actor_params(state.learner.actor)
+        return trainer.learner.plain_actor_params(trainer.policy_actor(state))
 
     out.mkdir(parents=True, exist_ok=True)
     evaluators = Evaluators(trainer)

@@ -22,7 +22,7 @@ from flax import struct
 
 from ddpg_jax import parallel, replay
 from ddpg_jax.envs import make_config, make_env, task
-from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState
+from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState, soft_update
 
 PRESETS = ("default", "document")
 # The auto length on a GPU in env steps: 8 M transitions at 1,024 envs, ~100 s on an H100 with the compiles
@@ -91,6 +91,13 @@ class TrainConfig:
     """Discount factor, in (0, 1)."""
     tau: float = 0.01
     """Soft target update rate, in (0, 1]."""
+    policy_ema: float = 0.005
+    """The policy that leaves training (evaluation, checkpoints' actor, export, load_policy) is an
+    exponential moving average of the actor, updated every env step with this weight on the newest
+    actor (a plain running mean over the first 1/policy_ema env steps of learning); exploration
+    still uses the actor itself. It evens out the swings of the last actor from one evaluation to
+    the next: on the CPU proxy an average over ~5 chunks ended 5 points higher on both seeds
+    (README, training notes). 0 = the actor itself. --preset document: 0."""
     actor_lr: float = 3e-4
     """Actor Adam learning rate."""
     critic_lr: float = 1e-3
@@ -272,6 +279,8 @@ class TrainConfig:
             bad("gamma", "a number in (0, 1)")
         if not 0.0 < self.tau <= 1.0:
             bad("tau", "a number in (0, 1]")
+        if not 0.0 <= self.policy_ema <= 1.0:
+            bad("policy_ema", "a number in [0, 1] (0 = deploy the actor itself, 1 = the same)")
         for field in ("actor_lr", "critic_lr", "reward_scale", "pos_error_gain"):
             if not getattr(self, field) > 0:
                 bad(field, "a positive number")
@@ -324,7 +333,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
             critic_layer_norm=False, n_step=1, critic_joint_features=False, pos_error_gain=1.0,
-            w_precision=0.0, w_settle=0.0, turn_augmentation=0.0,
+            w_precision=0.0, w_settle=0.0, turn_augmentation=0.0, policy_ema=0.0,
         )
     return dataclasses.replace(base, **overrides)
 
@@ -340,6 +349,7 @@ class TrainingState:
     noise_scale: jax.Array  # (num_envs,) per-env noise factors
     key: jax.Array  # uint32[2] PRNG key
     env_steps: jax.Array  # () int32 env steps taken
+    policy: Any = None  # the averaged actor (learner layout) with --policy-ema > 0; None = the actor itself
 
 
 CHUNK_METRICS = (
@@ -393,6 +403,8 @@ class Trainer:
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
         )
+        if cfg.policy_ema > 0:
+            state = state.replace(policy=jax.tree.map(jnp.copy, state.learner.actor))
         # Targets start equal to the online params; the jitted init returns every leaf in its own
         # buffer, as donating the state to train_chunk requires.
         return state
@@ -412,6 +424,20 @@ class Trainer:
         decay_steps = max(1.0, cfg.noise_decay_fraction * cfg.env_steps)
         frac = jnp.clip(env_steps.astype(jnp.float32) / decay_steps, 0.0, 1.0)
         return cfg.noise_start + (cfg.noise_end - cfg.noise_start) * frac
+
+    def policy_weight(self, env_steps):
+        """The newest actor's weight in the deployed policy after env step ``env_steps`` (1-based):
+        1 during the warm-up (the actor does not change), then ``max(policy_ema, 1 / k)`` at the
+        k-th env step of learning: a running mean of the actors until it reaches ``policy_ema``."""
+        cfg = self.config
+        first = -(-cfg.warmup_steps // cfg.num_envs)  # env steps of the warm-up
+        k = (env_steps - first).astype(jnp.float32)
+        return jnp.where(k >= 1, jnp.maximum(cfg.policy_ema, 1.0 / jnp.maximum(k, 1.0)), 1.0)
+
+    def policy_actor(self, ts: TrainingState):
+        """The actor params (learner layout) of the policy that leaves training: the average with
+        ``policy_ema > 0``, else the actor itself. ``learner.plain_actor_params`` makes them plain."""
+        return ts.learner.actor if ts.policy is None else ts.policy
 
     # ------------------------------------------------------------------ one env step
     def _env_step(self, ts: TrainingState, _):
@@ -446,6 +472,8 @@ class Trainer:
         learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.filled >= cfg.n_step)
         learner, lmetrics = jax.lax.cond(learn, self._updates, self._no_updates, ts.learner, buffer, k_update)
         ts = ts.replace(learner=learner)
+        if ts.policy is not None:
+            ts = ts.replace(policy=soft_update(ts.policy, learner.actor, self.policy_weight(ts.env_steps)))
 
         m = env_state.metrics
         episodes = jnp.sum(m["episode_done"])

@@ -171,7 +171,7 @@ def runs(out: Path) -> dict:
     _lap("4 devices, 2 chunks")
     state2 = first["state"]
     saved = to_numpy(state2)
-    plain = Trainer(config(1)).learner.plain_actor_params(saved.learner.actor)  # what the checkpoint holds as "actor"
+    plain = Trainer(config(1)).learner.plain_actor_params(saved.policy)  # what the checkpoint holds as "actor" (the averaged policy)
     np.savez(out / "four_actor.npz", *jax.tree.leaves(plain))
     res["four"] = {
         "rows": [{k: r[k] for k in ("chunk", "updates", "critic_loss", "actor_loss", "episodes", "reward")} for r in first["rows"]],

@@ -118,7 +118,7 @@ def test_run_saved_on_four_devices_resumes_on_one(checks, tmp_path):
     for kept, logged in zip(report["runs"]["four"]["rows"], rows[:2]):  # the 4-device rows are kept
         assert logged["updates"] == kept["updates"] and logged["critic_loss"] == pytest.approx(kept["critic_loss"])
     assert all(math.isfinite(r["critic_loss"]) for r in rows[2:])
-    moved = jax.tree.leaves(Trainer(TrainConfig(**SMALL)).learner.plain_actor_params(state.learner.actor))
+    moved = jax.tree.leaves(Trainer(TrainConfig(**SMALL)).learner.plain_actor_params(state.policy))
     assert not all(np.array_equal(a, b) for a, b in zip(moved, _saved_actor(out)))
     ev = json.loads((run_dir / "eval.json").read_text())
     assert ev["episodes"] == 8 and math.isfinite(ev["final_err"]) and ev["updates"] == updates_after(320)

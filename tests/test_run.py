@@ -168,7 +168,10 @@ def test_load_policy_matches_the_learner(runs):
     learner = Trainer(CONFIG).learner
     # The checkpoint holds the plain actor: the position-error gain folded into its first layer.
     assert learner.input_scale is not None
-    assert_trees_equal(to_numpy(params), to_numpy(learner.plain_actor_params(state.learner.actor)), "actor params")
+    assert_trees_equal(to_numpy(params), to_numpy(learner.plain_actor_params(state.policy)), "actor params")
+    # ... of the policy that left training: the actors' average (--policy-ema), not the last actor.
+    assert CONFIG.policy_ema > 0 and state.policy is not None
+    assert not np.array_equal(jax.tree.leaves(state.policy)[0], jax.tree.leaves(state.learner.actor)[0])
 
     policy = load_policy(runs.straight)
     obs_env = np.asarray(state.env.obs)
@@ -177,7 +180,7 @@ def test_load_policy_matches_the_learner(runs):
         action = np.asarray(policy(obs))
         assert action.shape == (obs.shape[0], 6)
         assert np.all(action >= -1.0) and np.all(action <= 1.0)
-        np.testing.assert_allclose(action, np.asarray(learner.policy(state.learner.actor, obs)), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(action, np.asarray(learner.policy(state.policy, obs)), rtol=1e-6, atol=1e-6)
 
 
 def test_evaluate_script_writes_eval_kinematic(runs, capsys):
@@ -486,7 +489,7 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
 def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
     from ddpg_jax.run import config_from_json
 
-    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle")
+    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle", "policy_ema")
     old = {k: v for k, v in dataclasses.asdict(CONFIG).items() if k not in added}
     assert config_from_json(old).pos_error_gain == 1.0
     assert config_from_json(old).env_config().w_precision == 0.0
@@ -495,7 +498,10 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert config_from_json(old).smoothness_penalty == 0.0  # ... and without the actor's smoothness term
     assert config_from_json({**old, "smoothness_penalty": 1.0}).learner_config().smoothness_penalty == 1.0
     assert config_from_json(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
+    assert config_from_json(old).policy_ema == 0.0  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
+    assert jax.eval_shape(Trainer(config_from_json(old))._init, jax.random.PRNGKey(0)).policy is None
     assert config_from_json({**old, "w_settle": 2.0}).env_config().w_settle == 2.0
+    assert config_from_json({**old, "policy_ema": 0.01}).policy_ema == 0.01
     new = config_from_json({**old, "pos_error_gain": 4.0, "w_precision": 1.0, "w_action_change": 0.5, "turn_augmentation": 0.5})
     assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
     assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5

@@ -49,6 +49,7 @@ BAD_CONFIGS = [
     ({"backend": "cpu"}, "backend", "mjx or kinematic"),
     ({"noise_type": "pink"}, "noise_type", "one of ['gaussian', 'ou']"),
     *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
+    *[({"policy_ema": v}, "policy_ema", "a number in [0, 1]") for v in (-0.1, 1.5)],
     *[({"gamma": v}, "gamma", "a number in (0, 1)") for v in (0.0, 1.0, -0.5, 1.2)],
     *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, 0.0, -1.0, 2.0001)],
     ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
@@ -334,6 +335,39 @@ def test_ou_noise_runs(ou_run, seed0):
     assert np.std(ou) > 1.4 * np.std(white), (np.std(ou), np.std(white))
     # The exploration differs from the Gaussian run with the same seed.
     assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(seed0[0][2].learner.actor)[0])
+
+
+# ---------------------------------------------------------------------------------------- the averaged policy
+def test_policy_weight_is_one_in_the_warm_up_then_a_running_mean_then_policy_ema(trainer):
+    assert trainer.config.policy_ema == 0.005 == TrainConfig.policy_ema  # the default, which SMALL keeps
+    w = lambda steps: float(trainer.policy_weight(jnp.int32(steps)))  # noqa: E731
+    first = 80 // 8  # warm-up env steps (SMALL: 80 transitions of 8 envs)
+    assert [w(s) for s in (1, first)] == [1.0, 1.0]  # the actor does not change in the warm-up
+    assert w(first + 1) == 1.0 and w(first + 2) == 0.5 and w(first + 4) == 0.25  # 1/k at the k-th env step of learning
+    assert w(first + 100) == pytest.approx(0.01) and w(first + 200) == pytest.approx(0.005)
+    assert w(first + 201) == pytest.approx(0.005) and w(first + 10_000) == pytest.approx(0.005)
+    assert Trainer(small(policy_ema=0.0)).config.policy_ema == 0.0
+    assert jax.eval_shape(Trainer(small(policy_ema=0.0))._init, jax.random.PRNGKey(0)).policy is None  # no copy kept
+    assert preset_config("document").policy_ema == 0.0
+
+
+def test_policy_is_the_running_mean_of_the_actors(trainer, seed0):
+    """After chunk 1 (80 env steps, 70 of learning) the policy is the mean of the 70 actors; three
+    more env steps make it the mean of 73: (70 p + a1 + a2 + a3) / 73."""
+    states, _ = seed0
+    assert_trees_equal(states[0].policy, states[0].learner.actor, "the initial policy is the initial actor")
+    step = jax.jit(trainer._env_step)
+    ts = jax.device_put(states[1])
+    p0 = to_numpy(ts.policy)
+    actors = []
+    for _ in range(3):
+        ts, _ = step(ts, None)
+        actors.append(to_numpy(ts.learner.actor))
+    assert int(ts.env_steps) == 83 and int(ts.learner.updates) == updates_after(83)
+    expected = jax.tree.map(lambda p, a1, a2, a3: (70.0 * p.astype(np.float64) + a1 + a2 + a3) / 73.0, p0, *actors)
+    for got, want in zip(jax.tree.leaves(to_numpy(ts.policy)), jax.tree.leaves(expected)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    assert not np.allclose(jax.tree.leaves(to_numpy(ts.policy))[0], jax.tree.leaves(actors[-1])[0], atol=1e-4)  # not the last actor
 
 
 # ---------------------------------------------------------------------------------------- learning
