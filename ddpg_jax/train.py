@@ -96,7 +96,7 @@ class TrainConfig:
     exponential moving average of the actor, updated every env step with this weight on the newest
     actor (a plain running mean over the first 1/policy_ema env steps of learning); exploration
     still uses the actor itself. It evens out the swings of the last actor from one evaluation to
-    the next: on the CPU proxy an average over ~5 chunks ended 5 points higher on both seeds
+    the next: on the CPU proxy the average ended at 67.6% success against the actor's 62.5%
     (README, training notes). 0 = the actor itself. --preset document: 0."""
     actor_lr: float = 3e-4
     """Actor Adam learning rate."""
