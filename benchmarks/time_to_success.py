@@ -11,8 +11,9 @@ wall-clock curve as JSON and PNG, with the start-up's phases (seconds from the c
 imports done, programs built, the programs compiled (``--overlap``, the default), the initial
 state, the first chunk; and the first evaluation's own seconds, its compile included with
 ``--no-overlap``). The curve is the policy that leaves training (with ``--policy-ema``, the
-default, the averaged actor); where that is an average, every point also evaluates the actor
-itself (``actor`` in the JSON, a dashed line in the plot), to show what the averaging buys.
+default, the averaged actor); ``--eval-actor`` also evaluates the actor itself at every point
+(``actor`` in the JSON, a dashed line in the plot), to show what the averaging buys; its
+evaluations run on the same clock, so leave it off for the time-to-success figure itself.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from benchmarks._common import config_fields  # noqa: E402
 
 
 def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float,
-                  overlap: bool = False) -> dict:
+                  overlap: bool = False, eval_actor: bool = False) -> dict:
     import jax
 
     from ddpg_jax import utils
@@ -83,7 +84,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
                 "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
                 "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
             }
-            if state.policy is not None:  # the averaged policy above; the actor itself too
+            if eval_actor and state.policy is not None:  # the averaged policy above; the actor itself too
                 ev_actor = summarize(jax.device_get(evaluate(state.learner.actor)))
                 point["actor"] = {k: ev_actor[k] for k in ("success_rate", "final_err", "avg_err", "jitter")}
             curve.append(point)
@@ -94,8 +95,9 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     print("PHASES", json.dumps(phases), flush=True)
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
-    if cfg.policy_ema > 0:
-        out["policy_ema"] = cfg.policy_ema
+    out["policy_ema"] = cfg.policy_ema
+    if eval_actor and cfg.policy_ema > 0:
+        out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
     return out
 
@@ -111,7 +113,7 @@ def plot(results: list[dict], path: Path) -> None:
         xs = [p["wall_s"] for p in r["curve"]]
         ys = [p["success_rate"] for p in r["curve"]]
         (line,) = ax.plot(xs, ys, marker="o", ms=3, label=r.get("label", json.dumps(r["config"]))[:60])
-        if r.get("policy_ema"):
+        if r.get("eval_actor"):
             ax.plot(xs, [p["actor"]["success_rate"] for p in r["curve"]], ls="--", color=line.get_color(), lw=1,
                     label=f"  its actor itself (the solid line: its average, --policy-ema {r['policy_ema']:g})")
     ax.axhline(r["target"], color="gray", ls="--", lw=1)
@@ -141,6 +143,9 @@ def main(argv=None) -> int:
                    help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently; "
                         "it saved about 13 s of a cold start on an H100, see the README); "
                         "--no-overlap compiles each at its first call")
+    p.add_argument("--eval-actor", action="store_true",
+                   help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations "
+                        "count on the clock)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     from ddpg_jax import utils
@@ -154,7 +159,8 @@ def main(argv=None) -> int:
     for i, extra in enumerate(sweep):
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
         label = extra.pop("label", None) if isinstance(extra, dict) else None
-        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap)
+        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap,
+                            args.eval_actor)
         res["label"] = label or json.dumps(extra)
         res["clock_includes_process_start"] = i == 0
         results.append(res)
