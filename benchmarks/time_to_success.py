@@ -48,6 +48,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     cfg = preset_config(fields.pop("preset", "default"), **fields)
     trainer = Trainer(cfg)
     cfg = trainer.config  # resolved: total_steps 0 = the machine's default length
+    eval_actor = eval_actor and cfg.policy_ema > 0  # only an averaged policy has an actor of its own to compare
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
     evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)
     train_chunk = trainer.train_chunk
@@ -84,7 +85,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
                 "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
                 "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
             }
-            if eval_actor and state.policy is not None:  # the averaged policy above; the actor itself too
+            if eval_actor:  # the averaged policy above; the actor itself too
                 ev_actor = summarize(jax.device_get(evaluate(state.learner.actor)))
                 point["actor"] = {k: ev_actor[k] for k in ("success_rate", "final_err", "avg_err", "jitter")}
             curve.append(point)
@@ -96,7 +97,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
     out["policy_ema"] = cfg.policy_ema
-    if eval_actor and cfg.policy_ema > 0:
+    if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
     return out

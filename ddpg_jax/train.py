@@ -207,6 +207,11 @@ class TrainConfig:
         return max(1, math.ceil(self.total_steps / self.num_envs))
 
     @property
+    def warmup_env_steps(self) -> int:
+        """Env steps of uniform random actions: those before ``warmup_steps`` transitions are taken."""
+        return -(-self.warmup_steps // self.num_envs)
+
+    @property
     def num_chunks(self) -> int:
         return max(1, math.ceil(self.env_steps / self.chunk_steps))
 
@@ -429,10 +434,8 @@ class Trainer:
         """The newest actor's weight in the deployed policy after env step ``env_steps`` (1-based):
         1 during the warm-up (the actor does not change), then ``max(policy_ema, 1 / k)`` at the
         k-th env step of learning: a running mean of the actors until it reaches ``policy_ema``."""
-        cfg = self.config
-        first = -(-cfg.warmup_steps // cfg.num_envs)  # env steps of the warm-up
-        k = (env_steps - first).astype(jnp.float32)
-        return jnp.where(k >= 1, jnp.maximum(cfg.policy_ema, 1.0 / jnp.maximum(k, 1.0)), 1.0)
+        k = (env_steps - self.config.warmup_env_steps).astype(jnp.float32)
+        return jnp.where(k >= 1, jnp.maximum(self.config.policy_ema, 1.0 / jnp.maximum(k, 1.0)), 1.0)
 
     def policy_actor(self, ts: TrainingState):
         """The actor params (learner layout) of the policy that leaves training: the average with
@@ -453,7 +456,7 @@ class Trainer:
         else:
             noise = std * eps
         action = self.learner.policy(ts.learner.actor, obs) + noise * ts.noise_scale[:, None]
-        warm = ts.env_steps * cfg.num_envs < cfg.warmup_steps
+        warm = ts.env_steps < cfg.warmup_env_steps
         random_action = jax.random.uniform(k_warm, action.shape, jnp.float32, -1.0, 1.0)
         action = jnp.clip(jnp.where(warm, random_action, action), -1.0, 1.0)
 

@@ -343,11 +343,7 @@ def moving_goal_phase(t, phase_rate, xp):
 
 def metric_names(config: ReachConfig) -> list[str]:
     """Names of the per-step metrics every backend reports (reward terms first)."""
-    terms = ["distance", "action_change", "success", "timeout"]
-    if config.w_precision:
-        terms.append("precision")
-    if config.w_settle:
-        terms.append("settle")
+    terms = ["distance", "action_change", "success", "timeout", *shaping_terms(0.0, 0.0, config, math)]
     if config.w_orientation:
         terms.append("orientation")
     if config.w_joint_range:
