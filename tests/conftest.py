@@ -7,6 +7,12 @@ and JAX's persistent compilation cache (``DDPG_JAX_CACHE_DIR``, default ``~/.cac
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# LLVM at optimisation level 1 instead of XLA's default 3: the MJX programs compile about a third
+# faster on a CPU, and at 8 envs the tests spend far more time compiling than running. The level
+# changes no arithmetic (no fast-math); subprocesses the tests start inherit it, and the
+# persistent cache keys on XLA_FLAGS, so these programs never mix with a user's.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
 
 import pytest  # noqa: E402
 

@@ -50,7 +50,9 @@ def test_four_device_update_equals_the_one_device_update(checks):
     """The same global batch: 4 devices with a quarter each, gradients pmean-ed, against 1 device."""
     for algo, r in checks[0]["update"].items():
         # every leaf: parameters and targets, Adam's first moments (the averaged gradient) and second
-        assert max(r["params_rel_err"], r["mu_rel_err"], r["nu_rel_err"]) == r["state_rel_err"] < 1e-6, (algo, r)
+        # (its square, so twice the gradient's relative error: 1.0e-6 once with mu at 5.4e-7)
+        assert max(r["params_rel_err"], r["mu_rel_err"], r["nu_rel_err"]) == r["state_rel_err"], (algo, r)
+        assert r["params_rel_err"] < 1e-6 and r["mu_rel_err"] < 1e-6 and r["nu_rel_err"] < 2e-6, (algo, r)
         assert r["metrics_err"] < 1e-6, (algo, r)
         assert r["moved_rel"] > 1e-3, (algo, r)  # the update moved the parameters far beyond the tolerance
         assert r["replicas_identical"] and r["updates"] == 1, (algo, r)
