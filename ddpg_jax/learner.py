@@ -4,6 +4,10 @@ DDPG: y = r + gamma (1 - terminated) Q'(s', mu'(s')); critic loss mean (Q(s, a) 
 actor loss -mean Q(s, mu(s)); soft target update after every update.
 TD3: target policy smoothing (clipped Gaussian noise on mu'(s')), clipped double Q
 (min of two target critics), the actor and targets updated every ``policy_delay`` critic updates.
+Distributional critic (``critic_atoms`` N > 0, C51, Bellemare et al. 2017): each critic gives a
+categorical distribution over N returns evenly spaced on [v_min, v_max]; Q is its mean; the target
+is the target critic's distribution at (s', mu'(s')) (TD3: the critic with the smaller mean)
+moved to r + discount z and projected back onto the atoms; the critic loss is the cross-entropy.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -36,6 +41,9 @@ class LearnerConfig:
     target_noise_clip: float = 0.5
     preactivation_penalty: float = 0.0  # weight of mean(relu(|pre-tanh| - 2)^2) in the actor loss
     smoothness_penalty: float = 0.0  # weight of mean |mu(s) - mu(s1)|^2 over consecutive states s, s1 in the actor loss
+    critic_atoms: int = 0  # 0 = a scalar Q; N > 0 = a distributional critic over N atoms on [v_min, v_max]
+    v_min: float = -500.0
+    v_max: float = 100.0
 
 
 @struct.dataclass
@@ -76,7 +84,13 @@ class Learner:
         self.critic = Critic(
             hidden=tuple(critic_hidden or hidden), num_critics=2 if config.algo == "td3" else 1,
             layer_norm=critic_layer_norm, joint_angles=critic_joint_angles, input_scale=self.input_scale,
+            num_atoms=config.critic_atoms,
         )
+        if config.critic_atoms and not (config.critic_atoms >= 2 and config.v_min < config.v_max):
+            raise ValueError(f"critic_atoms={config.critic_atoms}, v_min={config.v_min}, v_max={config.v_max}; "
+                             "allowed: critic_atoms 0 or >= 2, and v_min < v_max")
+        self.support = (np.linspace(config.v_min, config.v_max, config.critic_atoms, dtype=np.float32)
+                        if config.critic_atoms else None)  # fmt: skip
         self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
 
@@ -111,25 +125,37 @@ class Learner:
         return self.plain_actor.apply({"params": plain_params}, obs)
 
     def q_values(self, critic_params, obs, action):
-        """(num_critics, batch) Q-values."""
-        return self.critic.apply({"params": critic_params}, obs, action)
+        """(num_critics, batch) Q-values (a distributional critic's means)."""
+        out = self.critic.apply({"params": critic_params}, obs, action)
+        return out if self.support is None else jax.nn.softmax(out, axis=-1) @ self.support
 
     def td_target(self, state: LearnerState, batch, key):
-        """Bootstrap target y, shape (batch,)."""
+        """Bootstrap target: y, shape (batch,); with ``critic_atoms`` the projected target
+        distribution, shape (batch, atoms) (its mean is y)."""
         cfg = self.config
         next_action = self.policy(state.target_actor, batch["next_obs"])
         if cfg.algo == "td3":
             noise = jnp.clip(cfg.target_noise * jax.random.normal(key, next_action.shape), -cfg.target_noise_clip, cfg.target_noise_clip)
             next_action = jnp.clip(next_action + noise, -1.0, 1.0)
-        next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action), axis=0)
         # n-step batches carry their own discount gamma^m (1 - terminated); 1-step ones do not.
         discount = batch["discount"] if "discount" in batch else cfg.gamma * (1.0 - batch["terminated"])
-        return batch["reward"] + discount * next_q
+        if self.support is None:
+            next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action), axis=0)
+            return batch["reward"] + discount * next_q
+        probs = jax.nn.softmax(self.critic.apply({"params": state.target_critic}, batch["next_obs"], next_action), axis=-1)
+        pick = jnp.argmin(probs @ self.support, axis=0)  # (batch,) the critic with the smaller mean
+        next_probs = jnp.take_along_axis(probs, pick[None, :, None], axis=0)[0]
+        return project_distribution(next_probs, batch["reward"], discount, self.support)
 
     def critic_loss(self, critic_params, target, batch):
-        q = self.q_values(critic_params, batch["obs"], batch["action"])
-        loss = jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0))
-        return loss, q[0]
+        """Squared TD error summed over the critics (cross-entropy to the target distribution with
+        ``critic_atoms``), mean over the batch; and critic 0's Q-values."""
+        out = self.critic.apply({"params": critic_params}, batch["obs"], batch["action"])
+        if self.support is None:
+            return jnp.mean(jnp.sum((out - target[None]) ** 2, axis=0)), out[0]
+        log_probs = jax.nn.log_softmax(out, axis=-1)
+        loss = -jnp.mean(jnp.sum(target[None] * log_probs, axis=(0, 2)))
+        return loss, jnp.exp(log_probs[0]) @ self.support
 
     def actor_loss(self, actor_params, critic_params, obs, next_obs1=None):
         """-mean Q(s, mu(s)), plus the optional penalties: pre-activations beyond |2|, and with
@@ -183,8 +209,23 @@ class Learner:
         else:
             actor, actor_opt, a_loss, t_actor, t_critic = jax.lax.cond(updates % cfg.policy_delay == 0, actor_step, skip, None)
         new = LearnerState(actor, critic, t_actor, t_critic, actor_opt, critic_opt, updates)
-        metrics = {"critic_loss": c_loss, "actor_loss": jnp.asarray(a_loss, jnp.float32), "q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+        target_q = target if self.support is None else target @ self.support
+        metrics = {"critic_loss": c_loss, "actor_loss": jnp.asarray(a_loss, jnp.float32), "q_mean": jnp.mean(q), "target_mean": jnp.mean(target_q)}
         return new, mean(metrics)
+
+
+def project_distribution(probs, reward, discount, support):
+    """C51's projection: the distribution putting ``probs[b, j]`` on ``reward[b] + discount[b] *
+    support[j]`` (clipped to the support's ends), moved onto the evenly spaced ``support`` by
+    linear interpolation between the two nearest atoms. (batch, N) -> (batch, N); each row keeps
+    its sum and, inside the support, its mean. Written as the interpolation's hat function (no
+    scatter), so it is deterministic on every device."""
+    v_min, v_max = support[0], support[-1]
+    delta = (v_max - v_min) / (support.shape[0] - 1)
+    moved = jnp.clip(reward[:, None] + discount[:, None] * support[None], v_min, v_max)  # (batch, N)
+    position = (moved - v_min) / delta  # fractional atom index of each moved return
+    weight = jax.nn.relu(1.0 - jnp.abs(position[:, None, :] - jnp.arange(support.shape[0])[None, :, None]))  # (batch, N_to, N_from)
+    return jnp.sum(weight * probs[:, None, :], axis=-1)
 
 
 def soft_update(target, online, tau: float):

@@ -3,8 +3,9 @@
 Actor: Linear(obs, 256)-ReLU-Linear(256, 256)-ReLU-Linear(256, 6)-Tanh, times ``max_action``.
 Critic: concat(obs, action) -> 256 -> 256 -> 1 with ReLU; ``num_critics`` independent copies
 (2 for TD3's clipped double Q) evaluated in one vmapped call; optionally LayerNorm before each
-ReLU and sin/cos features of the joint angles next to the observation (the critic only: it is
-never exported, while the exported actor keeps the document's layout).
+ReLU, sin/cos features of the joint angles next to the observation, and N logits of a
+distributional (C51) head instead of the one output (the critic only: it is never exported,
+while the exported actor keeps the document's layout).
 
 Parameter layout (the export reads it): actor params ``{"Dense_0": {"kernel": (in, out),
 "bias": (out,)}, "Dense_1": ..., "Dense_<depth>": ...}``; ``max_action`` is a constructor
@@ -88,6 +89,9 @@ class Critic(nn.Module):
     its angle; the UR5e's +-360 deg ranges cover every period twice). None: the obs as it is."""
     input_scale: tuple[float, ...] | None = None
     """Per-feature factors applied to the observation (not to the joint features; None: none)."""
+    num_atoms: int = 0
+    """0: one Q-value per critic, output (num_critics, ...). N > 0: a distributional critic (C51),
+    the logits of N atoms of the return's distribution, output (num_critics, ..., N)."""
 
     @nn.compact
     def __call__(self, obs, action):
@@ -105,12 +109,13 @@ class Critic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return q_net(hidden=tuple(self.hidden), layer_norm=self.layer_norm)(obs, action)
+        return q_net(hidden=tuple(self.hidden), layer_norm=self.layer_norm, num_atoms=self.num_atoms)(obs, action)
 
 
 class _QNetwork(nn.Module):
     hidden: Sequence[int]
     layer_norm: bool = False
+    num_atoms: int = 0
 
     @nn.compact
     def __call__(self, obs, action):
@@ -121,4 +126,6 @@ class _QNetwork(nn.Module):
                 x = nn.LayerNorm()(x)
             x = nn.relu(x)
         init = _centered(_final_init(FINAL_INIT_SCALE), FINAL_INIT_SCALE)
+        if self.num_atoms:  # near-zero logits: a near-uniform first distribution
+            return nn.Dense(self.num_atoms, kernel_init=init, bias_init=init)(x)
         return nn.Dense(1, kernel_init=init, bias_init=init)(x)[..., 0]

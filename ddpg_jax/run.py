@@ -51,6 +51,7 @@ def config_from_json(data: dict) -> TrainConfig:
     values.setdefault("smoothness_penalty", 0.0)  # ... and an actor loss without the smoothness term
     values.setdefault("w_settle", 0.0)  # ... and a reward without the settle term
     values.setdefault("policy_ema", 0.0)  # ... and the actor itself as the policy (no averaged copy in the state)
+    values.setdefault("critic_atoms", 0)  # ... and a scalar critic
     for name in ("hidden", "critic_hidden"):
         if name in values:
             values[name] = tuple(values[name])

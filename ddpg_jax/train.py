@@ -129,6 +129,16 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = ()
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
+    critic_atoms: int = 0
+    """0: each critic outputs Q. N >= 2: a distributional critic (C51): the logits of the return's
+    distribution over N atoms evenly spaced on [--critic-v-min, --critic-v-max], trained by
+    cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before)."""
+    critic_v_min: float = -500.0
+    """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
+    default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so
+    about 15 / (1 - gamma) = -500 at gamma 0.97; returns beyond the atoms are clipped to them."""
+    critic_v_max: float = 100.0
+    """Highest atom of --critic-atoms: the default task's success bonus (100) is its largest return."""
     pos_error_gain: float = 4.0
     """Both networks see the observation's TCP position error (metres) times this: a few
     centimetres weigh this much more in their first layer, and Adam moves those input weights this
@@ -229,6 +239,7 @@ class TrainConfig:
             max_grad_norm=self.max_grad_norm, policy_delay=self.policy_delay,
             target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
             preactivation_penalty=self.preactivation_penalty, smoothness_penalty=self.smoothness_penalty,
+            critic_atoms=self.critic_atoms, v_min=self.critic_v_min, v_max=self.critic_v_max,
         )
 
     def validate(self) -> "TrainConfig":
@@ -293,6 +304,10 @@ class TrainConfig:
             bad("max_grad_norm", "a number >= 0 (0 = no clipping)")
         if not self.smoothness_penalty >= 0:
             bad("smoothness_penalty", "a number >= 0 (0 = off)")
+        if self.critic_atoms != 0 and not (isinstance(self.critic_atoms, int) and self.critic_atoms >= 2):
+            bad("critic_atoms", "0 (a scalar critic) or an integer >= 2")
+        if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
+            bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")
         ups = self.updates_per_step
         if not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6):
             bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25")

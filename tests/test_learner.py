@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.learner import Learner, LearnerConfig, soft_update
+from ddpg_jax.learner import Learner, LearnerConfig, project_distribution, soft_update
 
 OBS, ACT = 4, 2
 
@@ -89,6 +89,92 @@ def test_n_step_batches_bring_their_own_discount():
     np.testing.assert_allclose(y, batch["reward"] + discount * q_next, rtol=1e-6, atol=1e-6)
 
 
+def test_projection_onto_the_atoms_by_hand():
+    support = jnp.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    delta = jnp.eye(5)
+    probs = jnp.stack([delta[2], delta[2], delta[3], delta[1], 0.5 * (delta[0] + delta[4])])
+    reward = jnp.array([0.5, 10.0, 1.25, -3.0, 1.0])
+    discount = jnp.array([1.0, 0.9, 0.0, 0.5, 0.5])
+    m = np.asarray(project_distribution(probs, reward, discount, support))
+    np.testing.assert_allclose(m[0], [0, 0, 0.5, 0.5, 0], atol=1e-6)  # 2 + 0.5 lies halfway between atoms 2 and 3
+    np.testing.assert_allclose(m[1], [0, 0, 0, 0, 1], atol=1e-6)  # 11.8: clipped to the top atom
+    np.testing.assert_allclose(m[2], [0, 0.75, 0.25, 0, 0], atol=1e-6)  # terminal: the reward 1.25 alone
+    np.testing.assert_allclose(m[3], [1, 0, 0, 0, 0], atol=1e-6)  # -3 + 0.5: clipped to the bottom atom
+    np.testing.assert_allclose(m[4], [0, 0.5, 0, 0.5, 0], atol=1e-6)  # 1 + 0.5 {0, 4} = {1, 3}, half each
+    # Random rows keep their mass, and their mean wherever the moved returns stay inside the support.
+    sup = jnp.linspace(-10.0, 10.0, 51)
+    p = jax.nn.softmax(3 * jax.random.normal(jax.random.PRNGKey(0), (32, 51)), -1)
+    r, d = jax.random.uniform(jax.random.PRNGKey(1), (32,), minval=-1, maxval=1), jnp.linspace(0.0, 0.85, 32)
+    m = project_distribution(p, r, d, sup)
+    np.testing.assert_allclose(m.sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(m @ sup, r + d * (p @ sup), atol=1e-4)
+
+
+def _scatter_projection(probs, reward, discount, support):
+    """The textbook C51 projection (floor/ceil indices, scatter-add), in float64."""
+    probs, support = np.asarray(probs, np.float64), np.asarray(support, np.float64)
+    n, delta = len(support), support[1] - support[0]
+    out = np.zeros_like(probs)
+    for b in range(probs.shape[0]):
+        tz = np.clip(float(reward[b]) + float(discount[b]) * support, support[0], support[-1])
+        pos = (tz - support[0]) / delta
+        lo = np.floor(pos).astype(int)
+        hi = np.minimum(lo + 1, n - 1)
+        np.add.at(out[b], lo, probs[b] * (1 - (pos - lo)))
+        np.add.at(out[b], hi, probs[b] * (pos - lo))
+    return out
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3"])
+def test_distributional_target_and_loss_exact(algo):
+    """--critic-atoms: the target is the target critic's distribution at (s', mu'(s')) (TD3: the critic
+    with the smaller mean, per sample) projected from r + discount z; the loss is the cross-entropy."""
+    atoms = 21
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.9, critic_atoms=atoms, v_min=-4.0, v_max=4.0,
+                                    target_noise=0.2, target_noise_clip=0.3), OBS, ACT, hidden=(16, 16))  # fmt: skip
+    state = learner.init(jax.random.PRNGKey(0))
+    state = state.replace(  # targets unlike the online nets, and logits far from uniform
+        target_actor=jax.tree.map(lambda x: x * 0.5, state.actor),
+        target_critic=jax.tree.map(lambda x: x * 300.0 if x.ndim > 1 and x.shape[-1] == atoms else x * 1.5, state.critic),
+    )
+    batch = _batch(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+    target = learner.td_target(state, batch, key)
+    assert target.shape == (64, atoms)
+
+    support = np.linspace(-4.0, 4.0, atoms)
+    next_a = learner.actor.apply({"params": state.target_actor}, batch["next_obs"])
+    if algo == "td3":
+        eps = jnp.clip(0.2 * jax.random.normal(key, next_a.shape), -0.3, 0.3)
+        next_a = jnp.clip(next_a + eps, -1, 1)
+    logits = np.asarray(learner.critic.apply({"params": state.target_critic}, batch["next_obs"], next_a), np.float64)
+    assert logits.shape == ((2 if algo == "td3" else 1), 64, atoms)
+    probs = np.exp(logits - logits.max(-1, keepdims=True))
+    probs /= probs.sum(-1, keepdims=True)
+    means = probs @ support
+    if algo == "td3":
+        assert np.any(means[0] < means[1]) and np.any(means[1] < means[0])  # the pick matters
+    picked = probs[np.argmin(means, axis=0), np.arange(64)]
+    discount = 0.9 * (1 - np.asarray(batch["terminated"]))
+    np.testing.assert_allclose(target, _scatter_projection(picked, batch["reward"], discount, support), atol=2e-6)
+    # The reported Q is the distribution's mean, for each critic.
+    np.testing.assert_allclose(learner.q_values(state.target_critic, batch["next_obs"], next_a), means, rtol=1e-5, atol=1e-5)
+
+    loss, q = learner.critic_loss(state.critic, target, batch)
+    out = np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], batch["action"]), np.float64)
+    log_p = out - out.max(-1, keepdims=True)
+    log_p -= np.log(np.exp(log_p).sum(-1, keepdims=True))
+    np.testing.assert_allclose(loss, -np.mean(np.sum(np.asarray(target)[None] * log_p, axis=(0, 2))), rtol=1e-5)
+    np.testing.assert_allclose(q, np.exp(log_p[0]) @ support, rtol=1e-5, atol=1e-5)
+
+
+def test_distributional_config_is_checked():
+    with pytest.raises(ValueError, match="critic_atoms=1"):
+        Learner(LearnerConfig(critic_atoms=1), OBS, ACT)
+    with pytest.raises(ValueError, match="v_min < v_max"):
+        Learner(LearnerConfig(critic_atoms=11, v_min=1.0, v_max=1.0), OBS, ACT)
+
+
 def test_soft_update():
     target = {"w": jnp.ones(3)}
     online = {"w": jnp.full(3, 3.0)}
@@ -111,11 +197,13 @@ def _train(learner, batch_fn, steps, seed=0):
     return state, losses
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "td3"])
-def test_probe_two_step_chain_value(algo):
-    """s0 -(r=0)-> s1 -(r=1, terminal)->: Q(s1, .) = 1 and Q(s0, .) = gamma, whatever the action."""
+@pytest.mark.parametrize("algo, atoms", [("ddpg", 0), ("td3", 0), ("ddpg", 41), ("td3", 41)])
+def test_probe_two_step_chain_value(algo, atoms):
+    """s0 -(r=0)-> s1 -(r=1, terminal)->: Q(s1, .) = 1 and Q(s0, .) = gamma, whatever the action
+    (``atoms``: a distributional critic on [-2, 2], whose mean must come out the same)."""
     gamma = 0.8
-    learner = Learner(LearnerConfig(algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3), OBS, ACT, hidden=(32, 32))
+    config = LearnerConfig(algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3, critic_atoms=atoms, v_min=-2.0, v_max=2.0)
+    learner = Learner(config, OBS, ACT, hidden=(32, 32))
     s0, s1 = jnp.eye(OBS)[0], jnp.eye(OBS)[1]
 
     def batch_fn(key):

@@ -489,7 +489,8 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
 def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
     from ddpg_jax.run import config_from_json
 
-    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle", "policy_ema")
+    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle", "policy_ema",
+             "critic_atoms")
     old = {k: v for k, v in dataclasses.asdict(CONFIG).items() if k not in added}
     assert config_from_json(old).pos_error_gain == 1.0
     assert config_from_json(old).env_config().w_precision == 0.0
@@ -502,6 +503,7 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert jax.eval_shape(Trainer(config_from_json(old))._init, jax.random.PRNGKey(0)).policy is None
     assert config_from_json({**old, "w_settle": 2.0}).env_config().w_settle == 2.0
     assert config_from_json({**old, "policy_ema": 0.01}).policy_ema == 0.01
+    assert config_from_json(old).learner_config().critic_atoms == 0  # ... and its scalar critic
     new = config_from_json({**old, "pos_error_gain": 4.0, "w_precision": 1.0, "w_action_change": 0.5, "turn_augmentation": 0.5})
     assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
     assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5

@@ -61,6 +61,9 @@ BAD_CONFIGS = [
     ({"reward_scale": -1.0}, "reward_scale", "a positive number"),
     ({"max_grad_norm": -1.0}, "max_grad_norm", "a number >= 0"),
     ({"smoothness_penalty": -1.0}, "smoothness_penalty", "a number >= 0"),
+    *[({"critic_atoms": v}, "critic_atoms", "0 (a scalar critic) or an integer >= 2") for v in (1, -5)],
+    ({"critic_v_min": 100.0}, "critic_v_min", "a finite number below --critic-v-max=100.0"),
+    ({"critic_v_max": float("nan")}, "critic_v_min", "a finite number below --critic-v-max=nan"),
     ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
     ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
     ({"w_settle": -1.0}, "w_settle", "a number >= 0 (0 = off)"),
@@ -283,17 +286,20 @@ def ou_run():
     sees sin/cos of the joint angles, and minibatches turned a whole turn (one program covers the
     options that change the update)."""
     t = Trainer(small(noise_type="ou", hindsight_fraction=0.5, critic_joint_features=True, critic_hidden=(48, 40),
-                      turn_augmentation=0.5))
+                      turn_augmentation=0.5, critic_atoms=51))
     return t, _chunks(t, 0)
 
 
 def test_hindsight_and_critic_options_run(ou_run):
     t, (states, metrics) = ou_run
     critic = states[2].learner.critic
-    # obs (24) + sin, cos of 6 joint angles (12) + action (6) -> 48 -> 40 -> 1; the actor keeps --hidden.
+    # obs (24) + sin, cos of 6 joint angles (12) + action (6) -> 48 -> 40 -> 51 atoms; the actor keeps --hidden.
     chex.assert_shape(critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"], (1, 42, 48))
+    chex.assert_shape(critic["Vmap_QNetwork_0"]["Dense_2"]["kernel"], (1, 40, 51))
     assert [x.shape for x in jax.tree.leaves(states[2].learner.actor) if x.ndim == 2] == [(24, 32), (32, 32), (32, 6)]
     assert all(np.isfinite(m["critic_loss"]) and np.isfinite(m["actor_loss"]) for m in metrics)
+    # The distributional critic's Q (its mean) stays inside its atoms' range [-500, 100].
+    assert all(-500 <= m["q_mean"] < 100 for m in metrics)
     # Hindsight goals are positions the arm reached soon after: half the minibatch is relabelled,
     # so its lower quartile of goal distances falls well below the stored episodes' (0.18 vs 0.45
     # m when written; the exact relabelling is tested in test_replay.py).
