@@ -132,7 +132,9 @@ class TrainConfig:
     critic_atoms: int = 0
     """0: each critic outputs Q. N >= 2: a distributional critic (C51): the logits of the return's
     distribution over N atoms evenly spaced on [--critic-v-min, --critic-v-max], trained by
-    cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before)."""
+    cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before).
+    Off by default: on the CPU proxy 101 atoms on [-300, 100] learnt far faster early on and ended
+    behind or even (README, training notes); not measured on a GPU."""
     critic_v_min: float = -500.0
     """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
     default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so
