@@ -147,10 +147,14 @@ def main(argv=None) -> int:
     p.add_argument("--eval-actor", action="store_true",
                    help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations "
                         "count on the clock)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     from ddpg_jax import utils
 
+    if args.deterministic:
+        utils.request_deterministic_ops()
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
     from benchmarks._common import device_info, save_results
 

@@ -68,11 +68,15 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
     p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
+    p.add_argument("--deterministic", action="store_true",
+                   help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     overrides = config_fields(args.overrides)
     from ddpg_jax import utils
 
+    if args.deterministic:
+        utils.request_deterministic_ops()
     utils.enable_compilation_cache()
     from benchmarks._common import device_info, markdown_table, save_results
 

@@ -31,6 +31,30 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path:
     return cache
 
 
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
+"""XLA:GPU's run-to-run determinism: no atomics-based scatter or reduction kernels (MJX's tree sums
+and the gradients of gathers lower to scatter-adds, whose float sums otherwise land in any order)."""
+
+
+def request_deterministic_ops() -> str:
+    """Make GPU programs of this process reproducible bit for bit (the CPU is already).
+
+    Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
+    starts, so call this before anything asks JAX for a device. Returns the resulting ``XLA_FLAGS``.
+    The persistent compilation cache keys on the flags, so such programs never mix with the others.
+    """
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "--xla_gpu_deterministic_ops" in flags:
+        return flags
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("request_deterministic_ops() came after JAX started its backends, where XLA_FLAGS no longer "
+                           "applies: call it first, or start the process with XLA_FLAGS=" + DETERMINISTIC_FLAG)
+    os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_FLAG}".strip()
+    return os.environ["XLA_FLAGS"]
+
+
 def compile_concurrently(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
     """Compile several jitted programs at once: ``{name: (jitted, args)} -> {name: Compiled}``.
 

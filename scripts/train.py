@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         """Replace a run already in --out."""
         progress: bool = True
         """Show the progress bar."""
+        deterministic: bool = False
+        """GPU: XLA's run-to-run deterministic kernels (--xla_gpu_deterministic_ops), so one seed repeats bit for
+        bit; costs GPU speed (README). A CPU run is deterministic either way."""
         distributed: bool = False
         """Multi-host: call jax.distributed.initialize first (every host runs this script; SLURM, Open
         MPI and Kubernetes jobs are detected, elsewhere give the three flags below)."""
@@ -72,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**dataclasses.asdict(defaults)), description=__doc__)
     names = {f.name for f in dataclasses.fields(TrainConfig)}
     config = TrainConfig(**{k: v for k, v in dataclasses.asdict(args).items() if k in names})
+    if args.deterministic:
+        utils.request_deterministic_ops()
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         if args.distributed or args.coordinator_address is not None or args.num_processes is not None:
