@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -70,9 +71,15 @@ def child(args) -> int:
     return 0
 
 
+def same_value(x: float, y: float) -> bool:
+    """Equal, bit for bit as JSON carries floats, with NaN (a chunk where no episode ended) equal to NaN."""
+    return x == y or (math.isnan(x) and math.isnan(y))
+
+
 def first_difference(a: list[dict], b: list[dict]) -> int | None:
+    """The first chunk whose metrics differ between two runs, or None."""
     for i, (ra, rb) in enumerate(zip(a, b)):
-        if ra != rb:
+        if ra.keys() != rb.keys() or not all(same_value(ra[k], rb[k]) for k in ra):
             return i
     return None
 

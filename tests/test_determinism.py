@@ -71,3 +71,15 @@ def test_bad_arguments_are_refused_before_any_run(tmp_path):
     out = subprocess.run([*base, "--chunks", "0"], capture_output=True, text=True, cwd=REPO)
     assert out.returncode == 2 and "--chunks 0: must be positive" in out.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_first_difference_names_the_chunk_and_takes_nan_as_equal(monkeypatch, request):
+    monkeypatch.syspath_prepend(str(request.config.rootpath))
+    from benchmarks.determinism import first_difference
+
+    nan = float("nan")
+    a = [{"loss": 1.0, "success_rate": nan}, {"loss": 2.0, "success_rate": 0.5}]
+    assert first_difference(a, [{"loss": 1.0, "success_rate": float("nan")}, {"loss": 2.0, "success_rate": 0.5}]) is None
+    assert first_difference(a, [{"loss": 1.0, "success_rate": nan}, {"loss": 2.0000002, "success_rate": 0.5}]) == 1
+    assert first_difference(a, [{"loss": 1.0, "success_rate": 0.0}, a[1]]) == 0
+    assert first_difference(a, [{"loss": 1.0}, a[1]]) == 0  # a metric missing
