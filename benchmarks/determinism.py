@@ -11,7 +11,8 @@ whole state matched bit for bit, ``first_differing_chunk`` where the metrics par
 ``max_param_diff`` the largest absolute difference between the two runs' actor parameters. Modes:
 ``default`` (XLA as it comes) and ``deterministic`` (``--xla_gpu_deterministic_ops``, what
 ``scripts/train.py --deterministic`` asks for). Timing: transitions/s over the chunks after the
-first (compile apart). Saves JSON under benchmarks/results/ and prints a table.
+first (compile apart). By default the later runs of a mode load the first run's compiled programs from a
+persistent cache; ``--separate-compiles`` compiles each run afresh, as two cold starts do. Saves JSON under benchmarks/results/ and prints a table.
 """
 
 from __future__ import annotations
@@ -93,6 +94,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=2, help="runs per mode (at least 2 to compare)")
+    p.add_argument("--separate-compiles", action="store_true",
+                   help="each run compiles its programs itself (an empty cache per run, as separate cold starts do) instead of "
+                        "the later runs loading the first run's programs from the persistent cache")
     p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument("--out-dir", default="benchmarks/results")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -120,10 +124,11 @@ def main(argv=None) -> int:
             for i in range(args.repeats):
                 params = f"{tmp}/{mode}-{i}.npz"
                 # One cache per mode: the first run compiles, the others load the same programs, so a difference
-                # between runs is the kernels' own and not a second compilation's choices.
+                # between runs is the kernels' own; --separate-compiles adds a compilation's own choices (autotuning).
+                cache = f"{tmp}/cache-{mode}-{i}" if args.separate_compiles else f"{tmp}/cache-{mode}"
                 cmd = [sys.executable, __file__, "--child", "--num-envs", str(args.num_envs), "--chunks", str(args.chunks),
                        "--chunk-steps", str(args.chunk_steps), "--backend", args.backend, "--seed", str(args.seed),
-                       "--overrides", json.dumps(args.overrides), "--cache-dir", f"{tmp}/cache-{mode}", "--params-out", params]
+                       "--overrides", json.dumps(args.overrides), "--cache-dir", cache, "--params-out", params]
                 if mode == "deterministic":
                     cmd.append("--deterministic")
                 out = subprocess.run(cmd, capture_output=True, text=True)
@@ -149,7 +154,7 @@ def main(argv=None) -> int:
                 "final_metrics": [r["metrics"][-1] for r in runs],
             })
     settings = {"backend": args.backend, "num_envs": args.num_envs, "chunks": args.chunks, "chunk_steps": args.chunk_steps,
-                "seed": args.seed, "repeats": args.repeats, "overrides": args.overrides}
+                "seed": args.seed, "repeats": args.repeats, "separate_compiles": args.separate_compiles, "overrides": args.overrides}
     path = save_results("determinism", {**settings, "rows": rows}, args.out_dir, info=info)
     print(f"\nrun-to-run determinism on {info['device_kind']} ({args.backend}, {args.num_envs} envs, "
           f"{args.chunks} chunks of {args.chunk_steps} env steps, seed {args.seed})\n")

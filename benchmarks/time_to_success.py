@@ -166,7 +166,7 @@ def main(argv=None) -> int:
         label = extra.pop("label", None) if isinstance(extra, dict) else None
         res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap,
                             args.eval_actor)
-        res["label"] = label or json.dumps(extra)
+        res["label"] = label or (json.dumps(extra) if extra else "default")
         res["clock_includes_process_start"] = i == 0
         results.append(res)
         print("RESULT", json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}), flush=True)
