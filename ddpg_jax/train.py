@@ -96,8 +96,9 @@ class TrainConfig:
     exponential moving average of the actor, updated every env step with this weight on the newest
     actor (a plain running mean over the first 1/policy_ema env steps of learning); exploration
     still uses the actor itself. It evens out the swings of the last actor from one evaluation to
-    the next: on the CPU proxy the average ended at 67.6% success against the actor's 62.5%
-    (README, training notes). 0 = the actor itself. --preset document: 0."""
+    the next: on the CPU proxy the average ended at 67.6% success against the actor's 62.5%, in a
+    2-minute H100 run at 54.6% against 42.7% (README, training notes). 0 = the actor itself.
+    --preset document: 0."""
     actor_lr: float = 3e-4
     """Actor Adam learning rate."""
     critic_lr: float = 1e-3
@@ -133,8 +134,9 @@ class TrainConfig:
     """0: each critic outputs Q. N >= 2: a distributional critic (C51): the logits of the return's
     distribution over N atoms evenly spaced on [--critic-v-min, --critic-v-max], trained by
     cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before).
-    Off by default: on the CPU proxy 101 atoms on [-300, 100] learnt far faster early on and ended
-    behind or even (README, training notes); not measured on a GPU."""
+    Off by default: 101 atoms on [-300, 100] reached 71.5% in a 2-minute H100 run against the
+    default's 54.6% (one seed), with a far less smooth policy (jitter 1.94 against 0.36); on the
+    CPU proxy it learnt faster early on and ended behind or even (README, training notes)."""
     critic_v_min: float = -500.0
     """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
     default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so
