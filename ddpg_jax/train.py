@@ -130,17 +130,20 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = ()
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
-    critic_atoms: int = 0
+    critic_atoms: int = 101
     """0: each critic outputs Q. N >= 2: a distributional critic (C51): the logits of the return's
     distribution over N atoms evenly spaced on [--critic-v-min, --critic-v-max], trained by
     cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before).
-    Off by default: 101 atoms on [-300, 100] reached 71.5% in a 2-minute H100 run against the
-    default's 54.6% (one seed), with a far less smooth policy (jitter 1.94 against 0.36); on the
-    CPU proxy it learnt faster early on and ended behind or even (README, training notes)."""
-    critic_v_min: float = -500.0
+    The default's 101 atoms on [-300, 100] reached 71.5% / 74.8% success (seeds 0 / 1) in
+    2-minute H100 runs against the scalar critic's 54.6%, at about 4% of the speed, but with a far
+    less smooth policy (jitter about 2 against 0.36): 0 for the smoother scalar critic (README,
+    training notes). --preset document: 0."""
+    critic_v_min: float = -300.0
     """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
     default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so
-    about 15 / (1 - gamma) = -500 at gamma 0.97; returns beyond the atoms are clipped to them."""
+    returns reach about 15 / (1 - gamma) = -500 at gamma 0.97 at the very worst; the runs that
+    reach the goal stay far above, and -300 learnt faster than -500 on the CPU proxy. Returns
+    beyond the atoms are clipped to them."""
     critic_v_max: float = 100.0
     """Highest atom of --critic-atoms: the default task's success bonus (100) is its largest return."""
     pos_error_gain: float = 4.0
@@ -357,7 +360,7 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
             noise_start=0.3, noise_end=0.04, per_env_noise=False, updates_per_step=0.5, policy_delay=2,
             max_grad_norm=0.0, warmup_steps=1000, timeout_penalty=50.0, preactivation_penalty=0.0,
             critic_layer_norm=False, n_step=1, critic_joint_features=False, pos_error_gain=1.0,
-            w_precision=0.0, w_settle=0.0, turn_augmentation=0.0, policy_ema=0.0,
+            w_precision=0.0, w_settle=0.0, turn_augmentation=0.0, policy_ema=0.0, critic_atoms=0,
         )
     return dataclasses.replace(base, **overrides)
 

@@ -37,9 +37,10 @@ and the gradients of gathers lower to scatter-adds, whose float sums otherwise l
 
 
 def request_deterministic_ops() -> str:
-    """Make GPU programs of this process reproducible bit for bit (the CPU is already).
+    """Ask XLA for deterministic GPU kernels in this process (the CPU's are already).
 
-    Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
+    Measured on an H100 (README): 19% slower; two processes running the same compiled programs
+    repeated bit for bit with and without it, two separate compilations parted without it. Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
     starts, so call this before anything asks JAX for a device. Returns the resulting ``XLA_FLAGS``.
     The persistent compilation cache keys on the flags, so such programs never mix with the others.
     """

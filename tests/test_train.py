@@ -286,7 +286,7 @@ def ou_run():
     sees sin/cos of the joint angles, and minibatches turned a whole turn (one program covers the
     options that change the update)."""
     t = Trainer(small(noise_type="ou", hindsight_fraction=0.5, critic_joint_features=True, critic_hidden=(48, 40),
-                      turn_augmentation=0.5, critic_atoms=51))
+                      turn_augmentation=0.5, critic_atoms=51, critic_v_min=-500.0))
     return t, _chunks(t, 0)
 
 
