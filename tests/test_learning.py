@@ -4,8 +4,8 @@ The assertion is real and the seed fixed: the run uses the real pipeline (``run`
 evaluator and the shipped UR5e, with starts and goals drawn from the central quarter of each
 joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 32,000 transitions,
 7,800 updates of 128, under a minute) learns measurably: its averaged policy (--policy-ema, what
-the run evaluates) reached final_err 0.39 m against the zero-action policy's 0.87 m; its last actor
-had 0.30 m (batches of 256: 0.28 m, 10 s slower; 24,000 transitions 0.48 m).
+the run evaluates) reached final_err 0.47 m with the default distributional critic and 0.32 m with
+the scalar one (--critic-atoms 0) against the zero-action policy's 0.87 m.
 The zero-action policy is the run's own actor with every weight zero (tanh(0) = 0), so the
 baseline goes through the same compiled evaluator as the run's final evaluation.
 """
