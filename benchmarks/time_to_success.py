@@ -19,6 +19,7 @@ evaluations run on the same clock, so leave it off for the time-to-success figur
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -37,6 +38,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
 
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.utils import json_safe
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
@@ -97,6 +99,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
     out["policy_ema"] = cfg.policy_ema
+    out["train_config"] = json_safe(dataclasses.asdict(cfg))  # every field as it ran: the defaults change over time
     if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
