@@ -11,8 +11,9 @@ whole state matched bit for bit, ``first_differing_chunk`` where the metrics par
 ``max_param_diff`` the largest absolute difference between the two runs' actor parameters. Modes:
 ``default`` (XLA as it comes) and ``deterministic`` (``--xla_gpu_deterministic_ops``, what
 ``scripts/train.py --deterministic`` asks for). Timing: transitions/s over the chunks after the
-first (compile apart). By default the later runs of a mode load the first run's compiled programs from a
-persistent cache; ``--separate-compiles`` compiles each run afresh, as two cold starts do. Saves JSON under benchmarks/results/ and prints a table.
+first (compile apart). By default the later runs of a mode load the first run's compiled programs
+from a persistent cache; ``--separate-compiles`` compiles each run afresh, as two cold starts do.
+Saves JSON under benchmarks/results/ and prints a table.
 """
 
 from __future__ import annotations

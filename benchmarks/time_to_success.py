@@ -38,7 +38,6 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
 
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.utils import json_safe
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.train import Trainer, eval_env_config, preset_config
 
@@ -99,7 +98,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
     out["policy_ema"] = cfg.policy_ema
-    out["train_config"] = json_safe(dataclasses.asdict(cfg))  # every field as it ran: the defaults change over time
+    out["train_config"] = utils.json_safe(dataclasses.asdict(cfg))  # every field as it ran: the defaults change over time
     if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)

@@ -32,17 +32,19 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path:
 
 
 DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
-"""XLA:GPU's run-to-run determinism: no atomics-based scatter or reduction kernels (MJX's tree sums
-and the gradients of gathers lower to scatter-adds, whose float sums otherwise land in any order)."""
+"""XLA:GPU's run-to-run determinism: no kernels built on atomic adds (scatter-adds, some
+reductions), whose float sums may land in any order."""
 
 
 def request_deterministic_ops() -> str:
     """Ask XLA for deterministic GPU kernels in this process (the CPU's are already).
 
     Measured on an H100 (README): 19% slower; two processes running the same compiled programs
-    repeated bit for bit with and without it, two separate compilations parted without it. Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
-    starts, so call this before anything asks JAX for a device. Returns the resulting ``XLA_FLAGS``.
-    The persistent compilation cache keys on the flags, so such programs never mix with the others.
+    repeated bit for bit with and without it, two separate compilations parted without it.
+    Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
+    starts, so call this before anything asks JAX for a device. Returns the resulting
+    ``XLA_FLAGS``. The persistent compilation cache keys on the flags, so such programs never mix
+    with the others.
     """
     from jax._src import xla_bridge
 

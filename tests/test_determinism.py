@@ -34,8 +34,8 @@ def test_request_before_the_backends_start_sets_the_flag():
             "print(float(jax.jit(lambda x: x.sum())(jnp.arange(4.0)))); print(os.environ['XLA_FLAGS'])")
     env = {**os.environ, "XLA_FLAGS": "--xla_backend_optimization_level=1"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, check=True)
-    total, flags = out.stdout.split()[:1] + [out.stdout.strip().splitlines()[-1]]
-    assert total == "6.0"
+    total, flags = out.stdout.strip().splitlines()[-2:]
+    assert total == "6.0"  # the backend started with the flag and ran a program
     assert flags == "--xla_backend_optimization_level=1 --xla_gpu_deterministic_ops=true"
 
 
