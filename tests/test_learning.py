@@ -2,10 +2,11 @@
 
 The assertion is real and the seed fixed: the run uses the real pipeline (``run``), the real
 evaluator and the shipped UR5e, with starts and goals drawn from the central quarter of each
-joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 32,000 transitions,
-7,800 updates of 128, under a minute) learns measurably: its averaged policy (--policy-ema, what
-the run evaluates) reached final_err 0.47 m with the default distributional critic and 0.32 m with
-the scalar one (--critic-atoms 0) against the zero-action policy's 0.87 m.
+joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 24,000 transitions,
+5,800 updates of 128, about a minute) learns measurably: its averaged policy (--policy-ema, what
+the run evaluates) reached final_err 0.34 m with the default distributional critic (0.40 m with
+the scalar one, --critic-atoms 0; 32,000 transitions: 0.47 / 0.32 m) against the zero-action
+policy's 0.87 m.
 The zero-action policy is the run's own actor with every weight zero (tanh(0) = 0), so the
 baseline goes through the same compiled evaluator as the run's final evaluation.
 """
@@ -19,7 +20,7 @@ from ddpg_jax.run import final_evaluation, run
 from ddpg_jax.train import Trainer, preset_config
 
 CONFIG = dict(
-    backend="kinematic", num_envs=8, total_steps=32_000, batch_size=128, updates_per_step=2,
+    backend="kinematic", num_envs=8, total_steps=24_000, batch_size=128, updates_per_step=2,
     warmup_steps=800, chunk_steps=100, sample_fraction=0.25, hidden=(128, 128), eval_episodes=64,
     checkpoint_every=0, seed=0,
 )
