@@ -191,8 +191,17 @@ def json_object(text: str) -> dict:
 
 
 def config_fields(overrides: dict) -> dict:
-    """JSON config overrides as dataclass field values: lists (widths such as ``hidden`` and
-    ``critic_hidden``) become tuples, as the frozen, hashable configs hold them."""
+    """JSON ``TrainConfig`` overrides as dataclass field values: lists (widths such as ``hidden``
+    and ``critic_hidden``) become tuples, as the frozen, hashable configs hold them. A name that is
+    no ``TrainConfig`` field raises ValueError naming it (no JAX device is touched)."""
+    import dataclasses
+
+    from ddpg_jax.train import TrainConfig
+
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
 
 

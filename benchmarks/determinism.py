@@ -105,7 +105,10 @@ def main(argv=None) -> int:
     p.add_argument("--cache-dir", default=None, help=argparse.SUPPRESS)
     p.add_argument("--params-out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    config_fields(args.overrides)  # a bad field is refused here, before any process starts
+    try:
+        config_fields(args.overrides)  # an unknown field is refused here, before any process starts
+    except ValueError as err:
+        p.error(f"--overrides: {err}")
     if args.child:
         return child(args)
     if args.repeats < 2:

@@ -70,6 +70,9 @@ def test_bad_arguments_are_refused_before_any_run(tmp_path):
     assert out.returncode == 2 and "--repeats 1: at least 2 runs" in out.stderr
     out = subprocess.run([*base, "--chunks", "0"], capture_output=True, text=True, cwd=REPO)
     assert out.returncode == 2 and "--chunks 0: must be positive" in out.stderr
+    out = subprocess.run([*base, "--overrides", '{"batch_sise": 64}'], capture_output=True, text=True, cwd=REPO)
+    assert out.returncode == 2 and "--overrides: 'batch_sise': not TrainConfig fields; allowed: " in out.stderr
+    assert "batch_size" in out.stderr
     assert not list(tmp_path.iterdir())
 
 
