@@ -62,7 +62,9 @@ class TrainConfig:
     it is off (README, training notes)."""
     w_action_change: float = 0.05
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
-    0.05): larger values buy smoother actions (lower evaluation jitter) at some speed of learning."""
+    0.05): larger values buy smoother actions (lower evaluation jitter). With the distributional
+    critic, 0.25 cut the jitter from 1.57 to 0.61 at the same success on the CPU proxy (three
+    seeds); not yet measured on a GPU, so not the default (README, training notes)."""
     terminate_on_success: bool = True
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
@@ -136,8 +138,9 @@ class TrainConfig:
     cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before).
     The default's 101 atoms on [-300, 100] reached 71.5% / 74.8% success (seeds 0 / 1) in
     2-minute H100 runs against the scalar critic's 54.6%, at about 4% of the speed, but with a far
-    less smooth policy (jitter about 2 against 0.36): 0 for the smoother scalar critic (README,
-    training notes). --preset document: 0."""
+    less smooth policy (jitter about 2 against 0.36): 0 for the smoother scalar critic, or a larger
+    --w-action-change (0.25: jitter 1.57 -> 0.61 on the CPU proxy) (README, training notes).
+    --preset document: 0."""
     critic_v_min: float = -300.0
     """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
     default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so

@@ -44,3 +44,21 @@ def test_the_whole_config_is_recorded(record):
     assert cfg["hidden"] == [32, 32] and cfg["batch_size"] == 64 and cfg["num_envs"] == 8 and cfg["total_steps"] == 960
     assert cfg["critic_atoms"] == default["critic_atoms"] and cfg["critic_v_min"] == default["critic_v_min"]
     assert cfg["policy_ema"] == res["policy_ema"] == default["policy_ema"]
+
+
+def test_every_committed_sweep_builds_a_valid_config(request):
+    """benchmarks/sweeps/*.json (the recorded and the pending A/B runs) still name TrainConfig fields
+    and values the trainer accepts, so a sweep does not fail on the device after its fields move."""
+    mp = pytest.MonkeyPatch()
+    mp.syspath_prepend(str(request.config.rootpath))
+    from benchmarks._common import config_fields
+
+    mp.undo()
+    files = sorted((request.config.rootpath / "benchmarks" / "sweeps").glob("*.json"))
+    assert len(files) >= 10
+    for path in files:
+        entries = json.loads(path.read_text())
+        assert isinstance(entries, list) and entries, path.name
+        for entry in entries:
+            fields = config_fields({k: v for k, v in entry.items() if k != "label"})
+            preset_config(fields.pop("preset", "default"), **fields).validate()
