@@ -32,6 +32,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks._common import config_fields  # noqa: E402
 
 
+def sweep_config(overrides: dict):
+    """The ``TrainConfig`` of one run's JSON overrides (a sweep entry without its label): the
+    ``preset`` they name (default: ``default``) with the rest as fields; unknown names raise."""
+    from ddpg_jax.train import preset_config
+
+    fields = config_fields(overrides)
+    return preset_config(fields.pop("preset", "default"), **fields)
+
+
 def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float,
                   overlap: bool = False, eval_actor: bool = False) -> dict:
     import jax
@@ -39,14 +48,13 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.train import Trainer, eval_env_config, preset_config
+    from ddpg_jax.train import Trainer, eval_env_config
 
     def clock():
         return time.perf_counter() - t_origin
 
     phases = {"imported_s": clock()}
-    fields = config_fields(overrides)
-    cfg = preset_config(fields.pop("preset", "default"), **fields)
+    cfg = sweep_config(overrides)
     trainer = Trainer(cfg)
     cfg = trainer.config  # resolved: total_steps 0 = the machine's default length
     eval_actor = eval_actor and cfg.policy_ema > 0  # only an averaged policy has an actor of its own to compare

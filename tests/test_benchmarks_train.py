@@ -51,7 +51,7 @@ def test_every_committed_sweep_builds_a_valid_config(request):
     and values the trainer accepts, so a sweep does not fail on the device after its fields move."""
     mp = pytest.MonkeyPatch()
     mp.syspath_prepend(str(request.config.rootpath))
-    from benchmarks._common import config_fields
+    from benchmarks.time_to_success import sweep_config
 
     mp.undo()
     files = sorted((request.config.rootpath / "benchmarks" / "sweeps").glob("*.json"))
@@ -60,5 +60,4 @@ def test_every_committed_sweep_builds_a_valid_config(request):
         entries = json.loads(path.read_text())
         assert isinstance(entries, list) and entries, path.name
         for entry in entries:
-            fields = config_fields({k: v for k, v in entry.items() if k != "label"})
-            preset_config(fields.pop("preset", "default"), **fields).validate()
+            sweep_config({k: v for k, v in entry.items() if k != "label"}).validate()
