@@ -157,20 +157,25 @@ def build_variants(args, workdir: Path) -> tuple[dict[str, Callable[[], Any]], d
         if unknown:
             raise SystemExit(f"unknown --variants {sorted(unknown)}; allowed: {list(variants)}")
         variants = {k: v for k, v in variants.items() if k in args.variants}
-    with torch.inference_mode():  # every variant gives the same action
+    with torch.inference_mode():  # every variant gives the same action, to float32 rounding
         ref = np.asarray(policy(params, obs_j))
-        diffs = {
-            "torchscript": float(np.abs(ts(obs_t).numpy() - ref).max()),
-            "torch.export": float(np.abs(program(obs_t).numpy() - ref).max()),
-            "torch.export graph": float(np.abs(graph(*lifted, obs_t)[0].numpy() - ref).max()),
-            "eager": float(np.abs(eager(obs_t).numpy() - ref).max()),
+        actions = {
+            "torchscript": ts(obs_t).numpy(),
+            "torch.export": program(obs_t).numpy(),
+            "torch.export graph": graph(*lifted, obs_t)[0].numpy(),
+            "eager": eager(obs_t).numpy(),
         }
+    diffs = {k: float(np.abs(a - ref).max()) for k, a in actions.items()}
+    exact, bound = export_lib.float32_bound(export_lib.actor_layers(params), obs_np)
+    over_bound = {k: float(np.max(np.abs(a.astype(np.float64) - exact) / bound)) for k, a in {**actions, "jax": ref}.items()}
     info = {
         "architecture": result.metadata["network"]["architecture"],
         "hidden": list(hidden),
         "run_dir": str(args.run_dir) if args.run_dir is not None else None,
         "run_id": result.metadata["run"]["run_id"],
         "max_abs_diff_vs_jax": diffs,
+        "max_error_over_float32_bound": over_bound,
+        "float32_bound_max": float(np.max(bound)),
     }
     return variants, info
 

@@ -53,7 +53,8 @@ def main(args: Args) -> int:
     meta = result.metadata
     print(
         f"exported {args.run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
-        f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e}"
+        f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e} "
+        f"(float32 rounding allows up to {meta['export_check']['float32_bound']['max']:.2e} here; tensors bit-exact)"
     )
     print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
     print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")

@@ -34,7 +34,7 @@ from ddpg_jax.envs import task  # noqa: E402
 from ddpg_jax.run import EVAL_FILE, RunDirError, read_run_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-ATOL = 1e-5
+ATOL = 1e-5  # observations and joint angles of the CPU env (float64 arithmetic, no float32 matmul)
 RANDOM_STATES = 10_000
 GOALS = 100  # random states are drawn around this many random goals
 ENV_STATES = 1_000  # of which CpuReachEnv.set_state builds the observations of the first ones
@@ -89,6 +89,22 @@ def flax_actor(run_dir):
     params, config, step = load_actor_params(run_dir)
     policy = load_policy(run_dir)
     return params, config, step, lambda obs: np.asarray(policy(np.asarray(obs, np.float32)))
+
+
+def _assert_float32_actions(params, obs, *actions_of: tuple[str, np.ndarray], clip: bool = False) -> dict:
+    """Each ``(name, actions)`` is the actor's on ``obs`` to float32 rounding: within the export's
+    :func:`float32_bound` of the float64 actions (the same criterion the export applies; see
+    ``test_float32_bound_*`` for what it admits and what it refuses). Returns each one's largest error."""
+    exact, bound = export_lib.float32_bound(export_lib.actor_layers(params), np.asarray(obs, np.float32))
+    if clip:
+        exact = np.clip(exact, -1.0, 1.0)
+    errors = {}
+    for name, actions in actions_of:
+        err = np.abs(np.asarray(actions, np.float64) - exact)
+        assert np.all(err <= bound), f"{name}: |error| {err.max():.3g} where float32 allows {bound[np.unravel_index(np.argmax(err / bound), err.shape)]:.3g}"
+        errors[name] = float(err.max())
+    assert float(np.max(bound)) < 1e-2  # the bound is tight enough to mean something (bf16 weights miss it; see below)
+    return errors
 
 
 def _robot_and_config(run_dir):
@@ -162,7 +178,11 @@ def test_metadata(paths, run_dir, flax_actor):
     assert meta["run"]["run_id"] == saved["run_id"] and len(saved["run_id"]) == 12
     assert meta["run"]["checkpoint_step"] == step == 10 and meta["run"]["evaluation_is_of_this_checkpoint"] is True
     assert meta["evaluation"] == json.loads((run_dir / EVAL_FILE).read_text())
-    assert meta["export_check"]["max_abs_diff_vs_jax"] <= ATOL
+    check = meta["export_check"]
+    assert check["inputs"] == export_lib.CHECK_INPUTS and "bit-exact" in check["criterion"]
+    assert 0 < check["float32_bound"]["median"] <= check["float32_bound"]["max"] < 1e-2
+    assert max(check["max_abs_err_vs_float64"].values()) <= check["float32_bound"]["max"]
+    assert check["max_abs_diff_vs_jax"] <= 2 * check["float32_bound"]["max"]
     assert meta["files"] == {"torchscript": "actor.pt", "torch_export": "actor.pt2", "sidecar": "actor.json"}
 
 
@@ -429,15 +449,15 @@ def test_consumer_has_no_ddpg_jax_nor_jax(consumer):
 
 
 def test_parity_torchscript_and_pt2_vs_jax(consumer, flax_actor):
-    _, _, _, policy = flax_actor
+    params, _, _, policy = flax_actor
     obs = consumer["parity_obs"]
     assert obs.shape == (RANDOM_STATES + ROLLOUT_EPISODES * 150, 24)
     reference = policy(obs)
     out = consumer["out"]
-    errors = {k: float(np.max(np.abs(out[k] - reference))) for k in ("ts_inference", "pt2_inference", "ts_no_grad", "pt2_no_grad")}
-    errors.update({k: float(np.max(np.abs(out[k] - reference[:64]))) for k in ("ts_batch1", "pt2_batch1")})
-    print("parity max |torch - jax|:", errors)
-    assert max(errors.values()) <= ATOL, errors
+    full = [(k, out[k]) for k in ("ts_inference", "pt2_inference", "ts_no_grad", "pt2_no_grad")]
+    errors = _assert_float32_actions(params, obs, ("jax", reference), *full)
+    errors.update(_assert_float32_actions(params, obs[:64], *((k, out[k]) for k in ("ts_batch1", "pt2_batch1"))))
+    print("parity max |action - float64 action|:", errors)
     assert np.std(reference) > 1e-3  # not a constant policy: the comparison means something
 
 
@@ -456,7 +476,7 @@ def test_consumer_drives_the_arm_like_cpu_env(consumer, flax_actor):
     from ddpg_jax.envs.cpu import CpuReachEnv
     from ddpg_jax.train import eval_env_config
 
-    _, _, _, policy = flax_actor
+    params, _, _, policy = flax_actor
     out = consumer["out"]
     env = CpuReachEnv(consumer["robot"], eval_env_config(consumer["env_config"]))
     horizon = consumer["env_config"].horizon
@@ -471,8 +491,8 @@ def test_consumer_drives_the_arm_like_cpu_env(consumer, flax_actor):
         np.testing.assert_allclose(out["rollout_obs"][e], np.asarray(obs), rtol=0, atol=ATOL)
         np.testing.assert_allclose(out["rollout_q"][e], np.asarray(qs), rtol=0, atol=1e-9)
         moved = max(moved, float(np.max(np.abs(np.asarray(qs[-1]) - qs[0]))))
-        jax_actions = np.clip(policy(out["rollout_obs"][e][:-1]), -1, 1)
-        assert float(np.max(np.abs(jax_actions - out["rollout_actions"][e]))) <= ATOL
+        states = out["rollout_obs"][e][:-1]
+        _assert_float32_actions(params, states, ("jax", np.clip(policy(states), -1, 1)), ("torch", out["rollout_actions"][e]), clip=True)
     assert moved > 0.05  # the arm really moved
 
 
@@ -505,12 +525,123 @@ def test_other_widths_keep_the_layout(run_dir, tmp_path):
     reference = np.asarray(actor.apply({"params": params}, obs))
     program, _ = export_lib.load_program(result.paths.program)
     with torch.inference_mode():
-        for module in (ts, program):
-            assert float(np.max(np.abs(module(torch.from_numpy(obs)).numpy() - reference))) <= ATOL
-    assert result.max_abs_diff <= ATOL
+        forms = [(name, m(torch.from_numpy(obs)).numpy()) for name, m in (("ts", ts), ("pt2", program))]
+    _assert_float32_actions(params, obs, ("jax", reference), *forms)
+    assert result.max_abs_diff <= 2 * result.metadata["export_check"]["float32_bound"]["max"]
     # the silencing is local: TorchScript still warns outside the export
     with pytest.warns(DeprecationWarning, match="torch.jit"):
         torch.jit.script(export_lib.TorchActor(hidden=(4,)))
+
+
+def test_float32_bound_admits_every_summation_order(flax_actor):
+    """Kernels reorder float32 sums by shape, threads and instruction set; each order stays within
+    the bound, however far it lies from the others (the export's old fixed 1e-5 tolerance once
+    refused a correct eager module at 8.6e-5 on this 2-core machine)."""
+    params, _, _, _ = flax_actor
+    layers = export_lib.actor_layers(params)
+    obs = export_lib.check_inputs()
+    exact, bound = export_lib.float32_bound(layers, obs)
+
+    def forward32(order):  # float32 dot products summed in a given order of the fan-in
+        h = obs
+        for i, (k, b) in enumerate(layers):
+            terms = h[:, :, None] * k[None, :, :]  # (batch, fan-in, out), float32 products
+            idx = order(terms)
+            z = np.take_along_axis(terms, idx, axis=1)
+            acc = np.zeros(z[:, 0].shape, np.float32)
+            for j in range(z.shape[1]):  # strictly sequential float32 accumulation
+                acc = (acc + z[:, j]).astype(np.float32)
+            h = (acc + b).astype(np.float32)
+            if i < len(layers) - 1:
+                h = np.maximum(h, 0)
+        return np.tanh(h)
+
+    forward = {
+        "ascending": forward32(lambda t: np.broadcast_to(np.arange(t.shape[1])[None, :, None], t.shape)),
+        "descending": forward32(lambda t: np.broadcast_to(np.arange(t.shape[1])[::-1][None, :, None], t.shape)),
+        "largest first": forward32(lambda t: np.argsort(-np.abs(t), axis=1)),
+    }
+    with torch.inference_mode():
+        threads = torch.get_num_threads()
+        try:
+            for n in (1, 2):
+                torch.set_num_threads(n)
+                forward[f"torch, {n} threads"] = export_lib.torch_actor(params)(torch.from_numpy(obs)).numpy()
+        finally:
+            torch.set_num_threads(threads)
+    errors = _assert_float32_actions(params, obs, *forward.items())
+    assert max(errors.values()) > 0  # the orders really differ from float64
+    # the shipped default's magnitudes: sums of terms up to hundreds, where cancellation can cost 1e-4
+    assert float(np.max(bound)) > 1e-4 and float(np.median(bound)) < float(np.max(bound))
+
+
+def test_float32_bound_refuses_bfloat16_weights(flax_actor):
+    import ml_dtypes
+
+    params, _, _, _ = flax_actor
+    layers = export_lib.actor_layers(params)
+    obs = export_lib.check_inputs()
+    exact, bound = export_lib.float32_bound(layers, obs)
+    rounded = {f"Dense_{i}": {"kernel": k.astype(ml_dtypes.bfloat16).astype(np.float32), "bias": b} for i, (k, b) in enumerate(layers)}
+    bf16, _ = export_lib.float32_bound(export_lib.actor_layers(rounded), obs)  # exact actions of the rounded weights
+    outside = np.abs(bf16 - exact) > bound
+    assert outside.mean() > 0.1, outside.mean()
+
+
+@pytest.mark.parametrize("defect", ["one weight one ulp off", "LeakyReLU for ReLU"])
+def test_export_refuses_a_wrong_module_and_writes_nothing(defect, flax_actor, run_dir, tmp_path, monkeypatch):
+    """The export's own check: the trained tensors bit for bit in every form, and actions within
+    float32 rounding; a module that fails either is refused before a file is written."""
+    params, _, _, _ = flax_actor
+    build = export_lib.torch_actor
+
+    def broken(p, max_action=1.0):
+        module = build(p, max_action)
+        if defect == "LeakyReLU for ReLU":  # same tensors, other function
+            module.net[1] = torch.nn.LeakyReLU(0.2)
+        else:
+            with torch.no_grad():
+                w = module.net[2].weight
+                w[3, 7] = float(np.nextafter(np.float32(w[3, 7]), np.float32(np.inf)))
+        return module
+
+    monkeypatch.setattr(export_lib, "torch_actor", broken)
+    out = tmp_path / "actor.pt"
+    with pytest.raises(export_lib.ExportError) as err:
+        export_lib.export_params(params, out, run_config=read_run_config(run_dir), step=0)
+    message = str(err.value)
+    if defect == "LeakyReLU for ReLU":
+        assert "eager torch module computes other actions" in message and "float32 rounding allows at most" in message
+    else:
+        assert "does not hold the trained weights: net.2.weight" in message
+    assert "nothing was written" in message and list(tmp_path.iterdir()) == []
+
+
+def test_export_evaluates_a_faulty_call_again(flax_actor, run_dir, tmp_path, monkeypatch):
+    """The fault seen on this machine: a fresh process's first eager call put rows 0-255 of 512 up to
+    9e-5 off (beyond float32 rounding), the process's later calls were right. The export evaluates
+    that form again, writes the (correct) files, and says so; a fault on every call is refused (the
+    LeakyReLU case above)."""
+    params, _, _, _ = flax_actor
+    evaluate = export_lib._torch_actions
+    calls = []
+
+    def first_call_faulty(module, obs):
+        out = evaluate(module, obs)
+        calls.append(type(module).__name__)
+        if len(calls) == 1:
+            out = out.copy()
+            out[:256] += np.float32(5.4e-5) * np.sign(out[:256])
+        return out
+
+    monkeypatch.setattr(export_lib, "_torch_actions", first_call_faulty)
+    with pytest.warns(RuntimeWarning, match=r"eager torch module \(1 of 2 calls\).*not of the exported files"):
+        result = export_lib.export_params(params, tmp_path / "actor.pt", run_config=read_run_config(run_dir), step=0)
+    assert calls[:2] == ["TorchActor", "TorchActor"] and len(calls) == 4  # eager twice, each archive once
+    assert result.retried == {"eager torch module": 1}
+    assert result.metadata["export_check"]["evaluations_outside_bound"] == {"eager torch module": 1}
+    assert all(p.is_file() for p in result.paths.as_list())
+    assert result.max_abs_diff <= 2 * result.metadata["export_check"]["float32_bound"]["max"]
 
 
 def test_torch_is_imported_only_by_the_export_module():
@@ -668,5 +799,8 @@ def test_latency_benchmark_runs(tmp_path, monkeypatch):
     for r in rows.values():
         assert r["calls"] == 200 and 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
     assert record["config"]["batch"] == 1 and record["config"]["torch_threads"] == 1
-    assert max(record["config"]["max_abs_diff_vs_jax"].values()) <= ATOL
+    config = record["config"]
+    assert set(config["max_error_over_float32_bound"]) == {"torchscript", "torch.export", "torch.export graph", "eager", "jax"}
+    assert max(config["max_error_over_float32_bound"].values()) <= 1.0  # export.float32_bound: rounding, not a wrong module
+    assert max(config["max_abs_diff_vs_jax"].values()) <= 2 * config["float32_bound_max"] < 1e-2
     assert record["device"]["cpu_count"] >= 1

@@ -34,7 +34,6 @@ REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = REPO / "notebooks"
 NAMES = ("quickstart", "bring_your_own_arm")
 CELL_TIMEOUT_S = 300  # per cell; a cold compile of the training chunk on a loaded 2-core CPU takes ~90 s
-PARITY_ATOL = 1e-5
 
 
 def _notebook(name: str):
@@ -179,6 +178,14 @@ def test_quickstart_shows_kinematics_evaluation_and_replay(executed):
     assert _images(nb) >= 1 + 1 + len(episode_plots)  # workspace, training curves, the worst episode's plots
 
 
+def _assert_export_check(text: str) -> None:
+    """The notebook printed the export's check: |torch - jax| within twice the float32 bound (each
+    side within it of the exact actions), the bound small enough to mean something."""
+    diff = _number(text, r"export check: max \|torch - jax\| = (\S+)")
+    bound = _number(text, r"export check: .*float32 rounding allows up to (\S+); tensors bit-exact")
+    assert 0 < bound < 1e-2 and diff <= 2 * bound, (diff, bound)
+
+
 def test_quickstart_export_runs_with_torch_like_jax(executed):
     nb, cwd = _ran(executed, "quickstart")
     text = _printed(nb)
@@ -186,11 +193,14 @@ def test_quickstart_export_runs_with_torch_like_jax(executed):
     for suffix in (".pt", ".pt2", ".json"):
         assert (work / f"actor{suffix}").stat().st_size > 1_000
     assert json.loads((work / "actor.json").read_text())["robot"]["name"] == "ur5e"
-    assert _number(text, r"export check: max \|torch - jax\| = (\S+) on") < PARITY_ATOL
+    _assert_export_check(text)
     replayed = 3 * 150  # episodes x horizon: every observation of the replay
+    bound = _number(text, r"float32 rounding allows up to (\S+) on the replayed observations")
+    assert 0 < bound < 1e-2
     for form in ("torch.jit", "torch.export"):
         assert int(_number(text, rf"max \|{form} - jax\| over (\d+) replayed")) == replayed
-        assert _number(text, rf"max \|{form} - jax\| over \d+ replayed observations: (\S+)") < PARITY_ATOL
+        # each side is within the bound of the exact actions (ddpg_jax.export.float32_bound)
+        assert _number(text, rf"max \|{form} - jax\| over \d+ replayed observations: (\S+)") <= 2 * bound
 
 
 # ------------------------------------------------------------------------------------------------
@@ -231,7 +241,7 @@ def test_bring_your_own_arm_trains_and_exports(executed):
     assert _images(nb) >= 1  # the training curves
     meta = json.loads((work / "actor.json").read_text())
     assert meta["robot"]["name"] == "my_arm"
-    assert _number(text, r"export check: max \|torch - jax\| = (\S+)") < PARITY_ATOL
+    _assert_export_check(text)
     # The exported file alone (torch, C MuJoCo from its metadata) was replayed.
     report = json.loads((work / "actor_replay" / "report.json").read_text())
     assert report["replay"]["source_kind"] == "torchscript" and report["replay"]["robot"] == "my_arm"
