@@ -119,8 +119,10 @@ def main(argv=None) -> int:
         if "jax" in sys.modules:
             p.error("--virtual-cpu-devices must be set before JAX starts (run this script directly)")
         os.environ["JAX_PLATFORMS"] = "cpu"
-        flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
-        os.environ["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={args.virtual_cpu_devices}"])
+        from ddpg_jax import utils  # no JAX backend yet: XLA_FLAGS still applies
+
+        count = f"--xla_force_host_platform_device_count={args.virtual_cpu_devices}"
+        os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), count)
 
     from ddpg_jax import utils
 

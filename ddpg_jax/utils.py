@@ -31,6 +31,18 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path:
     return cache
 
 
+def with_xla_flag(flags: str, flag: str, *, replace: bool = True) -> str:
+    """``flags`` (an ``XLA_FLAGS`` string) with ``flag`` (``--name=value``) set: any setting of the
+    same name is replaced (or, with ``replace=False``, kept and ``flag`` not added), so a process
+    never carries two competing values of one flag. XLA reads ``XLA_FLAGS`` when its first backend
+    starts: set the result before anything asks JAX for a device."""
+    name = flag.split("=", 1)[0]
+    others = [f for f in flags.split() if f.split("=", 1)[0] != name]
+    if not replace and len(others) < len(flags.split()):
+        return " ".join(flags.split())
+    return " ".join([*others, flag])
+
+
 DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
 """XLA:GPU's run-to-run determinism: no kernels built on atomic adds (scatter-adds, some
 reductions), whose float sums may land in any order."""
@@ -54,7 +66,7 @@ def request_deterministic_ops() -> str:
     if xla_bridge.backends_are_initialized():
         raise RuntimeError("request_deterministic_ops() came after JAX started its backends, where XLA_FLAGS no longer "
                            "applies: call it first, or start the process with XLA_FLAGS=" + DETERMINISTIC_FLAG)
-    os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_FLAG}".strip()
+    os.environ["XLA_FLAGS"] = with_xla_flag(flags, DETERMINISTIC_FLAG)
     return os.environ["XLA_FLAGS"]
 
 

@@ -11,12 +11,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # faster on a CPU, and at 8 envs the tests spend far more time compiling than running. The level
 # changes no arithmetic (no fast-math); subprocesses the tests start inherit it, and the
 # persistent cache keys on XLA_FLAGS, so these programs never mix with a user's.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
+from ddpg_jax import utils  # noqa: E402  (imports no JAX)
+
+os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=1", replace=False)
 
 import pytest  # noqa: E402
-
-from ddpg_jax import utils  # noqa: E402
 
 utils.enable_compilation_cache()
 

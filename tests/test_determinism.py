@@ -17,6 +17,18 @@ from ddpg_jax import utils
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def test_with_xla_flag_replaces_a_setting_of_the_same_name_only():
+    assert utils.with_xla_flag("", "--xla_backend_optimization_level=0") == "--xla_backend_optimization_level=0"
+    flags = "--xla_force_host_platform_device_count=2  --xla_backend_optimization_level=1"
+    assert utils.with_xla_flag(flags, "--xla_backend_optimization_level=0") == (
+        "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
+    # replace=False keeps a user's own setting (the suite's conftest does that for the level)
+    assert utils.with_xla_flag(flags, "--xla_backend_optimization_level=3", replace=False) == (
+        "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=1")
+    # a name that merely starts like another is another flag
+    assert utils.with_xla_flag("--xla_gpu_autotune_level=0", "--xla_gpu_autotune=1") == "--xla_gpu_autotune_level=0 --xla_gpu_autotune=1"
+
+
 def test_request_after_the_backends_started_is_refused(monkeypatch):
     import jax
 

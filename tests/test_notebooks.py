@@ -57,8 +57,7 @@ def _kernel_env(name: str) -> dict[str, str]:
     env = dict(os.environ, JAX_PLATFORMS="cpu", DDPG_JAX_CACHE_DIR=str(utils.default_cache_dir()))
     if name == "bring_your_own_arm":  # a new arm: nothing in the cache is its program (see the docstring)
         # conftest sets level 1 for the whole suite; this kernel replaces it (not a second, competing flag)
-        flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level")]
-        env["XLA_FLAGS"] = " ".join([*flags, "--xla_backend_optimization_level=0"])
+        env["XLA_FLAGS"] = utils.with_xla_flag(env.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0")
     return env
 
 
