@@ -77,9 +77,9 @@ CHECK_ATTEMPTS = 3
 """Evaluations of a form on the check inputs before an export is refused. A correct module (tensors
 bit-exact) that computed actions outside float32 rounding once and inside it on the next call is a
 fault of that call's CPU kernel, not of the files: on this project's 2-core Intel Xeon (AMX) with
-torch 2.13, the first eager call of 2 in 97 fresh ``scripts/export.py`` processes (and of one CI
-run's) put rows 0-255 of 512 (one thread's share) 5e-5 to 9e-5 off, 44 times beyond the bound where
-measured, while the archives' calls that followed in the same process were within it."""
+torch 2.13, the first eager call in 2 of 97 fresh ``scripts/export.py`` processes put rows 0-255
+of 512 (one thread's share) 5.4e-5 off, 44 times beyond the bound (one CI run's: 8.6e-5), while the
+archives' calls that followed in the same process were within it."""
 TANH_ABS_ERR = 1e-6
 """Allowance for a float32 ``tanh`` implementation's own error, absolute (outputs lie in [-1, 1]):
 XLA's CPU ``tanh`` differed from float64 by up to 2.7e-7 over a dense grid of [-10, 10], torch's by

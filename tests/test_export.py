@@ -535,8 +535,7 @@ def test_other_widths_keep_the_layout(run_dir, tmp_path):
 
 def test_float32_bound_admits_every_summation_order(flax_actor):
     """Kernels reorder float32 sums by shape, threads and instruction set; each order stays within
-    the bound, however far it lies from the others (the export's old fixed 1e-5 tolerance once
-    refused a correct eager module at 8.6e-5 on this 2-core machine)."""
+    the bound, however far it lies from the others."""
     params, _, _, _ = flax_actor
     layers = export_lib.actor_layers(params)
     obs = export_lib.check_inputs()
