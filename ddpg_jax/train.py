@@ -64,7 +64,8 @@ class TrainConfig:
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
     0.05): larger values buy smoother actions (lower evaluation jitter). With the distributional
     critic, 0.25 cut the jitter from 1.57 to 0.61 at the same success on the CPU proxy (three
-    seeds); not yet measured on a GPU, so not the default (README, training notes)."""
+    seeds; 0.5: 0.34, about 4 points less success); not yet measured on a GPU, so not the default
+    (README, training notes)."""
     terminate_on_success: bool = True
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
