@@ -63,9 +63,9 @@ class TrainConfig:
     w_action_change: float = 0.05
     """The task's action-change weight, reward -= w_action_change * |a - a_prev| (the document's
     0.05): larger values buy smoother actions (lower evaluation jitter). With the distributional
-    critic, 0.25 cut the jitter from 1.57 to 0.61 at the same success on the CPU proxy (three
-    seeds; 0.5: 0.34, about 4 points less success); not yet measured on a GPU, so not the default
-    (README, training notes)."""
+    critic (--critic-atoms 101), 0.25 cut the jitter from 1.57 to 0.61 at the same success on the
+    CPU proxy (three seeds), but on an H100 only from 1.59 to 1.13, at 43.0% success against 65.2%
+    after 6.66 M transitions, so the default keeps the document's 0.05 (README, training notes)."""
     terminate_on_success: bool = True
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
@@ -133,15 +133,15 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = ()
     """Hidden widths of the critic alone (empty = --hidden). The critic is never exported, so it
     may be wider than the document's actor."""
-    critic_atoms: int = 101
-    """0: each critic outputs Q. N >= 2: a distributional critic (C51): the logits of the return's
-    distribution over N atoms evenly spaced on [--critic-v-min, --critic-v-max], trained by
-    cross-entropy to the projected n-step target; Q is its mean (the actor climbs it as before).
-    The default's 101 atoms on [-300, 100] reached 71.5% / 74.8% success (seeds 0 / 1) in
-    2-minute H100 runs against the scalar critic's 54.6%, at about 4% of the speed, but with a far
-    less smooth policy (jitter about 2 against 0.36): 0 for the smoother scalar critic, or a larger
-    --w-action-change (0.25: jitter 1.57 -> 0.61 on the CPU proxy) (README, training notes).
-    --preset document: 0."""
+    critic_atoms: int = 0
+    """0 (the default, the document's critic): each critic outputs Q. N >= 2: a distributional
+    critic (C51): the logits of the return's distribution over N atoms evenly spaced on
+    [--critic-v-min, --critic-v-max], trained by cross-entropy to the projected n-step target; Q is
+    its mean (the actor climbs it as before). In 2-minute H100 runs 101 atoms on [-300, 100] led on
+    the UR5e (65.2-74.8% success against the scalar critic's 54.6-61.5%, three runs against two)
+    but lost on the AUBO i5 (25.8% against 55.3%) and gave a far less smooth policy (jitter
+    1.6-2 against 0.3), so the default keeps one Q: the same defaults must serve any arm (README,
+    training notes). --preset document: 0."""
     critic_v_min: float = -300.0
     """Lowest atom of --critic-atoms, in replay-buffer reward units (times --reward-scale). The
     default task's worst step costs about 15 (3 x 1.5 m of distance plus the precision term), so

@@ -22,10 +22,6 @@ SMALL = dict(
     algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
     per_env_noise_min=0.1, ou_theta=0.15, seed=0,
     replay_episodes=0,  # the end-of-run replay is tested in test_learning.py and test_frozen_replay.py
-    # The scalar critic: the default distributional one (101 atoms) makes every small run's compile and
-    # update slower on the 2-core CI machine; it is trained in test_learning.py, by test_train.py's
-    # option run (ou_run) and test_determinism.py, and its loss is checked on the probes in test_learner.py.
-    critic_atoms=0,
 )
 
 WARMUP_ENV_STEPS = 80 // 8  # warmup_steps / num_envs

@@ -4,9 +4,9 @@ The assertion is real and the seed fixed: the run uses the real pipeline (``run`
 evaluator and the shipped UR5e, with starts and goals drawn from the central quarter of each
 joint's range (``sample_fraction=0.25``) so that a CPU-sized run (8 envs, 24,000 transitions,
 5,800 updates of 128, about a minute) learns measurably: its averaged policy (--policy-ema, what
-the run evaluates) reached final_err 0.34 m with the default distributional critic (0.40 m with
-the scalar one, --critic-atoms 0; 32,000 transitions: 0.47 / 0.32 m) against the zero-action
-policy's 0.87 m.
+the run evaluates) reached final_err 0.40 m with the default scalar critic (0.34 m with 101
+atoms, --critic-atoms 101; 32,000 transitions: 0.32 / 0.47 m) against the zero-action policy's
+0.87 m.
 The zero-action policy is the run's own actor with every weight zero (tanh(0) = 0), so the
 baseline goes through the same compiled evaluator as the run's final evaluation.
 """
