@@ -651,9 +651,9 @@ def export_params(
             outputs[f"{name} read back"] = checked(f"{name} read back", lambda m=loaded: _torch_actions(m, obs))
     if retried:
         warnings.warn(
-            "torch computed actions outside float32 rounding on "
+            "the export's check computed actions outside float32 rounding with the "
             + ", ".join(f"{n} ({k} of {k + 1} calls)" for n, k in retried.items())
-            + " and within it on the next call, with the trained tensors bit for bit: a fault of this machine's CPU "
+            + " and within it on the next call, the trained tensors bit for bit: a fault of this machine's CPU "
             "kernels on that call, not of the exported files",
             RuntimeWarning,
             stacklevel=2,
