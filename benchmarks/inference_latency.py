@@ -167,7 +167,7 @@ def build_variants(args, workdir: Path) -> tuple[dict[str, Callable[[], Any]], d
         }
     diffs = {k: float(np.abs(a - ref).max()) for k, a in actions.items()}
     exact, bound = export_lib.float32_bound(export_lib.actor_layers(params), obs_np)
-    over_bound = {k: float(np.max(np.abs(a.astype(np.float64) - exact) / bound)) for k, a in {**actions, "jax": ref}.items()}
+    over_bound = {k: export_lib.outside_bound(a, exact, bound)[0] for k, a in {**actions, "jax": ref}.items()}
     info = {
         "architecture": result.metadata["network"]["architecture"],
         "hidden": list(hidden),

@@ -115,16 +115,14 @@ def main(argv=None) -> int:
     for name in ("envs_per_device", "batch_per_device", "chunks", "chunk_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} is not allowed: a positive integer")
+    from ddpg_jax import utils  # imports no JAX: XLA_FLAGS set below still applies
+
     if args.virtual_cpu_devices:
         if "jax" in sys.modules:
             p.error("--virtual-cpu-devices must be set before JAX starts (run this script directly)")
         os.environ["JAX_PLATFORMS"] = "cpu"
-        from ddpg_jax import utils  # no JAX backend yet: XLA_FLAGS still applies
-
         count = f"--xla_force_host_platform_device_count={args.virtual_cpu_devices}"
         os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), count)
-
-    from ddpg_jax import utils
 
     utils.enable_compilation_cache()
     import jax

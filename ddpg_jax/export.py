@@ -545,8 +545,9 @@ def float32_bound(layers: Sequence[tuple[np.ndarray, np.ndarray]], obs: np.ndarr
     return t * float(max_action), bound
 
 
-def _outside_bound(out: np.ndarray, reference: np.ndarray, bound: np.ndarray) -> tuple[float, float, float]:
-    """(largest error / bound ratio, that error, that bound) of ``out`` against ``reference``."""
+def outside_bound(out: np.ndarray, reference: np.ndarray, bound: np.ndarray) -> tuple[float, float, float]:
+    """(largest |out - reference| / bound ratio, that error, that bound), with ``reference`` and
+    ``bound`` from :func:`float32_bound`: a ratio above 1 is not float32 rounding."""
     err = np.abs(np.asarray(out, np.float64) - reference)
     ratio = err / bound
     i = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
@@ -608,7 +609,7 @@ def export_params(
         """``evaluate()``'s actions, once within the float32 bound (up to CHECK_ATTEMPTS calls)."""
         for attempt in range(CHECK_ATTEMPTS):
             actions = evaluate()
-            ratio, err, limit = _outside_bound(actions, exact, bound)
+            ratio, err, limit = outside_bound(actions, exact, bound)
             if ratio <= 1.0:
                 if attempt:
                     retried[name] = attempt
@@ -633,8 +634,8 @@ def export_params(
         "max_abs_err_vs_float64": {"jax": float(np.max(np.abs(jax_actions - exact))), "torch": float(np.max(np.abs(eager - exact)))},
         "float32_bound": {"max": float(np.max(bound)), "median": float(np.median(bound))},
         "criterion": "every action within float32_bound of the float64 actions; every tensor bit-exact",
-        "evaluations_outside_bound": dict(retried),
-    }
+        "evaluations_outside_bound": dict(retried),  # the JAX policy's and eager module's; the archives,
+    }  # which embed this metadata, are checked after it is written (their retries: ExportResult.retried)
     meta = build_metadata(run_config, step=step, module=module, evaluation=evaluation, files=paths, check=check)
     text = metadata_json(meta)
     ts_bytes = torchscript_bytes(module, text)
@@ -726,6 +727,7 @@ __all__ = [
     "float32_bound",
     "load_program",
     "load_torchscript",
+    "outside_bound",
     "torch_actor",
     "torchscript_deprecation_silenced",
     "write_files",

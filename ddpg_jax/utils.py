@@ -37,9 +37,10 @@ def with_xla_flag(flags: str, flag: str, *, replace: bool = True) -> str:
     never carries two competing values of one flag. XLA reads ``XLA_FLAGS`` when its first backend
     starts: set the result before anything asks JAX for a device."""
     name = flag.split("=", 1)[0]
-    others = [f for f in flags.split() if f.split("=", 1)[0] != name]
-    if not replace and len(others) < len(flags.split()):
-        return " ".join(flags.split())
+    parts = flags.split()
+    others = [f for f in parts if f.split("=", 1)[0] != name]
+    if not replace and len(others) < len(parts):
+        return " ".join(parts)
     return " ".join([*others, flag])
 
 

@@ -100,9 +100,9 @@ def _assert_float32_actions(params, obs, *actions_of: tuple[str, np.ndarray], cl
         exact = np.clip(exact, -1.0, 1.0)
     errors = {}
     for name, actions in actions_of:
-        err = np.abs(np.asarray(actions, np.float64) - exact)
-        assert np.all(err <= bound), f"{name}: |error| {err.max():.3g} where float32 allows {bound[np.unravel_index(np.argmax(err / bound), err.shape)]:.3g}"
-        errors[name] = float(err.max())
+        ratio, err, limit = export_lib.outside_bound(actions, exact, bound)
+        assert ratio <= 1.0, f"{name}: |error| {err:.3g} where float32 allows {limit:.3g}"
+        errors[name] = float(np.max(np.abs(np.asarray(actions, np.float64) - exact)))
     assert float(np.max(bound)) < 1e-2  # the bound is tight enough to mean something (bf16 weights miss it; see below)
     return errors
 

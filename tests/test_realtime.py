@@ -183,7 +183,7 @@ def test_observation_equals_cpu_env(actor_path):
 
 
 def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path):
-    from ddpg_jax.export import export_run, float32_bound
+    from ddpg_jax.export import export_run, float32_bound, outside_bound
     from ddpg_jax.run import load_policy, read_run_config
 
     actor = rt.load_actor(actor_path)
@@ -214,7 +214,7 @@ def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path)
     obs = np.random.default_rng(1).standard_normal((64, 24)).astype(np.float32)
     layers = learner.published.layers
     exact, bound = float32_bound([(w.T, b) for w, b in layers], obs)  # the published weights' actions, to float32 rounding
-    assert np.all(np.abs(np.asarray(load_policy(saved)(obs), np.float64) - exact) <= bound)
+    assert outside_bound(np.asarray(load_policy(saved)(obs)), exact, bound)[0] <= 1.0
     exported = export_run(saved, tmp_path / "finetuned.pt")
     assert exported.metadata["run"]["run_id"] == meta["run_id"]
     np.testing.assert_array_equal(rt.load_actor(exported.paths.torchscript).linears[0][0].detach().numpy(), layers[0][0])
