@@ -32,6 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks._common import config_fields  # noqa: E402
 
 
+CURVE_KEYS = ("success_rate", "final_err", "avg_err", "jitter", "reached_rate", "left_rate", "near_miss_rate",
+              "final_err_median", "final_err_p90")
+"""Evaluation figures kept at each point of the curve (``evaluation.summarize``): the success rate and where the misses lie."""
+
+
 def sweep_config(overrides: dict):
     """The ``TrainConfig`` of one run's JSON overrides (a sweep entry without its label): the
     ``preset`` they name (default: ``default``) with the rest as fields; unknown names raise."""
@@ -92,11 +97,11 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
             point = {
                 "wall_s": clock(), "chunk": chunk,
                 "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
-                "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
+                "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in CURVE_KEYS},
             }
             if eval_actor:  # the averaged policy above; the actor itself too
                 ev_actor = summarize(jax.device_get(evaluate(state.learner.actor)))
-                point["actor"] = {k: ev_actor[k] for k in ("success_rate", "final_err", "avg_err", "jitter")}
+                point["actor"] = {k: ev_actor[k] for k in CURVE_KEYS}
             curve.append(point)
             print(json.dumps(point), flush=True)
             if ev["success_rate"] >= target and reached is None:

@@ -26,11 +26,28 @@ def eval_set(env, num_episodes: int, seed: int):
     return keys, q0, goal_q
 
 
+NEAR_MISS_RADIUS = 0.05
+"""A miss that ends within this distance of the goal [m] counts as a near miss in :func:`summarize`."""
+
+
 def summarize(per_episode: dict) -> dict:
-    """Means over episodes of the per-episode metrics (``success`` becomes ``success_rate``)."""
+    """Means over episodes of the per-episode metrics (``success`` becomes ``success_rate``), and
+    where the misses lie: ``reached_rate`` (ever within the success radius), ``left_rate`` (reached
+    it, outside at the end), ``near_miss_rate`` (a miss that ends within ``NEAR_MISS_RADIUS``) and
+    the median and 90th percentile of ``final_err``."""
     out = {k: float(np.mean(np.asarray(v))) for k, v in per_episode.items() if k != "success"}
-    out["success_rate"] = float(np.mean(np.asarray(per_episode["success"])))
-    out["episodes"] = int(np.asarray(per_episode["success"]).shape[0])
+    success = np.asarray(per_episode["success"]) > 0
+    out["success_rate"] = float(np.mean(success))
+    out["episodes"] = int(success.shape[0])
+    if "hold_fraction" in per_episode:  # the first step inside counts as held, so > 0 <=> reached
+        reached = np.asarray(per_episode["hold_fraction"]) > 0
+        out["reached_rate"] = float(np.mean(reached))
+        out["left_rate"] = float(np.mean(reached & ~success))
+    if "final_err" in per_episode:
+        final = np.asarray(per_episode["final_err"], np.float64)
+        out["near_miss_rate"] = float(np.mean(~success & (final < NEAR_MISS_RADIUS)))
+        out["final_err_median"] = float(np.median(final))
+        out["final_err_p90"] = float(np.percentile(final, 90))
     return out
 
 

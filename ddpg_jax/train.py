@@ -69,8 +69,17 @@ class TrainConfig:
     terminate_on_success: bool = True
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
-    which the evaluation scores at its last step (the task's ``terminate_on_success``; it learnt
-    slower on the CPU proxy, see the README's training notes)."""
+    which the evaluation scores at its last step (the task's ``terminate_on_success``; alone it
+    learnt slower on the CPU proxy; with --hold-bonus 3 --success-bonus 0 it did as well as the
+    default, see the README's training notes)."""
+    success_bonus: float = 100.0
+    """The task's success bonus, paid once on the step that first reaches and settles (the
+    document's 100)."""
+    hold_bonus: float = 0.0
+    """The task's hold bonus, paid on every step that is reached and settled (0 = off). With
+    --no-terminate-on-success it pays the arm for staying at the goal, which the evaluation scores
+    at its last step; hold_bonus / (1 - gamma) is the value of staying for good, so 3 at gamma
+    0.97 is worth the 100 of the success bonus (README, training notes)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -300,6 +309,9 @@ class TrainConfig:
             bad("w_precision", "a number >= 0 (0 = the document's reward)")
         if not self.w_settle >= 0:
             bad("w_settle", "a number >= 0 (0 = off)")
+        for field in ("success_bonus", "hold_bonus"):
+            if not getattr(self, field) >= 0:
+                bad(field, "a number >= 0 (a bonus is added; 0 = none)")
         if not self.w_action_change >= 0:
             bad("w_action_change", "a number >= 0 (the document's is 0.05)")
         if not 0.0 < self.gamma < 1.0:
@@ -349,6 +361,7 @@ class TrainConfig:
         return make_config(
             self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
             w_action_change=self.w_action_change, w_settle=self.w_settle, terminate_on_success=self.terminate_on_success,
+            success_bonus=self.success_bonus, hold_bonus=self.hold_bonus,
         )
 
 

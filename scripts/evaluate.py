@@ -62,7 +62,8 @@ def main(args: Args) -> int:
     table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    for key in ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter"):
+    for key in ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter",
+                "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90"):
         table.add_row(key, f"{ev[key]:.4f}")
     Console().print(table)
     print(f"saved {out}")

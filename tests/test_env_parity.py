@@ -30,9 +30,9 @@ from ddpg_jax.envs.reach import ReachEnv
 from ddpg_jax.envs.task import ReachConfig
 
 N, T = 8, 20
-# Payload path compiled in (mass set per lane); the precision and settle terms on, so that every
-# backend's terms are compared.
-CONFIG = ReachConfig(payload_mass_max=2.0, w_precision=2.0, w_settle=1.0)
+# Payload path compiled in (mass set per lane); the precision, settle and hold terms on, so that
+# every backend's terms are compared.
+CONFIG = ReachConfig(payload_mass_max=2.0, w_precision=2.0, w_settle=1.0, hold_bonus=3.0)
 LANES = {
     "smooth": 0,  # slow sinusoidal actions from rest: no servo saturates
     "smooth_payload": 1,  # the same kind with 1 kg at the flange
@@ -173,6 +173,7 @@ def test_reward_flags_and_metrics_agree_across_all_backends(rollouts, name):
     m = cpu_out["metrics"]
     if name == "at_goal":  # +100 on step 1 only; the episode is over from then on
         np.testing.assert_array_equal(m["reward/success"], [100.0] + [0.0] * (T - 1))
+        np.testing.assert_array_equal(m["reward/hold"], 3.0)  # every step reached and settled
         assert cpu_out["terminated"].all() and cpu_out["reward"][0] > 99.0
     else:
         np.testing.assert_array_equal(m["reward/timeout"], -50.0)

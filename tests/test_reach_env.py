@@ -102,6 +102,26 @@ def test_success_terminates_with_bonus_once():
     assert float(state.metrics["episode_success"]) == 1.0
 
 
+def test_hold_bonus_is_paid_on_every_settled_step_and_the_success_bonus_once():
+    """Episodes that do not end on success: the success bonus once, the hold bonus on every step
+    reached and settled (so the reward depends on the step alone), none once the arm has left."""
+    cfg = dataclasses.replace(make_config("reach", horizon=10), terminate_on_success=False, hold_bonus=3.0)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg, autoreset=False)
+    assert "reward/hold" in env.metric_names()
+    state = env.reset(jax.random.PRNGKey(4))
+    state = state.replace(task=state.task.replace(goal_pos=_tcp(env, state), goal_rot=_rot(env, state)))
+    paid = []
+    for action in [jnp.zeros(6)] * 3 + [jnp.ones(6)]:
+        state = env.step(state, action)
+        assert float(state.terminated) == 0
+        paid.append((float(state.metrics["reward/success"]), float(state.metrics["reward/hold"])))
+        np.testing.assert_allclose(float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6)
+    assert paid == [(100.0, 3.0), (0.0, 3.0), (0.0, 3.0), (0.0, 0.0)]  # a full step away: neither
+    assert "reward/hold" not in make_env("ur5e-reach", backend="kinematic").metric_names()  # off by default
+    with pytest.raises(ValueError, match="hold_bonus"):
+        dataclasses.replace(make_config("reach"), hold_bonus=-1.0).validate()
+
+
 def _tcp(env, state):
     from ddpg_jax import kinematics
 
@@ -123,6 +143,23 @@ def test_evaluation_mode_runs_the_full_horizon():
         state = env.step(state, jnp.zeros(6))
         assert float(state.terminated) == 0  # success does not end an evaluation episode
         assert float(state.metrics["is_success"]) == 1.0
+
+
+def test_evaluation_summary_says_where_the_misses_lie():
+    from ddpg_jax.envs import task
+    from ddpg_jax.evaluation import summarize
+
+    dist = np.array([
+        [0.10, 0.03, 0.01, 0.01, 0.01],  # success
+        [0.05, 0.01, 0.03, 0.04, 0.04],  # reached, then left: a near miss
+        [0.50, 0.40, 0.30, 0.20, 0.10],  # never reached, far
+        [0.20, 0.10, 0.06, 0.05, 0.03],  # never reached, a near miss
+    ])
+    s = summarize(task.episode_metrics(dist, np.zeros_like(dist), 0.02, np))
+    assert s["episodes"] == 4 and s["success_rate"] == 0.25
+    assert s["reached_rate"] == 0.5 and s["left_rate"] == 0.25 and s["near_miss_rate"] == 0.5
+    assert s["final_err_median"] == pytest.approx(0.035) and s["final_err_p90"] == pytest.approx(0.04 + 0.7 * 0.06)
+    assert s["hold_fraction"] == pytest.approx((1.0 + 1.0 / 4.0) / 4.0)
 
 
 def test_moving_goal_moves():

@@ -35,7 +35,8 @@ CONFIG = TrainConfig(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
 TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
 EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
-EVAL_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "hold_fraction", "first_reach_step", "jitter")
+EVAL_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "hold_fraction", "first_reach_step", "jitter",
+             "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90")
 
 
 def read_rows(run_dir: Path) -> list[dict]:

@@ -67,6 +67,8 @@ BAD_CONFIGS = [
     ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
     ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
     ({"w_settle": -1.0}, "w_settle", "a number >= 0 (0 = off)"),
+    ({"hold_bonus": -3.0}, "hold_bonus", "a number >= 0 (a bonus is added; 0 = none)"),
+    ({"success_bonus": -1.0}, "success_bonus", "a number >= 0"),
     ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
     ({"noise_decay_fraction": 0.0}, "noise_decay_fraction", "in (0, 1]"),
     ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
@@ -128,6 +130,12 @@ def test_settle_term_reaches_the_training_and_evaluation_task():
     config = small(w_settle=2.0)
     assert config.env_config() == dataclasses.replace(small().env_config(), w_settle=2.0)
     assert eval_env_config(config.env_config()).w_settle == 2.0  # the evaluation's reward is the training one's
+
+
+def test_bonuses_reach_the_training_task():
+    assert (small().env_config().success_bonus, small().env_config().hold_bonus) == (100.0, 0.0)  # the document's
+    config = small(hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
+    assert config.env_config() == dataclasses.replace(small().env_config(), hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
 
 
 def test_terminate_on_success_reaches_the_training_task_only():

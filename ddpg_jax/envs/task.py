@@ -89,6 +89,13 @@ class ReachConfig:
     """Weight of the action-change term, reward -= w_action_change * |a - a_prev|."""
     success_bonus: float = 100.0
     """Added once, on the step that succeeds."""
+    hold_bonus: float = 0.0
+    """Added on every step that is reached and settled (the success test), the first included (0 =
+    off). With ``terminate_on_success`` False the arm earns it for staying at the goal, which is
+    what the evaluation scores (the distance at its last step): the reward stays a function of
+    the step alone (the once-only ``success_bonus`` is not: it depends on whether the episode has
+    succeeded before, which the observation does not show), and staying for good is worth
+    ``hold_bonus / (1 - gamma)``."""
     timeout_penalty: float = 50.0
     """Subtracted at time-out without success. Non-zero: time-out is terminal (no bootstrap);
     zero: time-out is a truncation that bootstraps from the kept final observation."""
@@ -141,6 +148,8 @@ class ReachConfig:
             ("precision_scale", self.precision_scale > 0, "> 0"),
             ("w_settle", self.w_settle >= 0, ">= 0 (a penalty is subtracted)"),
             ("settle_scale", self.settle_scale > 0, "> 0"),
+            ("success_bonus", self.success_bonus >= 0, ">= 0 (a bonus is added)"),
+            ("hold_bonus", self.hold_bonus >= 0, ">= 0 (a bonus is added; 0 = off)"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -203,6 +212,8 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
     }
+    if config.hold_bonus:
+        terms["hold"] = xp.where(is_success(dist, rot_err, tcp_speed, config, xp), config.hold_bonus, 0.0)
     terms.update(shaping_terms(dist, tcp_speed, config, xp))
     if config.w_orientation:
         terms["orientation"] = -config.w_orientation * o
@@ -260,7 +271,7 @@ def goal_terms(dist, tcp_speed, reach, config: ReachConfig, xp):
     goal at ``tcp_speed``: the distance, precision and settle terms plus the success bonus. The reward of the
     same step for another goal is ``reward - goal_terms(old) + goal_terms(new)`` (see ``relabel_unsupported``)."""
     success = is_success(dist, xp.zeros_like(dist), tcp_speed, config, xp)  # position goals: no orientation test
-    terms = distance_term(dist, reach, config) + config.success_bonus * success.astype(xp.float32)
+    terms = distance_term(dist, reach, config) + (config.success_bonus + config.hold_bonus) * success.astype(xp.float32)
     for term in shaping_terms(dist, tcp_speed, config, xp).values():
         terms = terms + term
     return terms, success
@@ -343,7 +354,8 @@ def moving_goal_phase(t, phase_rate, xp):
 
 def metric_names(config: ReachConfig) -> list[str]:
     """Names of the per-step metrics every backend reports (reward terms first)."""
-    terms = ["distance", "action_change", "success", "timeout", *shaping_terms(0.0, 0.0, config, math)]
+    terms = ["distance", "action_change", "success", "timeout", *(["hold"] if config.hold_bonus else []),
+             *shaping_terms(0.0, 0.0, config, math)]
     if config.w_orientation:
         terms.append("orientation")
     if config.w_joint_range:
