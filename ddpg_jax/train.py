@@ -70,8 +70,8 @@ class TrainConfig:
     """Training episodes end on success (reached and settled), as the document's. False: they run
     the whole horizon, the bonus still paid once, so the arm also learns to stay at the goal,
     which the evaluation scores at its last step (the task's ``terminate_on_success``; alone it
-    learnt slower on the CPU proxy; with --hold-bonus 3 --success-bonus 0 it did as well as the
-    default, see the README's training notes)."""
+    learnt slower on the CPU proxy; with --hold-bonus 3 --success-bonus 0 it kept up with the
+    default and ended more precise, see --hold-bonus)."""
     success_bonus: float = 100.0
     """The task's success bonus, paid once on the step that first reaches and settles (the
     document's 100)."""
@@ -79,7 +79,10 @@ class TrainConfig:
     """The task's hold bonus, paid on every step that is reached and settled (0 = off). With
     --no-terminate-on-success it pays the arm for staying at the goal, which the evaluation scores
     at its last step; hold_bonus / (1 - gamma) is the value of staying for good, so 3 at gamma
-    0.97 is worth the 100 of the success bonus (README, training notes)."""
+    0.97 is worth the 100 of the success bonus. On the CPU proxy, 1.15 M transitions, with
+    --success-bonus 0 --no-terminate-on-success: 91.0% / 95.3% success against the default's
+    88.3% / 86.7% (two seeds), median final error 6 mm against 9-10 mm; not measured on a GPU yet,
+    so off (README, training notes)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
