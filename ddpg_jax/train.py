@@ -80,9 +80,9 @@ class TrainConfig:
     --no-terminate-on-success it pays the arm for staying at the goal, which the evaluation scores
     at its last step; hold_bonus / (1 - gamma) is the value of staying for good, so 3 at gamma
     0.97 is worth the 100 of the success bonus. On the CPU proxy, 1.15 M transitions, with
-    --success-bonus 0 --no-terminate-on-success: 91.0% / 95.3% success against the default's
-    88.3% / 86.7% (two seeds), median final error 6 mm against 9-10 mm; not measured on a GPU yet,
-    so off (README, training notes)."""
+    --success-bonus 0 --no-terminate-on-success: 91.0 / 95.3 / 90.6% success against the
+    default's 88.3 / 86.7 / 82.0% (three seeds), median final error 6-8 mm against 9.5-10 mm; not
+    measured on a GPU yet, so off (README, training notes)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
