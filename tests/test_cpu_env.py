@@ -180,7 +180,7 @@ def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
     depend on the goal (here the action-change term), precision term included."""
     from ddpg_jax.envs import task
 
-    env = cpu_env(ur5e, w_precision=1.0, w_settle=2.0)
+    env = cpu_env(ur5e, w_precision=1.0, w_settle=2.0, hold_bonus=3.0)
     for goal, speed in ((QUARTER_TURN, ZERO), (ZERO, [0.5, 0, 0, 0, 0, 0])):  # far and still; at the goal, moving
         env.reset_to(ZERO, goal)
         env.set_state(ZERO, speed, prev_action=[0.5, 0, 0, 0, 0, 0])
@@ -189,6 +189,12 @@ def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
         assert not success and info["metrics"]["reward/precision"] < -0.1
         assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
     assert info["metrics"]["reward/settle"] < -0.1  # the moving step's settle term is in goal_terms
+    env.reset_to(ZERO, ZERO)  # at the goal, at rest: the success and hold bonuses are goal terms too
+    env.set_state(ZERO, ZERO, prev_action=[0.5, 0, 0, 0, 0, 0])
+    _, reward, _, _, info = env.step(ZERO)
+    terms, success = task.goal_terms(np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np)
+    assert success and info["metrics"]["reward/success"] == 100.0 and info["metrics"]["reward/hold"] == 3.0
+    assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
 
 
 def test_metric_names_match_the_jax_env(ur5e):
