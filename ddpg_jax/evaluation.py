@@ -16,7 +16,9 @@ import numpy as np
 
 from ddpg_jax.envs import task
 
-SUMMARY_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter")
+SUMMARY_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter",
+                "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90")
+"""The figures of :func:`summarize` that tables print (``scripts/evaluate.py``, the quickstart notebook)."""
 
 
 def eval_set(env, num_episodes: int, seed: int):

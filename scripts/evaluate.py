@@ -38,6 +38,7 @@ def main(args: Args) -> int:
     from rich.table import Table
 
     from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.evaluation import SUMMARY_KEYS
     from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params
     from ddpg_jax.train import Trainer
 
@@ -62,8 +63,7 @@ def main(args: Args) -> int:
     table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    for key in ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter",
-                "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90"):
+    for key in SUMMARY_KEYS:
         table.add_row(key, f"{ev[key]:.4f}")
     Console().print(table)
     print(f"saved {out}")

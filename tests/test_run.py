@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from ddpg_jax import checkpoint
+from ddpg_jax.evaluation import SUMMARY_KEYS
 from ddpg_jax.run import RunDirError, load_actor_params, load_policy, load_trainer_config, run
 from ddpg_jax.train import TrainConfig, Trainer
 
@@ -35,8 +36,7 @@ CONFIG = TrainConfig(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
 TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
 EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
-EVAL_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "hold_fraction", "first_reach_step", "jitter",
-             "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90")
+EVAL_KEYS = SUMMARY_KEYS
 
 
 def read_rows(run_dir: Path) -> list[dict]:
