@@ -81,8 +81,9 @@ class TrainConfig:
     at its last step; hold_bonus / (1 - gamma) is the value of staying for good, so 3 at gamma
     0.97 is worth the 100 of the success bonus. On the CPU proxy, 1.15 M transitions, with
     --success-bonus 0 --no-terminate-on-success: 91.0 / 95.3 / 90.6% success against the
-    default's 88.3 / 86.7 / 82.0% (three seeds), median final error 6-8 mm against 9.5-10 mm; not
-    measured on a GPU yet, so off (README, training notes)."""
+    default's 88.3 / 86.7 / 82.0% (three seeds), median final error 6-8 mm against 9.5-10 mm; at
+    the usual 576 k 74.1% against 62.6% (three seeds); not measured on a GPU yet, so off (README,
+    training notes)."""
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     preset: str = "default"
@@ -128,7 +129,11 @@ class TrainConfig:
     """Returns summed over this many env steps before bootstrapping (1 = one-step TD); windows
     stop at episode ends and never cross the replay buffer's write cursor."""
     updates_per_step: float = 8.0
-    """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps)."""
+    """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps).
+    At 1,024 envs on an H100 an update of 8,192 costs about 0.65 ms against the env step's 2.8 ms,
+    so 4 updates would train about 1.5x the transitions in the same seconds; on the CPU proxy,
+    given those seconds, 4 updates ended at 75.7% / 77.2% success against 8's 62.6% / 60.8% (batch
+    256 / 512, three seeds each). Not measured on a GPU yet, so 8 (README, training notes)."""
     policy_delay: int = 1
     """Critic updates per actor (and target) update."""
     hidden: tuple[int, ...] = (256, 256)
