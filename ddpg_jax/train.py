@@ -132,7 +132,7 @@ class TrainConfig:
     """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps).
     At 1,024 envs on an H100 an update of 8,192 costs about 0.65 ms against the env step's 2.8 ms,
     so 4 updates would train about 1.5x the transitions in the same seconds; on the CPU proxy,
-    given those seconds, 4 updates ended at 75.7% / 77.2% success against 8's 62.6% / 60.8% (batch
+    at those seconds, 4 updates ended at 75.7% / 77.2% success against 8's 62.6% / 60.8% (batch
     256 / 512, three seeds each). Not measured on a GPU yet, so 8 (README, training notes)."""
     policy_delay: int = 1
     """Critic updates per actor (and target) update."""
