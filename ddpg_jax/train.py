@@ -55,6 +55,12 @@ class TrainConfig:
     between 1 and 2 cm, far less than the critic's error, so the arm parked a few centimetres
     short; with weight 2 this term's slope there is 67-100 per metre against 3 (README, training
     notes). --preset document: 0."""
+    w_distance: float = 3.0
+    """The task's distance term, reward -= w_distance * dist (the document's 3)."""
+    w_joint_range: float = 0.0
+    """The task's joint-range penalty near each joint's limits (the document's section 5.3; 0 = off)."""
+    normalize_terms: bool = False
+    """The task normalises its terms before weighting (distance / arm reach, action change, orientation / pi)."""
     w_settle: float = 0.0
     """The task's settle term, reward -= w_settle * tcp_speed * exp(-dist / 5 cm) (the task's
     ``w_settle``; 0 = off): speed costs near the goal, aimed at the GPU policies circling it. It
@@ -317,6 +323,10 @@ class TrainConfig:
             bad("w_precision", "a number >= 0 (0 = the document's reward)")
         if not self.w_settle >= 0:
             bad("w_settle", "a number >= 0 (0 = off)")
+        if not self.w_distance >= 0:
+            bad("w_distance", "a number >= 0 (the document's is 3)")
+        if not self.w_joint_range >= 0:
+            bad("w_joint_range", "a number >= 0 (0 = off)")
         for field in ("success_bonus", "hold_bonus"):
             if not getattr(self, field) >= 0:
                 bad(field, "a number >= 0 (a bonus is added; 0 = none)")
@@ -369,7 +379,8 @@ class TrainConfig:
         return make_config(
             self.task, timeout_penalty=self.timeout_penalty, sample_fraction=self.sample_fraction, w_precision=self.w_precision,
             w_action_change=self.w_action_change, w_settle=self.w_settle, terminate_on_success=self.terminate_on_success,
-            success_bonus=self.success_bonus, hold_bonus=self.hold_bonus,
+            success_bonus=self.success_bonus, hold_bonus=self.hold_bonus, w_distance=self.w_distance,
+            w_joint_range=self.w_joint_range, normalize_terms=self.normalize_terms,
         )
 
 
