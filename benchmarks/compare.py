@@ -1,7 +1,7 @@
 """ddpg_jax against the document's own design and against classical IK, in one run on one machine.
 
     python benchmarks/compare.py                                   # GPU: 1024 envs, 180 s; baseline 60 s
-    python benchmarks/compare.py --budget-s 300 --baseline-curve benchmarks/results/baseline_document_long-cpu-amd-epyc.json
+    python benchmarks/compare.py --budget-s 300 --baseline-curve benchmarks/experiments/2026-12-13-baseline-document-long/baseline_document_long-cpu-amd-epyc.json
     python benchmarks/compare.py --num-envs 8 --backend kinematic --budget-s 20 --baseline-budget-s 5 \\
         --eval-episodes 8 --baseline-eval-episodes 4 --final-eval-episodes 8       # tiny, on a CPU
 
@@ -47,7 +47,7 @@ from benchmarks import _common  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-DEFAULT_LONG_RUN_GLOB = "benchmarks/results/baseline_document_long-*.json"
+DEFAULT_LONG_RUN_GLOB = "benchmarks/experiments/*/baseline_document_long-*.json"
 
 
 # ------------------------------------------------------------------------------------ arguments

@@ -47,14 +47,14 @@ def test_the_whole_config_is_recorded(record):
 
 
 def test_every_committed_sweep_builds_a_valid_config(request):
-    """benchmarks/sweeps/*.json (the recorded and the pending A/B runs) still name TrainConfig fields
+    """benchmarks/experiments/*/sweep-*.json (the recorded and the pending A/B runs) still name TrainConfig fields
     and values the trainer accepts, so a sweep does not fail on the device after its fields move."""
     mp = pytest.MonkeyPatch()
     mp.syspath_prepend(str(request.config.rootpath))
     from benchmarks.time_to_success import sweep_config
 
     mp.undo()
-    files = sorted((request.config.rootpath / "benchmarks" / "sweeps").glob("*.json"))
+    files = sorted((request.config.rootpath / "benchmarks" / "experiments").glob("*/sweep-*.json"))
     assert len(files) >= 10
     for path in files:
         entries = json.loads(path.read_text())
