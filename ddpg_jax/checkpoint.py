@@ -62,11 +62,14 @@ def _unpack(abstract: Any, packed: dict) -> Any:
 
 
 def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: int = 3) -> Path:
-    """Save ``state`` and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder."""
+    """Save ``state`` (None: the actor alone) and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder."""
     import orbax.checkpoint as ocp
 
     mngr = _manager(run_dir, create=True, max_to_keep=max_to_keep)
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)), actor=ocp.args.StandardSave(_pack(actor_params))), force=True)
+    items = {"actor": ocp.args.StandardSave(_pack(actor_params))}
+    if state is not None:  # None: the actor alone (a seed of a run of several, whose state the parent folder holds)
+        items["state"] = ocp.args.StandardSave(_pack(state))
+    mngr.save(step, args=ocp.args.Composite(**items), force=True)
     mngr.wait_until_finished()
     mngr.close()
     return Path(run_dir) / CHECKPOINT_DIR / str(step)

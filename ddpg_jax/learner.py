@@ -57,9 +57,25 @@ class LearnerState:
     updates: jax.Array  # () int32 critic updates done
 
 
+RUN_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty", "input_scale")
+"""The values an update may take per call (``hp``) instead of from the config: the runs of one
+vmapped program may differ in them. The learning rates live in the optimiser states instead."""
+
+
 def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
-    adam = optax.adam(lr)
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam) if max_grad_norm > 0 else adam
+    """Adam (after a global-norm clip when ``max_grad_norm`` > 0) whose learning rate is part of
+    its state (``opt_state.hyperparams["learning_rate"]``), so vmapped runs may differ in it."""
+
+    def build(learning_rate):
+        adam = optax.adam(learning_rate)
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam) if max_grad_norm > 0 else adam
+
+    return optax.inject_hyperparams(build)(learning_rate=lr)
+
+
+def with_learning_rate(opt_state, lr):
+    """``opt_state`` of :func:`make_optimizer` with its learning rate set to ``lr``."""
+    return opt_state._replace(hyperparams={**opt_state.hyperparams, "learning_rate": jnp.asarray(lr, jnp.float32)})
 
 
 class Learner:
@@ -79,12 +95,11 @@ class Learner:
         self.config = config
         self.obs_size, self.action_size = obs_size, action_size
         self.input_scale = None if input_scale is None else tuple(float(x) for x in input_scale)
-        self.actor = Actor(action_size=action_size, hidden=tuple(hidden), input_scale=self.input_scale)
-        self.plain_actor = Actor(action_size=action_size, hidden=tuple(hidden))
+        # Both networks see obs * input_scale (applied here, so a vmapped run may carry its own scale in ``hp``).
+        self.actor = self.plain_actor = Actor(action_size=action_size, hidden=tuple(hidden))
         self.critic = Critic(
             hidden=tuple(critic_hidden or hidden), num_critics=2 if config.algo == "td3" else 1,
-            layer_norm=critic_layer_norm, joint_angles=critic_joint_angles, input_scale=self.input_scale,
-            num_atoms=config.critic_atoms,
+            layer_norm=critic_layer_norm, joint_angles=critic_joint_angles, num_atoms=config.critic_atoms,
         )
         if config.critic_atoms and not (config.critic_atoms >= 2 and config.v_min < config.v_max):
             raise ValueError(f"critic_atoms={config.critic_atoms}, v_min={config.v_min}, v_max={config.v_max}; "
@@ -111,72 +126,85 @@ class Learner:
         )
 
     # ------------------------------------------------------------------ pieces
-    def policy(self, actor_params, obs):
-        """The training actor (``LearnerState.actor`` params) on an observation."""
-        return self.actor.apply({"params": actor_params}, obs)
+    def _hp(self, hp, name):
+        """``hp[name]`` when the call carries it (a vmapped run's own value), else the config's."""
+        if hp is not None and name in hp:
+            return hp[name]
+        return self.input_scale if name == "input_scale" else getattr(self.config, name)
 
-    def plain_actor_params(self, actor_params):
+    def _scaled(self, obs, hp=None):
+        scale = self._hp(hp, "input_scale")
+        return obs if scale is None else obs * jnp.asarray(scale, obs.dtype)
+
+    def policy(self, actor_params, obs, hp=None):
+        """The training actor (``LearnerState.actor`` params) on an observation."""
+        return self.actor.apply({"params": actor_params}, self._scaled(obs, hp))
+
+    def plain_actor_params(self, actor_params, hp=None):
         """``LearnerState.actor`` as params of the plain document-layout :class:`Actor` (input scale
         folded into the first layer): what checkpoints save as ``actor`` and the export writes."""
-        return fold_input_scale(actor_params, self.input_scale)
+        return fold_input_scale(actor_params, self._hp(hp, "input_scale"))
 
     def plain_policy(self, plain_params, obs):
         """The plain actor (:meth:`plain_actor_params`) on an observation."""
         return self.plain_actor.apply({"params": plain_params}, obs)
 
-    def q_values(self, critic_params, obs, action):
+    def q_values(self, critic_params, obs, action, hp=None):
         """(num_critics, batch) Q-values (a distributional critic's means)."""
-        out = self.critic.apply({"params": critic_params}, obs, action)
+        out = self.critic.apply({"params": critic_params}, self._scaled(obs, hp), action)
         return out if self.support is None else jax.nn.softmax(out, axis=-1) @ self.support
 
-    def td_target(self, state: LearnerState, batch, key):
+    def td_target(self, state: LearnerState, batch, key, hp=None):
         """Bootstrap target: y, shape (batch,); with ``critic_atoms`` the projected target
         distribution, shape (batch, atoms) (its mean is y)."""
         cfg = self.config
-        next_action = self.policy(state.target_actor, batch["next_obs"])
+        next_action = self.policy(state.target_actor, batch["next_obs"], hp)
         if cfg.algo == "td3":
-            noise = jnp.clip(cfg.target_noise * jax.random.normal(key, next_action.shape), -cfg.target_noise_clip, cfg.target_noise_clip)
+            clip = self._hp(hp, "target_noise_clip")
+            noise = jnp.clip(self._hp(hp, "target_noise") * jax.random.normal(key, next_action.shape), -clip, clip)
             next_action = jnp.clip(next_action + noise, -1.0, 1.0)
         # n-step batches carry their own discount gamma^m (1 - terminated); 1-step ones do not.
-        discount = batch["discount"] if "discount" in batch else cfg.gamma * (1.0 - batch["terminated"])
+        discount = batch["discount"] if "discount" in batch else self._hp(hp, "gamma") * (1.0 - batch["terminated"])
         if self.support is None:
-            next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action), axis=0)
+            next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action, hp), axis=0)
             return batch["reward"] + discount * next_q
-        probs = jax.nn.softmax(self.critic.apply({"params": state.target_critic}, batch["next_obs"], next_action), axis=-1)
+        probs = jax.nn.softmax(self.critic.apply({"params": state.target_critic}, self._scaled(batch["next_obs"], hp), next_action), axis=-1)
         pick = jnp.argmin(probs @ self.support, axis=0)  # (batch,) the critic with the smaller mean
         next_probs = jnp.take_along_axis(probs, pick[None, :, None], axis=0)[0]
         return project_distribution(next_probs, batch["reward"], discount, self.support)
 
-    def critic_loss(self, critic_params, target, batch):
+    def critic_loss(self, critic_params, target, batch, hp=None):
         """Squared TD error summed over the critics (cross-entropy to the target distribution with
         ``critic_atoms``), mean over the batch; and critic 0's Q-values."""
-        out = self.critic.apply({"params": critic_params}, batch["obs"], batch["action"])
+        out = self.critic.apply({"params": critic_params}, self._scaled(batch["obs"], hp), batch["action"])
         if self.support is None:
             return jnp.mean(jnp.sum((out - target[None]) ** 2, axis=0)), out[0]
         log_probs = jax.nn.log_softmax(out, axis=-1)
         loss = -jnp.mean(jnp.sum(target[None] * log_probs, axis=(0, 2)))
         return loss, jnp.exp(log_probs[0]) @ self.support
 
-    def actor_loss(self, actor_params, critic_params, obs, next_obs1=None):
+    def actor_loss(self, actor_params, critic_params, obs, next_obs1=None, hp=None):
         """-mean Q(s, mu(s)), plus the optional penalties: pre-activations beyond |2|, and with
         ``smoothness_penalty`` the temporal smoothness term mean_b sum_j (mu(s) - mu(s1))^2 over
         each state s and its successor s1 (``next_obs1``, the same episode's next observation;
         CAPS, Mysore et al. 2021), which penalises a policy that flips its action from one step
         to the next, as one that oscillates about the goal does."""
-        action, pre = self.actor.apply({"params": actor_params}, obs, with_preactivation=True)
-        q = self.q_values(critic_params, obs, action)
+        action, pre = self.actor.apply({"params": actor_params}, self._scaled(obs, hp), with_preactivation=True)
+        q = self.q_values(critic_params, obs, action, hp)
         loss = -jnp.mean(q[0])
         if self.config.preactivation_penalty:
             # Keeps the tanh out of deep saturation (|pre| > 2, tanh > 0.96) where its gradient vanishes.
-            loss = loss + self.config.preactivation_penalty * jnp.mean(jax.nn.relu(jnp.abs(pre) - 2.0) ** 2)
+            loss = loss + self._hp(hp, "preactivation_penalty") * jnp.mean(jax.nn.relu(jnp.abs(pre) - 2.0) ** 2)
         if self.config.smoothness_penalty:
-            following = self.actor.apply({"params": actor_params}, next_obs1)
-            loss = loss + self.config.smoothness_penalty * jnp.mean(jnp.sum((action - following) ** 2, axis=-1))
+            following = self.policy(actor_params, next_obs1, hp)
+            loss = loss + self._hp(hp, "smoothness_penalty") * jnp.mean(jnp.sum((action - following) ** 2, axis=-1))
         return loss
 
     # ------------------------------------------------------------------ update
-    def update(self, state: LearnerState, batch, key, axis_name: str | None = None):
+    def update(self, state: LearnerState, batch, key, axis_name: str | None = None, hp=None):
         """One critic update, and an actor + target update every ``policy_delay`` critic updates.
+
+        ``hp``: per-call values of :data:`RUN_PARAMS` (a vmapped run's own; missing ones: the config's).
 
         ``axis_name``: data parallelism. Each device along that mapped axis holds its own part of
         the batch (equal sizes); the critic and actor gradients and the returned metrics are
@@ -186,8 +214,8 @@ class Learner:
         """
         cfg = self.config
         mean = (lambda x: x) if axis_name is None else (lambda x: jax.lax.pmean(x, axis_name))
-        target = jax.lax.stop_gradient(self.td_target(state, batch, key))
-        (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch)
+        target = jax.lax.stop_gradient(self.td_target(state, batch, key, hp))
+        (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch, hp)
         c_grads = mean(c_grads)
         c_updates, critic_opt = self.critic_tx.update(c_grads, state.critic_opt, state.critic)
         critic = optax.apply_updates(state.critic, c_updates)
@@ -195,11 +223,12 @@ class Learner:
 
         def actor_step(_):
             next_obs1 = batch["next_obs1"] if cfg.smoothness_penalty else None
-            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1)
+            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1, hp)
             a_loss, a_grads = mean((a_loss, a_grads))
             a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
             actor = optax.apply_updates(state.actor, a_updates)
-            return actor, actor_opt, a_loss, soft_update(state.target_actor, actor, cfg.tau), soft_update(state.target_critic, critic, cfg.tau)
+            tau = self._hp(hp, "tau")
+            return actor, actor_opt, a_loss, soft_update(state.target_actor, actor, tau), soft_update(state.target_critic, critic, tau)
 
         def skip(_):
             return state.actor, state.actor_opt, jnp.nan, state.target_actor, state.target_critic

@@ -11,8 +11,8 @@ Parameter layout (the export reads it): actor params ``{"Dense_0": {"kernel": (i
 "bias": (out,)}, "Dense_1": ..., "Dense_<depth>": ...}``; ``max_action`` is a constructor
 argument, not a parameter.
 
-Input scale: both networks may multiply the observation by a fixed per-feature ``input_scale``
-before their first layer (the trainer's ``pos_error_gain``: the TCP position error, in metres in the
+Input scale: the learner may multiply the observation by a per-feature ``input_scale`` before
+both networks (the trainer's ``pos_error_gain``: the TCP position error, in metres in the
 observation, is a few centimetres where precision matters). For the actor the scale is folded into
 the first layer's kernel by :func:`fold_input_scale`, which gives the plain document-layout actor
 on the unscaled observation; with power-of-two scales the fold is exact.
@@ -42,10 +42,6 @@ def _centered(init, scale):
     return f if scale > 0 else init
 
 
-def _scaled(obs, input_scale):
-    return obs if input_scale is None else obs * jnp.asarray(input_scale, obs.dtype)
-
-
 def fold_input_scale(actor_params, input_scale):
     """The params of the plain :class:`Actor` (no ``input_scale``) computing the same function:
     ``Dense_0``'s kernel rows multiplied by the scale. ``input_scale`` None returns the params as they are."""
@@ -63,12 +59,10 @@ class Actor(nn.Module):
     hidden: Sequence[int] = (256, 256)
     max_action: float = 1.0
     final_init_scale: float = FINAL_INIT_SCALE
-    input_scale: tuple[float, ...] | None = None
-    """Per-feature factors applied to the observation first (None: none); see :func:`fold_input_scale`."""
 
     @nn.compact
     def __call__(self, obs, with_preactivation: bool = False):
-        x = _scaled(obs, self.input_scale)
+        x = obs
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
         init = _centered(_final_init(self.final_init_scale), self.final_init_scale)
@@ -87,8 +81,6 @@ class Critic(nn.Module):
     """``(start, stop, scale)``: obs[..., start:stop] * scale are joint angles [rad] whose sin and
     cos are appended to the critic's input (a revolute joint's effect on the arm is periodic in
     its angle; the UR5e's +-360 deg ranges cover every period twice). None: the obs as it is."""
-    input_scale: tuple[float, ...] | None = None
-    """Per-feature factors applied to the observation (not to the joint features; None: none)."""
     num_atoms: int = 0
     """0: one Q-value per critic, output (num_critics, ...). N > 0: a distributional critic (C51),
     the logits of N atoms of the return's distribution, output (num_critics, ..., N)."""
@@ -100,7 +92,7 @@ class Critic(nn.Module):
             start, stop, scale = self.joint_angles
             q = obs[..., start:stop] * scale
             features = [jnp.sin(q), jnp.cos(q)]
-        obs = jnp.concatenate([_scaled(obs, self.input_scale), *features], axis=-1)
+        obs = jnp.concatenate([obs, *features], axis=-1)
         q_net = nn.vmap(
             _QNetwork,
             variable_axes={"params": 0},

@@ -112,6 +112,7 @@ def state_specs(abstract_state: Any, num_envs: int) -> Any:
         "noise_scale": env_axis(0),
         "buffer": buffer_spec,
         "policy": lambda path, leaf: P(),  # the averaged actor (parameters: replicated)
+        "hparams": lambda path, leaf: P(),  # the run's scalar hyper-parameters
     }
     specs = {}
     for field in dataclasses.fields(abstract_state):
@@ -136,8 +137,8 @@ class _AveragingLearner:
     def __getattr__(self, name):
         return getattr(self._learner, name)
 
-    def update(self, state, batch, key, axis_name: str | None = None):
-        return self._learner.update(state, batch, key, axis_name=axis_name or self._axis_name)
+    def update(self, state, batch, key, axis_name: str | None = None, hp=None):
+        return self._learner.update(state, batch, key, axis_name=axis_name or self._axis_name, hp=hp)
 
 
 def per_device_trainer(trainer):

@@ -8,6 +8,12 @@ Run directory layout::
     RUN_DIR/checkpoints/N/    orbax: the whole TrainingState ("state") and the actor ("actor")
     RUN_DIR/plots/*.png       training curves (reward, critic loss, actor loss, success rate)
     RUN_DIR/eval.json         the final evaluation
+
+Several seeds trained at once (``--seeds K``): RUN_DIR/config.json and RUN_DIR/checkpoints/ hold
+the whole run (every state leaf with a leading run axis), RUN_DIR/summary.json each seed's final
+figures with their mean / min / max, and each seed has a run directory of its own,
+RUN_DIR/seed_<seed>/ (config.json, metrics.jsonl, tb/, plots/, eval.json and checkpoints/ with its
+actor), which evaluation, export, replay and ``load_policy`` read like any run directory.
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ from ddpg_jax.train import TrainConfig, Trainer, eval_env_config, update_to_data
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.json"
+SUMMARY_FILE = "summary.json"
+SEED_DIR = "seed_{seed}"
 
 
 class RunDirError(ValueError):
@@ -90,7 +98,9 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
     if has_run and overwrite and parallel.is_main_process():  # asked for: remove every artefact of the old run
         import shutil
 
-        for name in (CONFIG_FILE, METRICS_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", "replay", *[p.name for p in run_dir.glob("eval*.json")]):
+        old_seeds = [p.name for p in seed_dirs(run_dir)]
+        for name in (CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", "replay", *old_seeds,
+                     *[p.name for p in run_dir.glob("eval*.json")]):
             path = run_dir / name
             if path.is_dir():
                 shutil.rmtree(path)
@@ -217,6 +227,23 @@ def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: in
     return summary
 
 
+def seed_dir(run_dir: Path, seed: int) -> Path:
+    """The sub-run directory of seed ``seed`` in a run of several seeds."""
+    return Path(run_dir) / SEED_DIR.format(seed=seed)
+
+
+def seed_dirs(run_dir: Path) -> list[Path]:
+    """The sub-run directories of a run directory that trained several seeds at once (empty for one run)."""
+    runs = read_run_config(run_dir).get("runs") or []
+    return [Path(run_dir) / r["dir"] for r in runs]
+
+
+def _plural(run_dir: Path, what: str) -> RunDirError:
+    dirs = seed_dirs(run_dir)
+    return RunDirError(f"{run_dir} holds {len(dirs)} runs trained at once; {what} one of them: "
+                       f"{', '.join(str(d) for d in dirs[:3])}{', ...' if len(dirs) > 3 else ''}")
+
+
 def run(
     config: TrainConfig,
     out: Path,
@@ -226,7 +253,9 @@ def run(
     on_chunk: Callable[[dict], None] | None = None,
     max_chunks: int | None = None,
 ) -> dict[str, Any]:
-    """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped"}.
+    """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped"}
+    (with ``config.seeds`` > 1 also "runs": each seed's run directory, rows and evaluation, and
+    "summary": their mean / min / max).
 
     ``max_chunks`` stops early after that many chunks of this call (with a checkpoint), which a
     resume then continues exactly.
@@ -238,10 +267,20 @@ def run(
     main = parallel.is_main_process()  # process 0 writes logs, plots and the evaluation
     config = config.resolved().validate()
     trainer = Trainer(config)  # builds env and networks; nothing compiled yet
+    multi = trainer.runs is not None
+    runs = trainer.runs or [config]
+    dirs = [seed_dir(out, r.seed) for r in runs] if multi else [out]
 
-    def actor_of(state):
-        """The actor that leaves training: the plain document-layout params (input scale folded)."""
-        return trainer.learner.plain_actor_params(trainer.policy_actor(state))
+    def actors_of(state) -> list:
+        """Each run's actor that leaves training: the plain document-layout params (input scale folded)."""
+        plain = trainer.plain_actor(state)
+        return [jax.tree.map(lambda x: x[i], plain) for i in range(len(runs))] if multi else [plain]
+
+    def save(state, step):
+        actors = actors_of(state)
+        checkpoint.save(out, step, state, trainer.plain_actor(state))
+        for d, actor in zip(dirs if multi else [], actors):  # each seed's actor, for evaluate / export / load_policy
+            checkpoint.save(d, step, None, actor)
 
     out.mkdir(parents=True, exist_ok=True)
     evaluators = Evaluators(trainer)
@@ -260,15 +299,21 @@ def run(
         meta = {
             "run_id": uuid.uuid4().hex[:12],
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "train": dataclasses.asdict(config),
             "env": dataclasses.asdict(trainer.env_config),
             "robot": trainer.env.robot.to_table(),
             "versions": {"jax": jax.__version__},
         }
     meta["train"] = dataclasses.asdict(config)
+    if multi:
+        meta["runs"] = [{"seed": r.seed, "dir": d.name, "run_id": f"{meta['run_id']}-s{r.seed}"} for r, d in zip(runs, dirs)]
     if main:
         (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
-    logger = Logger(out, resuming, chunk, write=main)
+        for r, d, sub in zip(runs, dirs, meta.get("runs", [])):
+            d.mkdir(exist_ok=True)
+            own = {**meta, "run_id": sub["run_id"], "train": dataclasses.asdict(r), "group": {"run_id": meta["run_id"], "dir": ".."}}
+            own.pop("runs")
+            (d / CONFIG_FILE).write_text(json.dumps(utils.json_safe(own), indent=2))
+    loggers = [Logger(d, resuming, chunk, write=main) for d in dirs]
 
     transitions_per_chunk = config.chunk_steps * config.num_envs
     start_chunk, last_saved = chunk, chunk
@@ -286,57 +331,93 @@ def run(
                 first_chunk_s = dt
             chunk += 1
             transitions = chunk * transitions_per_chunk
-            row = {k: float(v) for k, v in metrics.items()}
-            row.update(
+            common = dict(
                 chunk=chunk,
                 env_steps=chunk * config.chunk_steps,
                 transitions=transitions,
                 wall_s=time.perf_counter() - t_start,
                 env_steps_per_s=config.chunk_steps / dt,
-                transitions_per_s=transitions_per_chunk / dt,
-                utd=update_to_data_ratio(int(metrics["updates"]), config.batch_size, transitions),
+                transitions_per_s=transitions_per_chunk / dt,  # each run's own (several runs train at the same time)
             )
-            if main and config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks:
-                ev = final_evaluation(trainer, _host(actor_of(state)), min(config.eval_episodes, 256), config.eval_seed,
-                                      evaluators=evaluators)
-                row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
-            logger.log(row)
-            bar.update(row)
+            evaluate_now = main and config.eval_every and chunk % config.eval_every == 0 and chunk < config.num_chunks
+            actors = actors_of(state) if evaluate_now else None
+            rows = []
+            for i in range(len(runs)):
+                row = {k: float(np.asarray(v)[i] if multi else v) for k, v in metrics.items()}
+                row.update(common, utd=update_to_data_ratio(int(row["updates"]), config.batch_size, transitions))
+                if evaluate_now:
+                    ev = final_evaluation(trainer, _host(actors[i]), min(config.eval_episodes, 256), config.eval_seed,
+                                          evaluators=evaluators)
+                    row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
+                loggers[i].log(row)
+                rows.append(row)
+            shown = rows[0] if not multi else {**rows[0], "success_rate": [r["success_rate"] for r in rows],
+                                                "transitions_per_s": len(rows) * common["transitions_per_s"]}
+            bar.update(shown)
             if on_chunk is not None:
-                on_chunk(row)
+                on_chunk(rows[0] if not multi else rows)
             done_here = max_chunks is not None and chunk - start_chunk >= max_chunks
             if flag.stop or done_here or (config.checkpoint_every and chunk % config.checkpoint_every == 0):
-                checkpoint.save(out, chunk, state, actor_of(state))
+                save(state, chunk)
                 last_saved = chunk
             if flag.stop or done_here:
                 stopped = True
                 break
     if last_saved != chunk:
-        checkpoint.save(out, chunk, state, actor_of(state))
-    logger.close()
+        save(state, chunk)
+    for logger in loggers:
+        logger.close()
 
-    result: dict[str, Any] = {"config": config, "state": state, "rows": logger.rows, "stopped": stopped, "run_dir": out}
+    result: dict[str, Any] = {"config": config, "state": state, "rows": loggers[0].rows, "stopped": stopped, "run_dir": out}
+    per_run = [{"seed": r.seed, "run_dir": d, "rows": lg.rows} for r, d, lg in zip(runs, dirs, loggers)]
     if main:
-        plot_curves(out, logger.rows)
+        for d, lg in zip(dirs, loggers):
+            plot_curves(d, lg.rows)
     if not stopped and main:
-        t_eval = time.perf_counter()
-        ev = final_evaluation(trainer, _host(actor_of(state)), config.eval_episodes, config.eval_seed, evaluators=evaluators)
-        ev["eval_s"] = time.perf_counter() - t_eval
-        ev.update(
-            run_id=meta["run_id"],
-            transitions=chunk * transitions_per_chunk,
-            updates=int(jax.device_get(state.learner.updates)),
-            train_wall_s=time.perf_counter() - t_start,
-            first_chunk_s=first_chunk_s,
-        )
-        (out / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
-        result["eval"] = ev
-        if config.replay_episodes:
-            from ddpg_jax import frozen_replay
+        updates = np.asarray(jax.device_get(state.learner.updates)).reshape(-1)
+        for i, (d, actor) in enumerate(zip(dirs, actors_of(state))):
+            t_eval = time.perf_counter()
+            ev = final_evaluation(trainer, _host(actor), config.eval_episodes, config.eval_seed, evaluators=evaluators)
+            ev["eval_s"] = time.perf_counter() - t_eval
+            ev.update(
+                run_id=meta["runs"][i]["run_id"] if multi else meta["run_id"],
+                transitions=chunk * transitions_per_chunk,
+                updates=int(updates[i]),
+                train_wall_s=time.perf_counter() - t_start,
+                first_chunk_s=first_chunk_s,
+            )
+            (d / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
+            per_run[i]["eval"] = ev
+            if config.replay_episodes:
+                from ddpg_jax import frozen_replay
 
-            outcome = frozen_replay.diagnose_run(out, params=_host(actor_of(state)), episodes=config.replay_episodes)
-            result["replay"] = outcome.verdict
+                outcome = frozen_replay.diagnose_run(d, params=_host(actor), episodes=config.replay_episodes)
+                per_run[i]["replay"] = outcome.verdict
+        result["eval"] = per_run[0]["eval"]
+        if "replay" in per_run[0]:
+            result["replay"] = per_run[0]["replay"]
+        if multi:
+            result["summary"] = summarize_runs([p["eval"] for p in per_run], [p["seed"] for p in per_run])
+            (out / SUMMARY_FILE).write_text(json.dumps(utils.json_safe(result["summary"]), indent=2))
+    if multi:
+        result["runs"] = per_run
     return result
+
+
+SUMMARY_KEYS = ("success_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "hold_fraction")
+"""The evaluation figures :func:`summarize_runs` spreads over the runs of one directory."""
+
+
+def summarize_runs(evals: list[dict], seeds: list[int]) -> dict:
+    """Per-seed evaluation figures and their mean / min / max over the runs."""
+    table = {k: [float(ev[k]) for ev in evals] for k in SUMMARY_KEYS}
+    return {
+        "seeds": list(seeds),
+        "per_seed": [{"seed": s, **{k: table[k][i] for k in SUMMARY_KEYS}} for i, s in enumerate(seeds)],
+        "mean": {k: float(np.mean(v)) for k, v in table.items()},
+        "min": {k: float(np.min(v)) for k, v in table.items()},
+        "max": {k: float(np.max(v)) for k, v in table.items()},
+    }
 
 
 def _host(params):
@@ -387,6 +468,8 @@ class _Progress:
             return
 
         def f(v, fmt):
+            if isinstance(v, list):  # several runs: their mean
+                v = float(np.nanmean(v)) if any(math.isfinite(x) for x in v) else float("nan")
             return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
         stats = (
             f"{f(row['transitions_per_s'], ',.0f')} trans/s | return {f(row.get('episode_return'), '.1f')} | "
@@ -414,6 +497,8 @@ def load_actor_params(run_dir: Path, step: int | None = None):
     from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
 
     config = load_trainer_config(run_dir)
+    if config.seeds > 1:
+        raise _plural(run_dir, "load")
     learner = Learner(LearnerConfig(algo=config.algo), OBS_SIZE, ACTION_SIZE, config.hidden)
     abstract = jax.eval_shape(lambda k: learner.init(k).actor, jax.random.PRNGKey(0))
     params, step = checkpoint.restore(Path(run_dir), "actor", abstract, step)

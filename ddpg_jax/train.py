@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,8 @@ from flax import struct
 
 from ddpg_jax import parallel, replay
 from ddpg_jax.envs import make_config, make_env, task
-from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState, soft_update
+from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState, soft_update, with_learning_rate
+from ddpg_jax.learner import RUN_PARAMS as UPDATE_PARAMS
 
 PRESETS = ("default", "document")
 # The auto length on a GPU in env steps: 8 M transitions at 1,024 envs, ~100 s on an H100 with the compiles
@@ -96,6 +97,9 @@ class TrainConfig:
     """default (tuned for thousands of envs) or document (the source document's table)."""
     seed: int = 0
     """Seed of everything random in the run."""
+    seeds: int = 1
+    """Independent runs of this config, seeds --seed, --seed + 1, ..., trained at once in one program
+    (vmapped over a run axis); their results go to RUN_DIR/seed_<seed>/."""
     num_envs: int = 8
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
@@ -295,7 +299,7 @@ class TrainConfig:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
         if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
             bad("total_steps", "a positive integer (or 0 for the machine's default length)")
-        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay", "n_step"):
+        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay", "n_step", "seeds"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 bad(field, "a positive integer")
@@ -306,6 +310,8 @@ class TrainConfig:
         if self.buffer_size < self.num_envs:
             bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
         capacity = replay.slots_for(self.buffer_size, self.num_envs) * self.num_envs
+        if self.seeds > 1 and str(self.devices).strip() != "1":
+            bad("seeds", f"1 with --devices {self.devices} (several runs train in one program on one device; run one process per device instead)")
         devices = parallel.resolve_devices(self.devices)  # refuses a bad --devices itself
         if self.num_envs % devices:
             bad("num_envs", f"a multiple of --devices ({devices}): every device steps num_envs / devices envs")
@@ -403,7 +409,10 @@ def preset_config(preset: str = "default", **overrides) -> TrainConfig:
 
 @struct.dataclass
 class TrainingState:
-    """The whole training run as one pytree: the carry of the jitted loop and what a checkpoint holds."""
+    """The whole training run as one pytree: the carry of the jitted loop and what a checkpoint holds.
+
+    Several runs trained in one program (``--seeds``, sweeps) stack their states: every leaf gains
+    a leading run axis."""
 
     learner: LearnerState
     buffer: replay.ReplayBuffer
@@ -412,6 +421,7 @@ class TrainingState:
     noise_scale: jax.Array  # (num_envs,) per-env noise factors
     key: jax.Array  # uint32[2] PRNG key
     env_steps: jax.Array  # () int32 env steps taken
+    hparams: dict  # RUN_PARAMS -> () float32: this run's values of the fields runs of one program may vary
     policy: Any = None  # the averaged actor (learner layout) with --policy-ema > 0; None = the actor itself
 
 
@@ -420,12 +430,67 @@ CHUNK_METRICS = (
     "q_mean", "noise_std", "updates",
 )
 
+TASK_PARAMS = ("w_distance", "w_precision", "w_action_change", "w_settle", "w_joint_range", "success_bonus", "hold_bonus",
+               "terminate_on_success")
+LEARNER_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty",
+                  "actor_lr", "critic_lr", "pos_error_gain")
+LOOP_PARAMS = ("noise_start", "noise_end", "noise_decay_fraction", "per_env_noise_min", "reward_scale", "policy_ema")
+RUN_PARAMS = TASK_PARAMS + LEARNER_PARAMS + LOOP_PARAMS
+"""TrainConfig fields that change no shape: the runs of one program may each have their own value
+(carried in ``TrainingState.hparams``); every other field must be the same for all of them."""
+SWITCHES = {"hold_bonus": 0.0, "w_precision": 0.0, "w_settle": 0.0, "w_joint_range": 0.0, "preactivation_penalty": 0.0,
+            "smoothness_penalty": 0.0, "policy_ema": 0.0, "pos_error_gain": 1.0}
+"""Run parameters whose value here leaves their part out of the program; runs of one program share
+the part (it is in where any run needs it, and a run with the value here computes it as a no-op)."""
+RUN_FIELDS = ("seed", "seeds") + RUN_PARAMS
+"""The fields in which the runs of one program may differ."""
+
+
+def hparams_of(config: TrainConfig) -> dict[str, jax.Array]:
+    """A run's ``TrainingState.hparams``: its RUN_PARAMS values as float32 scalars."""
+    return {name: jnp.asarray(float(getattr(config, name)), jnp.float32) for name in RUN_PARAMS}
+
+
+def group_config(runs: Sequence[TrainConfig]) -> TrainConfig:
+    """The one config a program of several runs is built from: the first run's, with each switch
+    (:data:`SWITCHES`) on where any run has it on. Raises ValueError if two runs differ in a field
+    that is not a run parameter (those need programs of their own)."""
+    first = runs[0]
+    for i, other in enumerate(runs[1:], 1):
+        for f in dataclasses.fields(TrainConfig):
+            if f.name not in RUN_FIELDS and getattr(other, f.name) != getattr(first, f.name):
+                raise ValueError(
+                    f"runs 0 and {i} differ in {f.name} ({getattr(first, f.name)!r} / {getattr(other, f.name)!r}): "
+                    f"runs of one program may differ only in {', '.join(RUN_FIELDS)}")
+    switched = {}
+    for name, off in SWITCHES.items():
+        on = [getattr(r, name) for r in runs if getattr(r, name) != off]
+        if on:
+            switched[name] = on[0]
+    return dataclasses.replace(first, seeds=len(runs), **switched)
+
+
+def run_configs(config: TrainConfig) -> list[TrainConfig]:
+    """The runs of ``config``: ``seeds`` copies with seeds ``seed``, ``seed + 1``, ..."""
+    return [dataclasses.replace(config, seed=config.seed + i, seeds=1) for i in range(config.seeds)]
+
 
 class Trainer:
-    """The compiled pieces of a run: env, learner, ``init`` and the jitted ``train_chunk``."""
+    """The compiled pieces of a run: env, learner, ``init`` and the jitted ``train_chunk``.
 
-    def __init__(self, config: TrainConfig):
+    ``runs`` (or ``config.seeds`` > 1): several runs trained in one program, ``jax.vmap``-ed over a
+    leading run axis of the whole ``TrainingState``; they may differ in :data:`RUN_PARAMS` and share
+    the schedule (env steps, warm-up, update cadence), so "update or not" stays one real branch.
+    """
+
+    def __init__(self, config: TrainConfig, runs: Sequence[TrainConfig] | None = None):
+        if runs is None and config.seeds > 1:
+            runs = run_configs(config.resolved())
+        self.runs = None if runs is None else [r.resolved().validate() for r in runs]
+        if self.runs is not None:
+            config = group_config(self.runs)
         self.config = config = config.resolved().validate()
+        self.num_runs = None if self.runs is None else len(self.runs)
         self.env_config = config.env_config()
         self.env = make_env_for(config, self.env_config)
         q_slice, q_scale = task.obs_slice("q")
@@ -436,7 +501,7 @@ class Trainer:
             input_scale=network_input_scale(config.pos_error_gain),
         )
         self.train_chunk = jax.jit(self._train_chunk, donate_argnums=0)
-        self._init_jit = jax.jit(self._init)
+        self._init_jit = jax.jit(self._init_runs if self.runs is not None else self._init)
         # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/parallel.py).
         self.devices = parallel.resolve_devices(config.devices)
         self.axis_name = None  # the mesh axis inside the per-device program (parallel.per_device_trainer)
@@ -447,24 +512,47 @@ class Trainer:
             self.train_chunk = parallel.sharded_chunk(self)
             self._init_jit = parallel.sharded_init(self, self._init_jit)
 
+    # ------------------------------------------------------------------ runs
+    def _per_run(self, fn, in_axes=0):
+        """``fn`` over the run axis (vmapped) when several runs train at once; ``fn`` itself otherwise."""
+        return fn if self.runs is None else jax.vmap(fn, in_axes=in_axes)
+
+    def _shared(self, x):
+        """A schedule value all runs share (equal along the run axis): run 0's."""
+        return x if self.runs is None else x[0]
+
+    def run_keys(self, seed: int | None = None):
+        """The PRNG key of each run: ``PRNGKey(seed)`` (stacked over the runs' own seeds)."""
+        if self.runs is None:
+            return jax.random.PRNGKey(self.config.seed if seed is None else seed)
+        return jnp.stack([jax.random.PRNGKey(r.seed) for r in self.runs])
+
     # ------------------------------------------------------------------ init
     def init(self, seed: int | None = None) -> TrainingState:
         """The initial state (one jitted program, so the persistent compilation cache serves it)."""
-        key = jax.random.PRNGKey(self.config.seed if seed is None else seed)
-        return self._init_jit(key)
+        return self._init_jit(self.run_keys(seed))
 
-    def _init(self, key) -> TrainingState:
+    def _init_runs(self, keys) -> TrainingState:
+        hparams = jax.tree.map(lambda *x: jnp.stack(x), *[hparams_of(r) for r in self.runs])
+        return jax.vmap(self._init)(keys, hparams)
+
+    def _init(self, key, hparams=None) -> TrainingState:
         cfg = self.config
+        hp = hparams_of(cfg) if hparams is None else hparams
         key, k_learner, k_env, k_scale = jax.random.split(key, 4)
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        learner = self.learner.init(k_learner)
+        learner = learner.replace(actor_opt=with_learning_rate(learner.actor_opt, hp["actor_lr"]),
+                                  critic_opt=with_learning_rate(learner.critic_opt, hp["critic_lr"]))
         state = TrainingState(
-            learner=self.learner.init(k_learner),
+            learner=learner,
             buffer=replay.init(cfg.buffer_size, cfg.num_envs, self.env.observation_size, self.env.action_size),
             env=env_state,
             noise=jnp.zeros((cfg.num_envs, self.env.action_size), jnp.float32),
-            noise_scale=self._draw_scales(k_scale),
+            noise_scale=self._draw_scales(k_scale, hp),
             key=key,
             env_steps=jnp.zeros((), jnp.int32),
+            hparams=hp,
         )
         if cfg.policy_ema > 0:
             state = state.replace(policy=jax.tree.map(jnp.copy, state.learner.actor))
@@ -472,91 +560,124 @@ class Trainer:
         # buffer, as donating the state to train_chunk requires.
         return state
 
-    def _draw_scales(self, key, num_envs: int | None = None):
+    def _draw_scales(self, key, hp=None, num_envs: int | None = None):
         """(num_envs,) per-env noise factors (default: all the run's envs; a device draws its own)."""
         cfg = self.config
+        hp = hparams_of(cfg) if hp is None else hp
         num_envs = cfg.num_envs if num_envs is None else num_envs
         if not cfg.per_env_noise:
             return jnp.ones((num_envs,), jnp.float32)
-        return jax.random.uniform(key, (num_envs,), jnp.float32, cfg.per_env_noise_min, 1.0)
+        return jax.random.uniform(key, (num_envs,), jnp.float32, hp["per_env_noise_min"], 1.0)
 
     # ------------------------------------------------------------------ schedule
-    def noise_std(self, env_steps):
+    def noise_std(self, env_steps, hp=None):
         """Exploration std after ``env_steps``: linear from noise_start to noise_end, then flat."""
-        cfg = self.config
-        decay_steps = max(1.0, cfg.noise_decay_fraction * cfg.env_steps)
+        hp = hparams_of(self.config) if hp is None else hp
+        decay_steps = jnp.maximum(1.0, hp["noise_decay_fraction"] * self.config.env_steps)
         frac = jnp.clip(env_steps.astype(jnp.float32) / decay_steps, 0.0, 1.0)
-        return cfg.noise_start + (cfg.noise_end - cfg.noise_start) * frac
+        return hp["noise_start"] + (hp["noise_end"] - hp["noise_start"]) * frac
 
-    def policy_weight(self, env_steps):
+    def policy_weight(self, env_steps, hp=None):
         """The newest actor's weight in the deployed policy after env step ``env_steps`` (1-based):
         1 during the warm-up (the actor does not change), then ``max(policy_ema, 1 / k)`` at the
         k-th env step of learning: a running mean of the actors until it reaches ``policy_ema``."""
+        hp = hparams_of(self.config) if hp is None else hp
         k = (env_steps - self.config.warmup_env_steps).astype(jnp.float32)
-        return jnp.where(k >= 1, jnp.maximum(self.config.policy_ema, 1.0 / jnp.maximum(k, 1.0)), 1.0)
+        # policy_ema 0 (a run of a program whose other runs average): the actor itself, weight 1.
+        return jnp.where((k >= 1) & (hp["policy_ema"] > 0), jnp.maximum(hp["policy_ema"], 1.0 / jnp.maximum(k, 1.0)), 1.0)
 
     def policy_actor(self, ts: TrainingState):
         """The actor params (learner layout) of the policy that leaves training: the average with
-        ``policy_ema > 0``, else the actor itself. ``learner.plain_actor_params`` makes them plain."""
+        ``policy_ema > 0``, else the actor itself (stacked over the runs when several train)."""
         return ts.learner.actor if ts.policy is None else ts.policy
+
+    def plain_actor(self, ts: TrainingState):
+        """The plain document-layout params of the policy that leaves training (:meth:`policy_actor`,
+        each run's input scale folded in): what checkpoints save as ``actor`` and the export writes."""
+        return self._per_run(lambda actor, hp: self.learner.plain_actor_params(actor, self._learner_hp(hp)))(
+            self.policy_actor(ts), ts.hparams)
+
+    def _task_weights(self, hp):
+        """The reward fields of a run's hparams, as ``ReachEnv.step`` takes them (switched-on terms only)."""
+        return {name: (hp[name] > 0 if name == "terminate_on_success" else hp[name]) for name in TASK_PARAMS
+                if name not in SWITCHES or task.enabled(getattr(self.env_config, name))}
+
+    def _learner_hp(self, hp):
+        """The update's values of a run's hparams (``Learner.update``'s ``hp``)."""
+        out = {name: hp[name] for name in LEARNER_PARAMS if name in UPDATE_PARAMS}
+        if self.learner.input_scale is not None:
+            out["input_scale"] = input_scale_array(hp["pos_error_gain"])
+        return out
 
     # ------------------------------------------------------------------ one env step
     def _env_step(self, ts: TrainingState, _):
+        ts, step_metrics, k_update = self._per_run(self._collect)(ts)
+        # Learning starts after the warm-up (minibatches are drawn with replacement, so a batch may
+        # exceed the rows written so far) once an n-step window fits in the buffer. All runs share
+        # the schedule, so this is one branch for all of them, not a select of both.
         cfg = self.config
+        env_steps = self._shared(ts.env_steps)
+        learn = ((env_steps > cfg.warmup_env_steps) & (env_steps % cfg.update_every == 0)
+                 & (self._shared(ts.buffer.filled) >= cfg.n_step))
+        learner, lmetrics = jax.lax.cond(learn, self._per_run(self._updates), self._per_run(self._no_updates),
+                                         ts.learner, ts.buffer, k_update, ts.hparams)
+        ts = ts.replace(learner=learner)
+        if ts.policy is not None:
+            average = lambda policy, actor, steps, hp: soft_update(policy, actor, self.policy_weight(steps, hp))  # noqa: E731
+            ts = ts.replace(policy=self._per_run(average)(ts.policy, learner.actor, ts.env_steps, ts.hparams))
+        learned = learn.astype(jnp.float32)
+        step_metrics = {**step_metrics, "learned": learned if self.runs is None else jnp.full((self.num_runs,), learned), **lmetrics}
+        if self.axis_name is not None:  # per-device sums and means -> those of all envs
+            step_metrics = parallel.global_step_metrics(step_metrics, self.axis_name)
+        return ts, step_metrics
+
+    def _collect(self, ts: TrainingState):
+        """One run's env step: act with exploration noise, step the envs, store the transitions."""
+        cfg, hp = self.config, ts.hparams
         key, k_noise, k_warm, k_scale, k_update = jax.random.split(ts.key, 5)
         # On several devices each draws its own noise and minibatches; the carried key stays replicated.
         k_noise, k_warm, k_scale, k_update = parallel.device_keys((k_noise, k_warm, k_scale, k_update), self.axis_name)
         obs = ts.env.obs
-        std = self.noise_std(ts.env_steps)
+        std = self.noise_std(ts.env_steps, hp)
         eps = jax.random.normal(k_noise, ts.noise.shape)
         if cfg.noise_type == "ou":
             noise = ts.noise - cfg.ou_theta * ts.noise + std * eps
         else:
             noise = std * eps
-        action = self.learner.policy(ts.learner.actor, obs) + noise * ts.noise_scale[:, None]
+        action = self.learner.policy(ts.learner.actor, obs, self._learner_hp(hp)) + noise * ts.noise_scale[:, None]
         warm = ts.env_steps < cfg.warmup_env_steps
         random_action = jax.random.uniform(k_warm, action.shape, jnp.float32, -1.0, 1.0)
         action = jnp.clip(jnp.where(warm, random_action, action), -1.0, 1.0)
 
-        env_state = jax.vmap(self.env.step)(ts.env, action)
+        weights = self._task_weights(hp)
+        env_state = jax.vmap(lambda s, a: self.env.step(s, a, weights))(ts.env, action)
         done = (env_state.terminated + env_state.truncated) > 0
         buffer = replay.insert(
-            ts.buffer, obs, action, cfg.reward_scale * env_state.reward, env_state.info["final_obs"], env_state.terminated,
+            ts.buffer, obs, action, hp["reward_scale"] * env_state.reward, env_state.info["final_obs"], env_state.terminated,
             env_state.truncated, env_state.info["achieved"], env_state.metrics["tcp_speed"],
         )
         noise = jnp.where(done[:, None], 0.0, noise)
-        noise_scale = jnp.where(done, self._draw_scales(k_scale, ts.noise_scale.shape[0]), ts.noise_scale)
-
+        noise_scale = jnp.where(done, self._draw_scales(k_scale, hp, ts.noise_scale.shape[0]), ts.noise_scale)
         ts = ts.replace(env=env_state, buffer=buffer, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
-        # Learning starts after the warm-up (minibatches are drawn with replacement, so a batch may
-        # exceed the rows written so far) once an n-step window fits in the buffer.
-        learn = (~warm) & (ts.env_steps % cfg.update_every == 0) & (buffer.filled >= cfg.n_step)
-        learner, lmetrics = jax.lax.cond(learn, self._updates, self._no_updates, ts.learner, buffer, k_update)
-        ts = ts.replace(learner=learner)
-        if ts.policy is not None:
-            ts = ts.replace(policy=soft_update(ts.policy, learner.actor, self.policy_weight(ts.env_steps)))
 
         m = env_state.metrics
-        episodes = jnp.sum(m["episode_done"])
         step_metrics = {
             "reward": jnp.mean(env_state.reward),
             "dist": jnp.mean(m["dist"]),
-            "episodes": episodes,
+            "episodes": jnp.sum(m["episode_done"]),
             "episode_return_sum": jnp.sum(m["episode_return"]),
             "episode_success_sum": jnp.sum(m["episode_success"]),
             "nonfinite": jnp.sum(m["nonfinite"]),
             "noise_std": std,
-            "learned": learn.astype(jnp.float32),
-            **lmetrics,
         }
-        if self.axis_name is not None:  # per-device sums and means -> those of all envs
-            step_metrics = parallel.global_step_metrics(step_metrics, self.axis_name)
-        return ts, step_metrics
+        return ts, step_metrics, k_update
 
-    def _updates(self, learner: LearnerState, buffer, key):
+    def _updates(self, learner: LearnerState, buffer, key, hp):
+        lhp = self._learner_hp(hp)
+
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            return self.learner.update(carry, self.sample(buffer, k_batch), k_target)
+            return self.learner.update(carry, self.sample(buffer, k_batch, hp), k_target, hp=lhp)
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
         return learner, {
@@ -565,61 +686,69 @@ class Trainer:
             "q_mean": jnp.mean(metrics["q_mean"]),
         }
 
-    def sample(self, buffer, key):
+    def sample(self, buffer, key, hp=None):
         """One minibatch: 1-step, n-step, or n-step with hindsight goals; then, with
         ``turn_augmentation``, joint angles re-expressed a whole turn away (:func:`replay.shift_turns`)."""
+        hp = hparams_of(self.config) if hp is None else hp
         if self.config.turn_augmentation > 0:
             key, k_turns = jax.random.split(key)
             q_slice, q_scale = task.obs_slice("q")
             low, high = task.sample_range(self.env.q_min, self.env.q_max, self.env_config)
-            return replay.shift_turns(self._sample(buffer, key), k_turns, self.config.turn_augmentation, q_slice, q_scale, low, high)
-        return self._sample(buffer, key)
+            return replay.shift_turns(self._sample(buffer, key, hp), k_turns, self.config.turn_augmentation, q_slice, q_scale, low, high)
+        return self._sample(buffer, key, hp)
 
-    def _sample(self, buffer, key):
+    def _sample(self, buffer, key, hp=None):
         cfg = self.config
+        hp = hparams_of(cfg) if hp is None else hp
         if cfg.hindsight_fraction > 0:
             pos_slice, pos_scale = task.obs_slice("tcp_pos_error")
-            reach, env_cfg = self.env.reach, self.env_config
+            reach = self.env.reach
+            env_cfg = dataclasses.replace(self.env_config, **self._task_weights(hp))
 
             def goal_terms(dist, speed):
                 terms, success = task.goal_terms(dist, speed, reach, env_cfg, jnp)
-                return cfg.reward_scale * terms, success
+                return hp["reward_scale"] * terms, success
 
             return replay.sample_hindsight(
-                buffer, key, cfg.batch_size, cfg.n_step, cfg.gamma, cfg.hindsight_fraction, cfg.hindsight_window,
+                buffer, key, cfg.batch_size, cfg.n_step, hp["gamma"], cfg.hindsight_fraction, cfg.hindsight_window,
                 pos_slice, goal_terms, pos_scale,
             )
         if cfg.n_step == 1:
             return replay.sample(buffer, key, cfg.batch_size)
-        return replay.sample_n_step(buffer, key, cfg.batch_size, cfg.n_step, cfg.gamma)
+        return replay.sample_n_step(buffer, key, cfg.batch_size, cfg.n_step, hp["gamma"])
 
-    def _no_updates(self, learner, buffer, key):
+    def _no_updates(self, learner, buffer, key, hp):
         nan = jnp.full((), jnp.nan, jnp.float32)
         return learner, {"critic_loss": nan, "actor_loss": nan, "q_mean": nan}
 
     def _train_chunk(self, ts: TrainingState):
         ts, per_step = jax.lax.scan(self._env_step, ts, None, length=self.config.chunk_steps)
-        episodes = jnp.sum(per_step["episodes"])
-        safe = jnp.maximum(episodes, 1.0)
-        learned = per_step["learned"] > 0
+        # One run's chunk metrics from its (chunk_steps,) per-step values; several runs: each its own.
+        return ts, self._per_run(chunk_metrics, in_axes=(1, 0))(per_step, ts.learner.updates)
 
-        def masked_mean(x):
-            return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(jnp.sum(learned & jnp.isfinite(x)), 1)
 
-        metrics = {
-            "reward": jnp.mean(per_step["reward"]),
-            "dist": jnp.mean(per_step["dist"]),
-            "episodes": episodes,
-            "episode_return": jnp.where(episodes > 0, jnp.sum(per_step["episode_return_sum"]) / safe, jnp.nan),
-            "success_rate": jnp.where(episodes > 0, jnp.sum(per_step["episode_success_sum"]) / safe, jnp.nan),
-            "nonfinite": jnp.sum(per_step["nonfinite"]),
-            "critic_loss": jnp.where(jnp.any(learned), masked_mean(per_step["critic_loss"]), jnp.nan),
-            "actor_loss": jnp.where(jnp.any(learned), masked_mean(per_step["actor_loss"]), jnp.nan),
-            "q_mean": jnp.where(jnp.any(learned), masked_mean(per_step["q_mean"]), jnp.nan),
-            "noise_std": per_step["noise_std"][-1],
-            "updates": ts.learner.updates,
-        }
-        return ts, metrics
+def chunk_metrics(per_step: dict, updates) -> dict:
+    """A chunk's logged figures (:data:`CHUNK_METRICS`) from one run's per-step metrics."""
+    episodes = jnp.sum(per_step["episodes"])
+    safe = jnp.maximum(episodes, 1.0)
+    learned = per_step["learned"] > 0
+
+    def masked_mean(x):
+        return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(jnp.sum(learned & jnp.isfinite(x)), 1)
+
+    return {
+        "reward": jnp.mean(per_step["reward"]),
+        "dist": jnp.mean(per_step["dist"]),
+        "episodes": episodes,
+        "episode_return": jnp.where(episodes > 0, jnp.sum(per_step["episode_return_sum"]) / safe, jnp.nan),
+        "success_rate": jnp.where(episodes > 0, jnp.sum(per_step["episode_success_sum"]) / safe, jnp.nan),
+        "nonfinite": jnp.sum(per_step["nonfinite"]),
+        "critic_loss": jnp.where(jnp.any(learned), masked_mean(per_step["critic_loss"]), jnp.nan),
+        "actor_loss": jnp.where(jnp.any(learned), masked_mean(per_step["actor_loss"]), jnp.nan),
+        "q_mean": jnp.where(jnp.any(learned), masked_mean(per_step["q_mean"]), jnp.nan),
+        "noise_std": per_step["noise_std"][-1],
+        "updates": updates,
+    }
 
 
 def make_env_for(config: TrainConfig, env_config=None):
@@ -641,6 +770,13 @@ def network_input_scale(pos_error_gain: float) -> tuple[float, ...] | None:
     pos = task.obs_slice("tcp_pos_error")[0]
     scale[pos] = [float(pos_error_gain)] * (pos.stop - pos.start)
     return tuple(scale)
+
+
+def input_scale_array(pos_error_gain):
+    """:func:`network_input_scale` of a (traced) gain, as a float32 array."""
+    pos = task.obs_slice("tcp_pos_error")[0]
+    mask = jnp.zeros((task.OBS_SIZE,), bool).at[pos].set(True)
+    return jnp.where(mask, jnp.asarray(pos_error_gain, jnp.float32), jnp.float32(1.0))
 
 
 def eval_env_config(env_config):

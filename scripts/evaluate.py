@@ -20,7 +20,7 @@ import tyro
 @dataclasses.dataclass(frozen=True)
 class Args:
     run_dir: tyro.conf.Positional[Path]
-    """A training run directory (holding config.json and checkpoints/)."""
+    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed."""
     episodes: int = 1000
     """Start/goal pairs to evaluate."""
     seed: int | None = None
@@ -39,7 +39,7 @@ def main(args: Args) -> int:
 
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.evaluation import SUMMARY_KEYS
-    from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params
+    from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params, seed_dirs
     from ddpg_jax.train import Trainer
 
     if args.episodes <= 0:
@@ -49,24 +49,38 @@ def main(args: Args) -> int:
         print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
         return 2
     try:
-        params, config, step = load_actor_params(args.run_dir)
+        dirs = seed_dirs(args.run_dir) if (Path(args.run_dir) / "config.json").is_file() else []
+        loaded = [(d, *load_actor_params(d)) for d in (dirs or [args.run_dir])]
     except (RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    config = loaded[0][2]
     backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
     trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
     seed = config.eval_seed if args.seed is None else args.seed
-    ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
-    ev["checkpoint_step"] = step
-    out = Path(args.run_dir) / f"eval_{backend}.json"
-    out.write_text(json.dumps(ev, indent=2))
+    evals = []
+    for run_dir, params, _, step in loaded:
+        ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
+        ev["checkpoint_step"] = step
+        out = Path(run_dir) / f"eval_{backend}.json"
+        out.write_text(json.dumps(ev, indent=2))
+        evals.append(ev)
+        print(f"saved {out}")
+    step = loaded[0][3]
     table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
     table.add_column("metric")
-    table.add_column("value", justify="right")
-    for key in SUMMARY_KEYS:
-        table.add_row(key, f"{ev[key]:.4f}")
+    if len(loaded) == 1:
+        table.add_column("value", justify="right")
+        for key in SUMMARY_KEYS:
+            table.add_row(key, f"{evals[0][key]:.4f}")
+    else:  # several seeds: one column each, then mean / min / max
+        names = [Path(d).name for d, *_ in loaded]
+        for name in (*names, "mean", "min", "max"):
+            table.add_column(name, justify="right")
+        for key in SUMMARY_KEYS:
+            values = [ev[key] for ev in evals]
+            table.add_row(key, *[f"{v:.4f}" for v in (*values, sum(values) / len(values), min(values), max(values))])
     Console().print(table)
-    print(f"saved {out}")
     return 0
 
 

@@ -9,6 +9,7 @@ leading axis of every batched leaf is the env axis, ready to shard over devices)
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -222,9 +223,13 @@ class ReachEnv:
     def metric_names(self) -> list[str]:
         return task.metric_names(self.config)
 
-    def step(self, state: EnvState, action) -> EnvState:
-        """One control step: action rule, ``decimation`` physics steps, reward, flags, auto-reset."""
-        cfg = self.config
+    def step(self, state: EnvState, action, weights=None) -> EnvState:
+        """One control step: action rule, ``decimation`` physics steps, reward, flags, auto-reset.
+
+        ``weights``: ReachConfig reward fields (weights, bonuses, ``terminate_on_success``) given as
+        traced values, which replace the config's for this step (a vmapped run's own); only terms the
+        config switches on may be given."""
+        cfg = self.config if not weights else dataclasses.replace(self.config, **weights)
         ts = state.task
         action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         q, _ = self.physics.joints(state.physics)

@@ -193,6 +193,12 @@ def observe(q, qdot, tcp_pos, tcp_rot, goal_pos, goal_rot, prev_action, xp):
     return obs.astype(xp.float32)
 
 
+def enabled(weight) -> bool:
+    """Whether a weighted term is computed: its weight is a non-zero number, or a traced value
+    (the vmapped runs of one training program may each carry their own weight)."""
+    return not isinstance(weight, (int, float)) or weight != 0
+
+
 def joint_range_penalty(q, q_min, q_max, margin, xp):
     """Zero inside the joint range less ``margin`` of the half range; quadratic to 1 at a limit."""
     mid, half = 0.5 * (q_min + q_max), 0.5 * (q_max - q_min)
@@ -212,12 +218,12 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
     }
-    if config.hold_bonus:
+    if enabled(config.hold_bonus):
         terms["hold"] = xp.where(is_success(dist, rot_err, tcp_speed, config, xp), config.hold_bonus, 0.0)
     terms.update(shaping_terms(dist, tcp_speed, config, xp))
-    if config.w_orientation:
+    if enabled(config.w_orientation):
         terms["orientation"] = -config.w_orientation * o
-    if config.w_joint_range:
+    if enabled(config.w_joint_range):
         terms["joint_range"] = -config.w_joint_range * joint_range_penalty(q, q_min, q_max, config.joint_range_margin, xp)
     return terms
 
@@ -241,9 +247,9 @@ def shaping_terms(dist, tcp_speed, config: ReachConfig, xp) -> dict[str, Any]:
     """The optional goal-dependent terms that are switched on (precision, settle), in reward order:
     one list for the reward (:func:`reward_terms`) and its relabelling (:func:`goal_terms`)."""
     terms = {}
-    if config.w_precision:
+    if enabled(config.w_precision):
         terms["precision"] = precision_term(dist, config, xp)
-    if config.w_settle:
+    if enabled(config.w_settle):
         terms["settle"] = settle_term(dist, tcp_speed, config, xp)
     return terms
 

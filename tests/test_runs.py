@@ -1,0 +1,190 @@
+"""Several runs in one program (``--seeds K``, sweeps): vmapped over a run axis of the whole state.
+
+Each run must be the run its seed and config give alone. Before the first update that holds bit
+for bit; after it, XLA's CPU reductions (the bias gradients, the losses' means) sum in an order that
+depends on the batched shape, so each run then stays within float32 rounding of its solo twin
+(docs/testing.md), far closer than any two seeds or configs come. The resume of a directory of
+several runs, one program throughout, is bit-exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from ddpg_jax.run import RunDirError, load_policy, run, seed_dirs
+from ddpg_jax.train import RUN_PARAMS, SWITCHES, TrainConfig, Trainer, group_config
+
+from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = TrainConfig(**SMALL)
+CHUNKS = 2
+# Every run parameter moved off SMALL's value (switches on where SMALL has them off).
+VARIED = dict(
+    w_distance=2.5, w_precision=1.0, w_action_change=0.1, w_settle=0.5, w_joint_range=0.3, success_bonus=50.0,
+    hold_bonus=2.0, terminate_on_success=False, gamma=0.9, tau=0.02, target_noise=0.1, target_noise_clip=0.3,
+    preactivation_penalty=0.5, smoothness_penalty=0.2, actor_lr=1e-4, critic_lr=5e-4, pos_error_gain=2.0,
+    noise_start=0.5, noise_end=0.1, noise_decay_fraction=0.8, per_env_noise_min=0.3, reward_scale=0.5, policy_ema=0.01,
+)
+
+
+def train(trainer: Trainer, chunks: int = CHUNKS):
+    """Host copies of the state after init and after each of ``chunks`` chunks."""
+    state = trainer.init()
+    states = [to_numpy(state)]
+    for _ in range(chunks):
+        state, _ = trainer.train_chunk(state)
+        states.append(to_numpy(state))
+    return states
+
+
+def run_of(states, i: int):
+    return [jax.tree.map(lambda x: x[i], s) for s in states]
+
+
+def common_metrics(state, other):
+    """``state`` with only the env metrics ``other`` has (a program's union of reward terms may hold more)."""
+    metrics = {k: v for k, v in state.env.metrics.items() if k in other.env.metrics}
+    return state.replace(env=state.env.replace(metrics=metrics))
+
+
+def max_relative_difference(a, b) -> float:
+    """The largest |a - b| / (|b| + 1e-3) over the learner's parameters (actor, critic, targets)."""
+    leaves = lambda s: jax.tree.leaves((s.learner.actor, s.learner.critic, s.learner.target_actor, s.learner.target_critic))  # noqa: E731
+    return max(float(np.max(np.abs(x - y) / (np.abs(y) + 1e-3))) for x, y in zip(leaves(a), leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def seeds3():
+    """Three seeds trained at once, and each alone."""
+    together = train(Trainer(dataclasses.replace(CONFIG, seeds=3)))
+    alone = [train(Trainer(dataclasses.replace(CONFIG, seed=s))) for s in range(3)]
+    return together, alone
+
+
+def test_runs_are_their_seeds_alone_bit_for_bit_until_learning_starts(seeds3):
+    together, alone = seeds3
+    for i in range(3):
+        mine = run_of(together, i)
+        assert_trees_equal(mine[0], alone[i][0], f"seed {i}'s initial state")
+        # The warm-up's transitions (random actions, before any update) are written bit for bit.
+        rows = slice(0, WARMUP_ENV_STEPS)
+        for field in ("obs", "action", "reward", "next_obs", "terminated", "achieved"):
+            np.testing.assert_array_equal(getattr(mine[1].buffer, field)[rows], getattr(alone[i][1].buffer, field)[rows],
+                                          err_msg=f"seed {i}'s warm-up {field}")
+        np.testing.assert_array_equal(mine[-1].env_steps, alone[i][-1].env_steps)
+        np.testing.assert_array_equal(mine[-1].learner.updates, alone[i][-1].learner.updates)
+        np.testing.assert_array_equal(mine[-1].key, alone[i][-1].key)
+
+
+def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
+    together, alone = seeds3
+    final = [run_of(together, i)[-1] for i in range(3)]
+    for i in range(3):
+        assert int(final[i].learner.updates) > 100  # learning ran
+        assert max_relative_difference(final[i], alone[i][-1]) < 1e-3, f"seed {i} drifted from its solo run"
+    # ... while two seeds are far apart: the tolerance above separates a run from any other.
+    assert max_relative_difference(final[0], alone[1][-1]) > 0.1
+
+
+def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
+    """Two runs of one seed in one program, the second with every run parameter changed: each is
+    its own config trained alone (and the two are far apart, so each really used its own values)."""
+    a, b = CONFIG, dataclasses.replace(CONFIG, **VARIED)
+    assert set(VARIED) == set(RUN_PARAMS)
+    together = train(Trainer(a, runs=[a, b]))
+    alone_a, alone_b = train(Trainer(a)), train(Trainer(b))
+    mine_a, mine_b = run_of(together, 0), run_of(together, 1)
+    for mine, alone, name in ((mine_a, alone_a, "SMALL"), (mine_b, alone_b, "the varied config")):
+        assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
+        assert max_relative_difference(mine[-1], alone[-1]) < 1e-3, f"{name} in the program drifted from {name} alone"
+        np.testing.assert_array_equal(mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS])
+        np.testing.assert_array_equal(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS])
+    assert max_relative_difference(mine_b[-1], alone_a[-1]) > 0.1
+    # SMALL has no averaged policy: in the program (where the other run averages) its "average" is its actor.
+    for k in jax.tree.leaves(jax.tree.map(np.array_equal, mine_a[-1].policy, mine_a[-1].learner.actor)):
+        assert k
+
+
+def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes():
+    a, b = CONFIG, dataclasses.replace(CONFIG, hold_bonus=3.0, w_precision=0.0, policy_ema=0.0, seed=7)
+    group = group_config([a, b])
+    assert group.seeds == 2 and group.hold_bonus == 3.0 and group.w_precision == CONFIG.w_precision
+    for name, off in SWITCHES.items():
+        assert name in RUN_PARAMS and isinstance(off, float)
+    with pytest.raises(ValueError, match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds"):
+        group_config([a, dataclasses.replace(CONFIG, batch_size=128)])
+
+
+def test_seeds_with_several_devices_is_refused_before_anything_compiles():
+    with pytest.raises(ValueError, match=r"--seeds=2 is not allowed: 1 with --devices 2"):
+        dataclasses.replace(CONFIG, seeds=2, devices=2).validate()
+    with pytest.raises(ValueError, match=r"--seeds=0 is not allowed: a positive integer"):
+        dataclasses.replace(CONFIG, seeds=0).validate()
+
+
+@pytest.fixture(scope="module")
+def seed_runs(tmp_path_factory):
+    """A three-seed run directory trained whole, and one stopped after two chunks and resumed."""
+    root = tmp_path_factory.mktemp("seeds")
+    config = dataclasses.replace(CONFIG, seeds=3, checkpoint_every=0)
+    whole = run(config, root / "whole", progress=False)
+    run(config, root / "split", max_chunks=2, progress=False)
+    resumed = run(config, root / "split", resume=True, progress=False)
+    return whole, resumed
+
+
+def test_a_run_of_several_seeds_writes_a_run_directory_per_seed(seed_runs):
+    whole, _ = seed_runs
+    out = whole["run_dir"]
+    dirs = seed_dirs(out)
+    assert [d.name for d in dirs] == ["seed_0", "seed_1", "seed_2"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seeds"] == [0, 1, 2]
+    for i, d in enumerate(dirs):
+        meta = json.loads((d / "config.json").read_text())
+        assert meta["train"]["seed"] == i and meta["train"]["seeds"] == 1 and meta["group"]["run_id"] in meta["run_id"]
+        ev = json.loads((d / "eval.json").read_text())
+        assert summary["per_seed"][i]["success_rate"] == ev["success_rate"]
+        rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        assert [r["chunk"] for r in rows] == [1, 2, 3, 4]
+        assert (d / "plots" / "training_curves.png").is_file()
+        # A seed's directory is a run directory: its policy loads alone.
+        obs = np.zeros((2, 24), np.float32)
+        assert np.asarray(load_policy(d)(obs)).shape == (2, 6)
+    values = [s["final_err"] for s in summary["per_seed"]]
+    assert summary["mean"]["final_err"] == pytest.approx(np.mean(values)) and summary["min"]["final_err"] == min(values)
+    assert len(set(values)) == 3  # three different policies
+    with pytest.raises(RunDirError, match=r"holds 3 runs trained at once; load one of them: .*seed_0"):
+        load_policy(out)
+
+
+def test_resume_of_several_seeds_is_bit_exact(seed_runs):
+    whole, resumed = seed_runs
+    assert_trees_equal(to_numpy(resumed["state"]), to_numpy(whole["state"]), "resumed state")
+    for a, b in zip(resumed["runs"], whole["runs"]):
+        assert a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
+        rows_a = [json.loads(x) for x in (a["run_dir"] / "metrics.jsonl").read_text().splitlines()]
+        rows_b = [json.loads(x) for x in (b["run_dir"] / "metrics.jsonl").read_text().splitlines()]
+        volatile = {"wall_s", "env_steps_per_s", "transitions_per_s"}
+        assert [{k: v for k, v in r.items() if k not in volatile} for r in rows_a] == \
+               [{k: v for k, v in r.items() if k not in volatile} for r in rows_b]
+
+
+def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
+    whole, _ = seed_runs
+    out = subprocess.run([sys.executable, str(REPO / "scripts" / "evaluate.py"), str(whole["run_dir"]), "--episodes", "4",
+                          "--backend", "kinematic"], capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert out.returncode == 0, out.stderr
+    for name in ("seed_0", "seed_1", "seed_2", "mean", "min", "max"):
+        assert name in out.stdout
+    for d in seed_dirs(whole["run_dir"]):
+        assert (d / "eval_kinematic.json").is_file()
