@@ -1,4 +1,4 @@
-"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR [--out actor.pt] [--step N]
+"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR [--out actor.pt] [--step N] [--overwrite]
 
 Writes three files side by side (default RUN_DIR/actor.pt):
 
@@ -8,8 +8,10 @@ Writes three files side by side (default RUN_DIR/actor.pt):
               action rule and max_step, limits, timing, success radius, run id, evaluation
 
 Neither model file needs ddpg_jax or JAX to load. TorchScript is deprecated upstream: prefer the
-.pt2. Exit codes: 0 done, 2 bad input (no run directory, no or corrupt checkpoint, unwritable
-output), with a message saying what to do; existing files are never left half-written.
+.pt2. Needs PyTorch: pip install ".[export]" in a clone (pip install "ddpg_jax[export]" where the
+package is installed). Exit codes: 0 done, 2 bad input (no run directory, no or corrupt
+checkpoint, unwritable output, an earlier export without --overwrite), with a message saying what
+to do; existing files are never left half-written.
 """
 
 from __future__ import annotations
@@ -29,14 +31,32 @@ class Args:
     """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt."""
     step: int | None = None
     """Checkpoint step to export (default: the latest)."""
+    overwrite: bool = False
+    """Replace an earlier export's actor.pt, actor.pt2 and actor.json."""
+
+
+def existing_outputs(out: Path) -> list[Path]:
+    """The files of an earlier export that writing ``out`` (``*.pt``) would replace: it, its .pt2 and .json."""
+    if out.suffix != ".pt":
+        return []  # the export refuses the name itself (ddpg_jax.export.check_output)
+    return [p for p in (out, out.with_suffix(".pt2"), out.with_suffix(".json")) if p.is_file()]
 
 
 def main(args: Args) -> int:
     out = args.out if args.out is not None else args.run_dir / "actor.pt"
+    existing = existing_outputs(out)
+    if existing and not args.overwrite:  # before torch, JAX or the checkpoint are loaded
+        names = ", ".join(p.name for p in existing)
+        print(f"error: --out {out}: an earlier export is there ({names}); pass --overwrite to replace it, or choose another --out", file=sys.stderr)
+        return 2
     try:
         from ddpg_jax import export as export_lib
     except ImportError as err:  # torch is an optional dependency
-        print(f"error: the export needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'", file=sys.stderr)
+        if (err.name or "").split(".")[0] != "torch":
+            print(f"error: ddpg_jax.export cannot be imported ({err}); reinstall ddpg_jax (pip install \".[export]\" in a clone)", file=sys.stderr)
+            return 2
+        print(f"error: the export needs PyTorch ({err}); install it with pip install \".[export]\" in a clone of ddpg_jax, "
+              f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
         return 2
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.run import RunDirError

@@ -687,7 +687,7 @@ def test_no_checkpoint_exits_2_and_leaves_files(run_dir, tmp_path):
     shutil.rmtree(bad / "checkpoints")
     files = _existing_outputs(tmp_path)
     proc = subprocess.run(
-        [sys.executable, "scripts/export.py", str(bad), "--out", str(tmp_path / "actor.pt")],
+        [sys.executable, "scripts/export.py", str(bad), "--out", str(tmp_path / "actor.pt"), "--overwrite"],
         cwd=REPO, env=_env(), capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
@@ -704,7 +704,7 @@ def test_corrupt_checkpoint_exits_2_and_leaves_files(script, run_dir, tmp_path, 
         if f.is_file():
             f.write_bytes(b"\x00garbage" * 3)
     files = _existing_outputs(tmp_path)
-    rc = script.main(script.Args(run_dir=bad, out=tmp_path / "actor.pt"))
+    rc = script.main(script.Args(run_dir=bad, out=tmp_path / "actor.pt", overwrite=True))
     err = capsys.readouterr().err
     assert rc == 2
     assert err.startswith("error:") and "could not be read" in err and f"checkpoint {latest}" in err
@@ -750,6 +750,60 @@ def test_unwritable_output_exits_2_before_any_work(case, script, run_dir, tmp_pa
     assert rc == 2 and err.startswith("error:") and expect in err and "--out" in err, err
     with pytest.raises(export_lib.ExportError):
         export_lib.export_run(run_dir, out)
+
+
+# Runs the script with torch and jax unimportable: the refusal must come before either loads.
+_NO_TORCH_NOR_JAX = """
+import runpy, sys
+class Blocked:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "jax"):
+            raise ImportError(f"{name} is blocked by the test")
+sys.meta_path.insert(0, Blocked())
+sys.argv = ["scripts/export.py", *sys.argv[1:]]
+runpy.run_path("scripts/export.py", run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("earlier", [("actor.pt", "actor.pt2", "actor.json"), ("actor.pt2",), ("actor.json",)])
+def test_export_refuses_to_overwrite_without_the_flag(earlier, tmp_path):
+    for name in earlier:
+        (tmp_path / name).write_bytes(b"old " + name.encode())
+    proc = subprocess.run(
+        [sys.executable, "-c", _NO_TORCH_NOR_JAX, str(tmp_path / "no_run"), "--out", str(tmp_path / "actor.pt")],
+        cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: --out {tmp_path / 'actor.pt'}: an earlier export is there"), proc.stderr
+    assert f"({', '.join(earlier)})" in lines[0] and "--overwrite" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(earlier)
+    assert all((tmp_path / name).read_bytes() == b"old " + name.encode() for name in earlier)
+
+
+def test_export_overwrite_replaces_an_earlier_export(script, run_dir, tmp_path, capsys):
+    files = _existing_outputs(tmp_path)
+    assert script.main(script.Args(run_dir=run_dir, out=tmp_path / "actor.pt")) == 2
+    assert "--overwrite" in capsys.readouterr().err and {p: p.read_bytes() for p in files} == files
+    assert script.main(script.Args(run_dir=run_dir, out=tmp_path / "actor.pt", overwrite=True)) == 0
+    assert all(p.read_bytes() != old for p, old in files.items())
+    _, meta = export_lib.load_torchscript(tmp_path / "actor.pt")
+    assert meta == json.loads((tmp_path / "actor.json").read_text())
+    assert meta["run"]["run_id"] == read_run_config(run_dir)["run_id"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["actor.json", "actor.pt", "actor.pt2"]
+
+
+def test_missing_torch_error_names_both_install_forms(script, tmp_path, capsys, monkeypatch):
+    import ddpg_jax
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails as where it is not installed
+    monkeypatch.delitem(sys.modules, "ddpg_jax.export")
+    monkeypatch.delattr(ddpg_jax, "export")
+    rc = script.main(script.Args(run_dir=tmp_path, out=tmp_path / "actor.pt"))
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: the export needs PyTorch")
+    assert 'pip install ".[export]"' in err and 'pip install "ddpg_jax[export]"' in err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_write_files_failure_leaves_existing_files(tmp_path, monkeypatch):
