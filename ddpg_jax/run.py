@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import time
 import uuid
 from pathlib import Path
@@ -25,6 +24,7 @@ import jax
 import numpy as np
 
 from ddpg_jax import checkpoint, evaluation, parallel, utils
+from ddpg_jax.progress import Progress
 from ddpg_jax.train import TrainConfig, Trainer, eval_env_config, update_to_data_ratio
 
 CONFIG_FILE = "config.json"
@@ -275,7 +275,7 @@ def run(
     stopped = False
     t_start = time.perf_counter()
     first_chunk_s = None
-    bar = _Progress(config, enabled=progress and main, start=chunk)
+    bar = Progress(config, enabled=progress and main, start=chunk)
     with utils.StopFlag() as flag, bar:
         while chunk < config.num_chunks:
             t0 = time.perf_counter()
@@ -351,55 +351,6 @@ def plot_curves(out: Path, rows: list[dict]) -> Path | None:
 
     (out / "plots").mkdir(exist_ok=True)
     return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")
-
-
-class _Progress:
-    """A rich progress bar with transitions/s, episode return, success rate and losses."""
-
-    def __init__(self, config: TrainConfig, enabled: bool, start: int):
-        self.enabled = enabled
-        self.total = config.num_chunks
-        self.start = start
-        self.progress = None
-        self.lines = False  # one printed line per chunk instead of the live bar
-
-    def __enter__(self):
-        if self.enabled:
-            import importlib.util
-
-            from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-            console = Console()
-            if console.is_jupyter and importlib.util.find_spec("ipywidgets") is None:
-                self.lines = True  # rich's live bar needs ipywidgets in Jupyter
-                return self
-            self.progress = Progress(
-                TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
-                TextColumn("{task.fields[stats]}"), console=console,
-            )
-            self.progress.__enter__()
-            self.task = self.progress.add_task("train", total=self.total, completed=self.start, stats="compiling...")
-        return self
-
-    def update(self, row: dict):
-        if self.progress is None and not self.lines:
-            return
-
-        def f(v, fmt):
-            return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
-        stats = (
-            f"{f(row['transitions_per_s'], ',.0f')} trans/s | return {f(row.get('episode_return'), '.1f')} | "
-            f"success {f(row.get('success_rate'), '.0%')} | critic {f(row.get('critic_loss'), '.3g')} | actor {f(row.get('actor_loss'), '.3g')}"
-        )
-        if self.lines:
-            print(f"train {row['chunk']}/{self.total} | {stats}", flush=True)
-            return
-        self.progress.update(self.task, completed=row["chunk"], stats=stats)
-
-    def __exit__(self, *exc):
-        if self.progress is not None:
-            self.progress.__exit__(*exc)
 
 
 def load_trainer_config(run_dir: Path) -> TrainConfig:
