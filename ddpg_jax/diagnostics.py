@@ -48,70 +48,81 @@ VERDICT_POOR = "converged to a poor policy"
 VERDICTS = (VERDICT_OK, VERDICT_NOT_CONVERGED, VERDICT_POOR)
 
 # The document's remedies (section 5 and the reward's 0.05 action-change term, 2.3 / 5.3), keyed by
-# the failure or warning they answer. ReachConfig field names are given where the project has one.
+# the failure or warning they answer, each naming the scripts/train.py flags that apply it
+# (tests/test_diagnostics.py checks that every --flag here is one of the trainer's).
 REMEDIES: dict[str, str] = {
     "jitter": (
-        "High-frequency action jitter: raise the action-change weight (the 0.05 * |a - a_prev| "
-        "reward term, ReachConfig.w_action_change) so abrupt action changes cost more, and let the "
-        "exploration noise decay below 0.05 late in training."
+        "High-frequency action jitter: raise the action-change weight (the document's 0.05 * "
+        "|a - a_prev| reward term; e.g. --w-action-change 0.25) so abrupt action changes cost more, "
+        "and let the exploration noise end below 0.05 late in training (--noise-end, --noise-decay-fraction)."
     ),
     "jump_singular": (
-        "TCP jumps near singular configurations: add the joint-range penalty near singular "
-        "configurations (ReachConfig.w_joint_range, document 5.3) so the policy keeps away from "
-        "them, and raise the action-change weight (the 0.05 term)."
+        "TCP jumps near singular configurations: add the joint-range penalty (document 5.3; e.g. "
+        "--w-joint-range 1) so the policy keeps its joints away from their limits, and raise the "
+        "action-change weight (--w-action-change, the document's 0.05)."
     ),
     "jump": (
-        "TCP jumps away from singular configurations: raise the action-change weight (the 0.05 "
-        "term, ReachConfig.w_action_change) and check the per-joint maximum step of the action."
+        "TCP jumps away from singular configurations: raise the action-change weight (the "
+        "document's 0.05; e.g. --w-action-change 0.25) and check the per-joint maximum step of the "
+        "action (the task's max_step in the run's config.json)."
     ),
     "oscillation": (
-        "Back-and-forth crossing around the goal: raise the action-change weight (the 0.05 term) "
-        "to damp the corrections and let the exploration noise decay below 0.05 late in training."
+        "Back-and-forth crossing around the goal: raise the action-change weight (e.g. "
+        "--w-action-change 0.25) to damp the corrections, or make speed near the goal cost "
+        "(--w-settle 1; watch that the arm does not stop short), and let the exploration noise end "
+        "below 0.05 late in training (--noise-end)."
     ),
     "detour": (
         "Detour (path much longer than the straight line): check the reward scale - normalise the "
-        "terms before weighting (ReachConfig.normalize_terms) or raise the distance weight "
-        "(-3.0 * dist, ReachConfig.w_distance) so a roundabout path costs more."
+        "terms before weighting (--normalize-terms) or raise the distance weight (the document's "
+        "3.0 * dist: --w-distance above 3) so a roundabout path costs more."
     ),
     "sprint": (
-        "Last-moment sprint (final_err fine, avg_err large): check the reward scale - the per-step "
-        "distance term (-3.0 * dist) is weak against the +100 success bonus, so dawdling far from "
-        "the goal is cheap; normalise the terms (ReachConfig.normalize_terms) or raise "
-        "ReachConfig.w_distance."
+        "Last-moment sprint (final_err fine, avg_err large): the per-step distance term (the "
+        "document's 3.0 * dist) is weak against the success bonus (--success-bonus), so dawdling far "
+        "from the goal is cheap; raise the distance weight (--w-distance above 3) or normalise the "
+        "terms (--normalize-terms)."
     ),
     "not_held": (
-        "Got close to the goal but finished outside the success radius: raise the action-change "
-        "weight (the 0.05 term) to steady the final approach and check that exploration noise "
-        "decays (below 0.05 late in training)."
+        "Got close to the goal but finished outside the success radius: pay the arm for staying "
+        "there (--hold-bonus 3 --success-bonus 0 --no-terminate-on-success), raise the action-change "
+        "weight (--w-action-change) to steady the final approach, and let the exploration noise end "
+        "below 0.05 (--noise-end)."
     ),
     "did_not_converge": (
-        "Never got close to the goal: check the reward scale (normalise each term before "
-        "weighting; if the critic loss falls while the return stays flat the scale is too small), "
-        "the exploration noise (std 0.1-0.3, decaying below 0.05 only late) and train longer."
+        "Never got close to the goal: check the reward scale (normalise each term before weighting "
+        "with --normalize-terms, or --reward-scale; if the critic loss falls while the return stays "
+        "flat the scale is too small), the exploration noise (std 0.1-0.3, --noise-start, decaying "
+        "below 0.05 only late: --noise-end, --noise-decay-fraction) and train longer (--total-steps)."
     ),
     "joint_limits": (
-        "Joints run close to their limits: add the joint-range penalty (ReachConfig.w_joint_range, "
-        "document 5.3) and check that the environment's clip is not doing the policy's work."
+        "Joints run close to their limits: add the joint-range penalty (document 5.3; e.g. "
+        "--w-joint-range 1) and check that the environment's clip is not doing the policy's work."
     ),
     "near_singular": (
-        "The trajectory passes near singular configurations: add the joint-range penalty near "
-        "singular configurations (ReachConfig.w_joint_range, document 5.3)."
+        "The trajectory passes near singular configurations: add the joint-range penalty "
+        "(document 5.3; e.g. --w-joint-range 1) so the policy keeps its joints away from their limits."
     ),
 }
+
+REMEDY_FLAGS_NOTE = "The remedies' flags are scripts/train.py's: train again with them (a new --out, or --overwrite)."
+"""Printed above the remedies (report.md, scripts/replay.py)."""
 
 CURVE_HINTS: dict[str, str] = {
     "reward_scale_too_small": (
         "Critic loss falls while the cumulative reward stays flat: the reward scale is too small - "
-        "scale the reward up / normalise each term before weighting so the critic has a signal."
+        "scale the reward up (--reward-scale above 1) or normalise each term before weighting "
+        "(--normalize-terms) so the critic has a signal."
     ),
     "q_overestimation": (
         "Actor loss falls while the critic loss rises: Q over-estimation - lower both learning "
-        "rates (actor 1e-4, critic 1e-3 or below), check tau (0.005; smaller is steadier) and "
-        "consider TD3's clipped double critic."
+        "rates (e.g. --actor-lr 1e-4 --critic-lr 5e-4), lower tau (e.g. --tau 0.005; smaller is "
+        "steadier) and consider TD3's clipped double critic (--algo td3)."
     ),
     "late_collapse": (
         "The reward collapsed late after it had stabilised: exploration noise decayed too fast - "
-        "keep the noise std at 0.1-0.3 for longer and decay it below 0.05 only late in training."
+        "keep the noise std at 0.1-0.3 for longer (e.g. --noise-decay-fraction 0.9) and let it fall "
+        "below 0.05 only late in training (--noise-end)."
     ),
 }
 
@@ -1150,7 +1161,7 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     if isinstance(plain.get("evaluation"), dict):
         lines += _key_values("Evaluation (means over the episodes)", plain["evaluation"])
     if ov["remedies"]:
-        lines += ["## Remedies", ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
+        lines += ["## Remedies", "", REMEDY_FLAGS_NOTE, ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
     curves = plain.get("curves")
     if curves:
         lines += ["## Training curves", "", f"Verdict: {curves['verdict']}.", "", "| pattern | detected | hint |", "|---|---|---|"]

@@ -32,7 +32,7 @@ from typing import Literal
 
 import tyro
 
-from ddpg_jax.diagnostics import DiagnosticsConfig
+from ddpg_jax.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +114,8 @@ def _summary(outcome, console) -> None:
     if curves:
         found = ", ".join(curves["detected"]) or "none of the document's patterns"
         console.print(f"training curves ({curves['points']} points): {curves['verdict']} ({found})")
+    if overall["remedies"]:
+        console.print(escape(REMEDY_FLAGS_NOTE))
     for name, text in overall["remedies"].items():
         console.print(f"  [bold]{escape(name)}[/]: {escape(text)}")
 

@@ -308,7 +308,7 @@ def test_joint_limit_proximity_exact_steps_and_joints(reach):
     assert jl["min_clearance_fraction"][1] == pytest.approx(0.1 / span)
     # A warning with the joint-range remedy; the episode itself still reaches cleanly.
     assert res["verdict"] == D.VERDICT_OK and res["warnings"] == ["joint_limits"]
-    assert "w_joint_range" in res["remedies"]["joint_limits"]
+    assert "--w-joint-range" in res["remedies"]["joint_limits"]
 
 
 def test_detour_ratio_matches_the_geometry():
@@ -328,7 +328,7 @@ def test_detour_ratio_matches_the_geometry():
     expected = (2 * length - d_r) / np.linalg.norm(p_r - p0)
     assert det["ratio"] == pytest.approx(expected, rel=1e-9) and 2.1 < det["ratio"] < 2.3
     assert det["flagged"] and res["failures"] == ["detour"]  # avg_err / initial is 0.52: no sprint
-    assert res["verdict"] == D.VERDICT_POOR and "normalize_terms" in res["remedies"]["detour"]
+    assert res["verdict"] == D.VERDICT_POOR and "--normalize-terms" in res["remedies"]["detour"]
 
 
 def test_last_moment_sprint():
@@ -521,6 +521,7 @@ def test_write_report_markdown_and_plain_json(tmp_path, reach):
     assert "**Overall verdict: converged to a poor policy**" in md
     assert "### jittery: converged to a poor policy" in md and "### episode 0: ok" in md
     assert D.REMEDIES["jitter"] in md and "40 (joints [2], spike)" in md
+    assert f"## Remedies\n\n{D.REMEDY_FLAGS_NOTE}\n" in md  # where the remedies' flags go
     # A single analysed episode is accepted too.
     single = D.write_report(good, tmp_path / "single")
     assert json.loads(single["json"].read_text())["overall"]["verdict"] == D.VERDICT_OK
@@ -542,3 +543,65 @@ def test_plots_write_pngs(tmp_path, reach):
     ]
     for p in out:
         assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
+
+
+def _train_cli():
+    """(the dataclass scripts/train.py hands to tyro.cli, its default): the trainer's real CLI."""
+    import tyro
+
+    from tests._small_run import load_script
+
+    seen = {}
+
+    def capture(cls, *, args=None, default=None, **kwargs):
+        seen.update(cls=cls, default=default)
+        raise SystemExit(0)
+
+    train = load_script("train")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tyro, "cli", capture)
+        with pytest.raises(SystemExit):
+            train.main([])
+    return seen["cls"], seen["default"]
+
+
+def test_every_remedy_names_flags_of_the_train_script():
+    import dataclasses
+    import re
+
+    import tyro
+
+    cls, default = _train_cli()
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    flags = {}  # tyro's names: --field-name, and --no-field-name for a bool
+    for name, f in fields.items():
+        flags["--" + name.replace("_", "-")] = name
+        if isinstance(getattr(default, name), bool):
+            flags["--no-" + name.replace("_", "-")] = name
+    texts = {**{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()}, **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()}}
+    texts["REMEDY_FLAGS_NOTE"] = D.REMEDY_FLAGS_NOTE
+    used = set()
+    for where, text in texts.items():
+        named = re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", text)
+        unknown = [n for n in named if n not in flags]
+        assert not unknown, f"{where} names {unknown}, which scripts/train.py does not have"
+        assert "ReachConfig" not in text, f"{where} names a ReachConfig field instead of a train.py flag"
+        if where != "REMEDY_FLAGS_NOTE":
+            assert named, f"{where} names no train.py flag: a command-line user cannot act on it"
+        used.update(named)
+    assert {"--w-distance", "--w-joint-range", "--normalize-terms", "--w-action-change"} <= used
+    # tyro itself accepts every flag named (each given its default's value, a bool alone).
+    argv, expect = [], {}
+    for flag in sorted(used):
+        name = flags[flag]
+        value = getattr(default, name)
+        if isinstance(value, bool):
+            argv.append(flag)
+            expect[name] = not flag.startswith("--no-")
+        elif value is None:  # --out: any path
+            argv += [flag, "elsewhere"]
+        else:
+            argv += [flag, *(map(str, value) if isinstance(value, tuple) else [str(value)])]
+            expect[name] = value
+    parsed = tyro.cli(cls, args=argv, default=default)
+    assert {name: getattr(parsed, name) for name in expect} == expect
