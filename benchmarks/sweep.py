@@ -130,8 +130,9 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
     }
 
 
-def summarize_configs(records: list[dict]) -> list[dict]:
-    """Per (robot, label): the seeds' figures at their last common evaluation point and their spread."""
+def summarize_configs(records: list[dict], target: float = 0.95) -> list[dict]:
+    """Per (robot, label): the seeds' figures at their last common evaluation point and their spread,
+    and each seed's first point at ``target`` success (transitions and training seconds; None if never)."""
     import numpy as np
 
     by_config: dict[tuple, list] = {}
@@ -150,6 +151,10 @@ def summarize_configs(records: list[dict]) -> list[dict]:
         for key in SPREAD_KEYS:
             values = [float(p[key]) for p in points]
             row[key] = {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)), "per_seed": values}
+        reached = [next((p for p in run["curve"] if p["success_rate"] >= target), None) for run, _ in members]
+        row["target"] = target
+        row["reached"] = [None if p is None else {"transitions": p["transitions"], "train_s": p["train_s"], "wall_s": p["wall_s"]}
+                          for p in reached]
         out.append(row)
     return out
 
@@ -230,7 +235,7 @@ def main(argv=None) -> int:
               flush=True)
         records.append(record)
         name = args.name or args.sweep.stem
-        summary = summarize_configs(records)
+        summary = summarize_configs(records, args.target if args.target is not None else 0.95)
         payload = {"sweep": entries, "seeds": args.seeds, "robots": robots, "summary": summary, "programs": records,
                    "cold_cache": args.cold, "complete": i == len(groups) - 1}
         path = save_results(f"{name}-sweep", payload, args.out_dir, info=device_info())  # after every program: a cut run keeps its results

@@ -2,6 +2,7 @@
 
     python benchmarks/time_to_success.py --num-envs 1024 --budget-s 120
     python benchmarks/time_to_success.py --sweep sweep.json --budget-s 60     # several configs
+    python benchmarks/time_to_success.py --num-envs 1024 --seeds 3             # 3 seeds in one program
 
 Trains with the default preset (or the overrides given) and evaluates the deterministic policy
 on the fixed 1000-pair evaluation set (the env issue's semantics) every ``--eval-every`` chunks;
@@ -13,7 +14,10 @@ state, the first chunk; and the first evaluation's own seconds, its compile incl
 ``--no-overlap``). The curve is the policy that leaves training (with ``--policy-ema``, the
 default, the averaged actor); ``--eval-actor`` also evaluates the actor itself at every point
 (``actor`` in the JSON, a dashed line in the plot), to show what the averaging buys; its
-evaluations run on the same clock, so leave it off for the time-to-success figure itself.
+evaluations run on the same clock, so leave it off for the time-to-success figure itself. With
+``--seeds K`` each config trains K seeds at once in one vmapped program (``benchmarks/sweep.py``'s
+runner): the JSON then holds every seed's curve, each seed's first point at the target, and the
+seeds' mean / min / max.
 """
 
 from __future__ import annotations
@@ -164,8 +168,11 @@ def main(argv=None) -> int:
                         "count on the clock)")
     p.add_argument("--deterministic", action="store_true",
                    help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per config, trained at once in one program (1: the single-run path)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error(f"--seeds={args.seeds} is not allowed: a positive integer")
     from ddpg_jax import utils
 
     if args.deterministic:
@@ -175,6 +182,18 @@ def main(argv=None) -> int:
 
     base = {"num_envs": args.num_envs, "robot": args.robot, "algo": args.algo, "total_steps": args.total_steps}
     sweep = json.loads(args.sweep.read_text()) if args.sweep else [{}]
+    if args.seeds > 1:
+        from benchmarks.sweep import expand, programs, run_program, summarize_configs
+
+        records = [run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
+                   for group in programs(expand(sweep, args.seeds, base))]
+        summary = summarize_configs(records, args.target)
+        path = save_results("time_to_success", {"seeds": args.seeds, "target": args.target, "summary": summary, "programs": records,
+                                                "cold_cache": args.cold}, args.out_dir, info=device_info())
+        for row in summary:
+            print("RESULT", json.dumps({"label": row["label"], "success": row["success_rate"], "reached": row["reached"]}), flush=True)
+        print(f"saved {path}")
+        return 0
     results = []
     for i, extra in enumerate(sweep):
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
