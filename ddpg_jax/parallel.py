@@ -213,6 +213,8 @@ def sharded_init(trainer, init_one_device):
 def abstract_state(trainer) -> Any:
     """Shapes and dtypes of ``trainer``'s state and, on several devices, their shardings (the
     restore target of a checkpoint)."""
+    if trainer.runs is not None:  # several runs in one program (one device): a leading run axis
+        return jax.eval_shape(trainer._init_runs, trainer.run_keys())
     abstract = jax.eval_shape(trainer._init, jax.random.PRNGKey(0))
     if trainer.mesh is None:
         return abstract

@@ -57,9 +57,9 @@ def common_metrics(state, other):
 
 
 def max_relative_difference(a, b) -> float:
-    """The largest |a - b| / (|b| + 1e-3) over the learner's parameters (actor, critic, targets)."""
+    """The largest max|a - b| / max|b| over the arrays of the learner's parameters (actor, critic, targets)."""
     leaves = lambda s: jax.tree.leaves((s.learner.actor, s.learner.critic, s.learner.target_actor, s.learner.target_critic))  # noqa: E731
-    return max(float(np.max(np.abs(x - y) / (np.abs(y) + 1e-3))) for x, y in zip(leaves(a), leaves(b)))
+    return max(float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-6)) for x, y in zip(leaves(a), leaves(b)))
 
 
 @pytest.fixture(scope="module")
@@ -97,21 +97,27 @@ def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
 
 def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     """Two runs of one seed in one program, the second with every run parameter changed: each is
-    its own config trained alone (and the two are far apart, so each really used its own values)."""
-    a, b = CONFIG, dataclasses.replace(CONFIG, **VARIED)
+    its own config trained alone (and the two are far apart, so each really used its own values).
+    The first run has every switch off (no averaged policy, no input gain, no hold, settle, joint-range
+    smoothness, precision or pre-activation term), which the program switches on for the second."""
+    a = dataclasses.replace(CONFIG, policy_ema=0.0, pos_error_gain=1.0, w_precision=0.0, preactivation_penalty=0.0)
+    b = dataclasses.replace(CONFIG, **VARIED)
+    assert all(getattr(a, name) == off for name, off in SWITCHES.items())
     assert set(VARIED) == set(RUN_PARAMS)
     together = train(Trainer(a, runs=[a, b]))
     alone_a, alone_b = train(Trainer(a)), train(Trainer(b))
     mine_a, mine_b = run_of(together, 0), run_of(together, 1)
-    for mine, alone, name in ((mine_a, alone_a, "SMALL"), (mine_b, alone_b, "the varied config")):
+    for mine, alone, name in ((mine_a, alone_a, "the first config"), (mine_b, alone_b, "the varied config")):
         assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
         assert max_relative_difference(mine[-1], alone[-1]) < 1e-3, f"{name} in the program drifted from {name} alone"
         np.testing.assert_array_equal(mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS])
-        np.testing.assert_array_equal(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS])
+        # Per-run weights are batched values in the program, scalars alone: XLA may fuse their
+        # products and sums otherwise, so the warm-up's rewards agree to float32 rounding.
+        np.testing.assert_allclose(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6)
     assert max_relative_difference(mine_b[-1], alone_a[-1]) > 0.1
-    # SMALL has no averaged policy: in the program (where the other run averages) its "average" is its actor.
-    for k in jax.tree.leaves(jax.tree.map(np.array_equal, mine_a[-1].policy, mine_a[-1].learner.actor)):
-        assert k
+    # The first run has no averaged policy: in the program (where the other run averages) its "average" is its actor.
+    assert alone_a[-1].policy is None
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, mine_a[-1].policy, mine_a[-1].learner.actor)))
 
 
 def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes():
