@@ -262,6 +262,7 @@ def run(
     """
     out = Path(out)
     config.validate()
+    config.resolved().validate()  # the machine's auto values too, before the run directory is touched
     config, resuming = prepare_run_dir(out, config, resume, overwrite)
     parallel.sync("ddpg_jax.run: run directory checked")  # several processes: all read it before process 0 writes
     main = parallel.is_main_process()  # process 0 writes logs, plots and the evaluation
@@ -363,6 +364,7 @@ def run(
             if flag.stop or done_here:
                 stopped = True
                 break
+    train_wall_s = time.perf_counter() - t_start  # the training loop, its compiles included
     if last_saved != chunk:
         save(state, chunk)
     for logger in loggers:
@@ -383,7 +385,7 @@ def run(
                 run_id=meta["runs"][i]["run_id"] if multi else meta["run_id"],
                 transitions=chunk * transitions_per_chunk,
                 updates=int(updates[i]),
-                train_wall_s=time.perf_counter() - t_start,
+                train_wall_s=train_wall_s,
                 first_chunk_s=first_chunk_s,
             )
             (d / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))

@@ -25,12 +25,36 @@ from ddpg_jax.envs import make_config, make_env, task
 from ddpg_jax.learner import ALGOS, Learner, LearnerConfig, LearnerState, soft_update, with_learning_rate
 from ddpg_jax.learner import RUN_PARAMS as UPDATE_PARAMS
 
-PRESETS = ("default", "document")
-# The auto length on a GPU in env steps: 8 M transitions at 1,024 envs, ~100 s on an H100 with the compiles
-# (README, benchmarks); more envs bring more data to the same number of updates.
+PRESETS = ("default", "document", "cpu")
+# The auto length on a GPU in env steps (8 M transitions at 1,024 envs); more envs bring more data
+# to the same number of updates.
 AUTO_ENV_STEPS_GPU = 7_813
 AUTO_TOTAL_STEPS_CPU = 4_096
+AUTO_BATCH_GPU = 8192
 AUTO_BATCH_CPU = 256
+AUTO_UPDATES_GPU = 8
+AUTO_UPDATES_CPU_MAX = 4
+
+
+def on_gpu() -> bool:
+    """Whether JAX's default backend is an accelerator (the auto sizes and lengths follow it)."""
+    return jax.default_backend() != "cpu"
+
+
+def auto_batch_size(num_envs: int, gpu: bool) -> int:
+    """The batch when ``--batch-size 0``: 8,192 on a GPU from 1,024 envs (a power of two of 8
+    transitions per env below that, at least 256); 256 on a CPU, where an update's cost grows with it."""
+    if not gpu:
+        return AUTO_BATCH_CPU
+    return int(min(AUTO_BATCH_GPU, max(AUTO_BATCH_CPU, 2 ** math.ceil(math.log2(8 * num_envs)))))
+
+
+def auto_updates_per_step(num_envs: int, batch_size: int, gpu: bool) -> float:
+    """Updates per env step when ``--updates-per-step 0``: 8 on a GPU; on a CPU about 16 sampled per
+    collected transition, from 1 to 4 updates per env step (the updates are most of a CPU run's time)."""
+    if gpu:
+        return float(AUTO_UPDATES_GPU)
+    return float(min(AUTO_UPDATES_CPU_MAX, max(1, round(16 * num_envs / batch_size))))
 NOISE_TYPES = ("gaussian", "ou")
 
 
@@ -108,9 +132,8 @@ class TrainConfig:
     65.7% success in 106 s from a cold start; the earlier 30 M and 50 M schedules had 14-23% at 8.2 M); on
     a CPU-only machine 4,096 transitions (a smoke-sized run of the whole pipeline, which also takes
     batch 256 when --batch-size is left at its default)."""
-    batch_size: int = 8192
-    """Minibatch size of each update (8192 learnt faster per second than 2048 at 1024 envs on an
-    H100: an update of either size costs about the same there)."""
+    batch_size: int = 0
+    """Minibatch size of each update; 0 = auto: 8,192 on a GPU (fewer below 1,024 envs), 256 on a CPU."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (rounded down to whole env steps)."""
     gamma: float = 0.97
@@ -138,12 +161,9 @@ class TrainConfig:
     n_step: int = 5
     """Returns summed over this many env steps before bootstrapping (1 = one-step TD); windows
     stop at episode ends and never cross the replay buffer's write cursor."""
-    updates_per_step: float = 8.0
-    """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps).
-    At 1,024 envs on an H100 an update of 8,192 costs about 0.65 ms against the env step's 2.8 ms,
-    so 4 updates would train about 1.5x the transitions in the same seconds; on the CPU proxy,
-    at those seconds, 4 updates ended at 75.7% / 77.2% success against 8's 62.6% / 60.8% (batch
-    256 / 512, three seeds each). Not measured on a GPU yet, so 8 (README, training notes)."""
+    updates_per_step: float = 0.0
+    """Critic updates per env step: an integer >= 1, or a fraction 1/k (one update every k env steps);
+    0 = auto: 8 on a GPU, 1 to 4 on a CPU (following --num-envs and the batch)."""
     policy_delay: int = 1
     """Critic updates per actor (and target) update."""
     hidden: tuple[int, ...] = (256, 256)
@@ -240,15 +260,30 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ derived
     def resolved(self) -> "TrainConfig":
-        """A copy with ``total_steps=0`` (auto) replaced by the machine's default length (and, on a
-        CPU-only machine, the default batch by the smoke run's)."""
-        if self.total_steps != 0:
-            return self
-        if jax.default_backend() != "cpu":
-            return dataclasses.replace(self, total_steps=AUTO_ENV_STEPS_GPU * self.num_envs)
-        # The CPU smoke run: the default batch of 8192 costs ~0.3 s an update on 2 cores.
-        batch = min(self.batch_size, AUTO_BATCH_CPU) if self.batch_size == TrainConfig.batch_size else self.batch_size
-        return dataclasses.replace(self, total_steps=AUTO_TOTAL_STEPS_CPU, batch_size=batch)
+        """A copy with the auto values (0) of ``total_steps``, ``batch_size`` and ``updates_per_step``
+        replaced by this machine's (:func:`auto_batch_size`, :func:`auto_updates_per_step`; the length:
+        7,813 env steps on a GPU, a 4,096-transition smoke run on a CPU, 640,000 transitions with the
+        cpu preset); given values are kept."""
+        gpu = on_gpu()
+        changes = {}
+        if self.total_steps == 0:
+            changes["total_steps"] = (AUTO_TOTAL_STEPS_CPU_PRESET if self.preset == "cpu" else
+                                      AUTO_ENV_STEPS_GPU * self.num_envs if gpu else AUTO_TOTAL_STEPS_CPU)
+        batch = self.batch_size or auto_batch_size(self.num_envs, gpu)
+        if self.batch_size == 0:
+            changes["batch_size"] = batch
+        if self.updates_per_step == 0:
+            changes["updates_per_step"] = auto_updates_per_step(self.num_envs, batch, gpu)
+        return dataclasses.replace(self, **changes) if changes else self
+
+    def auto_choices(self) -> str | None:
+        """One line naming the values ``resolved`` chose for the auto fields of this config, or None."""
+        done = self.resolved()
+        chosen = [f"{name.replace('_', ' ')} {getattr(done, name):g}" for name in ("batch_size", "updates_per_step", "total_steps")
+                  if getattr(self, name) == 0]
+        if not chosen:
+            return None
+        return f"auto ({'GPU' if on_gpu() else 'CPU'}, {self.num_envs} envs): " + ", ".join(chosen)
 
     @property
     def env_steps(self) -> int:
@@ -299,10 +334,12 @@ class TrainConfig:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
         if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
             bad("total_steps", "a positive integer (or 0 for the machine's default length)")
-        for field in ("num_envs", "batch_size", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay", "n_step", "seeds"):
+        for field in ("num_envs", "buffer_size", "chunk_steps", "eval_episodes", "policy_delay", "n_step", "seeds"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 bad(field, "a positive integer")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 0:
+            bad("batch_size", "a positive integer (or 0 for this machine's default)")
         for field in ("warmup_steps", "eval_every", "checkpoint_every", "replay_episodes"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -356,8 +393,8 @@ class TrainConfig:
         if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
             bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")
         ups = self.updates_per_step
-        if not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6):
-            bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25")
+        if ups != 0 and (not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6)):
+            bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25 (or 0 for this machine's default)")
         if not (0 <= self.noise_end <= self.noise_start):
             bad("noise_end", f"in [0, --noise-start ({self.noise_start})]")
         if not 0 < self.noise_decay_fraction <= 1:
@@ -390,11 +427,26 @@ class TrainConfig:
         )
 
 
+CPU_PRESET = dict(backend="kinematic", num_envs=64, hidden=(128, 128), sample_fraction=0.25)
+AUTO_TOTAL_STEPS_CPU_PRESET = 640_000
+"""The ``cpu`` preset over the default one: a run that learns on a laptop's cores in minutes (the
+kinematic twin, the central quarter of each joint's range, smaller networks); also the CPU proxy
+of the training notes."""
+
+
+def default_preset() -> str:
+    """The preset a command that names none uses: ``default`` on a GPU, ``cpu`` on a CPU-only machine."""
+    return "default" if on_gpu() else "cpu"
+
+
 def preset_config(preset: str = "default", **overrides) -> TrainConfig:
-    """The preset's config with overrides (``--preset document`` is the document's table)."""
+    """The preset's config with overrides (``--preset document`` is the document's table, ``cpu`` a
+    run that learns on a CPU in minutes)."""
     if preset not in PRESETS:
         raise ValueError(f"--preset={preset!r} is not allowed: one of {list(PRESETS)}")
     base = TrainConfig(preset=preset)
+    if preset == "cpu":
+        base = dataclasses.replace(base, **CPU_PRESET)
     if preset == "document":
         base = dataclasses.replace(
             base,

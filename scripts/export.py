@@ -17,6 +17,7 @@ to do; existing files are never left half-written.
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -26,9 +27,10 @@ import tyro
 @dataclasses.dataclass(frozen=True)
 class Args:
     run_dir: tyro.conf.Positional[Path]
-    """A training run directory (holding config.json and checkpoints/)."""
+    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed's."""
     out: Path | None = None
-    """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt."""
+    """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt
+    (several seeds: RUN_DIR/seed_<seed>/actor.pt each)."""
     step: int | None = None
     """Checkpoint step to export (default: the latest)."""
     overwrite: bool = False
@@ -42,13 +44,28 @@ def existing_outputs(out: Path) -> list[Path]:
     return [p for p in (out, out.with_suffix(".pt2"), out.with_suffix(".json")) if p.is_file()]
 
 
+def seed_run_dirs(run_dir: Path) -> list[Path]:
+    """The seeds' run directories of a run that trained several at once (empty otherwise; read without JAX)."""
+    try:
+        runs = json.loads((Path(run_dir) / "config.json").read_text()).get("runs") or []
+    except (OSError, ValueError, AttributeError):
+        return []  # no or no readable run: export_run says so
+    return [Path(run_dir) / r["dir"] for r in runs]
+
+
 def main(args: Args) -> int:
-    out = args.out if args.out is not None else args.run_dir / "actor.pt"
-    existing = existing_outputs(out)
-    if existing and not args.overwrite:  # before torch, JAX or the checkpoint are loaded
-        names = ", ".join(p.name for p in existing)
-        print(f"error: --out {out}: an earlier export is there ({names}); pass --overwrite to replace it, or choose another --out", file=sys.stderr)
+    seeds = seed_run_dirs(args.run_dir)
+    if seeds and args.out is not None:
+        print(f"error: --out {args.out}: {args.run_dir} holds {len(seeds)} seeds, each exported into its own folder; "
+              f"drop --out, or export one seed: python scripts/export.py {seeds[0]} --out {args.out}", file=sys.stderr)
         return 2
+    jobs = [(d, d / "actor.pt") for d in seeds] or [(args.run_dir, args.out if args.out is not None else args.run_dir / "actor.pt")]
+    for _, out in jobs:
+        existing = existing_outputs(out)
+        if existing and not args.overwrite:  # before torch, JAX or the checkpoint are loaded
+            names = ", ".join(p.name for p in existing)
+            print(f"error: --out {out}: an earlier export is there ({names}); pass --overwrite to replace it, or choose another --out", file=sys.stderr)
+            return 2
     try:
         from ddpg_jax import export as export_lib
     except ImportError as err:  # torch is an optional dependency
@@ -61,24 +78,25 @@ def main(args: Args) -> int:
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.run import RunDirError
 
-    try:
-        export_lib.check_output(out)  # before anything heavy
-        result = export_lib.export_run(args.run_dir, out, step=args.step)
-    except (export_lib.ExportError, RunDirError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: could not write the export ({err}); existing files were left as they were; check --out and free space", file=sys.stderr)
-        return 2
-    meta = result.metadata
-    print(
-        f"exported {args.run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
-        f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e} "
-        f"(float32 rounding allows up to {meta['export_check']['float32_bound']['max']:.2e} here; tensors bit-exact)"
-    )
-    print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
-    print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")
-    print(f"  {result.paths.sidecar}  metadata")
+    for run_dir, out in jobs:
+        try:
+            export_lib.check_output(out)  # before anything heavy
+            result = export_lib.export_run(run_dir, out, step=args.step)
+        except (export_lib.ExportError, RunDirError, CheckpointError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except OSError as err:
+            print(f"error: could not write the export ({err}); existing files were left as they were; check --out and free space", file=sys.stderr)
+            return 2
+        meta = result.metadata
+        print(
+            f"exported {run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
+            f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e} "
+            f"(float32 rounding allows up to {meta['export_check']['float32_bound']['max']:.2e} here; tensors bit-exact)"
+        )
+        print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
+        print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")
+        print(f"  {result.paths.sidecar}  metadata")
     return 0
 
 

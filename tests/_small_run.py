@@ -21,6 +21,7 @@ SMALL = dict(
     # Pinned (not left to the defaults) because the assertions depend on them.
     algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
     per_env_noise_min=0.1, ou_theta=0.15, seed=0,
+    preset="default",  # the GPU preset's values under these (on a CPU a command naming no preset takes --preset cpu)
     replay_episodes=0,  # the end-of-run replay is tested in test_learning.py and test_frozen_replay.py
 )
 

@@ -40,10 +40,10 @@ unit test's."""
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     from ddpg_jax.run import run
-    from ddpg_jax.train import preset_config
+    from ddpg_jax.train import TrainConfig
 
     out = tmp_path_factory.mktemp("realtime_run") / "run"
-    run(preset_config("default", **SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
+    run(TrainConfig(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
     return out
 
 

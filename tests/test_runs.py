@@ -194,3 +194,17 @@ def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
         assert name in out.stdout
     for d in seed_dirs(whole["run_dir"]):
         assert (d / "eval_kinematic.json").is_file()
+
+
+def test_export_script_exports_every_seed_into_its_own_folder(seed_runs):
+    whole, _ = seed_runs
+    script = [sys.executable, str(REPO / "scripts" / "export.py"), str(whole["run_dir"])]
+    refused = subprocess.run([*script, "--out", str(whole["run_dir"] / "a.pt")], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert refused.returncode == 2 and "holds 3 seeds, each exported into its own folder" in refused.stderr
+    out = subprocess.run(script, capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert out.returncode == 0, out.stderr
+    for d in seed_dirs(whole["run_dir"]):
+        meta = json.loads((d / "actor.json").read_text())
+        assert meta["run"]["run_id"] == json.loads((d / "config.json").read_text())["run_id"]
+    again = subprocess.run(script, capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert again.returncode == 2 and "pass --overwrite" in again.stderr

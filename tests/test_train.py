@@ -34,7 +34,8 @@ def small(**overrides) -> TrainConfig:
 # ---------------------------------------------------------------------------------------- validation
 # (overrides, the flag named in the message, the allowed values the message must state)
 BAD_CONFIGS = [
-    *[({f: v}, f, "a positive integer") for f in ("num_envs", "batch_size", "buffer_size", "chunk_steps") for v in (0, -3)],
+    *[({f: v}, f, "a positive integer") for f in ("num_envs", "buffer_size", "chunk_steps") for v in (0, -3)],
+    ({"batch_size": -3}, "batch_size", "a positive integer (or 0 for this machine's default)"),
     # total_steps=0 is being given the meaning "auto" (TrainConfig.resolved); negative is always refused.
     *[({"total_steps": v}, "total_steps", "a positive integer") for v in (-1, -2560)],
     ({"num_envs": 8.0}, "num_envs", "a positive integer"),
@@ -43,7 +44,7 @@ BAD_CONFIGS = [
     ({"batch_size": 5000, "buffer_size": 4096}, "batch_size", "at most the replay capacity (4096 transitions"),
     ({"buffer_size": 4, "batch_size": 4}, "buffer_size", "at least --num-envs (8)"),
     ({"algo": "sac"}, "algo", "one of ['ddpg', 'td3']"),
-    ({"preset": "paper"}, "preset", "one of ['default', 'document']"),
+    ({"preset": "paper"}, "preset", "one of ['default', 'document', 'cpu']"),
     ({"task": "push"}, "task", "one of ['pose', 'reach', 'track']"),
     ({"backend": "gpu"}, "backend", "mjx or kinematic"),
     ({"backend": "cpu"}, "backend", "mjx or kinematic"),
@@ -51,7 +52,7 @@ BAD_CONFIGS = [
     *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
     *[({"policy_ema": v}, "policy_ema", "a number in [0, 1]") for v in (-0.1, 1.5)],
     *[({"gamma": v}, "gamma", "a number in (0, 1)") for v in (0.0, 1.0, -0.5, 1.2)],
-    *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, 0.0, -1.0, 2.0001)],
+    *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, -1.0, 2.0001)],
     ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
     ({"policy_delay": 0}, "policy_delay", "a positive integer"),
     ({"n_step": 0}, "n_step", "a positive integer"),
@@ -175,7 +176,7 @@ def test_unknown_robot_lists_known_names(monkeypatch):
 
 
 def test_unknown_preset_refused():
-    with pytest.raises(ValueError, match=r"--preset='paper' is not allowed: one of \['default', 'document'\]"):
+    with pytest.raises(ValueError, match=r"--preset='paper' is not allowed: one of \['default', 'document', 'cpu'\]"):
         preset_config("paper")
     doc = preset_config("document", backend="kinematic", total_steps=40_000)
     assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
@@ -470,22 +471,35 @@ def test_train_chunk_assert_max_traces(trainer):
     assert int(jax.device_get(m["updates"])) == updates_after(3 * 80)
 
 
-def test_auto_length_on_a_cpu_is_a_smoke_run_and_on_a_gpu_the_tuned_schedule(monkeypatch):
-    """total_steps=0 on a CPU-only machine: 4,096 transitions and, at the default batch, batch 256;
-    on a GPU 7,813 env steps at the default batch: 8 M transitions at 1,024 envs (the schedule of the
-    README's 2-minute run), a short run with a few envs, more data with more."""
-    from ddpg_jax.train import AUTO_BATCH_CPU, AUTO_ENV_STEPS_GPU, AUTO_TOTAL_STEPS_CPU, TrainConfig
+def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(monkeypatch):
+    """total_steps, batch_size and updates_per_step at 0: on a CPU a 4,096-transition smoke run with
+    batch 256 and 1 to 4 updates per env step (about 16 sampled per collected transition); on a GPU
+    7,813 env steps (8 M transitions at 1,024 envs, whole chunks of 50 env steps), batch 8,192 from
+    1,024 envs (8 per env below, at least 256) and 8 updates. Given values are kept."""
+    from ddpg_jax.train import AUTO_ENV_STEPS_GPU, CPU_PRESET, TrainConfig, default_preset, preset_config
 
     auto = TrainConfig().resolved()
-    assert (auto.total_steps, auto.batch_size) == (AUTO_TOTAL_STEPS_CPU, AUTO_BATCH_CPU) == (4096, 256)
-    assert TrainConfig(batch_size=512).resolved().batch_size == 512
-    assert TrainConfig(total_steps=800).resolved() == TrainConfig(total_steps=800)
+    assert (auto.total_steps, auto.batch_size, auto.updates_per_step) == (4096, 256, 1.0)  # 8 envs
+    assert TrainConfig(num_envs=64).resolved().updates_per_step == 4.0
+    assert TrainConfig(num_envs=1024).resolved().updates_per_step == 4.0  # at most 4 on a CPU
+    assert TrainConfig(num_envs=32, batch_size=64).resolved().updates_per_step == 4.0
+    assert TrainConfig(batch_size=512, updates_per_step=2.0).resolved().batch_size == 512
+    assert TrainConfig(batch_size=512, updates_per_step=2.0).resolved().updates_per_step == 2.0
+    given = TrainConfig(total_steps=800, batch_size=64, updates_per_step=0.5)
+    assert given.resolved() is given and given.auto_choices() is None
+    assert TrainConfig(num_envs=64).auto_choices() == "auto (CPU, 64 envs): batch size 256, updates per step 4, total steps 4096"
+    assert default_preset() == "cpu"
+    cpu = preset_config("cpu").resolved()
+    assert {k: getattr(cpu, k) for k in CPU_PRESET} == CPU_PRESET
+    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (256, 4.0, 640_000)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert default_preset() == "default"
     gpu = TrainConfig(num_envs=1024).resolved()
-    assert (gpu.total_steps, gpu.batch_size, gpu.env_steps) == (8_000_512, 8192, AUTO_ENV_STEPS_GPU) == (8_000_512, 8192, 7_813)
-    assert gpu.num_chunks == 157  # as the README's run of --total-steps 8000000 (whole chunks of 50 env steps)
+    assert (gpu.total_steps, gpu.batch_size, gpu.updates_per_step, gpu.env_steps) == (8_000_512, 8192, 8.0, AUTO_ENV_STEPS_GPU)
+    assert gpu.num_chunks == 157
     assert TrainConfig(num_envs=4096).resolved().total_steps == 4 * gpu.total_steps
     assert TrainConfig(num_envs=8).resolved().total_steps == 8 * 7_813
+    assert [TrainConfig(num_envs=n).resolved().batch_size for n in (8, 64, 100, 512, 4096)] == [256, 512, 1024, 4096, 8192]
 
 
 def test_compile_concurrently_builds_each_program_from_its_shapes():
