@@ -191,14 +191,12 @@ def json_object(text: str) -> dict:
 
 
 def config_fields(overrides: dict) -> dict:
-    """JSON ``TrainConfig`` overrides as dataclass field values: lists (widths such as ``hidden``
-    and ``critic_hidden``) become tuples, as the frozen, hashable configs hold them. A name that is
-    no ``TrainConfig`` field raises ValueError naming it (no JAX device is touched)."""
-    import dataclasses
+    """JSON ``TrainConfig`` overrides as field values by their own names (``ddpg_jax.config.field_names``):
+    lists (widths such as ``hidden`` and ``critic_hidden``) become tuples, as the frozen, hashable
+    configs hold them. A name that is no field raises ValueError naming it (no JAX device is touched)."""
+    from ddpg_jax.config import field_names
 
-    from ddpg_jax.train import TrainConfig
-
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    names = set(field_names())
     unknown = sorted(set(overrides) - names)
     if unknown:
         raise ValueError(f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}")

@@ -286,7 +286,7 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
 
     from ddpg_jax import evaluation
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.train import eval_env_config
+    from ddpg_jax.config import eval_env_config
 
     probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
     _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
@@ -312,7 +312,7 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig()) -> dict[st
 
     from ddpg_jax import evaluation
     from ddpg_jax.envs.cpu import CpuReachEnv
-    from ddpg_jax.train import eval_env_config
+    from ddpg_jax.config import eval_env_config
 
     eval_cfg = eval_env_config(env_config)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)

@@ -126,14 +126,13 @@ def _raise(msg):
 
 def ddpg_config(args):
     """ddpg_jax's TrainConfig: the default preset at ``--num-envs`` with the overrides (validated)."""
-    from ddpg_jax.train import TrainConfig, preset_config
+    from ddpg_jax.config import preset_config
 
-    overrides = _common.config_fields(args.ddpg_overrides)
+    try:
+        overrides = _common.config_fields(args.ddpg_overrides)
+    except ValueError as err:
+        raise ValueError(f"--ddpg-overrides: {err}") from None
     preset = overrides.pop("preset", "default")
-    fields = set(TrainConfig.__dataclass_fields__)
-    bad = set(overrides) - fields
-    if bad:
-        raise ValueError(f"--ddpg-overrides: unknown TrainConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}")
     base = {"num_envs": args.num_envs, "backend": args.backend, "robot": args.robot, "eval_episodes": args.eval_episodes}
     return preset_config(preset, **{**base, **overrides}).resolved().validate()
 
@@ -147,7 +146,7 @@ def baseline_config(args):
     if bad:
         raise ValueError(f"--baseline-overrides: unknown BaselineConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}")
     base = {
-        "robot": args.robot, "task": args.ddpg_config.task, "sample_fraction": args.ddpg_config.sample_fraction,
+        "robot": args.robot, "task": args.ddpg_config.task, "sample_fraction": args.ddpg_config.env.sample_fraction,
         "budget_s": args.baseline_budget_s, "eval_every": args.baseline_eval_every, "eval_episodes": args.baseline_eval_episodes,
         "final_eval_episodes": 0, "target": args.target, "device": args.baseline_device,
     }
@@ -166,7 +165,8 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
 
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.train import Trainer, eval_env_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import eval_env_config
 
     t_start = time.perf_counter()
     trainer = Trainer(config)
@@ -210,7 +210,7 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
     steady = sum(chunk_times)
     rate = len(chunk_times) * per_chunk / steady if chunk_times else None
     return {
-        "config": dataclasses.asdict(config),
+        "config": config.flat(),
         "trainer": trainer,
         "params": trainer.policy_actor(state),
         "stop_reason": stop,
@@ -267,8 +267,8 @@ def long_run_mismatch(long_run: dict, ddpg_config) -> list[str]:
     cfg = long_run.get("config") or {}
     out = []
     for key in ("robot", "task", "sample_fraction", "eval_seed"):
-        if key in cfg and cfg[key] != getattr(ddpg_config, key):
-            out.append(f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {getattr(ddpg_config, key)!r}")
+        if key in cfg and cfg[key] != ddpg_config.get(key):
+            out.append(f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {ddpg_config.get(key)!r}")
     return out
 
 

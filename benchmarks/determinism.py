@@ -45,7 +45,8 @@ def child(args) -> int:
     import jax
     import numpy as np
 
-    from ddpg_jax.train import Trainer, preset_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import preset_config
 
     cfg = preset_config("default", num_envs=args.num_envs, chunk_steps=args.chunk_steps, backend=args.backend,
                         seed=args.seed, total_steps=args.num_envs * args.chunk_steps * args.chunks, **config_fields(args.overrides))

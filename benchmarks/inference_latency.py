@@ -69,7 +69,8 @@ def _fresh_export(out: Path, seed: int):
     from ddpg_jax.envs.task import OBS_SIZE, ReachConfig
     from ddpg_jax.networks import Actor
     from ddpg_jax.robot import load_robot
-    from ddpg_jax.train import TrainConfig
+    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.rundir import FORMAT_VERSION, config_json
 
     import jax.numpy as jnp
 
@@ -77,7 +78,8 @@ def _fresh_export(out: Path, seed: int):
     params = Actor(hidden=config.hidden).init(jax.random.PRNGKey(seed), jnp.zeros((1, OBS_SIZE)))["params"]
     run_config = {
         "run_id": None,
-        "train": dataclasses.asdict(config),
+        "train": config_json(config),
+        "format_version": FORMAT_VERSION,
         "env": dataclasses.asdict(ReachConfig()),
         "robot": load_robot(config.robot).to_table(),
     }
@@ -117,7 +119,7 @@ def build_variants(args, workdir: Path) -> tuple[dict[str, Callable[[], Any]], d
 
     out = workdir / "actor.pt"
     if args.run_dir is not None:
-        from ddpg_jax.run import load_actor_params
+        from ddpg_jax.rundir import load_actor_params
 
         result = export_lib.export_run(args.run_dir, out)
         params, config, _ = load_actor_params(args.run_dir, result.metadata["run"]["checkpoint_step"])

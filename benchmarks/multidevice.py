@@ -36,7 +36,8 @@ def measure(devices: int, num_envs: int, batch_size: int, chunks: int, chunk_ste
     """Throughput of the training chunk on ``devices`` devices (compile excluded)."""
     import jax
 
-    from ddpg_jax.train import Trainer, preset_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import preset_config
 
     # total_steps only sets the noise schedule's length: fixed, so --chunks does not change the program.
     cfg = preset_config("default", devices=devices, num_envs=num_envs, batch_size=batch_size, chunk_steps=chunk_steps,

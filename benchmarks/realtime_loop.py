@@ -68,7 +68,9 @@ def make_run(run_dir: Path, decimation: int) -> Path:
     from ddpg_jax import checkpoint
     from ddpg_jax import export as export_lib
     from ddpg_jax.robot import load_robot
-    from ddpg_jax.train import TrainConfig, Trainer
+    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.rundir import FORMAT_VERSION, config_json
+    from ddpg_jax.trainer import Trainer
 
     config = TrainConfig(backend="kinematic", buffer_size=20_000, total_steps=80_000).resolved().validate()
     trainer = Trainer(config)
@@ -77,7 +79,8 @@ def make_run(run_dir: Path, decimation: int) -> Path:
     run_config = {
         "run_id": f"bench-dec{decimation}",
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "train": dataclasses.asdict(config),
+        "train": config_json(config),
+        "format_version": FORMAT_VERSION,
         "env": dataclasses.asdict(env),
         "robot": load_robot(config.robot).to_table(),
     }

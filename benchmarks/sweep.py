@@ -41,7 +41,7 @@ SPREAD_KEYS = ("success_rate", "final_err_median", "final_err_p90", "jitter")
 def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, object]]:
     """(label, TrainConfig) of every run: each entry's overrides over ``base`` with ``seeds`` seeds
     (``seed``, ``seed + 1``, ... from the entry's own ``seed``, default 0). Unknown fields raise."""
-    from ddpg_jax.train import preset_config
+    from ddpg_jax.config import preset_config
 
     runs = []
     for i, entry in enumerate(entries):
@@ -57,10 +57,10 @@ def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, objec
 
 def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
     """The runs grouped into programs: runs that differ only in ``RUN_FIELDS`` share one."""
-    from ddpg_jax.train import RUN_FIELDS
+    from ddpg_jax.config import RUN_FIELDS
 
     def key(config):
-        return tuple((k, v) for k, v in dataclasses.asdict(config).items() if k not in RUN_FIELDS)
+        return tuple((k, v) for k, v in config.flat().items() if k not in RUN_FIELDS)
 
     groups: dict[tuple, list] = {}
     for label, config in runs:
@@ -79,7 +79,8 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.train import Trainer, eval_env_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import eval_env_config
 
     t0 = time.perf_counter()
     configs = [c for _, c in runs]
@@ -123,7 +124,7 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
             break
     return {
         "runs": [{"label": label, "seed": c.seed, "curve": curve,
-                  "train_config": utils.json_safe(dataclasses.asdict(c))} for (label, c), curve in zip(runs, curves)],
+                  "train_config": utils.json_safe(c.flat())} for (label, c), curve in zip(runs, curves)],
         "num_runs": k, "compile_s": compile_s, "train_s": train_s, "transitions_per_run": transitions,
         "transitions_per_s": k * transitions / max(train_s, 1e-9), "wall_s": time.perf_counter() - t0,
         "robot": cfg.robot, "num_envs": cfg.num_envs, "stopped_by_budget": chunk < cfg.num_chunks,

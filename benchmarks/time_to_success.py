@@ -44,7 +44,7 @@ CURVE_KEYS = ("success_rate", "final_err", "avg_err", "jitter", "reached_rate", 
 def sweep_config(overrides: dict):
     """The ``TrainConfig`` of one run's JSON overrides (a sweep entry without its label): the
     ``preset`` they name (default: ``default``) with the rest as fields; unknown names raise."""
-    from ddpg_jax.train import preset_config
+    from ddpg_jax.config import preset_config
 
     fields = config_fields(overrides)
     return preset_config(fields.pop("preset", "default"), **fields)
@@ -57,7 +57,8 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     from ddpg_jax import utils
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.train import Trainer, eval_env_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import eval_env_config
 
     def clock():
         return time.perf_counter() - t_origin
@@ -115,7 +116,7 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
            "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
     out["policy_ema"] = cfg.policy_ema
-    out["train_config"] = utils.json_safe(dataclasses.asdict(cfg))  # every field as it ran: the defaults change over time
+    out["train_config"] = utils.json_safe(cfg.flat())  # every field as it ran, by its own name: the defaults change over time
     if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)

@@ -30,7 +30,8 @@ from benchmarks._common import config_fields, json_object  # noqa: E402
 def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict, seeds: int = 1) -> dict:
     import jax
 
-    from ddpg_jax.train import Trainer, preset_config
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import preset_config
 
     cfg = preset_config("default", num_envs=num_envs, chunk_steps=chunk_steps, warmup_steps=0,
                         total_steps=num_envs * chunk_steps * (chunks + 2), seeds=seeds, **overrides)

@@ -157,7 +157,7 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
         mngr.close()
         what = ("training state (networks, optimisers, replay buffer, envs)" if item == "state" else "actor")
         hint = (" Resuming and online fine-tuning need a run saved by this version with this config; evaluation, "
-                "export and replay read only the actor and may still work." if item == "state" else
+                "export and rollout read only the actor and may still work." if item == "state" else
                 " The run's config.json does not describe the saved actor (edited, or another version).")
         raise CheckpointError(f"checkpoint {step} of {run_dir} holds a {what} laid out otherwise than this version of "
                               f"ddpg_jax builds from the run's config ({difference}).{hint}")

@@ -1,6 +1,6 @@
-"""Frozen-policy replay diagnostics and training-curve reading (the source document's section 5).
+"""Frozen-policy rollout diagnostics and training-curve reading (the source document's section 5).
 
-The replay records, for one episode from a fixed start and goal, every control step's action,
+The rollout records, for one episode from a fixed start and goal, every control step's action,
 TCP position, goal position and joint coordinates. :func:`analyze_episode` checks that record
 for the three failure signs the document names:
 
@@ -106,7 +106,7 @@ REMEDIES: dict[str, str] = {
 }
 
 REMEDY_FLAGS_NOTE = "The remedies' flags are scripts/train.py's: train again with them (a new --out, or --overwrite)."
-"""Printed above the remedies (report.md, scripts/replay.py)."""
+"""Printed above the remedies (report.md, scripts/rollout.py)."""
 
 CURVE_HINTS: dict[str, str] = {
     "reward_scale_too_small": (
@@ -1134,7 +1134,7 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
 
     ``result`` is an :func:`analyze_episode` dict, a list of them, or a dict with ``episodes``
     (list), optionally ``curves`` (:func:`analyze_curves`), ``overall`` (:func:`summarize`, computed
-    when absent), ``plots`` (list of PNG paths, linked from the Markdown), ``replay`` and
+    when absent), ``plots`` (list of PNG paths, linked from the Markdown), ``rollout`` and
     ``evaluation`` (flat dicts shown as key/value tables) and any plain metadata. Episodes may
     carry a ``name`` and ``plots`` (PNG paths shown under the episode). The Markdown opens with the
     overall verdict and a one-row-per-episode summary table. The JSON is plain (numpy types
@@ -1148,7 +1148,7 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     json_path.write_text(json.dumps(plain, indent=2, allow_nan=False) + "\n")
 
     ov = plain["overall"]
-    lines = ["# Frozen-policy replay report", "", f"**Overall verdict: {ov['verdict']}**", ""]
+    lines = ["# Frozen-policy rollout report", "", f"**Overall verdict: {ov['verdict']}**", ""]
     counts = ", ".join(f"{v}: {n}" for v, n in ov["verdict_counts"].items())
     lines.append(f"{ov['episodes']} episodes ({counts}); success rate {_fmt(ov['success_rate'])}.")
     if ov["failure_counts"]:
@@ -1156,8 +1156,8 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     lines.append("")
     if plain["episodes"]:
         lines += _summary_table(plain["episodes"])
-    if isinstance(plain.get("replay"), dict):
-        lines += _key_values("Replay", plain["replay"])
+    if isinstance(plain.get("rollout"), dict):
+        lines += _key_values("Rollout", plain["rollout"])
     if isinstance(plain.get("evaluation"), dict):
         lines += _key_values("Evaluation (means over the episodes)", plain["evaluation"])
     if ov["remedies"]:

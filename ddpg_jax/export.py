@@ -312,7 +312,9 @@ def build_metadata(
         env_config = task.ReachConfig(**env_values).validate()
     except (TypeError, ValueError) as err:
         raise ExportError(f"the run's task config is invalid: {err}") from err
-    train = dict(run_config.get("train") or {})
+    from ddpg_jax.rundir import flat_train
+
+    train = flat_train(run_config) if run_config.get("train") else {}
     xml = mjcf.generate_mjcf(robot, timestep=env_config.physics_dt, actuator=env_config.action_mode)
     max_step = task.max_step(np.asarray(robot.vel_max, np.float64), env_config)
     control_dt = env_config.control_dt
@@ -672,7 +674,7 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     cannot be read), each before anything is written; existing files are left untouched.
     """
     from ddpg_jax import checkpoint
-    from ddpg_jax.run import EVAL_FILE, RunDirError, load_actor_params, read_run_config
+    from ddpg_jax.rundir import EVAL_FILE, RunDirError, load_actor_params, read_run_config
 
     run_dir = Path(run_dir)
     check_output(out)

@@ -13,6 +13,7 @@ moved to r + discount z and projected back onto the atoms; the critic loss is th
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -28,22 +29,66 @@ ALGOS = ("ddpg", "td3")
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """Hyper-parameters of the update (the static parts of TrainConfig the learner needs)."""
+    """The update's hyper-parameters; the defaults are the source document's (``--preset document``)."""
 
     algo: str = "ddpg"
+    """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
     gamma: float = 0.99
+    """Discount factor, in (0, 1)."""
     tau: float = 0.005
+    """Soft target update rate, in (0, 1]."""
     actor_lr: float = 1e-4
+    """Actor Adam learning rate."""
     critic_lr: float = 1e-3
-    max_grad_norm: float = 0.0  # 0 = no clipping
+    """Critic Adam learning rate."""
+    max_grad_norm: float = 0.0
+    """Global gradient-norm clip (0 = off)."""
     policy_delay: int = 1
+    """Critic updates per actor (and target) update."""
     target_noise: float = 0.2
+    """TD3 target policy smoothing noise std."""
     target_noise_clip: float = 0.5
-    preactivation_penalty: float = 0.0  # weight of mean(relu(|pre-tanh| - 2)^2) in the actor loss
-    smoothness_penalty: float = 0.0  # weight of mean |mu(s) - mu(s1)|^2 over consecutive states s, s1 in the actor loss
-    critic_atoms: int = 0  # 0 = a scalar Q; N > 0 = a distributional critic over N atoms on [v_min, v_max]
-    v_min: float = -500.0
-    v_max: float = 100.0
+    """TD3 target policy smoothing noise clip."""
+    preactivation_penalty: float = 0.0
+    """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh (0 = off)."""
+    smoothness_penalty: float = 0.0
+    """Actor-loss weight of mean |mu(s) - mu(s')|^2 over consecutive states (CAPS; 0 = off)."""
+    critic_atoms: int = 0
+    """0: each critic outputs Q; N >= 2: a distributional critic (C51) over N atoms on [critic_v_min, critic_v_max]."""
+    critic_v_min: float = -500.0
+    """Lowest atom of --critic-atoms, in replay-buffer reward units (returns beyond the atoms are clipped)."""
+    critic_v_max: float = 100.0
+    """Highest atom of --critic-atoms."""
+
+    def validate(self) -> "LearnerConfig":
+        """Raise ValueError naming the bad flag and what is allowed; return self."""
+
+        def bad(field, allowed):
+            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+
+        if self.algo not in ALGOS:
+            bad("algo", f"one of {list(ALGOS)}")
+        if not 0.0 < self.gamma < 1.0:
+            bad("gamma", "a number in (0, 1)")
+        if not 0.0 < self.tau <= 1.0:
+            bad("tau", "a number in (0, 1]")
+        for field in ("actor_lr", "critic_lr"):
+            if not getattr(self, field) > 0:
+                bad(field, "a positive number")
+        if not self.max_grad_norm >= 0:
+            bad("max_grad_norm", "a number >= 0 (0 = no clipping)")
+        if isinstance(self.policy_delay, bool) or not isinstance(self.policy_delay, int) or self.policy_delay <= 0:
+            bad("policy_delay", "a positive integer")
+        for field in ("target_noise", "target_noise_clip", "preactivation_penalty"):
+            if not getattr(self, field) >= 0:
+                bad(field, "a number >= 0")
+        if not self.smoothness_penalty >= 0:
+            bad("smoothness_penalty", "a number >= 0 (0 = off)")
+        if self.critic_atoms != 0 and not (isinstance(self.critic_atoms, int) and self.critic_atoms >= 2):
+            bad("critic_atoms", "0 (a scalar critic) or an integer >= 2")
+        if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
+            bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")
+        return self
 
 
 @struct.dataclass
@@ -90,9 +135,7 @@ class Learner:
         ``critic_joint_angles``: see :class:`ddpg_jax.networks.Critic`; ``input_scale``: per-feature
         factors both networks apply to the observation (None: none). The actor that leaves
         training (checkpoint item ``actor``, export) is :meth:`plain_actor_params`, on the plain observation."""
-        if config.algo not in ALGOS:
-            raise ValueError(f"algo={config.algo!r}; allowed: {list(ALGOS)}")
-        self.config = config
+        self.config = config.validate()
         self.obs_size, self.action_size = obs_size, action_size
         self.input_scale = None if input_scale is None else tuple(float(x) for x in input_scale)
         # Both networks see obs * input_scale (applied here, so a vmapped run may carry its own scale in ``hp``).
@@ -101,10 +144,7 @@ class Learner:
             hidden=tuple(critic_hidden or hidden), num_critics=2 if config.algo == "td3" else 1,
             layer_norm=critic_layer_norm, joint_angles=critic_joint_angles, num_atoms=config.critic_atoms,
         )
-        if config.critic_atoms and not (config.critic_atoms >= 2 and config.v_min < config.v_max):
-            raise ValueError(f"critic_atoms={config.critic_atoms}, v_min={config.v_min}, v_max={config.v_max}; "
-                             "allowed: critic_atoms 0 or >= 2, and v_min < v_max")
-        self.support = (np.linspace(config.v_min, config.v_max, config.critic_atoms, dtype=np.float32)
+        self.support = (np.linspace(config.critic_v_min, config.critic_v_max, config.critic_atoms, dtype=np.float32)
                         if config.critic_atoms else None)  # fmt: skip
         self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)

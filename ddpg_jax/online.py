@@ -282,7 +282,7 @@ class OnlineLearner:
 
     def __init__(self, run_dir: str | os.PathLike, config: OnlineConfig = OnlineConfig(), out_dir: str | os.PathLike | None = None, step: int | None = None):
         from ddpg_jax import checkpoint
-        from ddpg_jax.run import CONFIG_FILE, RunDirError, config_from_json, read_run_config
+        from ddpg_jax.rundir import CONFIG_FILE, RunDirError, train_config, read_run_config
 
         self.config = config.validate()
         self.run_dir = Path(run_dir)
@@ -290,7 +290,7 @@ class OnlineLearner:
             raise OnlineError(f"--learn {self.run_dir}: not a folder; pass a training run directory (the --out of scripts/train.py)")
         try:
             self.run_config = read_run_config(self.run_dir)
-            self.train_config = config_from_json(self.run_config["train"]).resolved().validate()
+            self.train_config = train_config(self.run_config).resolved().validate()
             self.env_config = task.ReachConfig(**self.run_config["env"]).validate()
         except RunDirError as err:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
@@ -331,7 +331,7 @@ class OnlineLearner:
 
         from ddpg_jax import checkpoint
         from ddpg_jax.robot import robot_from_table
-        from ddpg_jax.train import Trainer
+        from ddpg_jax.trainer import Trainer
 
         t0 = time.perf_counter()
         trainer = Trainer(self.train_config)
@@ -465,7 +465,7 @@ class OnlineLearner:
                 if self.replay.size < start_after or allowed < cfg.updates_per_call:
                     continue
                 t0 = time.perf_counter()
-                batches = self.replay.sample(self._rng, cfg.updates_per_call, cfg.batch_size, self.train_config.n_step, self.train_config.gamma)
+                batches = self.replay.sample(self._rng, cfg.updates_per_call, cfg.batch_size, self.train_config.n_step, self.train_config.learner.gamma)
                 self.state, metrics = self._update(self.state, batches, np.int32(self.calls))
                 self.updates += cfg.updates_per_call
                 self.calls += 1
@@ -517,7 +517,7 @@ class OnlineLearner:
         import jax
 
         from ddpg_jax import checkpoint
-        from ddpg_jax.run import CONFIG_FILE
+        from ddpg_jax.rundir import CONFIG_FILE
 
         if self._thread is not None and self._thread.is_alive():
             raise OnlineError("stop() the learner before save()")

@@ -1,8 +1,8 @@
 """Data-parallel training over several devices (and hosts) with JAX's own sharding.
 
 With ``--devices D`` (D > 1) the trainer runs on a 1-D mesh of D devices (axis :data:`AXIS`).
-The per-device program is the one-device chunk itself (``Trainer._train_chunk``) inside
-``jax.shard_map``:
+The per-device program is the trainer's pure chunk program for one device's share
+(``Trainer.chunk_fn(axis_name=AXIS, batch_size=batch_size / D)``) inside ``jax.shard_map``:
 
 - sharded along the env axis: the env state (axis 0), the replay buffer (axis 1 of every
   ``(slots, num_envs, ...)`` field), the exploration noise and the per-env noise factors. Each
@@ -13,7 +13,8 @@ The per-device program is the one-device chunk itself (``Trainer._train_chunk``)
   ``Learner.update(..., axis_name=AXIS)`` averages the critic and actor gradients (and the logged
   losses) with ``lax.pmean``, so every device applies the same update to the same parameters: the
   global batch is ``batch_size``, as on one device;
-- the per-device sums and means of the env metrics are combined with ``psum`` / ``pmean``.
+- the per-device metrics are combined with ``psum`` / ``pmean`` as the trainer declares each
+  (``ddpg_jax.trainer.STEP_REDUCTIONS``).
 
 ``shard_map`` runs with ``check_vma=False`` (the classic ``pmap`` semantics: the gradient with
 respect to a replicated parameter is the device's own, averaged explicitly by the learner); that
@@ -29,7 +30,6 @@ With one device nothing here is used: the trainer's program is the original one,
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from typing import Any
 
@@ -39,12 +39,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 AXIS = "devices"
 """The mesh axis name (a 1-D mesh: data parallelism over environments)."""
-
-# Per-step metrics of Trainer._env_step and how D per-device values make the global one.
-STEP_SUMS = ("episodes", "episode_return_sum", "episode_success_sum", "nonfinite")
-STEP_MEANS = ("reward", "dist")  # means over equal-sized env shards: the mean of the means
-STEP_GLOBAL = ("noise_std", "learned", "critic_loss", "actor_loss", "q_mean")  # equal on every device
-
 
 # ------------------------------------------------------------------------------- device count
 def resolve_devices(devices: int | str) -> int:
@@ -128,37 +122,6 @@ def named_shardings(mesh: Mesh, specs: Any) -> Any:
 
 
 # ------------------------------------------------------------------------------- per-device program
-class _AveragingLearner:
-    """The trainer's learner with every update averaged over the mesh axis (the rest delegated)."""
-
-    def __init__(self, learner, axis_name: str):
-        self._learner, self._axis_name = learner, axis_name
-
-    def __getattr__(self, name):
-        return getattr(self._learner, name)
-
-    def update(self, state, batch, key, axis_name: str | None = None, hp=None):
-        return self._learner.update(state, batch, key, axis_name=axis_name or self._axis_name, hp=hp)
-
-
-def per_device_trainer(trainer):
-    """The view of ``trainer`` that one device runs inside ``shard_map``.
-
-    A shallow copy whose ``config.batch_size`` is the per-device batch (``batch_size / D``: each
-    device samples that many transitions from its own shard per update; the replay-size test
-    ``filled * num_envs / D >= batch_size / D`` is the global one), whose learner averages its
-    updates over :data:`AXIS`, and whose ``axis_name`` makes ``_env_step`` fold the step's keys
-    with the device index and combine the env metrics. ``config.num_envs`` stays the global count
-    (the warm-up rule counts global transitions); local shapes are read off the arrays.
-    """
-    count = trainer.devices
-    view = copy.copy(trainer)
-    view.config = dataclasses.replace(trainer.config, batch_size=per_device(trainer.config.batch_size, count))
-    view.learner = _AveragingLearner(trainer.learner, AXIS)
-    view.axis_name = AXIS
-    return view
-
-
 def device_keys(keys, axis_name: str | None):
     """Each key folded with this device's index along ``axis_name`` (unchanged when None)."""
     if axis_name is None:
@@ -167,19 +130,16 @@ def device_keys(keys, axis_name: str | None):
     return tuple(jax.random.fold_in(k, index) for k in keys)
 
 
-def global_step_metrics(metrics: dict, axis_name: str) -> dict:
-    """One step's per-device metrics combined over ``axis_name`` (sums: psum, means: pmean)."""
-    out = {}
-    for name, value in metrics.items():
-        if name in STEP_SUMS:
-            out[name] = jax.lax.psum(value, axis_name)
-        elif name in STEP_MEANS:
-            out[name] = jax.lax.pmean(value, axis_name)
-        elif name in STEP_GLOBAL:
-            out[name] = value
-        else:
-            raise NotImplementedError(f"ddpg_jax.parallel: step metric {name!r} is not listed as a sum, a mean or global; add it")
-    return out
+REDUCTIONS = {"sum": lambda x, axis: jax.lax.psum(x, axis), "mean": lambda x, axis: jax.lax.pmean(x, axis), "same": lambda x, axis: x}
+
+
+def reduce_over_devices(metrics: dict, reductions: dict[str, str], axis_name: str) -> dict:
+    """Per-device metrics combined over ``axis_name`` as ``reductions`` declares each
+    (``"sum"``: psum, ``"mean"``: pmean, ``"same"``: equal on every device already)."""
+    missing = sorted(set(metrics) - set(reductions))
+    if missing:
+        raise NotImplementedError(f"ddpg_jax.parallel: metrics {missing} declare no reduction over devices; add them where they are defined")
+    return {name: REDUCTIONS[reductions[name]](value, axis_name) for name, value in metrics.items()}
 
 
 def state_shardings(trainer) -> Any:
@@ -189,11 +149,12 @@ def state_shardings(trainer) -> Any:
 
 
 def sharded_chunk(trainer):
-    """The jitted, donated ``train_chunk`` of a trainer on ``trainer.mesh``: the per-device view's
-    one-device chunk inside ``shard_map`` (state in and out with ``trainer.state_shardings``)."""
+    """The jitted, donated ``train_chunk`` of a trainer on ``trainer.mesh``: the trainer's pure chunk
+    program for one device's share (``Trainer.chunk_fn`` with this mesh's axis and the per-device
+    batch) inside ``shard_map`` (state in and out with ``trainer.state_shardings``)."""
     specs = jax.tree.map(lambda s: s.spec, trainer.state_shardings)
-    view = per_device_trainer(trainer)
-    chunk = jax.shard_map(view._train_chunk, mesh=trainer.mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
+    program = trainer.chunk_fn(axis_name=AXIS, batch_size=per_device(trainer.config.batch_size, trainer.devices))
+    chunk = jax.shard_map(program, mesh=trainer.mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False)
     return jax.jit(chunk, donate_argnums=0)
 
 
@@ -275,5 +236,5 @@ def per_device(total: int, count: int) -> int:
     return total // count
 
 
-__all__ = ["AXIS", "resolve_devices", "make_mesh", "state_specs", "state_shardings", "sharded_chunk", "sharded_init", "per_device_trainer", "abstract_state", "place",
+__all__ = ["AXIS", "resolve_devices", "make_mesh", "state_specs", "state_shardings", "sharded_chunk", "sharded_init", "abstract_state", "place",
            "device_copies", "initialize_distributed", "is_main_process", "sync"]

@@ -1,4 +1,4 @@
-"""PNG plots of replayed episodes and training curves.
+"""PNG plots of rolled out episodes and training curves.
 
 Every function draws on its own ``matplotlib.figure.Figure`` with the Agg canvas, chosen inside the
 function: nothing is set at import, pyplot's global state (and whatever backend a notebook uses) is

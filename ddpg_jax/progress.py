@@ -28,7 +28,7 @@ WIDE_RANGE = 1.5
 cache, say) are shown as a range."""
 SHAPE_FIELDS = (
     "robot", "task", "backend", "algo", "num_envs", "batch_size", "chunk_steps", "buffer_size", "updates_per_step",
-    "n_step", "hidden", "critic_hidden", "critic_atoms", "devices", "noise_type",
+    "n_step", "hidden", "critic_hidden", "critic_atoms", "devices", "noise_type", "seeds",
 )  # fmt: skip
 """TrainConfig fields that change the compiled training chunk's size (the compile-time key)."""
 LINE_INTERVAL_S = 15.0
@@ -48,7 +48,8 @@ def compile_key(config: Any) -> str:
     import jax
 
     device = jax.devices()[0]
-    key = {name: getattr(config, name) for name in SHAPE_FIELDS if hasattr(config, name)}
+    values = config.flat() if hasattr(config, "flat") else vars(config)
+    key = {name: values[name] for name in SHAPE_FIELDS if name in values}
     key.update(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""))
     return json.dumps(key, sort_keys=True, default=str)
 

@@ -39,8 +39,9 @@ def main(args: Args) -> int:
 
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.evaluation import SUMMARY_KEYS
-    from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params, seed_dirs
-    from ddpg_jax.train import Trainer
+    from ddpg_jax.rundir import RunDirError, load_actor_params, seed_dirs
+    from ddpg_jax.train import final_evaluation
+    from ddpg_jax.trainer import Trainer
 
     if args.episodes <= 0:
         print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)

@@ -76,7 +76,7 @@ def main(args: Args) -> int:
               f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
         return 2
     from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.run import RunDirError
+    from ddpg_jax.rundir import RunDirError
 
     for run_dir, out in jobs:
         try:

@@ -37,7 +37,7 @@ def _preset_from_argv(argv: list[str]) -> str:
             return arg.split("=", 1)[1]
     if any(a.split("=")[0] in ("--distributed", "--coordinator-address", "--num-processes", "--process-id") for a in argv):
         return "default"
-    from ddpg_jax.train import default_preset
+    from ddpg_jax.config import default_preset
 
     return default_preset()
 
@@ -48,8 +48,9 @@ def main(argv: list[str] | None = None) -> int:
 
     utils.enable_compilation_cache()
     from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.run import RunDirError, run
-    from ddpg_jax.train import TrainConfig, preset_config
+    from ddpg_jax.rundir import RunDirError
+    from ddpg_jax.train import train
+    from ddpg_jax.config import TrainConfig, preset_config
 
     @dataclasses.dataclass(frozen=True)
     class TrainArgs(TrainConfig):
@@ -81,12 +82,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**dataclasses.asdict(defaults)), description=__doc__)
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    config = TrainConfig(**{k: v for k, v in dataclasses.asdict(args).items() if k in names})
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**{name: getattr(defaults, name) for name in fields}), description=__doc__)
+    config = TrainConfig(**{name: getattr(args, name) for name in fields})
     if args.deterministic:
         utils.request_deterministic_ops()
-    out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         if args.distributed or args.coordinator_address is not None or args.num_processes is not None:
             from ddpg_jax import parallel
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             choices = config.auto_choices()
             if choices:
                 print(choices, flush=True)
-        result = run(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
+        result = train(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
     except (ValueError, RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -120,7 +121,7 @@ def describe(config) -> str:
     """One line: what this command trains, and on a CPU preset what the real thing is."""
     from pathlib import Path as _Path
 
-    what = (f"training {_Path(config.robot).stem} {config.task}, {config.algo}, {config.preset} preset: "
+    what = (f"training {_Path(config.robot).stem} {config.task}, {config.learner.algo}, {config.preset} preset: "
             f"{config.backend} backend, {config.num_envs} envs, {config.total_steps:,} transitions"
             f"{f', {config.seeds} seeds at once' if config.seeds > 1 else ''}")
     if config.preset == "cpu":
@@ -147,7 +148,7 @@ def print_summary(result: dict) -> None:
     def row(name, *values):
         table.add_row(escape(name), *values)
 
-    row("robot / task / algo", *[f"{Path(cfg.robot).stem} / {cfg.task} / {cfg.algo}" for _ in runs])
+    row("robot / task / algo", *[f"{Path(cfg.robot).stem} / {cfg.task} / {cfg.learner.algo}" for _ in runs])
     row("preset / backend", *[f"{cfg.preset} / {cfg.backend}" for _ in runs])
     row("transitions", *[f"{last.get('transitions', 0):,}" for _ in runs])
     row("updates [critic] (update-to-data ratio)", *[f"{int(last.get('updates', 0)):,} ({last.get('utd', 0):.2f})" for _ in runs])
@@ -176,7 +177,7 @@ def print_summary(result: dict) -> None:
         console.print("next:", style="bold")
         for line in (f"python scripts/evaluate.py {result['run_dir']}",
                      f'pip install ".[export]" && python scripts/export.py {one}',
-                     f"python scripts/replay.py {one}",
+                     f"python scripts/rollout.py {one}",
                      f"python scripts/realtime.py {one / 'actor.pt'}"):
             console.print(f"  {escape(line)}", highlight=False)
 

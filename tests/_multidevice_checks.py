@@ -132,11 +132,12 @@ def update_equivalence() -> dict:
 
 # ------------------------------------------------------------------------------- validation
 def validation() -> dict:
-    from ddpg_jax.train import TrainConfig, Trainer
+    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.trainer import Trainer
 
     def message(**overrides):
         try:
-            Trainer(TrainConfig(**{**SMALL, **overrides}))  # validate() comes first: nothing compiles
+            Trainer(TrainConfig.from_fields(**{**SMALL, **overrides}))  # validate() comes first: nothing compiles
         except ValueError as err:
             return str(err)
         return None
@@ -160,14 +161,15 @@ def _lap(what, t0=[time.perf_counter(), time.process_time()]):  # noqa: B006 - c
 
 
 def runs(out: Path) -> dict:
-    from ddpg_jax.run import run
-    from ddpg_jax.train import TrainConfig, Trainer
+    from ddpg_jax.train import train
+    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.trainer import Trainer
 
     def config(devices):
-        return TrainConfig(**{**SMALL, "devices": devices})
+        return TrainConfig.from_fields(**{**SMALL, "devices": devices})
 
     res = {}
-    first = run(config(4), out / "four", progress=False, max_chunks=2)  # stops with a checkpoint at chunk 2
+    first = train(config(4), out / "four", progress=False, max_chunks=2)  # stops with a checkpoint at chunk 2
     _lap("4 devices, 2 chunks")
     state2 = first["state"]
     saved = to_numpy(state2)
@@ -212,7 +214,7 @@ def runs(out: Path) -> dict:
     straight, _ = Trainer(config(4)).train_chunk(state2)  # (donates state2)
     straight = to_numpy(straight)
     del first, state2
-    resumed = run(config(4), out / "resume4", resume=True, progress=False, max_chunks=1)
+    resumed = train(config(4), out / "resume4", resume=True, progress=False, max_chunks=1)
     res["resume4"] = {
         "bit_exact": trees_equal(straight, to_numpy(resumed["state"])),
         "learner_replicas_identical": replicas_identical(resumed["state"].learner),

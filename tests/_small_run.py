@@ -1,4 +1,4 @@
-"""The one small kinematic-backend training config shared by test_train.py and test_run.py.
+"""The one small kinematic-backend training config shared by test_trainer.py and test_train.py.
 
 Both files use it so the chunk is compiled once (and loaded from the persistent cache after).
 """
@@ -22,7 +22,7 @@ SMALL = dict(
     algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
     per_env_noise_min=0.1, ou_theta=0.15, seed=0,
     preset="default",  # the GPU preset's values under these (on a CPU a command naming no preset takes --preset cpu)
-    replay_episodes=0,  # the end-of-run replay is tested in test_learning.py and test_frozen_replay.py
+    rollout_episodes=0,  # the end-of-run rollout is tested in test_learning.py and test_rollout.py
 )
 
 WARMUP_ENV_STEPS = 80 // 8  # warmup_steps / num_envs

@@ -2,7 +2,7 @@
 
 Tiny sizes throughout: the document baseline trains 300 transitions, the IK plans 4 pairs, and
 compare.py runs once end to end (ddpg_jax in tests/_small_run.py's SMALL shape on the kinematic
-backend, so its chunk program is the one test_train.py / test_run.py compile) into a module tmp
+backend, so its chunk program is the one test_trainer.py / test_train.py compile) into a module tmp
 dir; run_all.py is tested in pieces (its step runner on real subprocesses, its summary on the
 compare run's JSON). No MJX program is compiled here.
 """
@@ -59,16 +59,16 @@ def baseline_run(out_dir):
 
 # ------------------------------------------------------------------------------------ the document baseline
 def test_defaults_are_the_documents_table_and_preset():
-    from ddpg_jax.train import preset_config
+    from ddpg_jax.config import preset_config
 
     c, doc = bd.BaselineConfig(), preset_config("document")
     assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (1e-4, 1e-3, 0.99, 0.005, 256, 1_000_000)
     for f in ("actor_lr", "critic_lr", "gamma", "tau", "batch_size", "buffer_size", "noise_start", "noise_end",
               "noise_decay_fraction", "warmup_steps", "timeout_penalty", "sample_fraction", "eval_seed"):
-        assert getattr(c, f) == getattr(doc, f), f
+        assert getattr(c, f) == doc.get(f), f
     # --preset document: a critic update every 1 / updates_per_step env steps, the actor every policy_delay of those.
     assert c.critic_every == round(1 / doc.updates_per_step) == 2
-    assert c.actor_every == c.critic_every * doc.policy_delay == 4
+    assert c.actor_every == c.critic_every * doc.learner.policy_delay == 4
     assert c.noise_end < 0.05 <= 0.1 <= c.noise_start <= 0.3
     env = c.env_config()  # the document's reward: -3 dist - 0.05 |a - a_prev|, +100 on success, -50 at time-out
     assert (env.w_distance, env.w_action_change, env.success_bonus, env.timeout_penalty) == (3.0, 0.05, 100.0, 50.0)
@@ -172,8 +172,9 @@ def test_evaluation_matches_ddpg_jax_cpu_evaluator(robot):
     """The same policy (Flax weights copied into the baseline's torch Actor) scores the same on the same pairs."""
     import torch
 
-    from ddpg_jax.run import final_evaluation
-    from ddpg_jax.train import Trainer, preset_config
+    from ddpg_jax.train import final_evaluation
+    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.config import preset_config
 
     trainer = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=8))
     params = _flax_actor_with_signal()

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from ddpg_jax.train import preset_config
+from ddpg_jax.config import preset_config
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def test_curve_points_every_eval_and_at_the_end(record):
 def test_the_whole_config_is_recorded(record):
     (res,) = record["results"]
     cfg = res["train_config"]
-    default = dataclasses.asdict(preset_config("default"))
+    default = preset_config("default").flat()
     assert set(cfg) == set(default)
     # the overrides as given, and the preset's values for the rest (the critic among them)
     assert cfg["hidden"] == [32, 32] and cfg["batch_size"] == 64 and cfg["num_envs"] == 8 and cfg["total_steps"] == 960

@@ -171,7 +171,7 @@ def test_settle_term_charges_speed_near_the_goal_only(ur5e):
     env.reset_to(ZERO, ZERO)  # at rest at the goal
     _, _, _, _, info = env.step(ZERO)
     assert info["metrics"]["reward/settle"] == pytest.approx(0.0, abs=1e-3)
-    with pytest.raises(ValueError, match="w_settle"):
+    with pytest.raises(ValueError, match="w-settle"):
         cpu_env(ur5e, w_settle=-1.0)
 
 

@@ -1,7 +1,7 @@
 """Run-to-run determinism: ``--deterministic``'s XLA flag, and one seed repeating across processes.
 
-The in-process checks (same seed, same metrics; bit-exact resume) live in test_train.py and
-test_run.py; here two separate processes train the same seed (``benchmarks/determinism.py``, the
+The in-process checks (same seed, same metrics; bit-exact resume) live in test_trainer.py and
+test_train.py; here two separate processes train the same seed (``benchmarks/determinism.py``, the
 kinematic backend, 8 envs) and must end with the same ``TrainingState`` bit for bit.
 """
 
@@ -63,7 +63,7 @@ def test_train_script_asks_for_the_flag_before_anything_else(monkeypatch, capsys
 
 
 def test_two_processes_train_the_same_state(tmp_path):
-    overrides = {"batch_size": 64, "warmup_steps": 16, "hidden": [32, 32], "buffer_size": 1024, "eval_episodes": 8}
+    overrides = {"batch_size": 64, "updates_per_step": 8, "warmup_steps": 16, "hidden": [32, 32], "buffer_size": 1024, "eval_episodes": 8}
     cmd = [sys.executable, "benchmarks/determinism.py", "--backend", "kinematic", "--num-envs", "8", "--chunks", "2",
            "--chunk-steps", "20", "--modes", "default", "--overrides", json.dumps(overrides), "--out-dir", str(tmp_path)]
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)

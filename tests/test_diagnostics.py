@@ -572,11 +572,13 @@ def test_every_remedy_names_flags_of_the_train_script():
     import tyro
 
     cls, default = _train_cli()
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    # Every field's own name: the trainer's, and those of the task and the update it holds (tyro shows them unprefixed).
+    values = {f.name: getattr(default, f.name) for f in dataclasses.fields(cls) if f.name not in ("env", "learner")}
+    values.update(dataclasses.asdict(default.env), **dataclasses.asdict(default.learner))
     flags = {}  # tyro's names: --field-name, and --no-field-name for a bool
-    for name, f in fields.items():
+    for name, value in values.items():
         flags["--" + name.replace("_", "-")] = name
-        if isinstance(getattr(default, name), bool):
+        if isinstance(value, bool):
             flags["--no-" + name.replace("_", "-")] = name
     texts = {**{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()}, **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()}}
     texts["REMEDY_FLAGS_NOTE"] = D.REMEDY_FLAGS_NOTE
@@ -594,7 +596,7 @@ def test_every_remedy_names_flags_of_the_train_script():
     argv, expect = [], {}
     for flag in sorted(used):
         name = flags[flag]
-        value = getattr(default, name)
+        value = values[name]
         if isinstance(value, bool):
             argv.append(flag)
             expect[name] = not flag.startswith("--no-")
@@ -604,4 +606,5 @@ def test_every_remedy_names_flags_of_the_train_script():
             argv += [flag, *(map(str, value) if isinstance(value, tuple) else [str(value)])]
             expect[name] = value
     parsed = tyro.cli(cls, args=argv, default=default)
-    assert {name: getattr(parsed, name) for name in expect} == expect
+    nested = {**dataclasses.asdict(parsed.env), **dataclasses.asdict(parsed.learner)}
+    assert {name: nested[name] if name in nested else getattr(parsed, name) for name in expect} == expect

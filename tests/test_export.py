@@ -31,7 +31,7 @@ torch = pytest.importorskip("torch")
 from ddpg_jax import export as export_lib  # noqa: E402
 from ddpg_jax.checkpoint import CheckpointError  # noqa: E402
 from ddpg_jax.envs import task  # noqa: E402
-from ddpg_jax.run import EVAL_FILE, RunDirError, read_run_config  # noqa: E402
+from ddpg_jax.rundir import EVAL_FILE, RunDirError, read_run_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 ATOL = 1e-5  # observations and joint angles of the CPU env (float64 arithmetic, no float32 matmul)
@@ -51,16 +51,16 @@ def _env(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from ddpg_jax.run import run
-    from ddpg_jax.train import preset_config
+    from ddpg_jax.train import train
+    from ddpg_jax.config import preset_config
 
     out = tmp_path_factory.mktemp("export_run") / "run"
     config = preset_config(
         "default", backend="kinematic", num_envs=8, total_steps=800, chunk_steps=10, batch_size=64,
         warmup_steps=80, eval_episodes=8, checkpoint_every=5,
-        replay_episodes=0,  # the end-of-run replay is tested in test_learning.py and test_frozen_replay.py
+        rollout_episodes=0,  # the end-of-run rollout is tested in test_learning.py and test_rollout.py
     )  # fmt: skip
-    run(config, out=out, progress=False)
+    train(config, out=out, progress=False)
     return out
 
 
@@ -84,7 +84,7 @@ def paths(cli):
 
 @pytest.fixture(scope="module")
 def flax_actor(run_dir):
-    from ddpg_jax.run import load_actor_params, load_policy
+    from ddpg_jax.rundir import load_actor_params, load_policy
 
     params, config, step = load_actor_params(run_dir)
     policy = load_policy(run_dir)
@@ -369,7 +369,7 @@ def _parity_states(robot, env_config, policy):
     with their observations by ``task.observe`` (batched), those of the first ``ENV_STATES`` by
     ``CpuReachEnv.set_state`` too, and the observations of JAX-policy rollouts of CpuReachEnv."""
     from ddpg_jax.envs.cpu import CpuReachEnv
-    from ddpg_jax.train import eval_env_config
+    from ddpg_jax.config import eval_env_config
 
     env = CpuReachEnv(robot, eval_env_config(env_config), seed=0)
     rng = np.random.default_rng(1)
@@ -474,7 +474,7 @@ def test_consumer_drives_the_arm_like_cpu_env(consumer, flax_actor):
     """Replaying the consumer's actions in CpuReachEnv gives its observations and joint angles,
     and its TorchScript actions on its own observations are the JAX policy's."""
     from ddpg_jax.envs.cpu import CpuReachEnv
-    from ddpg_jax.train import eval_env_config
+    from ddpg_jax.config import eval_env_config
 
     params, _, _, policy = flax_actor
     out = consumer["out"]
@@ -648,8 +648,8 @@ def test_torch_is_imported_only_by_the_export_module():
     for path in (REPO / "ddpg_jax").rglob("*.py"):
         if path.name == "export.py" and path.parent.name == "ddpg_jax":
             continue
-        if path.name == "frozen_replay.py" and path.parent.name == "ddpg_jax":
-            continue  # replays an exported actor.pt: imports torch lazily, on that path only (issue 7)
+        if path.name == "rollout.py" and path.parent.name == "ddpg_jax":
+            continue  # rolls out an exported actor.pt: imports torch lazily, on that path only (issue 7)
         if path.name == "realtime.py" and path.parent.name == "ddpg_jax":
             continue  # runs an exported actor.pt in the real-time loop: imports torch lazily, inside its functions (issue 6)
         for node in ast.walk(ast.parse(path.read_text())):

@@ -130,7 +130,7 @@ def test_distributional_target_and_loss_exact(algo):
     """--critic-atoms: the target is the target critic's distribution at (s', mu'(s')) (TD3: the critic
     with the smaller mean, per sample) projected from r + discount z; the loss is the cross-entropy."""
     atoms = 21
-    learner = Learner(LearnerConfig(algo=algo, gamma=0.9, critic_atoms=atoms, v_min=-4.0, v_max=4.0,
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.9, critic_atoms=atoms, critic_v_min=-4.0, critic_v_max=4.0,
                                     target_noise=0.2, target_noise_clip=0.3), OBS, ACT, hidden=(16, 16))  # fmt: skip
     state = learner.init(jax.random.PRNGKey(0))
     state = state.replace(  # targets unlike the online nets, and logits far from uniform
@@ -169,10 +169,10 @@ def test_distributional_target_and_loss_exact(algo):
 
 
 def test_distributional_config_is_checked():
-    with pytest.raises(ValueError, match="critic_atoms=1"):
+    with pytest.raises(ValueError, match="--critic-atoms=1 is not allowed: 0 .a scalar critic. or an integer >= 2"):
         Learner(LearnerConfig(critic_atoms=1), OBS, ACT)
-    with pytest.raises(ValueError, match="v_min < v_max"):
-        Learner(LearnerConfig(critic_atoms=11, v_min=1.0, v_max=1.0), OBS, ACT)
+    with pytest.raises(ValueError, match="--critic-v-min=1.0 is not allowed: a finite number below --critic-v-max=1.0"):
+        Learner(LearnerConfig(critic_atoms=11, critic_v_min=1.0, critic_v_max=1.0), OBS, ACT)
 
 
 def test_soft_update():
@@ -202,7 +202,7 @@ def test_probe_two_step_chain_value(algo, atoms):
     """s0 -(r=0)-> s1 -(r=1, terminal)->: Q(s1, .) = 1 and Q(s0, .) = gamma, whatever the action
     (``atoms``: a distributional critic on [-2, 2], whose mean must come out the same)."""
     gamma = 0.8
-    config = LearnerConfig(algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3, critic_atoms=atoms, v_min=-2.0, v_max=2.0)
+    config = LearnerConfig(algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3, critic_atoms=atoms, critic_v_min=-2.0, critic_v_max=2.0)
     learner = Learner(config, OBS, ACT, hidden=(32, 32))
     s0, s1 = jnp.eye(OBS)[0], jnp.eye(OBS)[1]
 
@@ -267,7 +267,7 @@ def test_td3_delays_actor_and_targets():
 
 
 def test_unknown_algo_is_refused():
-    with pytest.raises(ValueError, match=r"algo='sac'; allowed: \['ddpg', 'td3'\]"):
+    with pytest.raises(ValueError, match=r"--algo='sac' is not allowed: one of \['ddpg', 'td3'\]"):
         Learner(dataclasses.replace(LearnerConfig(), algo="sac"), OBS, ACT)
 
 
@@ -300,7 +300,7 @@ def test_input_scale_scales_both_networks_and_folds_exactly_into_the_plain_actor
 
 def test_trainer_scales_only_the_position_error():
     from ddpg_jax.envs import task
-    from ddpg_jax.train import network_input_scale
+    from ddpg_jax.trainer import network_input_scale
 
     assert network_input_scale(1.0) is None
     scale = np.asarray(network_input_scale(4.0))

@@ -16,8 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.run import final_evaluation, run
-from ddpg_jax.train import Trainer, preset_config
+from ddpg_jax.train import final_evaluation, train
+from ddpg_jax.trainer import Trainer
+from ddpg_jax.config import preset_config
 
 CONFIG = dict(
     backend="kinematic", num_envs=8, total_steps=24_000, batch_size=128, updates_per_step=2,
@@ -28,7 +29,7 @@ CONFIG = dict(
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    return run(preset_config("default", **CONFIG), tmp_path_factory.mktemp("learn") / "run", progress=False)
+    return train(preset_config("default", **CONFIG), tmp_path_factory.mktemp("learn") / "run", progress=False)
 
 
 def test_short_run_beats_zero_action_policy(trained):
@@ -46,13 +47,13 @@ def test_short_run_beats_zero_action_policy(trained):
 
 
 def test_run_ends_with_a_frozen_policy_replay(trained):
-    """run() replays the final policy on C MuJoCo and writes the diagnostics report."""
+    """train() rolls out the final policy on C MuJoCo and writes the diagnostics report."""
     import json
 
-    report = json.loads((trained["run_dir"] / "replay" / "report.json").read_text())
+    report = json.loads((trained["run_dir"] / "rollout" / "report.json").read_text())
     assert len(report["episodes"]) == 8
-    assert trained["replay"] == report["overall"]["verdict"]
-    assert (trained["run_dir"] / "replay" / "report.md").exists()
+    assert trained["rollout"] == report["overall"]["verdict"]
+    assert (trained["run_dir"] / "rollout" / "report.md").exists()
 
 
 def test_training_logged_updates_and_episodes(trained):

@@ -25,8 +25,10 @@ import pytest
 
 from _small_run import SMALL, cli_args, load_script, updates_after  # noqa: E402  (tests/ is on sys.path)
 from ddpg_jax import parallel
-from ddpg_jax.run import load_actor_params, load_policy, run
-from ddpg_jax.train import TrainConfig, Trainer
+from ddpg_jax.rundir import load_actor_params, load_policy
+from ddpg_jax.train import train
+from ddpg_jax.config import TrainConfig
+from ddpg_jax.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,7 +113,7 @@ def test_run_saved_on_four_devices_resumes_on_one(checks, tmp_path):
     report, out = checks
     run_dir = tmp_path / "on_one"
     shutil.copytree(out / "four", run_dir)
-    result = run(TrainConfig(**SMALL), run_dir, resume=True, progress=False)
+    result = train(TrainConfig.from_fields(**SMALL), run_dir, resume=True, progress=False)
     assert not result["stopped"]
     state = result["state"]
     assert int(state.env_steps) == 320 and int(state.learner.updates) == updates_after(320)
@@ -120,7 +122,7 @@ def test_run_saved_on_four_devices_resumes_on_one(checks, tmp_path):
     for kept, logged in zip(report["runs"]["four"]["rows"], rows[:2]):  # the 4-device rows are kept
         assert logged["updates"] == kept["updates"] and logged["critic_loss"] == pytest.approx(kept["critic_loss"])
     assert all(math.isfinite(r["critic_loss"]) for r in rows[2:])
-    moved = jax.tree.leaves(Trainer(TrainConfig(**SMALL)).learner.plain_actor_params(state.policy))
+    moved = jax.tree.leaves(Trainer(TrainConfig.from_fields(**SMALL)).learner.plain_actor_params(state.policy))
     assert not all(np.array_equal(a, b) for a, b in zip(moved, _saved_actor(out)))
     ev = json.loads((run_dir / "eval.json").read_text())
     assert ev["episodes"] == 8 and math.isfinite(ev["final_err"]) and ev["updates"] == updates_after(320)
@@ -139,7 +141,7 @@ def test_policy_and_export_of_a_four_device_run_on_one_device(checks, tmp_path):
         np.testing.assert_array_equal(np.asarray(leaf), saved)
         assert len(leaf.sharding.device_set) == 1
     obs = np.random.default_rng(0).normal(size=(5, 24)).astype(np.float32)
-    trainer = Trainer(TrainConfig(**SMALL))
+    trainer = Trainer(TrainConfig.from_fields(**SMALL))
     np.testing.assert_allclose(np.asarray(load_policy(out / "four")(obs)), np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)), rtol=1e-6, atol=1e-7)
 
     pytest.importorskip("torch")
@@ -169,7 +171,7 @@ def test_device_count_and_divisibility_refused(checks):
 ])
 def test_more_devices_than_exist_refused(devices, message):
     with pytest.raises(ValueError) as err:
-        TrainConfig(**{**SMALL, "devices": devices}).validate()
+        TrainConfig.from_fields(**{**SMALL, "devices": devices}).validate()
     assert message in str(err.value)
 
 
@@ -177,7 +179,7 @@ def test_train_script_refuses_missing_devices(tmp_path, capsys, monkeypatch):
     def no_trainer(*a, **k):
         raise AssertionError("built a Trainer for a refused config")
 
-    monkeypatch.setattr("ddpg_jax.run.Trainer", no_trainer)
+    monkeypatch.setattr("ddpg_jax.train.Trainer", no_trainer)
     out = tmp_path / "run"
     rc = load_script("train").main([*cli_args(SMALL), "--devices", "2", "--out", str(out), "--no-progress"])
     assert rc == 2
@@ -186,6 +188,6 @@ def test_train_script_refuses_missing_devices(tmp_path, capsys, monkeypatch):
 
 
 def test_all_devices_of_a_one_device_machine_is_the_one_device_program():
-    trainer = Trainer(TrainConfig(**{**SMALL, "devices": "all"}))
+    trainer = Trainer(TrainConfig.from_fields(**{**SMALL, "devices": "all"}))
     assert trainer.devices == 1 and trainer.mesh is None and trainer.state_shardings is None
     assert parallel.resolve_devices("ALL") == parallel.resolve_devices(1) == 1

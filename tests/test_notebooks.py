@@ -4,7 +4,7 @@ Both notebooks are executed once (module fixture) with nbclient, each in its own
 interpreter, concurrently (XLA compiles on one core: two kernels use both of a 2-core machine), in a
 temporary working directory, with ``JAX_PLATFORMS=cpu`` and the suite's persistent compilation
 cache (``DDPG_JAX_CACHE_DIR``). The quickstart trains ``tests/_small_run.py``'s SMALL config and
-replays 3 episodes of it, as test_frozen_replay.py does (which runs first), so those compiled
+rolls out 3 episodes of it, as test_rollout.py does (which runs first), so those compiled
 programs come from the cache. The bring-your-own-arm
 notebook compiles a new arm's programs (its D-H constants are baked into them); its kernel runs
 with XLA's backend optimisation off, which halves those compiles on a CPU from a cold cache (the
@@ -139,12 +139,12 @@ def test_committed_notebooks_have_no_outputs_and_no_logic():
 
 
 def test_quickstart_trains_the_small_config(executed):
-    from ddpg_jax.train import TrainConfig
+    from ddpg_jax.config import TrainConfig
 
     _, cwd = _ran(executed, "quickstart")
     run_dir = cwd / "runs" / "quickstart" / "run"
     saved = json.loads((run_dir / "config.json").read_text())["train"]
-    expected = json.loads(json.dumps(dataclasses.asdict(TrainConfig(**SMALL))))
+    expected = json.loads(json.dumps(dataclasses.asdict(TrainConfig.from_fields(**SMALL))))
     differ = {k: (saved.get(k), v) for k, v in expected.items() if saved.get(k) != v}
     assert differ == {}, f"the quickstart's config drifted from tests/_small_run.py SMALL (its compiled chunk is shared): {differ}"
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -170,9 +170,9 @@ def test_quickstart_shows_kinematics_evaluation_and_replay(executed):
     kin, mj = map(float, row.groups())
     assert kin == pytest.approx(ev["final_err"], abs=1e-4)
     assert 0.0 < mj < 2.0
-    report = json.loads((run_dir / "replay" / "report.json").read_text())
+    report = json.loads((run_dir / "rollout" / "report.json").read_text())
     assert len(report["episodes"]) == 3
-    episode_plots = sorted((run_dir / "replay" / "plots").glob("episode_*.png"))
+    episode_plots = sorted((run_dir / "rollout" / "plots").glob("episode_*.png"))
     assert len(episode_plots) == 4
     assert _images(nb) >= 1 + 1 + len(episode_plots)  # workspace, training curves, the worst episode's plots
 
@@ -193,13 +193,13 @@ def test_quickstart_export_runs_with_torch_like_jax(executed):
         assert (work / f"actor{suffix}").stat().st_size > 1_000
     assert json.loads((work / "actor.json").read_text())["robot"]["name"] == "ur5e"
     _assert_export_check(text)
-    replayed = 3 * 150  # episodes x horizon: every observation of the replay
-    bound = _number(text, r"float32 rounding allows up to (\S+) on the replayed observations")
+    rolled_out = 3 * 150  # episodes x horizon: every observation of the rollout
+    bound = _number(text, r"float32 rounding allows up to (\S+) on the rolled out observations")
     assert 0 < bound < 1e-2
     for form in ("torch.jit", "torch.export"):
-        assert int(_number(text, rf"max \|{form} - jax\| over (\d+) replayed")) == replayed
+        assert int(_number(text, rf"max \|{form} - jax\| over (\d+) rolled out")) == rolled_out
         # each side is within the bound of the exact actions (ddpg_jax.export.float32_bound)
-        assert _number(text, rf"max \|{form} - jax\| over \d+ replayed observations: (\S+)") <= 2 * bound
+        assert _number(text, rf"max \|{form} - jax\| over \d+ rolled out observations: (\S+)") <= 2 * bound
 
 
 # ------------------------------------------------------------------------------------------------
@@ -241,7 +241,7 @@ def test_bring_your_own_arm_trains_and_exports(executed):
     meta = json.loads((work / "actor.json").read_text())
     assert meta["robot"]["name"] == "my_arm"
     _assert_export_check(text)
-    # The exported file alone (torch, C MuJoCo from its metadata) was replayed.
-    report = json.loads((work / "actor_replay" / "report.json").read_text())
-    assert report["replay"]["source_kind"] == "torchscript" and report["replay"]["robot"] == "my_arm"
+    # The exported file alone (torch, C MuJoCo from its metadata) was rolled out.
+    report = json.loads((work / "actor_rollout" / "report.json").read_text())
+    assert report["rollout"]["source_kind"] == "torchscript" and report["rollout"]["robot"] == "my_arm"
     assert len(report["episodes"]) == 2

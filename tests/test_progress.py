@@ -11,7 +11,7 @@ import pytest
 from rich.console import Console
 
 from ddpg_jax import progress as P
-from ddpg_jax.train import TrainConfig
+from ddpg_jax.config import TrainConfig
 
 CONFIG = TrainConfig(num_envs=8, total_steps=4_400, chunk_steps=50)  # 550 env steps: 11 chunks
 

@@ -20,7 +20,7 @@ def test_registry_names_and_unknown_name_error():
         make_env("ur5e-reach", backend="gpu")
     with pytest.raises(ValueError, match=r"unknown ReachConfig field\(s\) \['horizn'\]"):
         make_config("reach", horizn=10)
-    with pytest.raises(ValueError, match=r"ReachConfig.decimation=0; allowed: an integer >= 1"):
+    with pytest.raises(ValueError, match=r"--decimation=0 is not allowed: an integer >= 1"):
         make_config("reach", decimation=0)
 
 
@@ -118,7 +118,7 @@ def test_hold_bonus_is_paid_on_every_settled_step_and_the_success_bonus_once():
         np.testing.assert_allclose(float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6)
     assert paid == [(100.0, 3.0), (0.0, 3.0), (0.0, 3.0), (0.0, 0.0)]  # a full step away: neither
     assert "reward/hold" not in make_env("ur5e-reach", backend="kinematic").metric_names()  # off by default
-    with pytest.raises(ValueError, match="hold_bonus"):
+    with pytest.raises(ValueError, match="--hold-bonus=-1.0 is not allowed"):
         dataclasses.replace(make_config("reach"), hold_bonus=-1.0).validate()
 
 

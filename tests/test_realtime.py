@@ -39,11 +39,11 @@ unit test's."""
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from ddpg_jax.run import run
-    from ddpg_jax.train import TrainConfig
+    from ddpg_jax.train import train
+    from ddpg_jax.config import TrainConfig
 
     out = tmp_path_factory.mktemp("realtime_run") / "run"
-    run(TrainConfig(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
+    train(TrainConfig.from_fields(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
     return out
 
 
@@ -184,7 +184,7 @@ def test_observation_equals_cpu_env(actor_path):
 
 def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path):
     from ddpg_jax.export import export_run, float32_bound, outside_bound
-    from ddpg_jax.run import load_policy, read_run_config
+    from ddpg_jax.rundir import load_policy, read_run_config
 
     actor = rt.load_actor(actor_path)
     initial = [w.detach().numpy().copy() for w, _ in actor.linears]

@@ -19,13 +19,15 @@ import jax
 import numpy as np
 import pytest
 
-from ddpg_jax.run import RunDirError, load_policy, run, seed_dirs
-from ddpg_jax.train import RUN_PARAMS, SWITCHES, TrainConfig, Trainer, group_config
+from ddpg_jax.rundir import RunDirError, load_policy, seed_dirs
+from ddpg_jax.train import train
+from ddpg_jax.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
+from ddpg_jax.trainer import Trainer
 
 from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIG = TrainConfig(**SMALL)
+CONFIG = TrainConfig.from_fields(**SMALL)
 CHUNKS = 2
 # Every run parameter moved off SMALL's value (switches on where SMALL has them off).
 VARIED = dict(
@@ -36,7 +38,7 @@ VARIED = dict(
 )
 
 
-def train(trainer: Trainer, chunks: int = CHUNKS):
+def train_chunks(trainer: Trainer, chunks: int = CHUNKS):
     """Host copies of the state after init and after each of ``chunks`` chunks."""
     state = trainer.init()
     states = [to_numpy(state)]
@@ -65,8 +67,8 @@ def max_relative_difference(a, b) -> float:
 @pytest.fixture(scope="module")
 def seeds3():
     """Three seeds trained at once, and each alone."""
-    together = train(Trainer(dataclasses.replace(CONFIG, seeds=3)))
-    alone = [train(Trainer(dataclasses.replace(CONFIG, seed=s))) for s in range(3)]
+    together = train_chunks(Trainer(dataclasses.replace(CONFIG, seeds=3)))
+    alone = [train_chunks(Trainer(dataclasses.replace(CONFIG, seed=s))) for s in range(3)]
     return together, alone
 
 
@@ -100,12 +102,12 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     its own config trained alone (and the two are far apart, so each really used its own values).
     The first run has every switch off (no averaged policy, no input gain, no hold, settle, joint-range
     smoothness, precision or pre-activation term), which the program switches on for the second."""
-    a = dataclasses.replace(CONFIG, policy_ema=0.0, pos_error_gain=1.0, w_precision=0.0, preactivation_penalty=0.0)
-    b = dataclasses.replace(CONFIG, **VARIED)
-    assert all(getattr(a, name) == off for name, off in SWITCHES.items())
+    a = CONFIG.replace(policy_ema=0.0, pos_error_gain=1.0, w_precision=0.0, preactivation_penalty=0.0)
+    b = CONFIG.replace(**VARIED)
+    assert all(a.get(name) == off for name, off in SWITCHES.items())
     assert set(VARIED) == set(RUN_PARAMS)
-    together = train(Trainer(a, runs=[a, b]))
-    alone_a, alone_b = train(Trainer(a)), train(Trainer(b))
+    together = train_chunks(Trainer(a, runs=[a, b]))
+    alone_a, alone_b = train_chunks(Trainer(a)), train_chunks(Trainer(b))
     mine_a, mine_b = run_of(together, 0), run_of(together, 1)
     for mine, alone, name in ((mine_a, alone_a, "the first config"), (mine_b, alone_b, "the varied config")):
         assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
@@ -121,9 +123,9 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
 
 
 def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes():
-    a, b = CONFIG, dataclasses.replace(CONFIG, hold_bonus=3.0, w_precision=0.0, policy_ema=0.0, seed=7)
+    a, b = CONFIG, CONFIG.replace(hold_bonus=3.0, w_precision=0.0, policy_ema=0.0, seed=7)
     group = group_config([a, b])
-    assert group.seeds == 2 and group.hold_bonus == 3.0 and group.w_precision == CONFIG.w_precision
+    assert group.seeds == 2 and group.get("hold_bonus") == 3.0 and group.get("w_precision") == CONFIG.get("w_precision")
     for name, off in SWITCHES.items():
         assert name in RUN_PARAMS and isinstance(off, float)
     with pytest.raises(ValueError, match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds"):
@@ -142,9 +144,9 @@ def seed_runs(tmp_path_factory):
     """A three-seed run directory trained whole, and one stopped after two chunks and resumed."""
     root = tmp_path_factory.mktemp("seeds")
     config = dataclasses.replace(CONFIG, seeds=3, checkpoint_every=0)
-    whole = run(config, root / "whole", progress=False)
-    run(config, root / "split", max_chunks=2, progress=False)
-    resumed = run(config, root / "split", resume=True, progress=False)
+    whole = train(config, root / "whole", progress=False)
+    train(config, root / "split", max_chunks=2, progress=False)
+    resumed = train(config, root / "split", resume=True, progress=False)
     return whole, resumed
 
 

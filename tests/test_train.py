@@ -1,521 +1,553 @@
-"""The trainer: config validation, the noise schedule, determinism and the single trace of a chunk.
+"""The training run: run directory, bit-exact resume, checkpoints, artefacts, Ctrl-C, the scripts.
 
-Everything runs on the kinematic backend with 8 envs and tiny networks. Compiling a chunk costs
-10-20 s on a CPU, so the compiled trainers are module fixtures and only two chunk programs are
-built here: ``SMALL`` (Gaussian noise) and ``SMALL`` with OU noise. ``SMALL`` is the same shape
-as test_run.py's, so with the persistent compilation cache one file warms the other.
+All runs use the kinematic backend, 8 envs and tiny networks, in one compiled shape (``SMALL``,
+the same as tests/test_trainer.py's), so the chunk program is compiled once and then served by the
+persistent compilation cache to every later ``train()`` (each builds its own Trainer) and to the
+Ctrl-C subprocess. The expensive runs are module fixtures shared by the tests below.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
-import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.train import TrainConfig, Trainer, preset_config
+from ddpg_jax import checkpoint
+from ddpg_jax.evaluation import SUMMARY_KEYS
+from ddpg_jax.rundir import RunDirError, load_actor_params, load_policy, load_trainer_config
+from ddpg_jax.train import train
+from ddpg_jax.config import TrainConfig
+from ddpg_jax.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
 from _small_run import SMALL, assert_trees_equal, cli_args, load_script, to_numpy, updates_after  # noqa: E402  (tests/ is on sys.path)
 
-ENV_STEPS = 4 * 80  # config.env_steps
-DECAY_STEPS = 0.5 * ENV_STEPS  # the noise decays over env steps [0, 160]
+CONFIG = TrainConfig.from_fields(**SMALL)
+TRANSITIONS_PER_CHUNK = 80 * 8
+TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
+EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
+EVAL_KEYS = SUMMARY_KEYS
 
 
-def small(**overrides) -> TrainConfig:
-    return TrainConfig(**{**SMALL, **overrides})
+def read_rows(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
 
 
-# ---------------------------------------------------------------------------------------- validation
-# (overrides, the flag named in the message, the allowed values the message must state)
-BAD_CONFIGS = [
-    *[({f: v}, f, "a positive integer") for f in ("num_envs", "buffer_size", "chunk_steps") for v in (0, -3)],
-    ({"batch_size": -3}, "batch_size", "a positive integer (or 0 for this machine's default)"),
-    # total_steps=0 is being given the meaning "auto" (TrainConfig.resolved); negative is always refused.
-    *[({"total_steps": v}, "total_steps", "a positive integer") for v in (-1, -2560)],
-    ({"num_envs": 8.0}, "num_envs", "a positive integer"),
-    ({"chunk_steps": 2.5}, "chunk_steps", "a positive integer"),
-    ({"batch_size": True}, "batch_size", "a positive integer"),
-    ({"batch_size": 5000, "buffer_size": 4096}, "batch_size", "at most the replay capacity (4096 transitions"),
-    ({"buffer_size": 4, "batch_size": 4}, "buffer_size", "at least --num-envs (8)"),
-    ({"algo": "sac"}, "algo", "one of ['ddpg', 'td3']"),
-    ({"preset": "paper"}, "preset", "one of ['default', 'document', 'cpu']"),
-    ({"task": "push"}, "task", "one of ['pose', 'reach', 'track']"),
-    ({"backend": "gpu"}, "backend", "mjx or kinematic"),
-    ({"backend": "cpu"}, "backend", "mjx or kinematic"),
-    ({"noise_type": "pink"}, "noise_type", "one of ['gaussian', 'ou']"),
-    *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
-    *[({"policy_ema": v}, "policy_ema", "a number in [0, 1]") for v in (-0.1, 1.5)],
-    *[({"gamma": v}, "gamma", "a number in (0, 1)") for v in (0.0, 1.0, -0.5, 1.2)],
-    *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, -1.0, 2.0001)],
-    ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
-    ({"policy_delay": 0}, "policy_delay", "a positive integer"),
-    ({"n_step": 0}, "n_step", "a positive integer"),
-    ({"n_step": 9, "buffer_size": 64, "batch_size": 64}, "n_step", "at most the replay buffer's 8 env steps per env"),
-    ({"eval_episodes": 0}, "eval_episodes", "a positive integer"),
-    ({"actor_lr": 0.0}, "actor_lr", "a positive number"),
-    ({"reward_scale": -1.0}, "reward_scale", "a positive number"),
-    ({"max_grad_norm": -1.0}, "max_grad_norm", "a number >= 0"),
-    ({"smoothness_penalty": -1.0}, "smoothness_penalty", "a number >= 0"),
-    *[({"critic_atoms": v}, "critic_atoms", "0 (a scalar critic) or an integer >= 2") for v in (1, -5)],
-    ({"critic_v_min": 100.0}, "critic_v_min", "a finite number below --critic-v-max=100.0"),
-    ({"critic_v_max": float("nan")}, "critic_v_min", "a finite number below --critic-v-max=nan"),
-    ({"timeout_penalty": -5.0}, "timeout_penalty", "a number >= 0"),
-    ({"w_action_change": -0.1}, "w_action_change", "a number >= 0"),
-    ({"w_settle": -1.0}, "w_settle", "a number >= 0 (0 = off)"),
-    ({"hold_bonus": -3.0}, "hold_bonus", "a number >= 0 (a bonus is added; 0 = none)"),
-    ({"success_bonus": -1.0}, "success_bonus", "a number >= 0"),
-    ({"noise_end": 0.5, "noise_start": 0.3}, "noise_end", "in [0, --noise-start (0.3)]"),
-    ({"noise_decay_fraction": 0.0}, "noise_decay_fraction", "in (0, 1]"),
-    ({"per_env_noise_min": 1.5}, "per_env_noise_min", "in [0, 1]"),
-    ({"hidden": ()}, "hidden", "one or more positive layer widths"),
-    ({"hidden": (32, 0)}, "hidden", "one or more positive layer widths"),
-    ({"critic_hidden": (64, -1)}, "critic_hidden", "positive layer widths"),
-    *[({"hindsight_fraction": v}, "hindsight_fraction", "in [0, 1]") for v in (-0.1, 1.5)],
-    ({"hindsight_window": 0}, "hindsight_window", "a positive integer"),
-    *[({"turn_augmentation": v}, "turn_augmentation", "a probability in [0, 1]") for v in (-0.1, 1.5)],
-    ({"hindsight_fraction": 0.5, "task": "track"}, "hindsight_fraction", "0 for this task: hindsight goals do not support moving goals"),
-    ({"hindsight_fraction": 0.5, "task": "pose"}, "hindsight_fraction", "do not support orientation goals"),
-    ({"hindsight_fraction": 0.5, "timeout_penalty": 50.0}, "hindsight_fraction", "a terminal time-out penalty"),
-    ({"hindsight_fraction": 0.5, "terminate_on_success": False}, "hindsight_fraction", "episodes that do not end on success"),
-]
+def without(row: dict, keys) -> dict:
+    return {k: v for k, v in row.items() if k not in keys}
 
 
-def _case_id(case):
-    overrides = case[0]
-    return "-".join(f"{k}={v!r}" for k, v in overrides.items())
+def snapshot(root: Path) -> dict:
+    """Every path under ``root`` with, for files, its mtime and a hash of its bytes."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = str(p.relative_to(root))
+        out[rel] = (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest()) if p.is_file() else "dir"
+    return out
 
 
-@pytest.mark.parametrize("overrides,flag,allowed", BAD_CONFIGS, ids=[_case_id(c) for c in BAD_CONFIGS])
-def test_bad_config_refused_before_compiling(monkeypatch, overrides, flag, allowed):
-    config = small(**overrides)
-    expected_name = f"--{flag.replace('_', '-')}={getattr(config, flag)!r}"
-    with pytest.raises(ValueError) as err:
-        config.validate()
+def _no_trainer(*args, **kwargs):
+    raise AssertionError("a Trainer was built (and would compile) for a run that must be refused")
+
+
+# ---------------------------------------------------------------------------------------- shared runs
+@dataclasses.dataclass
+class Runs:
+    split: Path  # train(max_chunks=2) then train(resume=True)
+    straight: Path  # one train(), 4 chunks
+    stopped: dict  # the first half of split
+    stopped_state: object
+    stopped_dir_had_eval: bool
+    stopped_latest_step: int | None
+    resumed: dict
+    straight_result: dict
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Runs:
+    base = tmp_path_factory.mktemp("runs")
+    split, straight = base / "split", base / "straight"
+    stopped = train(CONFIG, split, max_chunks=2, progress=False)
+    stopped_state = to_numpy(stopped["state"])
+    had_eval = (split / "eval.json").exists()
+    latest = checkpoint.latest_step(split)
+    resumed = train(CONFIG, split, resume=True, progress=False)
+    straight_result = train(CONFIG, straight, progress=False)
+    return Runs(split, straight, stopped, stopped_state, had_eval, latest, resumed, straight_result)
+
+
+# ---------------------------------------------------------------------------------------- resume
+def test_stop_after_two_chunks_has_updates_and_resets(runs):
+    rows = runs.stopped["rows"]
+    assert runs.stopped["stopped"] is True and "eval" not in runs.stopped
+    assert [r["chunk"] for r in rows] == [1, 2]
+    assert sum(r["episodes"] for r in rows) > 0, "the stop must come after episode auto-resets"
+    assert rows[-1]["updates"] == updates_after(160) > 0
+    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, "buffer wrapped"
+    assert runs.stopped_latest_step == 2, "a max_chunks stop saves a checkpoint"
+    assert not runs.stopped_dir_had_eval, "a stopped run is not evaluated"
+
+
+def test_checkpoint_restores_the_stopped_state_exactly(runs):
+    abstract = jax.eval_shape(Trainer(CONFIG).init)
+    restored, step = checkpoint.restore(runs.split, "state", abstract, step=2)
+    assert step == 2
+    assert_trees_equal(to_numpy(restored), runs.stopped_state, "restored state")
+
+
+def test_resume_is_bit_exact(runs):
+    a, b = runs.resumed["state"], runs.straight_result["state"]
+    assert int(a.env_steps) == 4 * 80 and int(a.learner.updates) == updates_after(4 * 80)
+    # The whole TrainingState: params, targets, optimiser states, replay buffer, env, keys, counters.
+    for field in ("learner", "buffer", "env", "noise", "noise_scale", "key", "env_steps"):
+        assert_trees_equal(to_numpy(getattr(a, field)), to_numpy(getattr(b, field)), f"state.{field}")
+    assert_trees_equal(to_numpy(a), to_numpy(b), "state")
+
+    rows_split, rows_straight = read_rows(runs.split), read_rows(runs.straight)
+    assert [r["chunk"] for r in rows_split] == [r["chunk"] for r in rows_straight] == [1, 2, 3, 4]
+    for ra, rb in zip(rows_split, rows_straight):
+        assert without(ra, TIMING_FIELDS) == without(rb, TIMING_FIELDS), f"chunk {ra['chunk']}"
+    assert [r["chunk"] for r in runs.resumed["rows"]] == [1, 2, 3, 4]
+    assert runs.resumed["stopped"] is False
+
+    ev_a, ev_b = (json.loads((d / "eval.json").read_text()) for d in (runs.split, runs.straight))
+    assert without(ev_a, EVAL_VOLATILE) == without(ev_b, EVAL_VOLATILE)
+    # The resumed run keeps its identity.
+    assert json.loads((runs.split / "config.json").read_text())["run_id"] == ev_a["run_id"]
+
+
+# ---------------------------------------------------------------------------------------- artefacts
+def test_run_directory_contents(runs):
+    d = runs.straight
+    meta = json.loads((d / "config.json").read_text())
+    assert {"train", "env", "robot", "run_id"} <= set(meta)
+    assert meta["train"] == json.loads(json.dumps(dataclasses.asdict(CONFIG)))
+    assert meta["env"]["horizon"] == 150 and isinstance(meta["robot"], dict) and meta["robot"]
+    assert load_trainer_config(d) == CONFIG
+
+    rows = read_rows(d)
+    assert len(rows) == CONFIG.num_chunks == 4
+    for i, r in enumerate(rows, start=1):
+        assert {"transitions", "updates", "utd", "chunk", "env_steps", "critic_loss", "actor_loss", "episode_return",
+                "success_rate", "noise_std", "wall_s", "transitions_per_s"} <= set(r)
+        assert r["transitions"] == i * TRANSITIONS_PER_CHUNK and r["env_steps"] == i * 80
+        assert r["updates"] == updates_after(i * 80)
+        assert r["utd"] == pytest.approx(r["updates"] * CONFIG.batch_size / r["transitions"])
+    assert rows == runs.straight_result["rows"]
+
+    events = list((d / "tb").glob("events.out.tfevents.*"))
+    assert events and all(e.stat().st_size > 0 for e in events)
+    assert checkpoint.latest_step(d) == 4 and (d / "checkpoints" / "4").is_dir()
+    png = d / "plots" / "training_curves.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    ev = json.loads((d / "eval.json").read_text())
+    for k in EVAL_KEYS:
+        assert isinstance(ev[k], float) and np.isfinite(ev[k]), (k, ev[k])
+    assert 0.0 <= ev["success_rate"] <= 1.0 and 0.0 <= ev["hold_fraction"] <= 1.0
+    assert 0.0 <= ev["first_reach_step"] <= 150 and ev["final_err"] >= 0 and ev["avg_err"] >= 0 and ev["jitter"] >= 0
+    assert ev["episodes"] == 8 and ev["backend"] == "kinematic" and ev["seed"] == CONFIG.eval_seed
+    assert ev["transitions"] == 4 * TRANSITIONS_PER_CHUNK and ev["updates"] == updates_after(320)
+    assert ev["run_id"] == meta["run_id"]
+    assert runs.straight_result["eval"]["success_rate"] == ev["success_rate"]
+
+
+def test_load_policy_matches_the_learner(runs):
+    state = runs.straight_result["state"]
+    params, config, step = load_actor_params(runs.straight)
+    assert step == 4 and config == CONFIG
+    learner = Trainer(CONFIG).learner
+    # The checkpoint holds the plain actor: the position-error gain folded into its first layer.
+    assert learner.input_scale is not None
+    assert_trees_equal(to_numpy(params), to_numpy(learner.plain_actor_params(state.policy)), "actor params")
+    # ... of the policy that left training: the actors' average (--policy-ema), not the last actor.
+    assert CONFIG.policy_ema > 0 and state.policy is not None
+    assert not np.array_equal(jax.tree.leaves(state.policy)[0], jax.tree.leaves(state.learner.actor)[0])
+
+    policy = load_policy(runs.straight)
+    obs_env = np.asarray(state.env.obs)
+    obs_wide = 3.0 * np.asarray(jax.random.normal(jax.random.PRNGKey(0), (32, 24)), np.float32)
+    for obs in (obs_env, obs_wide):
+        action = np.asarray(policy(obs))
+        assert action.shape == (obs.shape[0], 6)
+        assert np.all(action >= -1.0) and np.all(action <= 1.0)
+        np.testing.assert_allclose(action, np.asarray(learner.policy(state.policy, obs)), rtol=1e-6, atol=1e-6)
+
+
+def test_evaluate_script_writes_eval_kinematic(runs, capsys):
+    evaluate = load_script("evaluate")
+    rc = evaluate.main(evaluate.Args(run_dir=runs.straight, episodes=8, backend="kinematic"))
+    assert rc == 0
+    ev = json.loads((runs.straight / "eval_kinematic.json").read_text())
+    assert ev["checkpoint_step"] == 4 and ev["episodes"] == 8 and ev["backend"] == "kinematic"
+    train_ev = json.loads((runs.straight / "eval.json").read_text())
+    for k in EVAL_KEYS:  # the same pairs, the same policy, the same backend: the same numbers
+        assert ev[k] == pytest.approx(train_ev[k], rel=1e-6, abs=1e-7), k
+    assert "eval_kinematic.json" in capsys.readouterr().out
+
+
+def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
+    """Evaluators.precompile compiles on a thread from the actor's shapes (a GPU run overlaps it
+    with training); its evaluation equals the run's own final evaluation, and each evaluator is
+    built once."""
+    from ddpg_jax.train import Evaluators, final_evaluation
+
+    trainer = Trainer(CONFIG)
+    params, _, _ = load_actor_params(runs.straight)
+    evaluators = Evaluators(trainer)
+    evaluators.precompile("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
+    evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
+    assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
+    ev = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators)
+    train_ev = json.loads((runs.straight / "eval.json").read_text())
+    for k in EVAL_KEYS:
+        assert ev[k] == train_ev[k], k
+    first = evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
+    assert not evaluators._pending and evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed) is first
+
+
+def test_evaluate_script_refuses_bad_input(tmp_path, capsys):
+    evaluate = load_script("evaluate")
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=8, backend="kinematic")) == 2
+    assert "error:" in capsys.readouterr().err
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=0)) == 2
+    assert "--episodes=0" in capsys.readouterr().err
+    assert evaluate.main(evaluate.Args(run_dir=tmp_path, episodes=8, backend="gpu")) == 2
+    assert "--backend='gpu'" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------- refusals
+def test_existing_run_refused_and_untouched(runs, monkeypatch, capsys):
+    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    d = runs.straight
+    before = snapshot(d)
+    with pytest.raises(RunDirError) as err:
+        train(CONFIG, d, progress=False)
     message = str(err.value)
-    assert expected_name in message, message
-    assert allowed in message, message
-
-    # The Trainer refuses it too, before building an env or compiling anything.
-    def no_compile(*a, **k):
-        raise AssertionError("compiled a program for an invalid config")
-
-    monkeypatch.setattr(jax, "jit", no_compile)
-    monkeypatch.setattr("ddpg_jax.train.make_env_for", no_compile)
-    with pytest.raises(ValueError, match="is not allowed"):
-        Trainer(config)
-
-
-@pytest.mark.parametrize(
-    "overrides",
-    [{}, {"tau": 1.0}, {"updates_per_step": 0.5}, {"updates_per_step": 0.25}, {"updates_per_step": 3.0},
-     {"batch_size": 1024}, {"warmup_steps": 0}, {"noise_end": 0.3}, {"per_env_noise_min": 0.0}, {"algo": "td3"},
-     {"task": "pose"}, {"backend": "mjx"}, {"max_grad_norm": 0.0}, {"hindsight_fraction": 1.0, "critic_hidden": (8,)},
-     {"critic_joint_features": True}],
-    ids=lambda o: "-".join(f"{k}={v!r}" for k, v in o.items()) or "small",
-)
-def test_good_config_accepted(overrides):
-    config = small(**overrides)
-    assert config.validate() is config
-
-
-def test_settle_term_reaches_the_training_and_evaluation_task():
-    from ddpg_jax.train import eval_env_config
-
-    assert small().env_config().w_settle == 0.0
-    config = small(w_settle=2.0)
-    assert config.env_config() == dataclasses.replace(small().env_config(), w_settle=2.0)
-    assert eval_env_config(config.env_config()).w_settle == 2.0  # the evaluation's reward is the training one's
-
-
-def test_bonuses_reach_the_training_task():
-    assert (small().env_config().success_bonus, small().env_config().hold_bonus) == (100.0, 0.0)  # the document's
-    config = small(hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
-    assert config.env_config() == dataclasses.replace(small().env_config(), hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
-
-
-def test_terminate_on_success_reaches_the_training_task_only():
-    assert small().env_config().terminate_on_success is True  # the document's, and every older run's
-    config = small(terminate_on_success=False)
-    assert config.env_config().terminate_on_success is False
-    assert config.env_config() == dataclasses.replace(small().env_config(), terminate_on_success=False)
-    from ddpg_jax.train import eval_env_config
-
-    assert eval_env_config(config.env_config()) == eval_env_config(small().env_config())  # evaluation unchanged
-
-
-def test_update_schedule_properties():
-    assert (small(updates_per_step=2.0).update_every, small(updates_per_step=2.0).updates_per_event) == (1, 2)
-    assert (small(updates_per_step=0.25).update_every, small(updates_per_step=0.25).updates_per_event) == (4, 1)
-    assert small().env_steps == ENV_STEPS and small().num_chunks == 4
-    assert small(total_steps=1).env_steps == 1 and small(total_steps=1).num_chunks == 1
-
-
-def test_batch_above_rounded_capacity_refused():
-    config = small(batch_size=1028, buffer_size=1028)  # 128 slots x 8 envs = 1024 transitions
-    with pytest.raises(ValueError, match=r"--batch-size=1028 is not allowed"):
-        config.validate()
-
-
-def test_unknown_robot_lists_known_names(monkeypatch):
-    def no_compile(*a, **k):
-        raise AssertionError("compiled a program for an unknown robot")
-
-    monkeypatch.setattr(jax, "jit", no_compile)
-    with pytest.raises(ValueError) as err:
-        Trainer(small(robot="nosuchbot"))
-    message = str(err.value)
-    assert "nosuchbot" in message and "ur5e-reach" in message and "aubo_i5-reach" in message, message
-    with pytest.raises(ValueError, match="does not exist"):
-        Trainer(small(robot="/no/such/arm.toml"))
-
-
-def test_unknown_preset_refused():
-    with pytest.raises(ValueError, match=r"--preset='paper' is not allowed: one of \['default', 'document', 'cpu'\]"):
-        preset_config("paper")
-    doc = preset_config("document", backend="kinematic", total_steps=40_000)
-    assert (doc.preset, doc.updates_per_step, doc.tau, doc.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
-    assert doc.turn_augmentation == 0.0 and preset_config("default").turn_augmentation == 0.5
-    assert doc.smoothness_penalty == 0.0 and preset_config("default").smoothness_penalty == 0.0
-    assert doc.w_settle == 0.0 and doc.env_config().w_settle == 0.0  # the document's reward
-    assert doc.validate() is doc
-
-
-@pytest.mark.parametrize(
-    "overrides,message",
-    [
-        ({"num_envs": 0}, "error: --num-envs=0 is not allowed: a positive integer"),
-        ({"updates_per_step": 1.5}, "error: --updates-per-step=1.5 is not allowed: an integer >= 1 or a fraction 1/k"),
-        ({"tau": 2.0}, "error: --tau=2.0 is not allowed: a number in (0, 1]"),
-        ({"batch_size": 8192, "buffer_size": 4096}, "error: --batch-size=8192 is not allowed: at most the replay capacity (4096 transitions"),
-        ({"robot": "nosuchbot"}, "error: unknown environment 'nosuchbot-reach'; known: ["),
-        ({"preset": "paper"}, "error: --preset='paper' is not allowed"),
-        ({"backend": "cpu"}, "error: --backend='cpu' is not allowed: mjx or kinematic"),
-    ],
-    ids=["num-envs", "updates-per-step", "tau", "batch", "robot", "preset", "backend"],
-)
-def test_train_script_refuses_bad_input(tmp_path, capsys, monkeypatch, overrides, message):
-    def no_trainer(*a, **k):
-        raise AssertionError("built a Trainer for a refused config")
-
-    if "robot" not in overrides:  # the unknown robot is found while the Trainer builds its env
-        monkeypatch.setattr("ddpg_jax.run.Trainer", no_trainer)
-    out = tmp_path / "run"
+    assert str(d) in message and "--resume" in message and "--overwrite" in message
+    # Through the script: exit status 2 and the message on stderr.
     script = load_script("train")
-    rc = script.main([*cli_args({**SMALL, **overrides}), "--out", str(out), "--no-progress"])
-    err = capsys.readouterr().err
+    rc = script.main([*cli_args(SMALL), "--out", str(d), "--no-progress"])
     assert rc == 2
-    assert message in err, err
-    assert not out.exists(), "a refused run must not create its run directory"
+    err_text = capsys.readouterr().err
+    assert err_text.startswith("error: ") and "already holds a run" in err_text
+    assert snapshot(d) == before, "a refused run must not modify the directory"
 
 
-# ---------------------------------------------------------------------------------------- trainers
+def test_resume_refused_without_a_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(RunDirError, match="holds no run to resume"):
+        train(CONFIG, empty, resume=True, progress=False)
+    assert list(empty.iterdir()) == []
+    missing = tmp_path / "missing"
+    with pytest.raises(RunDirError, match="holds no run to resume"):
+        train(CONFIG, missing, resume=True, progress=False)
+    assert not missing.exists()
+
+    script = load_script("train")
+    assert script.main([*cli_args(SMALL), "--out", str(empty), "--resume", "--no-progress"]) == 2
+    assert "error: --resume:" in capsys.readouterr().err
+    assert list(empty.iterdir()) == []
+
+
+def test_resume_refused_without_a_checkpoint(runs, tmp_path, monkeypatch):
+    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    d = tmp_path / "no_checkpoint"
+    d.mkdir()
+    shutil.copy(runs.straight / "config.json", d / "config.json")
+    before = snapshot(d)
+    with pytest.raises(RunDirError, match="no checkpoint yet"):
+        train(CONFIG, d, resume=True, progress=False)
+    assert snapshot(d) == before
+
+
+def test_out_that_is_a_file_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(RunDirError, match="is not a directory"):
+        train(CONFIG, f, progress=False)
+    assert f.read_text() == "x"
+
+
+@pytest.mark.parametrize(
+    "overrides,match",
+    [({"num_envs": 0}, r"--num-envs=0 is not allowed"), ({"updates_per_step": 1.5}, r"--updates-per-step=1.5"),
+     ({"gamma": 1.0}, r"--gamma=1.0 is not allowed: a number in \(0, 1\)"), ({"algo": "sac"}, r"--algo='sac'")],
+    ids=["num_envs", "updates_per_step", "gamma", "algo"],
+)
+def test_invalid_config_refused_before_the_run_dir(tmp_path, monkeypatch, overrides, match):
+    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=match):
+        train(CONFIG.replace(**overrides), out, progress=False)
+    assert not out.exists()
+
+
+def test_unknown_robot_refused_before_the_run_dir(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"unknown environment 'nosuchbot-reach'; known: \[.*'ur5e-reach'"):
+        train(dataclasses.replace(CONFIG, robot="nosuchbot"), out, progress=False)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------- overwrite / crash
 @pytest.fixture(scope="module")
-def trainer():
-    return Trainer(small())
+def overwritten(runs, tmp_path_factory):
+    """A copy of the finished 4-chunk run, overwritten by a new run that stops after 2 chunks."""
+    d = tmp_path_factory.mktemp("overwrite") / "run"
+    shutil.copytree(runs.straight, d)
+    old_id = json.loads((d / "config.json").read_text())["run_id"]
+    result = train(CONFIG, d, overwrite=True, max_chunks=2, progress=False)
+    return d, old_id, result
 
 
-def _chunks(trainer: Trainer, seed: int, n: int = 2):
-    """States (host copies) after init and after each of ``n`` chunks, and each chunk's metrics."""
-    state = trainer.init(seed)
-    states, metrics = [to_numpy(state)], []
-    for _ in range(n):
-        state, m = trainer.train_chunk(state)
-        states.append(to_numpy(state))
-        metrics.append({k: np.asarray(v) for k, v in jax.device_get(m).items()})
-    return states, metrics
+def test_overwrite_starts_a_new_run(overwritten, runs):
+    d, old_id, result = overwritten
+    assert [r["chunk"] for r in read_rows(d)] == [1, 2]
+    assert json.loads((d / "config.json").read_text())["run_id"] != old_id
+    assert_trees_equal(to_numpy(result["state"]), runs.stopped_state, "overwritten run's state")
+    assert (d / "checkpoints" / "2").is_dir()
 
 
-@pytest.fixture(scope="module")
-def seed0(trainer):
-    return _chunks(trainer, 0)
-
-
-# ---------------------------------------------------------------------------------------- noise
-def test_noise_schedule_values(trainer):
-    cfg = trainer.config
-    std = lambda s: float(trainer.noise_std(jnp.asarray(s, jnp.int32)))  # noqa: E731
-    assert std(0) == pytest.approx(cfg.noise_start)
-    assert std(DECAY_STEPS / 4) == pytest.approx(0.3 - 0.26 * 0.25, abs=1e-6)
-    assert std(DECAY_STEPS / 2) == pytest.approx(0.5 * (cfg.noise_start + cfg.noise_end), abs=1e-6)
-    assert std(DECAY_STEPS) == pytest.approx(cfg.noise_end, abs=1e-6)
-    for after in (DECAY_STEPS + 1, ENV_STEPS, 10 * ENV_STEPS):
-        assert std(after) == pytest.approx(cfg.noise_end, abs=1e-6)
-    curve = np.asarray(trainer.noise_std(jnp.arange(2 * ENV_STEPS, dtype=jnp.int32)))
-    assert np.all(np.diff(curve) <= 1e-7), "the std never increases"
-    assert curve.min() == pytest.approx(cfg.noise_end, abs=1e-6) and curve.max() == pytest.approx(cfg.noise_start)
-
-
-def test_noise_schedule_follows_total_steps_and_fraction():
-    # The document preset over 40,000 transitions of 8 envs: 5,000 env steps, decay over 70 %.
-    t = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=40_000, noise_decay_fraction=0.7))
-    std = lambda s: float(t.noise_std(jnp.asarray(s, jnp.int32)))  # noqa: E731
-    assert std(0) == pytest.approx(0.3)
-    assert std(1750) == pytest.approx(0.17, abs=1e-6)
-    assert std(3500) == pytest.approx(0.04, abs=1e-6)
-    assert std(5000) == pytest.approx(0.04, abs=1e-6)
-
-
-def test_noise_std_metric_is_the_schedule(trainer, seed0):
-    _, metrics = seed0
-    for i, m in enumerate(metrics):
-        last_step = 80 * (i + 1) - 1  # the std of the chunk's last env step
-        assert float(m["noise_std"]) == pytest.approx(float(trainer.noise_std(jnp.int32(last_step))), abs=1e-6)
-
-
-def test_per_env_noise_factors(trainer, seed0):
-    lo = trainer.config.per_env_noise_min
-    states, metrics = seed0
-    for s in states:
-        assert s.noise_scale.shape == (8,)
-        assert np.all(s.noise_scale >= lo) and np.all(s.noise_scale <= 1.0), s.noise_scale
-    assert len(np.unique(states[0].noise_scale)) == 8, "each env draws its own factor"
-    # No episode ends in chunk 1 (horizon 150): the factors are kept; chunk 2 ends episodes: redrawn.
-    assert float(metrics[0]["episodes"]) == 0 and float(metrics[1]["episodes"]) > 0
-    np.testing.assert_array_equal(states[1].noise_scale, states[0].noise_scale)
-    assert not np.array_equal(states[2].noise_scale, states[1].noise_scale)
-
-    # Other bounds, and no per-env noise at all (eager draws; nothing compiled).
-    t = Trainer(small(per_env_noise_min=0.6))
-    for k in range(5):
-        scales = np.asarray(t._draw_scales(jax.random.PRNGKey(k)))
-        assert np.all(scales >= 0.6) and np.all(scales <= 1.0)
-    t_off = Trainer(small(per_env_noise=False))
-    np.testing.assert_array_equal(np.asarray(t_off.init(0).noise_scale), np.ones(8, np.float32))
+def test_overwrite_removes_the_old_runs_artefacts(overwritten):
+    d, _, _ = overwritten
+    assert checkpoint.latest_step(d) == 2, "the old run's checkpoints survived --overwrite"
+    assert not (d / "eval.json").exists(), "the old run's eval.json survived --overwrite"
+    assert len(list((d / "tb").glob("events.out.tfevents.*"))) == 1, "the old run's TensorBoard events survived"
 
 
 @pytest.fixture(scope="module")
-def ou_run():
-    """The second compiled program: OU noise, with hindsight goals and a wider critic that also
-    sees sin/cos of the joint angles, and minibatches turned a whole turn (one program covers the
-    options that change the update)."""
-    t = Trainer(small(noise_type="ou", hindsight_fraction=0.5, critic_joint_features=True, critic_hidden=(48, 40),
-                      turn_augmentation=0.5, critic_atoms=51, critic_v_min=-500.0))
-    return t, _chunks(t, 0)
+def crashed(tmp_path_factory):
+    """A run that crashes in chunk 3 (after logging it, with a checkpoint at chunk 2), then resumed."""
+    d = tmp_path_factory.mktemp("crash") / "run"
+    config = dataclasses.replace(CONFIG, checkpoint_every=2)  # not part of the compiled program
+
+    def crash(row):
+        if row["chunk"] == 3:
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(config, d, on_chunk=crash, progress=False)
+    latest = checkpoint.latest_step(d)
+    resumed = train(config, d, resume=True, progress=False)
+    return d, latest, resumed
 
 
-def test_hindsight_and_critic_options_run(ou_run):
-    t, (states, metrics) = ou_run
-    critic = states[2].learner.critic
-    # obs (24) + sin, cos of 6 joint angles (12) + action (6) -> 48 -> 40 -> 51 atoms; the actor keeps --hidden.
-    chex.assert_shape(critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"], (1, 42, 48))
-    chex.assert_shape(critic["Vmap_QNetwork_0"]["Dense_2"]["kernel"], (1, 40, 51))
-    assert [x.shape for x in jax.tree.leaves(states[2].learner.actor) if x.ndim == 2] == [(24, 32), (32, 32), (32, 6)]
-    assert all(np.isfinite(m["critic_loss"]) and np.isfinite(m["actor_loss"]) for m in metrics)
-    # The distributional critic's Q (its mean) stays inside its atoms' range [-500, 100].
-    assert all(-500 <= m["q_mean"] < 100 for m in metrics)
-    # Hindsight goals are positions the arm reached soon after: half the minibatch is relabelled,
-    # so its lower quartile of goal distances falls well below the stored episodes' (0.18 vs 0.45
-    # m when written; the exact relabelling is tested in test_replay.py).
-    buf = states[2].buffer
-    batch = jax.device_get(t.sample(jax.tree.map(jnp.asarray, buf), jax.random.PRNGKey(3)))
-    stored = np.linalg.norm(buf.next_obs[: buf.filled, :, 12:15], axis=-1)
-    sampled = np.linalg.norm(batch["obs"][:, 12:15], axis=-1)
-    assert np.percentile(sampled, 25) < 0.6 * np.percentile(stored, 25)
+def test_resume_after_a_crash_is_bit_exact(crashed, runs):
+    d, latest, resumed = crashed
+    assert latest == 2
+    assert_trees_equal(to_numpy(resumed["state"]), to_numpy(runs.straight_result["state"]), "state")
 
 
-def test_turn_augmentation_turns_half_the_sampled_joint_angles(ou_run):
-    t, (states, _) = ou_run
-    buf = jax.tree.map(jnp.asarray, states[2].buffer)
-    key = jax.random.PRNGKey(5)
-    batch = jax.device_get(t.sample(buf, key))
-    plain = jax.device_get(t._sample(buf, jax.random.split(key)[0]))  # the same windows, not turned
-    delta = (batch["obs"] - plain["obs"])[:, :6] * np.pi
-    turned = np.abs(delta) > 1e-3
-    np.testing.assert_allclose(np.abs(delta[turned]), 2 * np.pi, atol=1e-4)
-    assert 0.4 < turned.mean() < 0.6  # every UR5e joint (+-360 deg) has a second copy of each angle
-    q = batch["obs"][:, :6] * np.pi
-    assert np.all(np.abs(q) <= 2 * np.pi + 1e-4)
-    np.testing.assert_allclose(batch["next_obs"] - batch["obs"], plain["next_obs"] - plain["obs"], atol=1e-5)
-    np.testing.assert_array_equal(batch["obs"][:, 6:], plain["obs"][:, 6:])
-    np.testing.assert_array_equal(batch["reward"], plain["reward"])
+def test_resume_after_a_crash_drops_rows_past_the_checkpoint(crashed, runs):
+    d, _, resumed = crashed
+    assert [r["chunk"] for r in read_rows(d)] == [1, 2, 3, 4]
+    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [without(r, TIMING_FIELDS) for r in read_rows(runs.straight)]
 
 
-def test_ou_noise_runs(ou_run, seed0):
-    t, (states, metrics) = ou_run
-    for i, m in enumerate(metrics):
-        for k, v in m.items():
-            assert np.isfinite(v) or k in ("episode_return", "success_rate"), (k, v)
-        assert int(m["updates"]) == updates_after(80 * (i + 1))
-        assert float(m["nonfinite"]) == 0
-    # Chunk 1 never resets: the OU process has run 80 steps; its spread exceeds the white noise of
-    # the same schedule (stationary std = sigma / sqrt(1 - (1 - theta)^2), about 1.9 sigma).
-    ou, white = states[1].noise, seed0[0][1].noise
-    assert np.all(np.isfinite(ou)) and np.any(ou != 0)
-    assert np.std(ou) > 1.4 * np.std(white), (np.std(ou), np.std(white))
-    # The exploration differs from the Gaussian run with the same seed.
-    assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(seed0[0][2].learner.actor)[0])
+# ---------------------------------------------------------------------------------------- the CLI on resume
+class _Captured(Exception):
+    """Raised by the stand-in Trainer: train() got as far as building one, with this config."""
 
 
-# ---------------------------------------------------------------------------------------- the averaged policy
-def test_policy_weight_is_one_in_the_warm_up_then_a_running_mean_then_policy_ema(trainer):
-    assert trainer.config.policy_ema == 0.005 == TrainConfig.policy_ema  # the default, which SMALL keeps
-    w = lambda steps: float(trainer.policy_weight(jnp.int32(steps)))  # noqa: E731
-    first = 80 // 8  # warm-up env steps (SMALL: 80 transitions of 8 envs)
-    assert [w(s) for s in (1, first)] == [1.0, 1.0]  # the actor does not change in the warm-up
-    assert w(first + 1) == 1.0 and w(first + 2) == 0.5 and w(first + 4) == 0.25  # 1/k at the k-th env step of learning
-    assert w(first + 100) == pytest.approx(0.01) and w(first + 200) == pytest.approx(0.005)
-    assert w(first + 201) == pytest.approx(0.005) and w(first + 10_000) == pytest.approx(0.005)
-    assert Trainer(small(policy_ema=0.0)).config.policy_ema == 0.0
-    assert jax.eval_shape(Trainer(small(policy_ema=0.0))._init, jax.random.PRNGKey(0)).policy is None  # no copy kept
-    assert preset_config("document").policy_ema == 0.0
+@pytest.fixture
+def trainer_config_of_cli(monkeypatch, capsys):
+    """Run scripts/train.py's main up to the Trainer and return the config train() would train with."""
+
+    def capture(config):
+        raise _Captured(config)
+
+    monkeypatch.setattr("ddpg_jax.train.Trainer", capture)
+    script = load_script("train")
+
+    def config_of(argv):
+        try:
+            rc = script.main([*argv, "--no-progress"])
+        except _Captured as got:
+            return got.args[0]
+        raise AssertionError(f"main returned {rc} before building a Trainer: {capsys.readouterr().err}")
+
+    return config_of
 
 
-def test_policy_is_the_running_mean_of_the_actors(trainer, seed0):
-    """After chunk 1 (80 env steps, 70 of learning) the policy is the mean of the 70 actors; three
-    more env steps make it the mean of 73: (70 p + a1 + a2 + a3) / 73."""
-    states, _ = seed0
-    assert_trees_equal(states[0].policy, states[0].learner.actor, "the initial policy is the initial actor")
-    step = jax.jit(trainer._env_step)
-    ts = jax.device_put(states[1])
-    p0 = to_numpy(ts.policy)
-    actors = []
-    for _ in range(3):
-        ts, _ = step(ts, None)
-        actors.append(to_numpy(ts.learner.actor))
-    assert int(ts.env_steps) == 83 and int(ts.learner.updates) == updates_after(83)
-    expected = jax.tree.map(lambda p, a1, a2, a3: (70.0 * p.astype(np.float64) + a1 + a2 + a3) / 73.0, p0, *actors)
-    for got, want in zip(jax.tree.leaves(to_numpy(ts.policy)), jax.tree.leaves(expected)):
-        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
-    assert not np.allclose(jax.tree.leaves(to_numpy(ts.policy))[0], jax.tree.leaves(actors[-1])[0], atol=1e-4)  # not the last actor
+def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli):
+    before = snapshot(runs.straight)
+    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)])
+    assert config == dataclasses.replace(CONFIG, total_steps=8 * TRANSITIONS_PER_CHUNK)
+    assert snapshot(runs.straight) == before
 
 
-# ---------------------------------------------------------------------------------------- learning
-def test_chunks_learn_and_reset(seed0):
-    states, metrics = seed0
-    for i, m in enumerate(metrics):
-        assert int(m["updates"]) == updates_after(80 * (i + 1))
-        assert int(states[i + 1].env_steps) == 80 * (i + 1)
-        assert int(states[i + 1].learner.updates) == updates_after(80 * (i + 1))
-        for k in ("critic_loss", "actor_loss", "q_mean", "reward", "dist"):
-            assert np.isfinite(m[k]), (k, m[k])
-        assert float(m["nonfinite"]) == 0
-    assert float(metrics[1]["episodes"]) > 0 and np.isfinite(metrics[1]["episode_return"])
-    assert 0.0 <= float(metrics[1]["success_rate"]) <= 1.0
-    # The buffer wrapped (128 slots, 160 env steps) and the learner moved away from its init.
-    assert int(states[2].buffer.filled) == 128 and int(states[2].buffer.cursor) == 160 % 128
-    assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(states[0].learner.actor)[0])
-    # The targets start equal to the online nets and then trail them.
-    assert_trees_equal(states[0].learner.target_actor, states[0].learner.actor, "init target_actor")
-    assert not np.array_equal(jax.tree.leaves(states[2].learner.target_critic)[0], jax.tree.leaves(states[2].learner.critic)[0])
+def test_resume_without_a_length_keeps_the_saved_total(runs, monkeypatch):
+    def capture(config):
+        raise _Captured(config)
+
+    monkeypatch.setattr("ddpg_jax.train.Trainer", capture)
+    with pytest.raises(_Captured) as got:
+        train(dataclasses.replace(CONFIG, total_steps=0), runs.straight, resume=True, progress=False)
+    config = got.value.args[0]
+    assert config == CONFIG, f"resuming changed total_steps from {CONFIG.total_steps} to {config.total_steps}"
 
 
-def test_buffer_stores_the_tcp_position_and_speed_of_next_obs(trainer, seed0):
-    from ddpg_jax import kinematics
-
-    buf = seed0[0][2].buffer
-    q = buf.next_obs[..., :6] * np.pi
-    tcp, _ = kinematics.tcp_pose(trainer.env.dh, jnp.asarray(q))
-    np.testing.assert_allclose(buf.achieved, np.asarray(tcp), atol=2e-5)
-    qdot = buf.next_obs[..., 6:12] * 2 * np.pi
-    jac = kinematics.geometric_jacobian(trainer.env.dh, jnp.asarray(q))[..., :3, :]
-    speed = np.linalg.norm(np.einsum("...ij,...j->...i", np.asarray(jac), qdot), axis=-1)
-    np.testing.assert_allclose(buf.tcp_speed, speed, rtol=1e-3, atol=1e-4)
+def test_cli_plain_resume_keeps_the_saved_total(runs, trainer_config_of_cli):
+    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume"])
+    assert config == CONFIG, f"a plain --resume changed total_steps from {CONFIG.total_steps} to {config.total_steps}"
 
 
-# ---------------------------------------------------------------------------------------- determinism
-def test_same_seed_same_state_two_inits(trainer, seed0):
-    states, metrics = _chunks(trainer, 0)
-    for i, (a, b) in enumerate(zip(states, seed0[0])):
-        assert_trees_equal(a, b, f"state after {i} chunks")
-    for a, b in zip(metrics, seed0[1]):
-        assert_trees_equal(a, b, "metrics")
+def test_cli_default_total_steps_is_resolved(tmp_path, trainer_config_of_cli):
+    args = {k: v for k, v in SMALL.items() if k != "total_steps"}
+    config = trainer_config_of_cli([*cli_args(args), "--out", str(tmp_path / "run")])
+    assert config.total_steps > 0 and config == dataclasses.replace(CONFIG, total_steps=config.total_steps)
 
 
-def test_same_seed_same_state_two_trainers(seed0):
-    states, metrics = _chunks(Trainer(small()), 0)
-    for i, (a, b) in enumerate(zip(states, seed0[0])):
-        assert_trees_equal(a, b, f"state after {i} chunks")
-    for a, b in zip(metrics, seed0[1]):
-        assert_trees_equal(a, b, "metrics")
+# ---------------------------------------------------------------------------------------- Ctrl-C
+# Many chunks of SMALL's shape. The noise schedule is the only part of the compiled program that
+# depends on total_steps (decay over noise_decay_fraction * env_steps = 160 env steps in both), so
+# 512x the steps with 1/512 the fraction (exact in binary) is the same program: the subprocess
+# loads it from the persistent compilation cache instead of compiling for ~20 s.
+CTRL_C = {**SMALL, "total_steps": SMALL["total_steps"] * 512, "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512}
 
 
-def test_config_seed_is_the_default_seed(trainer):
-    assert_trees_equal(to_numpy(trainer.init()), to_numpy(trainer.init(trainer.config.seed)))
+def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` first: the compiled program is cached
+    out = tmp_path / "ctrl_c"
+    stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    cmd = [sys.executable, str(REPO / "scripts" / "train.py"), *cli_args(CTRL_C), "--out", str(out)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "COLUMNS": "200"}
+    metrics = out / "metrics.jsonl"
+    with stdout.open("w") as fo, stderr.open("w") as fe:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=fo, stderr=fe, env=env, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 150  # imports, eager init and a cached compile: ~20 s
+            while time.monotonic() < deadline and proc.poll() is None:
+                if metrics.is_file() and metrics.read_text().count("\n") >= 1:
+                    break
+                time.sleep(0.1)
+            assert proc.poll() is None, f"train.py exited early ({proc.returncode}): {stderr.read_text()[-2000:]}"
+            assert metrics.is_file(), f"no chunk finished in time: {stderr.read_text()[-2000:]}"
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rc == 0, stderr.read_text()[-3000:]
+    assert "stopped early" in stdout.read_text()
+    rows = read_rows(out)
+    n = len(rows)
+    assert 1 <= n < TrainConfig.from_fields(**CTRL_C).num_chunks
+    assert [r["chunk"] for r in rows] == list(range(1, n + 1))
+    assert checkpoint.latest_step(out) == n, "Ctrl-C saves a checkpoint of the last finished chunk"
+    assert not (out / "eval.json").exists()
+
+    # --resume continues from that checkpoint (one more chunk here).
+    config = load_trainer_config(out)
+    assert config == TrainConfig.from_fields(**CTRL_C)
+    result = train(config, out, resume=True, max_chunks=1, progress=False)
+    assert [r["chunk"] for r in result["rows"]] == list(range(1, n + 2))
+    assert int(result["state"].env_steps) == (n + 1) * 80
+    assert result["rows"][-1]["updates"] == updates_after((n + 1) * 80)
+    assert checkpoint.latest_step(out) == n + 1
 
 
-def test_different_seed_different_state(trainer, seed0):
-    states, metrics = _chunks(trainer, 1, n=1)
-    a, b = states[1], seed0[0][1]
-    assert not np.array_equal(a.key, b.key)
-    assert not np.array_equal(a.env.obs, b.env.obs)
-    assert not np.array_equal(a.buffer.action, b.buffer.action)
-    assert not np.array_equal(a.noise_scale, b.noise_scale)
-    for x, y in zip(jax.tree.leaves(a.learner.actor), jax.tree.leaves(b.learner.actor)):
-        assert not np.array_equal(x, y)
-    assert float(metrics[0]["reward"]) != float(seed0[1][0]["reward"])
+def test_checkpoint_roundtrip_keeps_zero_size_leaves(tmp_path):
+    """MJX's Data has zero-size arrays (``act`` without activations); orbax cannot save those."""
+    import jax.numpy as jnp
+
+    state = {"act": jnp.zeros((8, 0)), "qpos": jnp.arange(48.0).reshape(8, 6), "n": jnp.int32(3)}
+    actor = {"Dense_0": {"kernel": jnp.ones((2, 3)), "bias": jnp.zeros(3)}}
+    checkpoint.save(tmp_path, 7, state, actor)
+    abstract = jax.eval_shape(lambda: state)
+    restored, step = checkpoint.restore(tmp_path, "state", abstract)
+    assert step == 7
+    assert restored["act"].shape == (8, 0)
+    np.testing.assert_array_equal(restored["qpos"], state["qpos"])
+    assert int(restored["n"]) == 3 and restored["n"].dtype == jnp.int32
+    actor_back, _ = checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: actor))
+    np.testing.assert_array_equal(actor_back["Dense_0"]["kernel"], 1.0)
 
 
-# ---------------------------------------------------------------------------------------- tracing
-def test_train_chunk_traced_once(trainer):
-    state = trainer.init(3)
-    for _ in range(3):
-        state, m = trainer.train_chunk(state)
-    jax.block_until_ready(m)
-    if not hasattr(trainer.train_chunk, "_cache_size"):
-        pytest.skip("this jax has no jit _cache_size (test_train_chunk_assert_max_traces still counts traces)")
-    assert trainer.train_chunk._cache_size() == 1, "train_chunk retraced: the carry's types changed between calls"
+def flat_meta(config, drop=(), **extra) -> dict:
+    """A config.json of format 1 (every field flat in ``train``, as runs before the nested config were saved)."""
+    train = {k: list(v) if isinstance(v, tuple) else v for k, v in config.flat().items() if k not in drop}
+    train = {("replay_episodes" if k == "rollout_episodes" else k): v for k, v in {**train, **extra}.items()}
+    return {"train": train}
 
 
-def test_train_chunk_assert_max_traces(trainer):
-    chex.clear_trace_counter()
-    chunk = jax.jit(chex.assert_max_traces(trainer._train_chunk, n=1), donate_argnums=0)
-    state = trainer.init(4)
-    for _ in range(3):  # a second trace raises AssertionError
-        state, m = chunk(state)
-    assert int(jax.device_get(m["updates"])) == updates_after(3 * 80)
+def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
+    from ddpg_jax.rundir import train_config
+
+    old = flat_meta(CONFIG, drop=("critic_joint_features",))
+    assert train_config(old).critic_joint_features is False  # the critic such a run trained
+    assert train_config(flat_meta(CONFIG, critic_joint_features=True)).critic_joint_features is True
+    assert train_config(flat_meta(CONFIG, critic_hidden=[64, 32])).critic_hidden == (64, 32)
 
 
-def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(monkeypatch):
-    """total_steps, batch_size and updates_per_step at 0: on a CPU a 4,096-transition smoke run with
-    batch 256 and 1 to 4 updates per env step (about 16 sampled per collected transition); on a GPU
-    7,813 env steps (8 M transitions at 1,024 envs, whole chunks of 50 env steps), batch 8,192 from
-    1,024 envs (8 per env below, at least 256) and 8 updates. Given values are kept."""
-    from ddpg_jax.train import AUTO_ENV_STEPS_GPU, CPU_PRESET, TrainConfig, default_preset, preset_config
+def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
+    from ddpg_jax.rundir import train_config
 
-    auto = TrainConfig().resolved()
-    assert (auto.total_steps, auto.batch_size, auto.updates_per_step) == (4096, 256, 1.0)  # 8 envs
-    assert TrainConfig(num_envs=64).resolved().updates_per_step == 4.0
-    assert TrainConfig(num_envs=1024).resolved().updates_per_step == 4.0  # at most 4 on a CPU
-    assert TrainConfig(num_envs=32, batch_size=64).resolved().updates_per_step == 4.0
-    assert TrainConfig(batch_size=512, updates_per_step=2.0).resolved().batch_size == 512
-    assert TrainConfig(batch_size=512, updates_per_step=2.0).resolved().updates_per_step == 2.0
-    given = TrainConfig(total_steps=800, batch_size=64, updates_per_step=0.5)
-    assert given.resolved() is given and given.auto_choices() is None
-    assert TrainConfig(num_envs=64).auto_choices() == "auto (CPU, 64 envs): batch size 256, updates per step 4, total steps 4096"
-    assert default_preset() == "cpu"
-    cpu = preset_config("cpu").resolved()
-    assert {k: getattr(cpu, k) for k in CPU_PRESET} == CPU_PRESET
-    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (256, 4.0, 640_000)
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert default_preset() == "default"
-    gpu = TrainConfig(num_envs=1024).resolved()
-    assert (gpu.total_steps, gpu.batch_size, gpu.updates_per_step, gpu.env_steps) == (8_000_512, 8192, 8.0, AUTO_ENV_STEPS_GPU)
-    assert gpu.num_chunks == 157
-    assert TrainConfig(num_envs=4096).resolved().total_steps == 4 * gpu.total_steps
-    assert TrainConfig(num_envs=8).resolved().total_steps == 8 * 7_813
-    assert [TrainConfig(num_envs=n).resolved().batch_size for n in (8, 64, 100, 512, 4096)] == [256, 512, 1024, 4096, 8192]
+    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle", "policy_ema",
+             "critic_atoms")
+    old = flat_meta(CONFIG, drop=added)
+    assert train_config(old).pos_error_gain == 1.0
+    assert train_config(old).env_config().w_precision == 0.0
+    assert train_config(old).env_config().w_action_change == 0.05
+    assert train_config(old).turn_augmentation == 0.0  # a resume goes on without turned minibatches
+    assert train_config(old).learner.smoothness_penalty == 0.0  # ... and without the actor's smoothness term
+    assert train_config(flat_meta(CONFIG, drop=added, smoothness_penalty=1.0)).learner.smoothness_penalty == 1.0
+    assert train_config(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
+    assert train_config(old).policy_ema == 0.0  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
+    assert jax.eval_shape(Trainer(train_config(old))._init, jax.random.PRNGKey(0)).policy is None
+    assert train_config(flat_meta(CONFIG, drop=added, w_settle=2.0)).env_config().w_settle == 2.0
+    assert train_config(flat_meta(CONFIG, drop=added, policy_ema=0.01)).policy_ema == 0.01
+    assert train_config(old).learner.critic_atoms == 0  # ... and its scalar critic
+    new = train_config(flat_meta(CONFIG, drop=added, pos_error_gain=4.0, w_precision=1.0, w_action_change=0.5, turn_augmentation=0.5))
+    assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
+    assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5
 
 
-def test_compile_concurrently_builds_each_program_from_its_shapes():
-    """utils.compile_concurrently (benchmarks/time_to_success.py --overlap): every program compiles
-    from shapes alone, gives the jitted function's numbers, and takes only the shapes it was built for."""
-    from ddpg_jax import utils
+def test_a_format_1_config_reads_as_it_trained_and_format_2_round_trips():
+    """config.json of format 1 (flat, the task as trained in ``env``, ``replay_episodes``) reads into
+    the same TrainConfig as the nested format 2 that runs write now."""
+    from ddpg_jax.rundir import FORMAT_VERSION, config_json, train_config
 
-    double = jax.jit(lambda x: 2.0 * x)
-    matmul = jax.jit(lambda a, b: a @ b)
-    x = jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3)
-    compiled = utils.compile_concurrently({
-        "double": (double, (jax.ShapeDtypeStruct((2, 3), jnp.float32),)),
-        "matmul": (matmul, (x, x.T)),
-    })
-    assert set(compiled) == {"double", "matmul"}
-    np.testing.assert_array_equal(np.asarray(compiled["double"](x)), 2.0 * np.asarray(x))
-    np.testing.assert_array_equal(np.asarray(compiled["matmul"](x, x.T)), np.asarray(x) @ np.asarray(x).T)
-    with pytest.raises((TypeError, ValueError)):
-        compiled["double"](jnp.ones((3, 3), jnp.float32))
+    config = CONFIG.replace(horizon=120, gamma=0.9, rollout_episodes=3, hold_bonus=1.5)
+    old = {**flat_meta(config), "env": dataclasses.asdict(config.env_config())}
+    assert train_config(old) == config
+    written = json.loads(json.dumps({"train": config_json(config), "format_version": FORMAT_VERSION}))
+    assert written["train"]["env"]["horizon"] == 120 and written["train"]["learner"]["gamma"] == 0.9
+    assert train_config(written) == config
+
+
+def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
+    """A checkpoint whose arrays are laid out otherwise (an older TrainingState, another critic) is
+    refused from its metadata with the counts and the differing arrays, and stays on disk."""
+    import jax.numpy as jnp
+
+    saved = {"buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))}, "critic": jnp.ones((30, 4)), "empty": jnp.zeros((0,))}
+    checkpoint.save(tmp_path, 3, saved, {"w": jnp.ones(2)})
+    back, step = checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: saved))
+    assert step == 3 and float(back["critic"].sum()) == 120.0
+    older = {"buffer": {"obs": jnp.zeros((8, 24))}, "critic": jnp.ones((42, 4)), "empty": jnp.zeros((0,))}
+    with pytest.raises(checkpoint.CheckpointError) as err:
+        checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: older))
+    msg = str(err.value)
+    assert "checkpoint 3 of" in msg and "3 arrays saved, 2 expected" in msg
+    assert "array 1 (['critic'] here): saved (8, 24), expected (42, 4)" in msg and "array 2 (['empty'] here): saved (30, 4), expected nothing" in msg
+    assert "evaluation, export and rollout read only the actor" in msg
+    with pytest.raises(checkpoint.CheckpointError, match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)"):
+        checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: {"w": jnp.ones(3)}))
+    assert checkpoint.latest_step(tmp_path) == 3  # nothing removed

@@ -127,7 +127,7 @@ class ReachConfig:
         return self.physics_dt * self.decimation
 
     def validate(self) -> "ReachConfig":
-        """Raise ``ValueError`` naming the bad field and what is allowed; return self."""
+        """Raise ``ValueError`` naming the bad field (as its command-line flag) and what is allowed; return self."""
         checks = [
             ("physics_dt", self.physics_dt > 0 and math.isfinite(self.physics_dt), "> 0"),
             ("decimation", isinstance(self.decimation, int) and self.decimation >= 1, "an integer >= 1"),
@@ -143,17 +143,21 @@ class ReachConfig:
             ("orientation_tolerance_deg", 0 < self.orientation_tolerance_deg <= 180, "in (0, 180]"),
             ("payload_mass_max", self.payload_mass_max >= 0, ">= 0"),
             ("joint_range_margin", 0 < self.joint_range_margin <= 1, "in (0, 1]"),
-            ("timeout_penalty", self.timeout_penalty >= 0, ">= 0 (a penalty is subtracted)"),
-            ("w_precision", self.w_precision >= 0, ">= 0 (a penalty is subtracted)"),
+            ("timeout_penalty", self.timeout_penalty >= 0, "a number >= 0"),
+            ("w_distance", self.w_distance >= 0, "a number >= 0 (the document's is 3)"),
+            ("w_action_change", self.w_action_change >= 0, "a number >= 0 (the document's is 0.05)"),
+            ("w_precision", self.w_precision >= 0, "a number >= 0 (0 = the document's reward)"),
             ("precision_scale", self.precision_scale > 0, "> 0"),
-            ("w_settle", self.w_settle >= 0, ">= 0 (a penalty is subtracted)"),
+            ("w_settle", self.w_settle >= 0, "a number >= 0 (0 = off)"),
             ("settle_scale", self.settle_scale > 0, "> 0"),
-            ("success_bonus", self.success_bonus >= 0, ">= 0 (a bonus is added)"),
-            ("hold_bonus", self.hold_bonus >= 0, ">= 0 (a bonus is added; 0 = off)"),
+            ("w_orientation", self.w_orientation >= 0, "a number >= 0 (0 = off)"),
+            ("w_joint_range", self.w_joint_range >= 0, "a number >= 0 (0 = off)"),
+            ("success_bonus", self.success_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
+            ("hold_bonus", self.hold_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
         ]
         for name, ok, allowed in checks:
             if not ok:
-                raise ValueError(f"ReachConfig.{name}={getattr(self, name)!r}; allowed: {allowed}")
+                raise ValueError(f"--{name.replace('_', '-')}={getattr(self, name)!r} is not allowed: {allowed}")
         return self
 
 

@@ -1,29 +1,29 @@
-"""Frozen-policy replay: record a trained actor on fixed start/goal pairs and diagnose it (document 5.3).
+"""Frozen-policy rollout: record a trained actor on fixed start/goal pairs and diagnose it (document 5.3).
 
-    python scripts/replay.py runs/ur5e                   # a training run directory
-    python scripts/replay.py runs/ur5e/actor.pt          # or its exported TorchScript actor
+    python scripts/rollout.py runs/ur5e                   # a training run directory
+    python scripts/rollout.py runs/ur5e/actor.pt          # or its exported TorchScript actor
 
-    from ddpg_jax import frozen_replay
-    outcome = frozen_replay.replay_and_report("runs/ur5e")          # -> runs/ur5e/replay/
-    outcome = frozen_replay.diagnose_run(run_dir, params=actor)     # end-of-training call
+    from ddpg_jax import rollout
+    outcome = rollout.rollout_and_report("runs/ur5e")          # -> runs/ur5e/rollout/
+    outcome = rollout.diagnose_run(run_dir, params=actor)     # end-of-training call
 
-The policy is frozen (deterministic, no exploration) and replayed on the C MuJoCo twin
+The policy is frozen (deterministic, no exploration) and rolled out on the C MuJoCo twin
 (:class:`~ddpg_jax.envs.cpu.CpuReachEnv`) with the evaluation semantics of
 :func:`ddpg_jax.envs.task.episode_metrics`: ``terminate_on_success`` off, the full horizon, no
 early stop. The start/goal pairs are :func:`ddpg_jax.evaluation.eval_set`'s for the seed (default:
-the run's ``eval_seed``), so a run directory and its exported ``actor.pt`` replay the same pairs,
-and ``--episodes N --seed S`` replays the pairs ``scripts/evaluate.py --episodes N --seed S
+the run's ``eval_seed``), so a run directory and its exported ``actor.pt`` roll out the same pairs,
+and ``--episodes N --seed S`` rolls out the pairs ``scripts/evaluate.py --episodes N --seed S
 --backend cpu`` evaluates. Every step is recorded (:data:`NPZ_KEYS`), each episode is checked by
 :func:`ddpg_jax.diagnostics.analyze_episode` (with the robot's D-H manipulability, condition number
 and joint limits), a run directory's ``metrics.jsonl`` by
 :func:`~ddpg_jax.diagnostics.analyze_curves`, and the output folder receives::
 
-    OUT/replay.npz        every step of every episode (keys: NPZ_KEYS; arrays (episodes, T, ...))
+    OUT/rollout.npz        every step of every episode (keys: NPZ_KEYS; arrays (episodes, T, ...))
     OUT/report.md         verdict overall and per episode, the document's remedy per failure
     OUT/report.json       the same, plain JSON (every check's numbers)
     OUT/plots/*.png       per plotted episode: TCP path 3-D, distance, actions, manipulability;
                           training_curves.png (run directories)
-    --video out.mp4       the replay rendered offscreen (ddpg_jax.render)
+    --video out.mp4       the rollout rendered offscreen (ddpg_jax.render)
 
 Row ``t`` of every (episodes, T, ...) array is control step ``t + 1``: ``obs[t]`` is what the
 policy saw, ``action[t]`` what it answered (clipped to [-1, 1], as applied), and the state
@@ -52,12 +52,12 @@ from ddpg_jax.diagnostics import DiagnosticsConfig
 from ddpg_jax.envs import task
 from ddpg_jax.robot import Robot, robot_from_table
 
-NPZ_FILE = "replay.npz"
+NPZ_FILE = "rollout.npz"
 REPORT_MD = "report.md"
 REPORT_JSON = "report.json"
 PLOTS_DIR = "plots"
-RUN_REPLAY_DIR = "replay"
-"""Default output folder inside a run directory (``RUN_DIR/replay``)."""
+RUN_ROLLOUT_DIR = "rollout"
+"""Default output folder inside a run directory (``RUN_DIR/rollout``)."""
 CURVES_PNG = "training_curves.png"
 EPISODE_PLOTS = ("path", "distance", "actions", "manipulability")
 """Per-episode PNGs: ``plots/episode_<i>_<name>.png``."""
@@ -87,27 +87,27 @@ NPZ_KEYS: dict[str, str] = {
 }
 
 
-class ReplayError(ValueError):
-    """The replay cannot be done as asked; the message says what is wrong and how to fix it."""
+class RolloutError(ValueError):
+    """The rollout cannot be done as asked; the message says what is wrong and how to fix it."""
 
 
 @dataclasses.dataclass(frozen=True)
-class ReplayConfig:
-    """What to replay and what to write (the diagnostics thresholds are a :class:`DiagnosticsConfig`)."""
+class RolloutConfig:
+    """What to roll out and what to write (the diagnostics thresholds are a :class:`DiagnosticsConfig`)."""
 
     episodes: int = 8
-    """Start/goal pairs to replay (each runs the task's full horizon)."""
+    """Start/goal pairs to roll out (each runs the task's full horizon)."""
     seed: int | None = None
     """Seed of the start/goal pairs (evaluation.eval_set); None: the run's eval_seed."""
     step: int | None = None
-    """Checkpoint of a run directory to replay (None: the latest); not for an actor.pt."""
+    """Checkpoint of a run directory to roll out (None: the latest); not for an actor.pt."""
     success_radius: float | None = None
     """Success radius of the verdicts [m]; None: the task's (ReachConfig.success_radius)."""
     plot_episodes: int | Literal["all"] = 4
     """Episodes that get PNG plots: the worst N (failed verdicts first, then by final_err), 0 for
     none, or "all"."""
     video: Path | None = None
-    """Render the replay offscreen to this .mp4 (needs working offscreen OpenGL)."""
+    """Render the rollout offscreen to this .mp4 (needs working offscreen OpenGL)."""
     video_episodes: int | Literal["all"] = "all"
     """Episodes in the video, in the plots' order (worst first): N or "all"."""
     video_fps: float | None = None
@@ -118,8 +118,8 @@ class ReplayConfig:
     overwrite: bool = False
     """Replace an existing report / npz / video in the output folder."""
 
-    def validate(self) -> "ReplayConfig":
-        """Raise :class:`ReplayError` naming the bad field and what is allowed; return self."""
+    def validate(self) -> "RolloutConfig":
+        """Raise :class:`RolloutError` naming the bad field and what is allowed; return self."""
 
         def count(x, allow_all: bool, minimum: int) -> bool:
             return (allow_all and x == "all") or (isinstance(x, int) and not isinstance(x, bool) and x >= minimum)
@@ -135,9 +135,9 @@ class ReplayConfig:
         ]
         for name, ok, allowed in checks:
             if not ok:
-                raise ReplayError(f"{name}={getattr(self, name)!r}; allowed: {allowed}")
+                raise RolloutError(f"{name}={getattr(self, name)!r}; allowed: {allowed}")
         if self.video is not None and Path(self.video).suffix.lower() != ".mp4":
-            raise ReplayError(f"video={self.video}: the video must be an .mp4 file, e.g. --video replay.mp4")
+            raise RolloutError(f"video={self.video}: the video must be an .mp4 file, e.g. --video rollout.mp4")
         return self
 
 
@@ -158,7 +158,7 @@ class SourceSpec:
     path: Path
     robot: Robot
     env_config: task.ReachConfig
-    """The task as trained (the replay switches terminate_on_success off)."""
+    """The task as trained (the rollout switches terminate_on_success off)."""
     eval_seed: int
     hidden: tuple[int, ...]
     info: dict
@@ -185,29 +185,29 @@ class PolicySource:
 
 
 def _default_eval_seed() -> int:
-    from ddpg_jax.train import TrainConfig
+    from ddpg_jax.config import TrainConfig
 
     return int(TrainConfig.eval_seed)
 
 
 def _env_config(values: Any, where: str) -> task.ReachConfig:
     if not isinstance(values, dict) or not values:
-        raise ReplayError(f"{where} has no task config ('env'); replay it with the ddpg_jax version that trained it")
+        raise RolloutError(f"{where} has no task config ('env'); roll it out with the ddpg_jax version that trained it")
     known = {f.name for f in dataclasses.fields(task.ReachConfig)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise ReplayError(f"{where}: unknown task config fields {unknown}; replay it with the ddpg_jax version that trained it")
+        raise RolloutError(f"{where}: unknown task config fields {unknown}; roll it out with the ddpg_jax version that trained it")
     try:
         return task.ReachConfig(**values).validate()
     except (TypeError, ValueError) as err:
-        raise ReplayError(f"{where}: invalid task config: {err}") from err
+        raise RolloutError(f"{where}: invalid task config: {err}") from err
 
 
 def _robot(table: Any, where: str) -> Robot:
     try:
         return robot_from_table(dict(table))
     except (KeyError, TypeError, ValueError) as err:
-        raise ReplayError(f"{where} has no usable robot table ({type(err).__name__}: {err})") from err
+        raise RolloutError(f"{where} has no usable robot table ({type(err).__name__}: {err})") from err
 
 
 def _saved_steps(run_dir: Path) -> list[int]:
@@ -221,25 +221,28 @@ def _saved_steps(run_dir: Path) -> list[int]:
 
 def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
     from ddpg_jax import checkpoint
-    from ddpg_jax.run import CONFIG_FILE, METRICS_FILE, RunDirError, read_run_config
+    from ddpg_jax.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config
 
     try:
         saved = read_run_config(run_dir)
     except RunDirError as err:
-        raise ReplayError(f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt") from err
+        raise RolloutError(f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt") from err
     except (OSError, json.JSONDecodeError) as err:
-        raise ReplayError(f"{run_dir / CONFIG_FILE} is not readable JSON ({err})") from err
+        raise RolloutError(f"{run_dir / CONFIG_FILE} is not readable JSON ({err})") from err
     where = str(run_dir / CONFIG_FILE)
-    train = saved.get("train") or {}
+    try:
+        train = flat_train(saved) if saved.get("train") else {}
+    except (KeyError, TypeError, ValueError) as err:
+        raise RolloutError(f"{where}: its training config cannot be read ({err}); roll it out with the ddpg_jax version that trained it") from err
     steps = _saved_steps(run_dir)
     latest = checkpoint.latest_step(run_dir) if steps else None
     if latest is None:
-        raise ReplayError(
+        raise RolloutError(
             f"{run_dir} has no checkpoint in {checkpoint.CHECKPOINT_DIR}/: the run stopped before its first save; "
-            "resume it (scripts/train.py --resume) until it saves, or replay another run"
+            "resume it (scripts/train.py --resume) until it saves, or rollout another run"
         )
     if step is not None and step not in steps:
-        raise ReplayError(f"{run_dir} has no checkpoint {step}; saved steps: {steps} (omit --step for the latest)")
+        raise RolloutError(f"{run_dir} has no checkpoint {step}; saved steps: {steps} (omit --step for the latest)")
     metrics = run_dir / METRICS_FILE
     return SourceSpec(
         kind="run",
@@ -265,24 +268,24 @@ def read_actor_metadata(path: Path) -> dict:
         with zipfile.ZipFile(path) as archive:
             names = [n for n in archive.namelist() if n.endswith("/extra/metadata.json")]
             if not names:
-                raise ReplayError(f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it")
+                raise RolloutError(f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it")
             return json.loads(archive.read(names[0]).decode())
     except zipfile.BadZipFile as err:
-        raise ReplayError(f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py") from err
+        raise RolloutError(f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py") from err
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ReplayError(f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor") from err
+        raise RolloutError(f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor") from err
 
 
 def _actor_spec(path: Path, step: int | None) -> SourceSpec:
     if step is not None:
-        raise ReplayError(f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)")
+        raise RolloutError(f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)")
     meta = read_actor_metadata(path)
     if meta.get("format") != ACTOR_FORMAT:
-        raise ReplayError(f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py")
+        raise RolloutError(f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py")
     layout = [(r.get("name"), r.get("size"), r.get("scale")) for r in (meta.get("observation") or {}).get("layout", [])]
     expected = [(name, size, scale) for name, size, scale, _ in task.OBS_LAYOUT]
     if len(layout) != len(expected) or any(a[:2] != b[:2] or not math.isclose(a[2] or 0.0, b[2], rel_tol=1e-12) for a, b in zip(layout, expected)):
-        raise ReplayError(f"{path}: its observation layout {layout} differs from this version's {expected}; replay it with the version that exported it")
+        raise RolloutError(f"{path}: its observation layout {layout} differs from this version's {expected}; roll it out with the version that exported it")
     run = meta.get("run") or {}
     train = run.get("train_config") or {}
     where = f"{path} (metadata)"
@@ -308,18 +311,18 @@ def _actor_spec(path: Path, step: int | None) -> SourceSpec:
 def inspect_source(source: str | Path, step: int | None = None) -> SourceSpec:
     """Check a run directory or an exported ``actor.pt`` without loading the policy.
 
-    Raises :class:`ReplayError` (not there, not a run / actor, no checkpoint, unknown step,
+    Raises :class:`RolloutError` (not there, not a run / actor, no checkpoint, unknown step,
     unusable robot or task config) with a message saying what to pass instead.
     """
     path = Path(source)
     if not path.exists():
-        raise ReplayError(f"{path} does not exist: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt (scripts/export.py)")
+        raise RolloutError(f"{path} does not exist: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt (scripts/export.py)")
     if path.is_dir():
         return _run_spec(path, step)
     if path.suffix == ".pt2":
-        raise ReplayError(f"{path}: the replay reads the TorchScript actor; pass {path.with_suffix('.pt')} (written beside it by scripts/export.py)")
+        raise RolloutError(f"{path}: the rollout reads the TorchScript actor; pass {path.with_suffix('.pt')} (written beside it by scripts/export.py)")
     if path.suffix != ".pt":
-        raise ReplayError(f"{path} is neither a run directory nor an exported actor (*.pt)")
+        raise RolloutError(f"{path} is neither a run directory nor an exported actor (*.pt)")
     return _actor_spec(path, step)
 
 
@@ -362,15 +365,15 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
         try:
             return PolicySource(spec, _torch_policy(spec.path))
         except ImportError as err:
-            raise ReplayError(f"replaying {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'") from err
+            raise RolloutError(f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'") from err
     if params is None:
         from ddpg_jax.checkpoint import CheckpointError
-        from ddpg_jax.run import load_actor_params
+        from ddpg_jax.rundir import load_actor_params
 
         try:
             params, _, loaded = load_actor_params(spec.path, spec.info["checkpoint_step"])
         except CheckpointError as err:
-            raise ReplayError(f"{err}; re-train or resume the run, or replay another checkpoint (--step)") from err
+            raise RolloutError(f"{err}; re-train or resume the run, or rollout another checkpoint (--step)") from err
         spec = dataclasses.replace(spec, info={**spec.info, "checkpoint_step": int(loaded)})
     else:
         spec = dataclasses.replace(spec, info={**spec.info, "checkpoint_step": "in memory"})
@@ -378,11 +381,11 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
 
 
 # ------------------------------------------------------------------------------------------------
-# The replay
+# The rollout
 # ------------------------------------------------------------------------------------------------
 
 
-def replay_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
+def rollout_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
     """The evaluation semantics: the same task with a fixed horizon and no early stop."""
     return dataclasses.replace(env_config, terminate_on_success=False)
 
@@ -396,13 +399,13 @@ def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, 
     from ddpg_jax.envs.reach import ReachEnv
 
     # The kinematic twin accepts position actions only; sampling does not depend on the action mode.
-    probe_cfg = dataclasses.replace(replay_env_config(env_config), action_mode="position")
+    probe_cfg = dataclasses.replace(rollout_env_config(env_config), action_mode="position")
     probe = ReachEnv(robot, probe_cfg, backend="kinematic", autoreset=False)
     _, q0, goal_q = evaluation.eval_set(probe, episodes, seed)
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
 
 
-def replay(
+def rollout(
     robot: Robot,
     env_config: task.ReachConfig,
     policy: Callable[[np.ndarray], np.ndarray],
@@ -411,7 +414,7 @@ def replay(
     seed: int = 0,
     on_step: Callable[[int, int], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Replay ``policy`` from each (start_q[i], goal_q[i]) on C MuJoCo; returns the :data:`NPZ_KEYS` arrays.
+    """Rollout ``policy`` from each (start_q[i], goal_q[i]) on C MuJoCo; returns the :data:`NPZ_KEYS` arrays.
 
     ``policy(obs (E, 24) float32) -> actions (E, 6)`` is called once per control step for all
     episodes (lockstep, as ``evaluation.evaluate_cpu``); actions are clipped to [-1, 1]. Env
@@ -420,7 +423,7 @@ def replay(
     """
     from ddpg_jax.envs.cpu import CpuReachEnv
 
-    cfg = replay_env_config(env_config)
+    cfg = rollout_env_config(env_config)
     start_q = np.asarray(start_q, np.float64)
     goal_q = np.asarray(goal_q, np.float64)
     n, horizon = len(start_q), cfg.horizon
@@ -449,10 +452,10 @@ def replay(
         rec["obs"][:, t] = obs
         actions = np.asarray(policy(obs.astype(np.float32)), np.float64)
         if actions.shape != (n, task.ACTION_SIZE):
-            raise ReplayError(f"the policy returned actions of shape {actions.shape} for {n} observations; expected ({n}, {task.ACTION_SIZE})")
+            raise RolloutError(f"the policy returned actions of shape {actions.shape} for {n} observations; expected ({n}, {task.ACTION_SIZE})")
         if not np.all(np.isfinite(actions)):
             bad = sorted(set(np.flatnonzero(~np.all(np.isfinite(actions), axis=1)).tolist()))
-            raise ReplayError(f"the policy returned non-finite actions at step {t} (episodes {bad}): the checkpoint holds a diverged actor")
+            raise RolloutError(f"the policy returned non-finite actions at step {t} (episodes {bad}): the checkpoint holds a diverged actor")
         actions = np.clip(actions, -1.0, 1.0)
         rec["action"][:, t] = actions
         for i, env in enumerate(envs):
@@ -497,7 +500,7 @@ def read_metrics(path: Path) -> list[dict]:
     return rows
 
 
-def analyze_replay(record: dict, robot: Robot, config: DiagnosticsConfig) -> list[dict]:
+def analyze_rollout(record: dict, robot: Robot, config: DiagnosticsConfig) -> list[dict]:
     """:func:`diagnostics.analyze_episode` of every episode, each with its name, evaluation metrics,
     start configuration and goal."""
     per = evaluation_metrics(record, config.success_radius)
@@ -556,8 +559,8 @@ def plot_episode(record: dict, i: int, ep: dict, folder: Path, config: Diagnosti
 
 
 @dataclasses.dataclass(frozen=True)
-class ReplayOutcome:
-    """What a replay wrote and found."""
+class RolloutOutcome:
+    """What a rollout wrote and found."""
 
     out_dir: Path
     report: dict
@@ -571,52 +574,52 @@ class ReplayOutcome:
 
 
 def default_out(spec: SourceSpec) -> Path:
-    """``RUN_DIR/replay`` for a run directory, ``<actor>_replay/`` beside an actor.pt."""
+    """``RUN_DIR/rollout`` for a run directory, ``<actor>_rollout/`` beside an actor.pt."""
     if spec.kind == "run":
-        return spec.path / RUN_REPLAY_DIR
-    return spec.path.with_name(f"{spec.path.stem}_replay")
+        return spec.path / RUN_ROLLOUT_DIR
+    return spec.path.with_name(f"{spec.path.stem}_rollout")
 
 
-def check_outputs(out: Path, config: ReplayConfig) -> None:
-    """Refuse (:class:`ReplayError`) an output folder or video that cannot be written, or that
+def check_outputs(out: Path, config: RolloutConfig) -> None:
+    """Refuse (:class:`RolloutError`) an output folder or video that cannot be written, or that
     would replace an existing report / npz / video without ``overwrite``."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ReplayError(f"--out {out} exists and is not a folder; choose another --out")
+        raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
-        raise ReplayError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
+        raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
     if not config.overwrite:
         existing = [p for p in (out / REPORT_MD, out / REPORT_JSON, out / NPZ_FILE) if p.exists()]
         if existing:
-            raise ReplayError(
-                f"{out} already holds a replay ({', '.join(p.name for p in existing)}): pass --overwrite to replace it, "
+            raise RolloutError(
+                f"{out} already holds a rollout ({', '.join(p.name for p in existing)}): pass --overwrite to replace it, "
                 "or choose another --out"
             )
     if config.video is not None:
         video = Path(config.video)
         if video.is_dir():
-            raise ReplayError(f"--video {video} is a folder; pass a file name ending in .mp4")
+            raise RolloutError(f"--video {video} is a folder; pass a file name ending in .mp4")
         if not video.parent.is_dir():
-            raise ReplayError(f"--video {video}: folder {video.parent} does not exist; create it or choose another path")
+            raise RolloutError(f"--video {video}: folder {video.parent} does not exist; create it or choose another path")
         if video.exists() and not config.overwrite:
-            raise ReplayError(f"--video {video} exists: pass --overwrite to replace it, or choose another path")
+            raise RolloutError(f"--video {video} exists: pass --overwrite to replace it, or choose another path")
 
 
 def check_video_backend() -> None:
-    """Raise :class:`ReplayError` unless offscreen rendering works (``ddpg_jax.render.gl_status``)."""
+    """Raise :class:`RolloutError` unless offscreen rendering works (``ddpg_jax.render.gl_status``)."""
     try:
         from ddpg_jax import render
     except ImportError as err:
-        raise ReplayError(f"--video needs ddpg_jax.render, which cannot be imported ({err}); drop --video") from err
+        raise RolloutError(f"--video needs ddpg_jax.render, which cannot be imported ({err}); drop --video") from err
     reason = render.gl_status()
     if reason is not None:
-        raise ReplayError(
+        raise RolloutError(
             f"--video: offscreen rendering is not available here ({reason}); drop --video, or run where an OpenGL "
             "backend works (e.g. MUJOCO_GL=egl with a GPU driver, or MUJOCO_GL=osmesa with OSMesa installed)"
         )
 
 
-def render_replay(robot: Robot, record: dict, episodes: Sequence[int], path: Path, fps: float) -> Path:
+def render_rollout(robot: Robot, record: dict, episodes: Sequence[int], path: Path, fps: float) -> Path:
     """Render the given episodes back to back (each from its start at rest) with ``ddpg_jax.render``."""
     from ddpg_jax import render
 
@@ -625,7 +628,7 @@ def render_replay(robot: Robot, record: dict, episodes: Sequence[int], path: Pat
     try:
         return Path(render.render_video(robot, qpos, goal, path, fps))
     except Exception as err:  # the renderer's failures (GL, encoder, disk) become one clear message
-        raise ReplayError(f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written") from err
+        raise RolloutError(f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written") from err
 
 
 def _clear_old_plots(folder: Path) -> None:
@@ -635,8 +638,8 @@ def _clear_old_plots(folder: Path) -> None:
                 p.unlink()
 
 
-def _meta(spec: SourceSpec, config: ReplayConfig, diag: DiagnosticsConfig, seed: int) -> dict:
-    env_cfg = replay_env_config(spec.env_config)
+def _meta(spec: SourceSpec, config: RolloutConfig, diag: DiagnosticsConfig, seed: int) -> dict:
+    env_cfg = rollout_env_config(spec.env_config)
     return {
         "source": str(spec.path),
         "source_kind": spec.kind,
@@ -653,23 +656,23 @@ def _meta(spec: SourceSpec, config: ReplayConfig, diag: DiagnosticsConfig, seed:
     }
 
 
-def replay_and_report(
+def rollout_and_report(
     source: str | Path,
     out: str | Path | None = None,
-    config: ReplayConfig = ReplayConfig(),
+    config: RolloutConfig = RolloutConfig(),
     diagnostics_config: DiagnosticsConfig | None = None,
     *,
     params=None,
     on_progress: Callable[[str, int, int], None] | None = None,
-) -> ReplayOutcome:
-    """Replay, analyse and write the npz, report, plots (and video) of a run directory or actor.pt.
+) -> RolloutOutcome:
+    """Rollout, analyse and write the npz, report, plots (and video) of a run directory or actor.pt.
 
     Everything is checked first (source, step, thresholds, output folder, video and GL) and
-    :class:`ReplayError` raised before any work. ``out`` defaults to :func:`default_out`. The
+    :class:`RolloutError` raised before any work. ``out`` defaults to :func:`default_out`. The
     verdicts' success radius is ``config.success_radius`` or, when None, the task's: it replaces
     ``diagnostics_config.success_radius`` so the report's success is the evaluation's.
-    ``params``: the actor's parameters of a run directory, to replay them instead of its
-    checkpoint. ``on_progress(phase, done, total)`` reports the phases "replay" (control steps),
+    ``params``: the actor's parameters of a run directory, to roll out them instead of its
+    checkpoint. ``on_progress(phase, done, total)`` reports the phases "rollout" (control steps),
     "video" (frames; before and after rendering) and "plots" (episodes).
     """
     config.validate()
@@ -677,10 +680,10 @@ def replay_and_report(
     try:
         diag.validate()
     except ValueError as err:
-        raise ReplayError(str(err)) from err
+        raise RolloutError(str(err)) from err
     spec = inspect_source(source, config.step)
     if params is not None and spec.kind != "run":
-        raise ReplayError("params: in-memory actor parameters go with a run directory, not an actor.pt")
+        raise RolloutError("params: in-memory actor parameters go with a run directory, not an actor.pt")
     diag = dataclasses.replace(diag, success_radius=config.success_radius or spec.env_config.success_radius)
     out = Path(out) if out is not None else default_out(spec)
     check_outputs(out, config)
@@ -690,9 +693,9 @@ def replay_and_report(
 
     source_ = load_source(spec, params=params)
     start_q, goal_q = start_goal_pairs(source_.robot, source_.env_config, config.episodes, seed)
-    step_cb = None if on_progress is None else (lambda t, total: on_progress("replay", t, total))
-    record = replay(source_.robot, source_.env_config, source_.policy, start_q, goal_q, seed=seed, on_step=step_cb)
-    episodes = analyze_replay(record, source_.robot, diag)
+    step_cb = None if on_progress is None else (lambda t, total: on_progress("rollout", t, total))
+    record = rollout(source_.robot, source_.env_config, source_.policy, start_q, goal_q, seed=seed, on_step=step_cb)
+    episodes = analyze_rollout(record, source_.robot, diag)
     curve_rows = read_metrics(spec.metrics_path) if spec.metrics_path is not None else None
     curves = diagnostics.analyze_curves(curve_rows, diag) if curve_rows is not None else None
     meta = _meta(source_.spec, config, diag, seed)
@@ -700,12 +703,12 @@ def replay_and_report(
     # Writing starts here, with the video: the step most likely to fail leaves the folder untouched.
     video = None
     if config.video is not None:
-        fps = config.video_fps or 1.0 / replay_env_config(source_.env_config).control_dt
+        fps = config.video_fps or 1.0 / rollout_env_config(source_.env_config).control_dt
         in_video = _pick(episodes, config.video_episodes)
         frames = len(in_video) * (record["q"].shape[1] + 1)
         if on_progress is not None:
             on_progress("video", 0, frames)
-        video = render_replay(source_.robot, record, in_video, Path(config.video), fps)
+        video = render_rollout(source_.robot, record, in_video, Path(config.video), fps)
         meta["video"] = str(video)
         meta["video_episodes"] = in_video
         if on_progress is not None:
@@ -714,7 +717,7 @@ def replay_and_report(
     plots_dir = out / PLOTS_DIR
     if config.overwrite:
         _clear_old_plots(plots_dir)
-    meta_json = json.dumps(diagnostics.to_plain({**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(replay_env_config(source_.env_config))}))
+    meta_json = json.dumps(diagnostics.to_plain({**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(rollout_env_config(source_.env_config))}))
     np.savez_compressed(out / NPZ_FILE, **record, meta=np.array(meta_json))
     plotted = _pick(episodes, config.plot_episodes)
     all_plots: list[Path] = []
@@ -733,7 +736,7 @@ def replay_and_report(
     from ddpg_jax import evaluation
 
     result = {
-        "replay": meta,
+        "rollout": meta,
         "evaluation": evaluation.summarize(evaluation_metrics(record, diag.success_radius)),
         "episodes": episodes,
         "curves": curves,
@@ -745,7 +748,7 @@ def replay_and_report(
     }
     paths = diagnostics.write_report(result, out)
     report = json.loads(paths["json"].read_text())
-    return ReplayOutcome(
+    return RolloutOutcome(
         out_dir=out,
         report=report,
         paths={**paths, "npz": out / NPZ_FILE, "plots": all_plots + top_plots, "video": video},
@@ -759,20 +762,20 @@ def diagnose_run(
     episodes: int = 8,
     plot_episodes: int | Literal["all"] = 4,
     diagnostics_config: DiagnosticsConfig | None = None,
-) -> ReplayOutcome:
-    """End-of-training replay of a run into ``RUN_DIR/replay/`` (replacing an older replay there).
+) -> RolloutOutcome:
+    """End-of-training rollout of a run into ``RUN_DIR/rollout/`` (replacing an older rollout there).
 
     For ``ddpg_jax.run.run`` after the final evaluation: ``params`` (the in-memory plain actor,
     ``trainer.learner.plain_actor_params(trainer.policy_actor(state))``) skips reading the checkpoint back; the pairs are the run's
     ``eval_seed``'s. The report links the run's own ``plots/training_curves.png`` instead of
-    drawing it again. Raises :class:`ReplayError` on a run directory that cannot be replayed.
+    drawing it again. Raises :class:`RolloutError` on a run directory that cannot be rolled out.
     """
-    config = ReplayConfig(episodes=episodes, plot_episodes=plot_episodes, plot_curves=False, overwrite=True)
-    return replay_and_report(run_dir, None, config, diagnostics_config, params=params)
+    config = RolloutConfig(episodes=episodes, plot_episodes=plot_episodes, plot_curves=False, overwrite=True)
+    return rollout_and_report(run_dir, None, config, diagnostics_config, params=params)
 
 
 def load_npz(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """(arrays, meta) of a replay.npz."""
+    """(arrays, meta) of a rollout.npz."""
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files if k != "meta"}
         meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
@@ -783,16 +786,16 @@ __all__ = [
     "NPZ_KEYS",
     "DiagnosticsConfig",
     "PolicySource",
-    "ReplayConfig",
-    "ReplayError",
-    "ReplayOutcome",
+    "RolloutConfig",
+    "RolloutError",
+    "RolloutOutcome",
     "SourceSpec",
-    "analyze_replay",
+    "analyze_rollout",
     "diagnose_run",
     "inspect_source",
     "load_npz",
     "load_source",
-    "replay",
-    "replay_and_report",
+    "rollout",
+    "rollout_and_report",
     "start_goal_pairs",
 ]

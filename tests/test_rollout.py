@@ -1,8 +1,8 @@
-"""Frozen-policy replay (issue 7): scripts/replay.py on a trained run directory and its actor.pt.
+"""Frozen-policy rollout (issue 7): scripts/rollout.py on a trained run directory and its actor.pt.
 
-One SMALL kinematic run (tests/_small_run.py, the compiled chunk is shared with test_run.py) is
-trained by scripts/train.py and exported by scripts/export.py in a module fixture; scripts/replay.py
-replays both on C MuJoCo. A hand-made reference-tracking policy, with and without injected
+One SMALL kinematic run (tests/_small_run.py, the compiled chunk is shared with test_train.py) is
+trained by scripts/train.py and exported by scripts/export.py in a module fixture; scripts/rollout.py
+rolls out both on C MuJoCo. A hand-made reference-tracking policy, with and without injected
 action spikes, checks that jitter is flagged exactly where it was injected.
 """
 
@@ -21,17 +21,17 @@ import tyro
 from _small_run import SMALL, cli_args, load_script  # noqa: E402  (tests/ is on sys.path)
 
 from ddpg_jax import diagnostics as D
-from ddpg_jax import frozen_replay as fr
+from ddpg_jax import rollout as fr
 from ddpg_jax import kinematics
 from ddpg_jax.envs import task
-from ddpg_jax.train import TrainConfig
+from ddpg_jax.config import TrainConfig
 
 EPISODES = 3
 HORIZON = task.ReachConfig().horizon
 
 
-def replay_main(*argv) -> int:
-    script = load_script("replay")
+def rollout_main(*argv) -> int:
+    script = load_script("rollout")
     return script.main(tyro.cli(script.Args, args=[str(a) for a in argv]))
 
 
@@ -39,7 +39,7 @@ def replay_main(*argv) -> int:
 def trained(tmp_path_factory):
     """(run_dir, actor.pt) made by the real scripts."""
     pytest.importorskip("torch")
-    base = tmp_path_factory.mktemp("frozen_replay")
+    base = tmp_path_factory.mktemp("rollout")
     run_dir, actor = base / "run", base / "export" / "actor.pt"
     assert load_script("train").main([*cli_args(SMALL), "--out", str(run_dir), "--no-progress"]) == 0
     actor.parent.mkdir()
@@ -49,13 +49,13 @@ def trained(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def replays(trained, tmp_path_factory):
-    """The script's replay of the run directory (one episode plotted) and of the actor (no plots)."""
+def rollouts(trained, tmp_path_factory):
+    """The script's rollout of the run directory (one episode plotted) and of the actor (no plots)."""
     run_dir, actor = trained
-    base = tmp_path_factory.mktemp("replays")
+    base = tmp_path_factory.mktemp("rollouts")
     outs = {"run": base / "run", "actor": base / "actor"}
-    assert replay_main(run_dir, "--out", outs["run"], "--episodes", EPISODES, "--plot-episodes", 1, "--no-progress") == 0
-    assert replay_main(actor, "--out", outs["actor"], "--episodes", EPISODES, "--plot-episodes", 0, "--no-progress") == 0
+    assert rollout_main(run_dir, "--out", outs["run"], "--episodes", EPISODES, "--plot-episodes", 1, "--no-progress") == 0
+    assert rollout_main(actor, "--out", outs["actor"], "--episodes", EPISODES, "--plot-episodes", 0, "--no-progress") == 0
     loaded = {}
     for kind, out in outs.items():
         arrays, meta = fr.load_npz(out / fr.NPZ_FILE)
@@ -67,24 +67,24 @@ def _verdicts(report):
     return [(e["verdict"], e["failures"], e["warnings"]) for e in report["episodes"]]
 
 
-def test_run_dir_and_exported_actor_replay_the_same(replays):
-    a, b = replays["run"]["arrays"], replays["actor"]["arrays"]
+def test_run_dir_and_exported_actor_roll_out_the_same(rollouts):
+    a, b = rollouts["run"]["arrays"], rollouts["actor"]["arrays"]
     assert set(a) == set(b) == set(fr.NPZ_KEYS) - {"meta"}
     for key in ("start_q", "goal_q", "start_tcp_pos", "goal_pos", "goal_rot"):  # the same pairs, exactly
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     # torch and JAX actions differ by ~1e-7; the closed loop keeps that over 150 steps.
     for key, atol in (("action", 1e-5), ("obs", 1e-5), ("q", 1e-5), ("qdot", 1e-4), ("tcp_pos", 1e-5), ("tcp_rot", 1e-5), ("dist", 1e-5)):
         np.testing.assert_allclose(a[key], b[key], atol=atol, rtol=0, err_msg=key)
-    ra, rb = replays["run"]["report"], replays["actor"]["report"]
+    ra, rb = rollouts["run"]["report"], rollouts["actor"]["report"]
     assert _verdicts(ra) == _verdicts(rb)
     assert ra["overall"]["verdict"] == rb["overall"]["verdict"]
-    assert ra["replay"]["seed"] == rb["replay"]["seed"] == TrainConfig().eval_seed
-    assert ra["replay"]["run_id"] == rb["replay"]["run_id"] and ra["replay"]["source_kind"] == "run"
-    assert rb["replay"]["source_kind"] == "torchscript"
+    assert ra["rollout"]["seed"] == rb["rollout"]["seed"] == TrainConfig().eval_seed
+    assert ra["rollout"]["run_id"] == rb["rollout"]["run_id"] and ra["rollout"]["source_kind"] == "run"
+    assert rb["rollout"]["source_kind"] == "torchscript"
 
 
-def test_npz_holds_what_it_says(replays, ur5e):
-    a, meta = replays["run"]["arrays"], replays["run"]["meta"]
+def test_npz_holds_what_it_says(rollouts, ur5e):
+    a, meta = rollouts["run"]["arrays"], rollouts["run"]["meta"]
     e, t = EPISODES, HORIZON
     shapes = {
         "obs": (e, t, 24), "action": (e, t, 6), "q": (e, t, 6), "qdot": (e, t, 6), "tcp_pos": (e, t, 3),
@@ -117,8 +117,8 @@ def test_npz_holds_what_it_says(replays, ur5e):
     assert np.all(a["obs"][:, 0, 18:] == 0)
 
 
-def test_report_matches_the_npz_and_the_evaluation(replays, trained, ur5e):
-    a, report = replays["run"]["arrays"], replays["run"]["report"]
+def test_report_matches_the_npz_and_the_evaluation(rollouts, trained, ur5e):
+    a, report = rollouts["run"]["arrays"], rollouts["run"]["report"]
     dist = a["dist"]
     for i, ep in enumerate(report["episodes"]):
         assert ep["index"] == i and ep["name"] == f"episode {i}"
@@ -132,21 +132,21 @@ def test_report_matches_the_npz_and_the_evaluation(replays, trained, ur5e):
     assert report["evaluation"]["final_err"] == pytest.approx(dist[:, -1].mean(), abs=1e-12)
     assert report["evaluation"]["episodes"] == EPISODES
 
-    # The replay is the evaluation: same pairs as eval_set, same numbers as evaluate_cpu.
+    # The rollout is the evaluation: same pairs as eval_set, same numbers as evaluate_cpu.
     from ddpg_jax import evaluation
-    from ddpg_jax.run import load_policy, read_run_config
+    from ddpg_jax.rundir import load_policy, read_run_config
 
     run_dir, _ = trained
     env_cfg = task.ReachConfig(**read_run_config(run_dir)["env"])
     policy = load_policy(run_dir)
-    q0, goal_q = fr.start_goal_pairs(ur5e, env_cfg, EPISODES, report["replay"]["seed"])
+    q0, goal_q = fr.start_goal_pairs(ur5e, env_cfg, EPISODES, report["rollout"]["seed"])
     np.testing.assert_array_equal(a["start_q"], q0)
     ev = evaluation.evaluate_cpu(ur5e, env_cfg, lambda o: np.asarray(policy(o)), q0, goal_q)
     np.testing.assert_allclose(dist[:, -1], ev["final_err"], atol=1e-9)
     np.testing.assert_allclose(dist.mean(1), ev["avg_err"], atol=1e-9)
 
     # Markdown: overall verdict, a row and a section per episode, the remedy of each failure, the plots.
-    md = (replays["run"]["out"] / fr.REPORT_MD).read_text()
+    md = (rollouts["run"]["out"] / fr.REPORT_MD).read_text()
     assert f"**Overall verdict: {report['overall']['verdict']}**" in md
     for i, ep in enumerate(report["episodes"]):
         assert f"### episode {i}: {ep['verdict']}" in md
@@ -156,31 +156,31 @@ def test_report_matches_the_npz_and_the_evaluation(replays, trained, ur5e):
     worst = fr.worst_first(report["episodes"])[0]
     plotted = [ep for ep in report["episodes"] if ep.get("plots")]
     assert [ep["index"] for ep in plotted] == [worst]
-    pngs = sorted(p.name for p in (replays["run"]["out"] / "plots").glob("*.png"))
+    pngs = sorted(p.name for p in (rollouts["run"]["out"] / "plots").glob("*.png"))
     assert pngs == sorted([f"episode_{worst:03d}_{n}.png" for n in fr.EPISODE_PLOTS] + [fr.CURVES_PNG])
     for name in pngs:
         assert f"](plots/{name})" in md
-        assert (replays["run"]["out"] / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (rollouts["run"]["out"] / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Training curves: read from metrics.jsonl (4 rows: too few to decide), none for an actor.pt.
     assert report["curves"]["points"] == 4 and report["curves"]["verdict"] == "undecided"
-    assert replays["actor"]["report"]["curves"] is None
+    assert rollouts["actor"]["report"]["curves"] is None
 
 
-def test_end_of_training_call_replays_the_run_into_its_folder(replays, trained):
-    from ddpg_jax.run import load_actor_params
+def test_end_of_training_call_rolls_out_the_run_into_its_folder(rollouts, trained):
+    from ddpg_jax.rundir import load_actor_params
 
     run_dir, _ = trained
-    stale = run_dir / fr.RUN_REPLAY_DIR / fr.REPORT_MD
+    stale = run_dir / fr.RUN_ROLLOUT_DIR / fr.REPORT_MD
     stale.parent.mkdir(exist_ok=True)
-    stale.write_text("an older replay")
+    stale.write_text("an older rollout")
     params, _, _ = load_actor_params(run_dir)
     outcome = fr.diagnose_run(run_dir, params=params, episodes=EPISODES, plot_episodes=0)
-    assert outcome.out_dir == run_dir / fr.RUN_REPLAY_DIR and stale.read_text() != "an older replay"
+    assert outcome.out_dir == run_dir / fr.RUN_ROLLOUT_DIR and stale.read_text() != "an older rollout"
     arrays, _ = fr.load_npz(outcome.paths["npz"])
-    for key, value in replays["run"]["arrays"].items():
+    for key, value in rollouts["run"]["arrays"].items():
         np.testing.assert_array_equal(arrays[key], value, err_msg=key)
-    assert _verdicts(outcome.report) == _verdicts(replays["run"]["report"])
-    assert outcome.report["replay"]["checkpoint_step"] == "in memory"
+    assert _verdicts(outcome.report) == _verdicts(rollouts["run"]["report"])
+    assert outcome.report["rollout"]["checkpoint_step"] == "in memory"
     # The run's own training-curve plot is linked, not drawn again.
     assert outcome.report["plots"] == [str(run_dir / "plots" / fr.CURVES_PNG)] and not (outcome.out_dir / "plots").exists()
 
@@ -232,8 +232,8 @@ def test_injected_jitter_is_flagged_at_its_steps_and_the_smooth_policy_is_not(ur
     config = task.ReachConfig()
     results = {}
     for name, policy in (("smooth", tracking_policy(ur5e, config)), ("jittery", with_spikes(tracking_policy(ur5e, config), SPIKES))):
-        record = fr.replay(ur5e, config, policy, START_Q, GOAL_Q)
-        results[name] = (record, fr.analyze_replay(record, ur5e, D.DiagnosticsConfig()))
+        record = fr.rollout(ur5e, config, policy, START_Q, GOAL_Q)
+        results[name] = (record, fr.analyze_rollout(record, ur5e, D.DiagnosticsConfig()))
     for ep in results["smooth"][1]:
         j = ep["checks"]["jitter"]
         assert ep["verdict"] == D.VERDICT_OK and ep["failures"] == [] and ep["metrics"]["success"]
@@ -257,15 +257,15 @@ def test_injected_jitter_is_flagged_at_its_steps_and_the_smooth_policy_is_not(ur
 # ------------------------------------------------------------------------------------------------
 
 
-def test_bad_input_exits_2_before_any_work_and_keeps_the_report(replays, trained, tmp_path, capsys):
+def test_bad_input_exits_2_before_any_work_and_keeps_the_report(rollouts, trained, tmp_path, capsys):
     run_dir, actor = trained
-    out = replays["run"]["out"]
+    out = rollouts["run"]["out"]
     before = {p: p.read_bytes() for p in (out / fr.REPORT_MD, out / fr.REPORT_JSON, out / fr.NPZ_FILE)}
     fresh = tmp_path / "fresh"
     no_run = tmp_path / "not_a_run"
     no_run.mkdir()
     cases = [
-        ([run_dir, "--out", out], "already holds a replay"),
+        ([run_dir, "--out", out], "already holds a rollout"),
         ([actor, "--out", out, "--episodes", 1], "--overwrite"),
         ([tmp_path / "missing", "--out", fresh], "does not exist"),
         ([no_run, "--out", fresh], "not a training run directory"),
@@ -276,24 +276,24 @@ def test_bad_input_exits_2_before_any_work_and_keeps_the_report(replays, trained
         ([run_dir, "--out", fresh, "--step", 99], "no checkpoint 99; saved steps: [4]"),
         ([actor, "--out", fresh, "--step", 4], "--step is for run directories"),
         ([run_dir, "--out", fresh, "--jitter-factor", -1], "DiagnosticsConfig.jitter_factor=-1"),
-        ([run_dir, "--out", fresh, "--video", tmp_path / "replay.avi"], ".mp4"),
+        ([run_dir, "--out", fresh, "--video", tmp_path / "rollout.avi"], ".mp4"),
         ([run_dir, "--out", tmp_path / "no" / "such" / "folder"], "parent folder"),
     ]
     for argv, message in cases:
-        assert replay_main(*argv, "--no-progress") == 2, argv
+        assert rollout_main(*argv, "--no-progress") == 2, argv
         err = capsys.readouterr().err
         assert err.startswith("error: ") and message in err, (argv, err)
     assert not fresh.exists()
     assert {p: p.read_bytes() for p in before} == before
 
 
-def test_video_is_refused_without_gl_and_renders_the_replay_through_render(replays, trained, tmp_path, monkeypatch, capsys):
+def test_video_is_refused_without_gl_and_renders_the_rollout_through_render(rollouts, trained, tmp_path, monkeypatch, capsys):
     """--video calls ddpg_jax.render exactly as documented. A real software-GL render of one episode
     took ~37 s on this machine, so render_video itself is stood in for here (render.py has its own
-    tests); gl_status's answer decides, before any work, whether the replay runs."""
+    tests); gl_status's answer decides, before any work, whether the rollout runs."""
     render = pytest.importorskip("ddpg_jax.render")
     run_dir, _ = trained
-    out, video = tmp_path / "out", tmp_path / "replay.mp4"
+    out, video = tmp_path / "out", tmp_path / "rollout.mp4"
     calls = []
 
     def render_video(robot, qpos, goal_pos, out_path, fps, width=640, height=480):
@@ -304,18 +304,18 @@ def test_video_is_refused_without_gl_and_renders_the_replay_through_render(repla
     monkeypatch.setattr(render, "render_video", render_video)
     monkeypatch.setattr(render, "gl_status", lambda: "no OpenGL backend worked (test)")
     argv = [run_dir, "--out", out, "--episodes", EPISODES, "--plot-episodes", 0, "--video", video, "--no-progress"]
-    assert replay_main(*argv, "--video-episodes", 1) == 2
+    assert rollout_main(*argv, "--video-episodes", 1) == 2
     err = capsys.readouterr().err
     assert "--video: offscreen rendering is not available here (no OpenGL backend worked (test))" in err
     assert not out.exists() and not video.exists() and calls == []
 
     monkeypatch.setattr(render, "gl_status", lambda: None)
-    assert replay_main(*argv, "--video-episodes", 1) == 0
-    worst = fr.worst_first(replays["run"]["report"]["episodes"])[0]
-    a = replays["run"]["arrays"]
+    assert rollout_main(*argv, "--video-episodes", 1) == 0
+    worst = fr.worst_first(rollouts["run"]["report"]["episodes"])[0]
+    a = rollouts["run"]["arrays"]
     [(name, qpos, goal_pos, path, fps, width, height)] = calls
     assert (name, path, width, height) == ("ur5e", video, 640, 480) and fps == pytest.approx(60.0)
     np.testing.assert_array_equal(qpos, np.concatenate([a["start_q"][worst][None], a["q"][worst]]))
     np.testing.assert_array_equal(goal_pos, np.concatenate([a["goal_pos"][worst][:1], a["goal_pos"][worst]]))
     report = json.loads((out / fr.REPORT_JSON).read_text())
-    assert report["replay"]["video"] == str(video) and report["replay"]["video_episodes"] == [worst]
+    assert report["rollout"]["video"] == str(video) and report["rollout"]["video_episodes"] == [worst]

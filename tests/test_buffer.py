@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddpg_jax import replay
+from ddpg_jax import buffer
 
 
 def _row(step, num_envs):
@@ -21,15 +21,15 @@ def _row(step, num_envs):
 
 
 def test_capacity_rounds_to_whole_env_steps():
-    buf = replay.init(capacity=10, num_envs=4, obs_size=3, action_size=2)
+    buf = buffer.init(capacity=10, num_envs=4, obs_size=3, action_size=2)
     assert buf.slots == 2 and buf.capacity == 8
     chex.assert_shape(buf.obs, (2, 4, 3))
     chex.assert_shape(buf.reward, (2, 4))
 
 
 def test_insert_order_and_wrap_around():
-    buf = replay.init(capacity=12, num_envs=4, obs_size=3, action_size=2)  # 3 slots
-    insert = jax.jit(replay.insert)
+    buf = buffer.init(capacity=12, num_envs=4, obs_size=3, action_size=2)  # 3 slots
+    insert = jax.jit(buffer.insert)
     for step in range(5):
         buf = insert(buf, **_row(step, 4))
         assert int(buf.filled) == min(step + 1, 3)
@@ -42,10 +42,10 @@ def test_insert_order_and_wrap_around():
 
 
 def test_samples_only_written_rows():
-    buf = replay.init(capacity=1000, num_envs=4, obs_size=3, action_size=2)  # 250 slots
-    buf = replay.insert(buf, **_row(1, 4))
-    buf = replay.insert(buf, **_row(2, 4))
-    batch = jax.jit(replay.sample, static_argnums=2)(buf, jax.random.PRNGKey(0), 4096)
+    buf = buffer.init(capacity=1000, num_envs=4, obs_size=3, action_size=2)  # 250 slots
+    buf = buffer.insert(buf, **_row(1, 4))
+    buf = buffer.insert(buf, **_row(2, 4))
+    batch = jax.jit(buffer.sample, static_argnums=2)(buf, jax.random.PRNGKey(0), 4096)
     written = {100.0 + e for e in range(4)} | {200.0 + e for e in range(4)}
     assert set(np.asarray(batch["reward"]).tolist()) == written  # all 8 seen, nothing unwritten
     # Fields of one sampled transition belong together.
@@ -54,10 +54,10 @@ def test_samples_only_written_rows():
 
 
 def test_sampling_is_uniform_with_replacement():
-    buf = replay.init(capacity=8, num_envs=2, obs_size=3, action_size=2)
+    buf = buffer.init(capacity=8, num_envs=2, obs_size=3, action_size=2)
     for step in range(4):
-        buf = replay.insert(buf, **_row(step, 2))
-    batch = replay.sample(buf, jax.random.PRNGKey(1), 80_000)
+        buf = buffer.insert(buf, **_row(step, 2))
+    batch = buffer.sample(buf, jax.random.PRNGKey(1), 80_000)
     _, counts = np.unique(np.asarray(batch["reward"]), return_counts=True)
     assert len(counts) == 8
     np.testing.assert_allclose(counts / counts.sum(), 1 / 8, atol=0.01)
@@ -65,8 +65,8 @@ def test_sampling_is_uniform_with_replacement():
 
 def test_insert_touches_one_slot_row():
     """The compiled insert is a dynamic_update_slice of num_envs rows, not a roll of the buffer."""
-    buf = replay.init(capacity=4096, num_envs=4, obs_size=3, action_size=2)
-    hlo = jax.jit(replay.insert).lower(buf, **_row(0, 4)).as_text()
+    buf = buffer.init(capacity=4096, num_envs=4, obs_size=3, action_size=2)
+    hlo = jax.jit(buffer.insert).lower(buf, **_row(0, 4)).as_text()
     assert "dynamic_update_slice" in hlo or "dynamic-update-slice" in hlo
     assert "rotate" not in hlo and "concatenate" not in hlo
 
@@ -74,13 +74,13 @@ def test_insert_touches_one_slot_row():
 def _ring(num_envs=2, steps=7, capacity_slots=5, gamma=0.5):
     """A buffer written for ``steps`` env steps; reward of (step, env) = step + 10 env; env 0's
     episode ends at step 2 by truncation and env 1's at step 3 by termination."""
-    buf = replay.init(capacity=capacity_slots * num_envs, num_envs=num_envs, obs_size=3, action_size=2)
+    buf = buffer.init(capacity=capacity_slots * num_envs, num_envs=num_envs, obs_size=3, action_size=2)
     for step in range(steps):
         row = _row(step, num_envs)
         row["reward"] = step + 10.0 * jnp.arange(num_envs, dtype=jnp.float32)
         row["terminated"] = jnp.array([0.0, 1.0 if step == 3 else 0.0])
         row["truncated"] = jnp.array([1.0 if step == 2 else 0.0, 0.0])
-        buf = replay.insert(buf, **row)
+        buf = buffer.insert(buf, **row)
     return buf
 
 
@@ -102,7 +102,7 @@ def _expected_n_step(step, env, n, gamma, steps_written):
 def test_n_step_windows_sum_stop_at_episode_ends_and_stay_behind_the_cursor():
     gamma, n = 0.5, 3
     buf = _ring(gamma=gamma)  # 5 slots, steps 0..6 written: steps 2..6 remain, oldest at the cursor
-    batch = jax.jit(replay.sample_n_step, static_argnums=(2, 3, 4))(buf, jax.random.PRNGKey(0), 4000, n, gamma)
+    batch = jax.jit(buffer.sample_n_step, static_argnums=(2, 3, 4))(buf, jax.random.PRNGKey(0), 4000, n, gamma)
     starts = np.asarray(batch["obs"][:, 0])  # obs tag = 100 step + env
     step, env = (starts // 100).astype(int), (starts % 100).astype(int)
     # Windows start on the kept rows (steps 2..6) and end by the newest one (step 6): starts 2..4.
@@ -119,14 +119,14 @@ def test_n_step_windows_sum_stop_at_episode_ends_and_stay_behind_the_cursor():
 
 def test_one_step_windows_equal_plain_transitions():
     buf = _ring()
-    batch = replay.sample_n_step(buf, jax.random.PRNGKey(3), 512, 1, 0.9)
+    batch = buffer.sample_n_step(buf, jax.random.PRNGKey(3), 512, 1, 0.9)
     tag = np.asarray(batch["obs"][:, 0])
     step, env = tag // 100, tag % 100
     np.testing.assert_array_equal(np.asarray(batch["reward"]), step + 10.0 * env)
     np.testing.assert_allclose(np.asarray(batch["discount"]), 0.9 * (1.0 - np.asarray(batch["terminated"])))
     np.testing.assert_array_equal(np.asarray(batch["next_obs"][:, 0]), tag + 0.5)
     np.testing.assert_array_equal(np.asarray(batch["next_obs1"]), np.asarray(batch["next_obs"]))
-    plain = replay.sample(buf, jax.random.PRNGKey(3), 512)
+    plain = buffer.sample(buf, jax.random.PRNGKey(3), 512)
     assert set(plain) == set(batch) - {"discount"}
     np.testing.assert_array_equal(np.asarray(plain["next_obs1"]), np.asarray(plain["next_obs"]))
 
@@ -148,14 +148,14 @@ def _hindsight_ring():
     goal-independent -0.1 (the action-change term); one step (1.5 cm) is inside the success radius, two are not; the TCP is slow (below the settle speed) at
     steps 3, 4 and 9 only. obs[3] tags the step.
     """
-    buf = replay.init(capacity=12, num_envs=1, obs_size=4, action_size=1)
+    buf = buffer.init(capacity=12, num_envs=1, obs_size=4, action_size=1)
     for t in range(12):
         goal = np.array([1.0, 0, 0]) if t <= 5 else np.array([2.0, 0, 0])
         before = np.array([0.015 * (t - 1), 0, 0]) if t not in (0, 6) else np.array([0.015 * t - 0.005, 0, 0])
         after = np.array([0.015 * t, 0, 0])
         speed = 0.01 if t in (3, 4, 9) else 1.0
         terms, _ = _goal_terms_np(np.linalg.norm(after - goal), speed)
-        buf = replay.insert(
+        buf = buffer.insert(
             buf,
             obs=jnp.asarray([[*(before - goal), t]], jnp.float32),
             action=jnp.zeros((1, 1)),
@@ -177,7 +177,7 @@ def _goal_terms_jnp(dist, speed):
 def test_hindsight_goals_come_from_the_same_episode_and_relabel_obs_reward_and_termination():
     gamma, n, horizon = 0.9, 3, 4
     buf = _hindsight_ring()
-    sample = jax.jit(lambda b, key: replay.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp))
+    sample = jax.jit(lambda b, key: buffer.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp))
     batch = jax.device_get(sample(buf, jax.random.PRNGKey(0)))
     achieved = np.asarray(buf.achieved[:, 0])
     seen_terminal = seen_truncated_cut = 0
@@ -214,7 +214,7 @@ def test_hindsight_goals_come_from_the_same_episode_and_relabel_obs_reward_and_t
 
 def test_hindsight_fraction_zero_is_the_plain_n_step_sample():
     buf = _hindsight_ring()
-    batch = replay.sample_hindsight(buf, jax.random.PRNGKey(1), 512, 3, 0.9, 0.0, 4, slice(0, 3), _goal_terms_jnp)
+    batch = buffer.sample_hindsight(buf, jax.random.PRNGKey(1), 512, 3, 0.9, 0.0, 4, slice(0, 3), _goal_terms_jnp)
     starts = np.asarray(batch["obs"][:, 3]).astype(int)
     for k in range(0, 512, 7):
         s = starts[k]
@@ -227,18 +227,18 @@ def test_hindsight_fraction_zero_is_the_plain_n_step_sample():
 
 def test_hindsight_leaves_a_non_finite_reset_terminal_with_its_zero_reward():
     """Step 1 is the env's non-finite reset (terminal, reward 0, no success); step 2 starts anew."""
-    buf = replay.init(capacity=3, num_envs=1, obs_size=4, action_size=1)
+    buf = buffer.init(capacity=3, num_envs=1, obs_size=4, action_size=1)
     goal = np.array([1.0, 0, 0])
     for t, (reward, term) in enumerate([(None, 0.0), (0.0, 1.0), (None, 0.0)]):
         after = np.array([0.1 * t, 0, 0])
         terms, _ = _goal_terms_np(np.linalg.norm(after - goal), 1.0)
-        buf = replay.insert(
+        buf = buffer.insert(
             buf, obs=jnp.asarray([[*(after - [0.1, 0, 0] - goal), t]], jnp.float32), action=jnp.zeros((1, 1)),
             reward=jnp.asarray([terms if reward is None else reward], jnp.float32),
             next_obs=jnp.asarray([[*(after - goal), t + 0.5]], jnp.float32), terminated=jnp.asarray([term]),
             truncated=jnp.zeros(1), achieved=jnp.asarray([after], jnp.float32), tcp_speed=jnp.ones(1),
         )
-    batch = jax.device_get(replay.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp))
+    batch = jax.device_get(buffer.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp))
     starts = batch["obs"][:, 3].astype(int)
     assert set(starts.tolist()) == {0, 1}
     for k in range(256):
@@ -266,7 +266,7 @@ def _turn_batch(num=4096, seed=0):
 
 def test_turn_shift_moves_joint_angles_a_whole_turn_inside_the_range():
     batch, q_min, q_max = _turn_batch()
-    out = replay.shift_turns(batch, jax.random.PRNGKey(3), 0.5, slice(0, 6), 1 / np.pi, q_min, q_max)
+    out = buffer.shift_turns(batch, jax.random.PRNGKey(3), 0.5, slice(0, 6), 1 / np.pi, q_min, q_max)
     q_in, q_out = np.asarray(batch["obs"][:, :6]) * np.pi, np.asarray(out["obs"][:, :6]) * np.pi
     delta = q_out - q_in
     turned = np.abs(delta) > 1e-3
@@ -285,10 +285,10 @@ def test_turn_shift_moves_joint_angles_a_whole_turn_inside_the_range():
 
 def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
     batch, q_min, q_max = _turn_batch(512, seed=1)
-    kept = replay.shift_turns(batch, jax.random.PRNGKey(0), 0.0, slice(0, 6), 1 / np.pi, q_min, q_max)
+    kept = buffer.shift_turns(batch, jax.random.PRNGKey(0), 0.0, slice(0, 6), 1 / np.pi, q_min, q_max)
     for name in batch:
         np.testing.assert_array_equal(np.asarray(kept[name]), np.asarray(batch[name]))
-    turned = replay.shift_turns(batch, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, q_min, q_max)
+    turned = buffer.shift_turns(batch, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, q_min, q_max)
     delta = np.asarray(turned["obs"][:, :6] - batch["obs"][:, :6]) * np.pi
     np.testing.assert_allclose(np.abs(delta[:, :5]), 2 * np.pi, atol=1e-5)
     np.testing.assert_array_equal(delta[:, 5], 0.0)
@@ -297,7 +297,7 @@ def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
     assert np.all(np.sign(delta[:, :5]) == -np.sign(q))
     # Starts and goals from the central quarter (--sample-fraction 0.25, +-90 deg): no copy lies inside.
     central = {**batch, "obs": batch["obs"].at[:, :6].multiply(0.25), "next_obs": batch["next_obs"].at[:, :6].multiply(0.25)}
-    quarter = replay.shift_turns(central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max)
+    quarter = buffer.shift_turns(central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max)
     np.testing.assert_array_equal(np.asarray(quarter["obs"]), np.asarray(central["obs"]))
 
 
