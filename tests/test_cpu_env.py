@@ -317,48 +317,71 @@ def test_nonfinite_physics_ends_the_episode_without_reward(ur5e, monkeypatch, tm
 
 
 # ------------------------------------------------------------------------------ goals
-def test_moving_goal_moves_smoothly_along_reachable_poses(ur5e):
-    from ddpg_jax import kinematics
-    from ddpg_jax.envs.task import moving_goal_phase
+def _loop_run(robot, goal_speed, steps):
+    """A moving goal's loop (fixed ends and side), ``steps`` zero-action steps: goals, rotations, angles."""
+    from ddpg_jax.envs.task import goal_side_limit
 
-    env = CpuReachEnv(ur5e, make_config("track"), seed=0)
+    env = CpuReachEnv(robot, make_config("track", horizon=steps, goal_speed=goal_speed), seed=0)
     goal_q = np.array([0.2, -1.2, 1.4, -0.6, 1.1, 0.3])
     path_end = np.array([1.0, -0.8, 0.9, -1.2, 0.6, -0.4])
-    env.reset_to(ZERO, goal_q, path_end=path_end)
-    chord = np.linalg.norm(env.tcp_pose(path_end)[0] - env.tcp_pose(goal_q)[0])
-    fine = goal_q + (path_end - goal_q) * np.linspace(0, 1, 2001)[:, None]
-    length = np.sum(np.linalg.norm(np.diff(np.asarray(kinematics.tcp_pose(ur5e.dh, fine)[0]), axis=0), axis=1))
-    rate = env.phase_rate
-    # The goal covers the TCP path in pi / rate steps at the default 0.1 m/s on average.
-    assert length / (math.pi / rate * env.config.control_dt) == pytest.approx(0.1, rel=1e-3)
-    steps = int(math.pi / rate)  # the path's far end is reached at t = pi / rate
-    goals, rots = [env.goal_pos], [env.goal_rot]
+    side = 0.25 * goal_side_limit(goal_q, path_end, robot.q_min, robot.q_max, np) * np.array([1, -1, 1, -1, 1, -1])
+    env.reset_to(ZERO, goal_q, path_end=path_end, path_side=side)
+    goals, rots, angles = [env.goal_pos], [env.goal_rot], [env.path_angle]
     for _ in range(steps):
         _, _, _, _, info = env.step(ZERO)
         goals.append(info["goal_pos"])
         rots.append(env.goal_rot)
-    goals, rots = np.array(goals), np.array(rots)
-    # Every goal is the pose of a configuration on the joint-space path (jnp D-H kinematics).
-    s = moving_goal_phase(np.arange(steps + 1), rate, np)
-    path = goal_q + (path_end - goal_q) * s[:, None]
-    pos, rot = map(np.asarray, kinematics.tcp_pose(ur5e.dh, path))
+        angles.append(env.path_angle)
+    return env, (goal_q, path_end, side), np.array(goals), np.array(rots), np.array(angles)
+
+
+def test_moving_goal_moves_at_goal_speed_along_reachable_poses(ur5e):
+    from ddpg_jax import kinematics
+    from ddpg_jax.envs.task import goal_loop
+
+    env, path, goals, rots, angles = _loop_run(ur5e, 0.1, 300)
+    # Every goal is the pose of an in-limit configuration on the joint-space loop (jnp D-H kinematics).
+    q, _ = goal_loop(*path, angles, np)
+    pos, rot = map(np.asarray, kinematics.tcp_pose(ur5e.dh, q))
     np.testing.assert_allclose(goals, pos, atol=2e-6)
     np.testing.assert_allclose(rots, rot, atol=2e-6)
-    assert np.all(path >= ur5e.q_min) and np.all(path <= ur5e.q_max)
-    # It moves, smoothly: from rest, no jumps, and ends near the path's end.
+    assert np.all(q >= ur5e.q_min) and np.all(q <= ur5e.q_max)
+    np.testing.assert_allclose(goals[0], env.tcp_pose(path[0])[0], atol=1e-12)  # it starts at goal_q's pose
+    # Its speed: 0.1 m/s on every step from the first (measured: within 0.07%).
     step_len = np.linalg.norm(np.diff(goals, axis=0), axis=1)
-    assert np.linalg.norm(goals[-1] - goals[0]) > 0.5 * chord
-    np.testing.assert_allclose(goals[-1], env.tcp_pose(path_end)[0], atol=0.01)
-    # Its speed: 0.1 m/s on average over the path, at most pi/2 times that (the cosine phase).
     speed = step_len / env.config.control_dt
-    assert np.mean(speed) == pytest.approx(0.1, rel=0.02) and np.max(speed) < 0.1 * math.pi / 2 * 1.02
-    assert step_len[0] < 1e-3 and step_len.max() < 0.02 and np.abs(np.diff(step_len)).max() < 5e-4
+    assert np.mean(speed) == pytest.approx(0.1, rel=1e-3) and speed.min() > 0.099 and speed.max() < 0.1 * (1 + 1e-4)
+    # Smooth: the direction of travel turns by at most 0.07 rad a step (measured 0.070).
+    turn = np.linalg.norm(np.diff(np.diff(goals, axis=0), axis=0), axis=1) / step_len[:-1]
+    assert turn.max() < 0.08
+
+
+def test_moving_goal_laps_its_loop_in_arc_length_over_speed(ur5e):
+    """At 1 m/s the goal closes its loop (the angle wraps) after the loop's TCP length / (speed x control period) steps."""
+    from ddpg_jax import kinematics
+    from ddpg_jax.envs.task import goal_loop
+
+    env, path, goals, _, angles = _loop_run(ur5e, 1.0, 300)
+    fine, _ = goal_loop(*path, np.linspace(0.0, 2.0 * math.pi, 20001), np)
+    length = np.sum(np.linalg.norm(np.diff(np.asarray(kinematics.tcp_pose(ur5e.dh, fine)[0], np.float64), axis=0), axis=1))
+    assert length == pytest.approx(4.675, abs=1e-3)
+    lap = length / (1.0 * env.config.control_dt)  # 280.5 steps
+    wraps = np.nonzero(np.diff(angles) < 0)[0] + 1
+    assert len(wraps) == 1 and abs(wraps[0] - lap) < 2  # measured: step 282
+    np.testing.assert_allclose(goals[wraps[0]], goals[0], atol=1.0 * env.config.control_dt)  # back where it started
+    speed = np.linalg.norm(np.diff(goals, axis=0), axis=1) / env.config.control_dt
+    assert np.mean(speed) == pytest.approx(1.0, rel=0.01) and speed.max() < 1.0 + 1e-4  # chords of 1.7 cm: measured mean 0.997
 
 
 def test_fixed_goal_rejects_a_path(ur5e):
     env = cpu_env(ur5e)
     with pytest.raises(ValueError, match="path_end"):
         env.reset_to(ZERO, QUARTER_TURN, path_end=ZERO)
+    with pytest.raises(ValueError, match="path_side"):
+        env.reset_to(ZERO, QUARTER_TURN, path_side=ZERO)
+    track = CpuReachEnv(ur5e, make_config("track"), seed=0)
+    with pytest.raises(ValueError, match=r"path_side=\[7.0, .*outside the joint limits; allowed: \|path_side\| <= "):
+        track.reset_to(ZERO, QUARTER_TURN, path_end=ZERO, path_side=[7.0, 0, 0, 0, 0, 0])
 
 
 def test_set_goal_for_external_goal_sequences(ur5e):

@@ -237,8 +237,8 @@ def test_saturating_servos_stay_within_a_bound(rollouts, name):
 
 
 def test_moving_goal_paths_agree(ur5e):
-    """Kinematic ``ReachEnv`` (no MJX compile) vs ``CpuReachEnv`` on the track task's goal path."""
-    cfg = ReachConfig(goal_mode="moving", goal_speed=3.0)  # fast enough to move well within T steps from rest
+    """Kinematic ``ReachEnv`` (no MJX compile) vs ``CpuReachEnv`` on the track task's goal loop."""
+    cfg = ReachConfig(goal_mode="moving", goal_speed=1.0)  # 0.33 m in T steps
     env = ReachEnv(ur5e, cfg, backend="kinematic", autoreset=False)
     rng = np.random.default_rng(1)
     q0, goal_q = (rng.uniform(-math.pi, math.pi, 6).astype(np.float32) for _ in range(2))
@@ -250,18 +250,18 @@ def test_moving_goal_paths_agree(ur5e):
 
         def body(s, a):
             s = env.step(s, a)
-            return s, (s.task.goal_pos, s.task.goal_rot, s.obs, s.physics.q, s.physics.qdot)
+            return s, (s.task.goal_pos, s.task.goal_rot, s.task.path_angle, s.obs, s.physics.q, s.physics.qdot)
 
-        return (s0.task.path_end, s0.task.phase_rate), jax.lax.scan(body, s0, actions)[1]
+        return (s0.task.path_end, s0.task.path_side, s0.task.path_rate), jax.lax.scan(body, s0, actions)[1]
 
-    (path_end, rate), (goal_pos, goal_rot, obs, q, qd) = jax.tree.map(np.asarray, run(jax.random.key(3)))
+    (path_end, side, rate), (goal_pos, goal_rot, angle, obs, q, qd) = jax.tree.map(np.asarray, run(jax.random.key(3)))
     cpu = CpuReachEnv(ur5e, cfg)
-    cpu.reset_to(q0, goal_q, path_end=path_end)
-    assert cpu.phase_rate == pytest.approx(float(rate), rel=1e-5)  # the same default rate rule
-    cpu.reset_to(q0, goal_q, path_end=path_end, phase_rate=float(rate))
+    cpu.reset_to(q0, goal_q, path_end=path_end, path_side=side)
+    assert cpu.path_rate == pytest.approx(float(rate), rel=1e-5)  # the same path rate (MuJoCo's Jacobian vs D-H)
     for k in range(T):
         _, _, _, _, info = cpu.step(actions[k])
         np.testing.assert_allclose(info["goal_pos"], goal_pos[k], atol=1e-5)
         np.testing.assert_allclose(cpu.goal_rot, goal_rot[k], atol=1e-5)
+        assert cpu.path_angle == pytest.approx(float(angle[k]), abs=1e-5)
         np.testing.assert_allclose(cpu.set_state(q[k], qd[k]), obs[k], atol=OBS_TOL)
     assert np.linalg.norm(goal_pos[-1] - goal_pos[0]) > 0.05  # it moved

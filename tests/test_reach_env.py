@@ -162,16 +162,16 @@ def test_evaluation_summary_says_where_the_misses_lie():
     assert s["hold_fraction"] == pytest.approx((1.0 + 1.0 / 4.0) / 4.0)
 
 
-def test_moving_goal_moves():
+def test_moving_goal_moves_at_goal_speed():
     env = make_env("ur5e-track", backend="kinematic")
     state = env.reset(jax.random.PRNGKey(6))
-    goals = []
+    goals = [np.asarray(state.task.goal_pos)]
     step = jax.jit(env.step)
     for _ in range(10):
         state = step(state, jnp.zeros(6))
         goals.append(np.asarray(state.task.goal_pos))
-    moves = np.linalg.norm(np.diff(goals, axis=0), axis=-1)
-    assert np.all(moves > 0) and np.all(moves < 0.1 * env.config.control_dt * 50)
+    speed = np.linalg.norm(np.diff(goals, axis=0), axis=-1) / env.config.control_dt
+    np.testing.assert_allclose(speed, 0.1, rtol=1e-3)  # from the first step on
 
 
 def test_mjx_nonfinite_state_resets_only_that_env_and_is_counted():

@@ -63,7 +63,7 @@ class CpuReachEnv:
     Attributes: ``model`` / ``data`` (``mujoco.MjModel`` / ``MjData``), ``robot``, ``config``;
     properties ``q``, ``qdot`` (6,), ``tcp_pos`` (3,), ``tcp_rot`` (3, 3), ``tcp_speed``, ``goal_pos`` (3,),
     ``goal_rot`` (3, 3), ``prev_action`` (6,) float32, ``t`` (control steps this episode),
-    ``path_end`` (6,), ``phase_rate``,
+    ``path_end`` (6,), ``path_side`` (6,), ``path_angle``, ``path_rate`` (the moving goal's loop),
     ``payload_mass`` [kg], ``reached`` (success already counted), ``episode_return``.
     """
 
@@ -86,6 +86,7 @@ class CpuReachEnv:
         self.reach = float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum())
         self.rng = np.random.default_rng(seed)
         self._jacp = np.zeros((3, self.model.nv))
+        self._goal_jacp = np.zeros((3, self.model.nv))
         # Views into MjData (stable for the data's lifetime).
         self._qpos, self._qvel, self._ctrl = self.data.qpos, self.data.qvel, self.data.ctrl
         self._xfrc = self.data.xfrc_applied
@@ -141,13 +142,23 @@ class CpuReachEnv:
 
     @property
     def path_end(self) -> np.ndarray:
-        """Joint configuration of a moving goal at phase 1 (the goal's configuration when fixed)."""
+        """Joint configuration of a moving goal at loop angle pi (the goal's configuration when fixed)."""
         return self._path_end.copy()
 
     @property
-    def phase_rate(self) -> float:
-        """Moving-goal phase advance per control step [rad] (0 for fixed goals)."""
-        return self._phase_rate
+    def path_side(self) -> np.ndarray:
+        """The moving goal's loop's sin(angle) amplitude per joint [rad] (zero for fixed goals)."""
+        return self._path_side.copy()
+
+    @property
+    def path_angle(self) -> float:
+        """The moving goal's loop angle [rad] (``task.goal_loop``; 0 for fixed goals)."""
+        return self._path_angle
+
+    @property
+    def path_rate(self) -> float:
+        """TCP speed per unit loop angle at ``path_angle`` [m/rad] (0 for fixed goals)."""
+        return self._path_rate
 
     @property
     def payload_mass(self) -> float:
@@ -168,6 +179,17 @@ class CpuReachEnv:
         d.qpos[:] = q
         mujoco.mj_kinematics(self.model, d)
         return d.site_xpos[self.tcp_site].copy(), d.site_xmat[self.tcp_site].reshape(3, 3).copy()
+
+    def _pose_rate(self, q, dq):
+        """TCP pose of configuration ``q`` and its TCP speed per unit of ``dq`` by ``mj_jacSite``
+        (``task.advance_goal``'s kinematics)."""
+        m, d = self.model, self._scratch
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_jacSite(m, d, self._goal_jacp, None, self.tcp_site)
+        rate = float(task.goal_path_rate(self._goal_jacp, np.asarray(dq, np.float64), np))
+        return d.site_xpos[self.tcp_site].copy(), d.site_xmat[self.tcp_site].reshape(3, 3).copy(), rate
 
     def _update_kinematics(self):
         """TCP pose and speed of the current ``data.qpos`` / ``qvel`` (kinematics + com positions)."""
@@ -213,32 +235,36 @@ class CpuReachEnv:
         q0, goal_q = self.sample_start_goal(self.rng)
         return self.reset_to(q0, goal_q)
 
-    def reset_to(self, q0, goal_q, path_end=None, phase_rate=None, payload_mass=None) -> np.ndarray:
+    def reset_to(self, q0, goal_q, path_end=None, path_side=None, payload_mass=None) -> np.ndarray:
         """A new episode from joint configuration ``q0`` (6,) at rest, goal = TCP pose of ``goal_q`` (6,).
 
-        Moving goals (``goal_mode="moving"``) follow the joint-space path from ``goal_q`` to
-        ``path_end`` (default: uniform in the limits) at ``phase_rate`` rad per control step
-        (default: the JAX env's rule, ``task.goal_phase_rate``: goal_speed on average along the TCP path). ``payload_mass`` [kg]
-        defaults to uniform in [0, payload_mass_max]. Returns the observation.
+        Moving goals (``goal_mode="moving"``) run at ``goal_speed`` around the closed joint-space
+        loop through ``goal_q`` and ``path_end`` with sideways amplitude ``path_side`` (``task.goal_loop``;
+        defaults: the JAX env's rule, path_end uniform in ``task.sample_range``, path_side uniform
+        within ``task.goal_side_limit``). ``payload_mass`` [kg] defaults to uniform in
+        [0, payload_mass_max]. Returns the observation.
         """
         cfg = self.config
         q0 = _vector("q0", q0, 6)
         goal_q = _vector("goal_q", goal_q, 6)
         if cfg.goal_mode == "moving":
-            path_end = self.rng.uniform(*task.sample_range(self.q_min, self.q_max, self.config)) if path_end is None else _vector("path_end", path_end, 6)
-            if phase_rate is None:
-                path_pos = np.array([self.tcp_pose(q)[0] for q in task.goal_path_configs(goal_q, path_end, np)])
-                phase_rate = float(task.goal_phase_rate(path_pos, cfg, np))
+            lo, hi = task.sample_range(self.q_min, self.q_max, cfg)
+            path_end = self.rng.uniform(lo, hi) if path_end is None else _vector("path_end", path_end, 6)
+            if path_side is None:
+                path_side = self.rng.uniform(-1.0, 1.0, 6) * task.goal_side_limit(goal_q, path_end, lo, hi, np)
+            path_side = _vector("path_side", path_side, 6)
+            limit = task.goal_side_limit(goal_q, path_end, self.q_min, self.q_max, np)
+            if np.any(np.abs(path_side) > limit + 1e-6):
+                raise ValueError(f"path_side={path_side.tolist()} takes the goal loop outside the joint limits; "
+                                 f"allowed: |path_side| <= {np.round(limit, 6).tolist()} per joint (task.goal_side_limit)")
+            path_rate = self._pose_rate(*task.goal_loop(goal_q, path_end, path_side, 0.0, np))[2]
         else:
-            if path_end is not None or (phase_rate is not None and phase_rate != 0.0):
+            if path_end is not None or path_side is not None:
                 raise ValueError(
-                    f"path_end={path_end!r}, phase_rate={phase_rate!r}: a goal path needs goal_mode='moving' "
+                    f"path_end={path_end!r}, path_side={path_side!r}: a goal loop needs goal_mode='moving' "
                     f"(this env's goal_mode is {cfg.goal_mode!r})"
                 )
-            path_end, phase_rate = goal_q, 0.0
-        phase_rate = float(phase_rate)
-        if not math.isfinite(phase_rate):
-            raise ValueError(f"phase_rate={phase_rate!r}; it must be finite")
+            path_end, path_side, path_rate = goal_q, np.zeros(6), 0.0
         if payload_mass is None:
             payload_mass = float(self.rng.uniform(0.0, cfg.payload_mass_max)) if cfg.payload_mass_max > 0 else 0.0
         payload_mass = float(payload_mass)
@@ -246,7 +272,9 @@ class CpuReachEnv:
             raise ValueError(f"payload_mass={payload_mass!r}; it must be a finite mass >= 0 kg")
 
         self._goal_pos, self._goal_rot = self.tcp_pose(goal_q)
-        self._path_start, self._path_end, self._phase_rate = goal_q, path_end, phase_rate
+        self._path_start, self._path_end, self._path_side = goal_q, path_end, path_side
+        self._path_angle, self._path_rate = 0.0, float(path_rate)
+        self._goal_moves = cfg.goal_mode == "moving"
         self._prev_action = np.zeros(6, np.float32)
         self._t = 0
         self._payload_mass = payload_mass
@@ -296,8 +324,7 @@ class CpuReachEnv:
             if not (np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) and np.linalg.det(rot) > 0):
                 raise ValueError(f"goal_rot={rot.tolist()} is not a rotation matrix (R R^T = I, det R = 1)")
         self._goal_pos, self._goal_rot = pos.copy(), rot.copy()
-        self._phase_rate = 0.0
-        self._path_end = self._path_start
+        self._goal_moves = False
         return self.observation()
 
     # ---------------------------------------------------------------- step
@@ -340,9 +367,10 @@ class CpuReachEnv:
         q1, qd1 = self._qpos.copy(), self._qvel.copy()
 
         t = self._t + 1
-        if cfg.goal_mode == "moving" and self._phase_rate != 0.0:
-            s = task.moving_goal_phase(np.float64(t), self._phase_rate, np)
-            self._goal_pos, self._goal_rot = self.tcp_pose(self._path_start + (self._path_end - self._path_start) * s)
+        if self._goal_moves:
+            self._path_angle, self._goal_pos, self._goal_rot, self._path_rate = task.advance_goal(
+                self._path_angle, self._path_rate, self._path_start, self._path_end, self._path_side, self._pose_rate, cfg, np)
+            self._path_angle = float(self._path_angle)
         goal_pos, goal_rot = self._goal_pos, self._goal_rot
 
         self._update_kinematics()

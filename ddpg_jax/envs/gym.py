@@ -28,7 +28,7 @@ from ddpg_jax.robot import load_robot
 NAMESPACE = "ddpg_jax"
 VERSION = 0
 ENTRY_POINT = f"{__name__}:ReachGymEnv"
-RESET_OPTIONS = ("q0", "goal_q", "path_end", "phase_rate", "payload_mass")
+RESET_OPTIONS = ("q0", "goal_q", "path_end", "path_side", "payload_mass")
 
 
 def env_id(name: str) -> str:
@@ -70,7 +70,7 @@ class ReachGymEnv(gymnasium.Env):
 
     Observation: Box(-inf, inf, (24,), float32) in ``task.OBS_LAYOUT`` order; action: Box(-1, 1,
     (6,), float32). ``reset(options=...)`` takes ``q0`` and ``goal_q`` (both or neither) and
-    optionally ``path_end``, ``phase_rate``, ``payload_mass`` (see ``CpuReachEnv.reset_to``).
+    optionally ``path_end``, ``path_side``, ``payload_mass`` (see ``CpuReachEnv.reset_to``).
     ``info`` carries the step's ``metrics``, ``dist``, ``rot_err``, ``tcp_pos``, ``goal_pos``,
     ``is_success``. The underlying env is ``self.env``. ``render_mode="rgb_array"`` needs an
     OpenGL context (:func:`rendering_available`): headless, run with ``MUJOCO_GL=egl``; the

@@ -28,9 +28,11 @@ class TaskState:
 
     goal_pos: jax.Array  # (3,) goal TCP position [m]
     goal_rot: jax.Array  # (3, 3) goal TCP orientation
-    path_start: jax.Array  # (6,) joint configuration of the goal at phase 0
-    path_end: jax.Array  # (6,) joint configuration of the goal at phase 1 (== start for fixed goals)
-    phase_rate: jax.Array  # () moving-goal phase advance per control step [rad]
+    path_start: jax.Array  # (6,) joint configuration of the goal at loop angle 0 (task.goal_loop)
+    path_end: jax.Array  # (6,) joint configuration at loop angle pi (== start for fixed goals)
+    path_side: jax.Array  # (6,) the loop's sin(angle) amplitude [rad] (zero for fixed goals)
+    path_angle: jax.Array  # () the goal's loop angle [rad]
+    path_rate: jax.Array  # () TCP speed per unit loop angle at path_angle [m/rad] (zero for fixed goals)
     prev_action: jax.Array  # (6,) previous normalised action
     t: jax.Array  # () int32 control steps taken in this episode
     payload_mass: jax.Array  # () payload at the flange [kg]
@@ -182,19 +184,37 @@ class ReachEnv:
         q0, goal_q = self.sample_start_goal(k_pair)
         return self.reset_to(key, q0, goal_q)
 
-    def reset_to(self, key, q0, goal_q) -> EnvState:
-        """A new episode from the given start and goal joint configurations (evaluation sets)."""
-        key, k_path, k_payload = jax.random.split(key, 3)
+    def goal_path(self, key, goal_q):
+        """(path_end, path_side) of the moving goal's loop that ``reset_to(key, q0, goal_q)`` draws:
+        path_end uniform in ``task.sample_range``, path_side uniform within ``task.goal_side_limit``."""
+        k_end, k_side = jax.random.split(jax.random.split(key, 3)[1])
+        lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
+        goal_q = jnp.asarray(goal_q, jnp.float32)
+        path_end = jax.random.uniform(k_end, (6,), jnp.float32, lo, hi)
+        side = jax.random.uniform(k_side, (6,), jnp.float32, -1.0, 1.0) * task.goal_side_limit(goal_q, path_end, lo, hi, jnp)
+        return path_end, side
+
+    def _pose_rate(self, q, dq):
+        """TCP pose of configuration ``q`` and its TCP speed per unit of ``dq`` (``task.advance_goal``'s kinematics)."""
+        pos, rot = kinematics.tcp_pose(self.dh, q)
+        return pos, rot, task.goal_path_rate(kinematics.geometric_jacobian(self.dh, q)[..., :3, :], dq, jnp)
+
+    def reset_to(self, key, q0, goal_q, path_end=None, path_side=None) -> EnvState:
+        """A new episode from the given start and goal joint configurations (evaluation sets); moving
+        goals run around the loop of ``path_end`` / ``path_side`` (default: :meth:`goal_path`'s)."""
         q0 = jnp.asarray(q0, jnp.float32)
         goal_q = jnp.asarray(goal_q, jnp.float32)
+        zero = jnp.zeros((), jnp.float32)
         if self.config.goal_mode == "moving":
-            lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
-            path_end = jax.random.uniform(k_path, (6,), jnp.float32, lo, hi)
-            path_pos, _ = kinematics.tcp_pose(self.dh, task.goal_path_configs(goal_q, path_end, jnp))
-            phase_rate = task.goal_phase_rate(path_pos, self.config, jnp)
+            drawn_end, drawn_side = self.goal_path(key, goal_q)
+            path_end = drawn_end if path_end is None else jnp.asarray(path_end, jnp.float32)
+            path_side = drawn_side if path_side is None else jnp.asarray(path_side, jnp.float32)
+            path_rate = self._pose_rate(*task.goal_loop(goal_q, path_end, path_side, zero, jnp))[2]
+        elif path_end is not None or path_side is not None:
+            raise ValueError(f"path_end / path_side: a goal loop needs goal_mode='moving' (this env's goal_mode is {self.config.goal_mode!r})")
         else:
-            path_end = goal_q
-            phase_rate = jnp.zeros((), jnp.float32)
+            path_end, path_side, path_rate = goal_q, jnp.zeros(6, jnp.float32), zero
+        key, _, k_payload = jax.random.split(key, 3)
         payload = jax.random.uniform(k_payload, (), jnp.float32, 0.0, self.config.payload_mass_max)
         goal_pos, goal_rot = kinematics.tcp_pose(self.dh, goal_q)
         ts = TaskState(
@@ -202,7 +222,9 @@ class ReachEnv:
             goal_rot=goal_rot,
             path_start=goal_q,
             path_end=path_end,
-            phase_rate=jnp.asarray(phase_rate, jnp.float32),
+            path_side=path_side,
+            path_angle=zero,
+            path_rate=jnp.asarray(path_rate, jnp.float32),
             prev_action=jnp.zeros(6, jnp.float32),
             t=jnp.zeros((), jnp.int32),
             payload_mass=payload,
@@ -237,9 +259,9 @@ class ReachEnv:
 
         t = ts.t + 1
         if cfg.goal_mode == "moving":
-            s = task.moving_goal_phase(t.astype(jnp.float32), ts.phase_rate, jnp)
-            goal_q = ts.path_start + (ts.path_end - ts.path_start) * s
-            goal_pos, goal_rot = kinematics.tcp_pose(self.dh, goal_q)
+            angle, goal_pos, goal_rot, rate = task.advance_goal(
+                ts.path_angle, ts.path_rate, ts.path_start, ts.path_end, ts.path_side, self._pose_rate, cfg, jnp)
+            ts = ts.replace(path_angle=angle, path_rate=rate)
         else:
             goal_pos, goal_rot = ts.goal_pos, ts.goal_rot
 

@@ -57,10 +57,11 @@ class ReachConfig:
     """``"position"``: the servo target becomes clip(q + a * max_step, joint limits), max_step =
     velocity limit * control period; ``"torque"``: a * effort limit is applied as joint torque."""
     goal_mode: str = "fixed"
-    """``"fixed"``: one goal per episode; ``"moving"``: the goal moves along a smooth reachable path."""
+    """``"fixed"``: one goal per episode; ``"moving"``: the goal runs around a smooth closed loop of
+    in-range joint configurations (:func:`goal_loop`), so every goal pose is reachable."""
     goal_speed: float = 0.1
-    """Moving goals: mean TCP speed of the goal along its path [m/s] (the path's length is
-    measured at ``GOAL_PATH_SAMPLES`` points; the goal starts and ends at rest)."""
+    """Moving goals: the goal's TCP speed along its path [m/s], from the first step to the last of
+    any horizon (:func:`advance_goal`)."""
     min_goal_distance: float = 0.15
     """Goals are at least this far from the start TCP position [m]."""
     sample_fraction: float = 1.0
@@ -134,7 +135,7 @@ class ReachConfig:
             ("horizon", isinstance(self.horizon, int) and self.horizon >= 1, "an integer >= 1"),
             ("action_mode", self.action_mode in ACTION_MODES, f"one of {list(ACTION_MODES)}"),
             ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
-            ("goal_speed", self.goal_speed >= 0, ">= 0"),
+            ("goal_speed", self.goal_speed >= 0 and math.isfinite(self.goal_speed), "a finite speed >= 0 [m/s]"),
             ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
             ("sample_fraction", 0 < self.sample_fraction <= 1, "in (0, 1]"),
             ("goal_candidates", isinstance(self.goal_candidates, int) and self.goal_candidates >= 1, "an integer >= 1"),
@@ -328,28 +329,49 @@ def episode_metrics(dist, rot_err, success_radius: float, xp) -> dict[str, Any]:
     }
 
 
-GOAL_PATH_SAMPLES = 64
-"""Segments over which a moving goal's TCP path length is measured."""
+GOAL_MAX_ANGLE_STEP = 0.1
+"""Largest advance of a moving goal's loop angle in one control step [rad]: it bounds the step
+where the TCP barely moves with the angle (a loop that degenerates to a point)."""
 
 
-def goal_path_configs(path_start, path_end, xp):
-    """(GOAL_PATH_SAMPLES + 1, 6) joint configurations evenly along a goal's joint-space path."""
-    s = xp.linspace(0.0, 1.0, GOAL_PATH_SAMPLES + 1)[:, None]
-    return path_start + (path_end - path_start) * s
+def goal_loop(path_start, path_end, path_side, angle, xp):
+    """(q, dq / d angle): the joint configuration at ``angle`` [rad] on a moving goal's closed loop
+    q = mid + half cos(angle) + path_side sin(angle) through ``path_start`` (angle 0) and
+    ``path_end`` (angle pi), mid and half their mean and half difference; ``angle`` (...,) gives (..., 6)."""
+    mid, half = 0.5 * (path_start + path_end), 0.5 * (path_start - path_end)
+    c, s = xp.cos(angle)[..., None], xp.sin(angle)[..., None]
+    return mid + half * c + path_side * s, path_side * c - half * s
 
 
-def goal_phase_rate(path_positions, config: ReachConfig, xp):
-    """Phase advance per control step that moves the goal at ``goal_speed`` on average along the
-    TCP path through ``path_positions`` (the TCP positions of :func:`goal_path_configs`): the
-    phase 0.5 - 0.5 cos(rate t) covers the path in pi / rate steps. A joint-space path can wind
-    the TCP around the base several times, so its length, not the chord, sets the speed."""
-    length = xp.sum(xp.linalg.norm(path_positions[1:] - path_positions[:-1], axis=-1))
-    return math.pi * config.goal_speed / xp.maximum(length, 1e-3) * config.control_dt
+def goal_side_limit(path_start, path_end, low, high, xp):
+    """Per joint, the largest |path_side| that keeps the loop through ``path_start`` and
+    ``path_end`` inside [low, high] (each joint runs an ellipse of semi-axes |half| and |side|)."""
+    mid, half = 0.5 * (path_start + path_end), 0.5 * (path_start - path_end)
+    room = xp.maximum(xp.minimum(mid - low, high - mid), 0.0)
+    return xp.sqrt(xp.maximum(room**2 - half**2, 0.0))
 
 
-def moving_goal_phase(t, phase_rate, xp):
-    """Path parameter in [0, 1] of a moving goal at control step ``t``: 0.5 - 0.5 cos(rate * t)."""
-    return 0.5 - 0.5 * xp.cos(phase_rate * t)
+def goal_path_rate(jac_pos, dq, xp):
+    """TCP speed per unit loop angle [m/rad], |J_pos dq|, from the (..., 3, 6) position Jacobian
+    at a loop configuration and that configuration's dq / d angle (..., 6)."""
+    return xp.linalg.norm(xp.einsum("...ij,...j->...i", jac_pos, dq), axis=-1)
+
+
+def advance_goal(angle, rate, path_start, path_end, path_side, pose_rate, config: ReachConfig, xp):
+    """One control step of a moving goal along its loop at ``goal_speed``: (angle, goal_pos,
+    goal_rot, rate) after the step, from the loop ``angle`` and path ``rate`` [m/rad] before it.
+
+    The angle advances by the trapezoid rule on the TCP arc length, 2 goal_speed control_dt /
+    (rate + rate at the Euler-predicted angle), so the goal moves ``goal_speed`` along its TCP path
+    on every step. ``pose_rate(q, dq) -> (tcp_pos, tcp_rot, goal_path_rate)`` is the backend's kinematics.
+    """
+    arc = config.goal_speed * config.control_dt
+    ahead = xp.minimum(arc / xp.maximum(rate, 1e-6), GOAL_MAX_ANGLE_STEP)
+    _, _, rate_ahead = pose_rate(*goal_loop(path_start, path_end, path_side, angle + ahead, xp))
+    step = xp.minimum(2.0 * arc / xp.maximum(rate + rate_ahead, 1e-6), GOAL_MAX_ANGLE_STEP)
+    angle = xp.mod(angle + step, 2.0 * math.pi)
+    pos, rot, rate = pose_rate(*goal_loop(path_start, path_end, path_side, angle, xp))
+    return angle, pos, rot, rate
 
 
 def metric_names(config: ReachConfig) -> list[str]:
