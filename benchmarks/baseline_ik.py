@@ -2,6 +2,7 @@
 
     python benchmarks/baseline_ik.py                              # 1000 fixed goals, UR5e reach
     python benchmarks/baseline_ik.py --task track --episodes 200  # moving goals: IK every control step
+    python benchmarks/baseline_ik.py --task pose --episodes 200   # fixed goal poses: position and orientation
     python benchmarks/baseline_ik.py --episodes 20 --sample-fraction 0.25 --profile cubic
 
 The route the source document contrasts learning with ("a static goal can be solved with inverse
@@ -17,16 +18,22 @@ kinematics and interpolation; a moving goal means solving again"):
   both ends; ``--speed-fraction`` of the limit);
 * **moving goals** (``track``): every control step it solves IK again for the goal's current
   position, warm-started from the previous solution, and steps towards it; the solve's wall-clock
-  per control step is reported (batched over the episodes, per arm, and for one arm alone).
+  per control step is reported (batched over the episodes, per arm, and for one arm alone). The
+  track figures (:func:`ddpg_jax.evaluation.track_metrics`: RMS and p95 distance over the last
+  100 control steps of a 300-step episode, the fraction of episodes under 2 cm RMS) are reported
+  at each of ``--goal-speeds`` (default 0.05 / 0.1 / 0.2 m/s), on the same loops
+  (:func:`ddpg_jax.evaluation.eval_goal_paths`, the JAX evaluator's) at every speed.
 
 Each plan is executed as the env's normalised actions, ``a = clip((w_next - q) / max_step, -1, 1)``
 (``w_next`` the next waypoint, ``max_step`` = velocity limit x control period), through the same
 action rule and PD servo on the same C MuJoCo twin, on the same start/goal pairs
 (:func:`ddpg_jax.evaluation.eval_set`, seed 12345) and with the same evaluator and metrics
-(:func:`ddpg_jax.evaluation.evaluate_cpu`) as the learned policies. Also reported: time to goal
+(:func:`ddpg_jax.evaluation.evaluate_cpu`) as the learned policies, so its figures sit beside theirs
+(the pose task adds success at 2 cm and 10 degrees and the median angle error). Also reported: time to goal
 (first step within the success radius), TCP and joint path length over the episode, the path's
 ratio to the straight line, jitter (mean sum over joints of |a_t - a_{t-1}|), the IK's convergence
-and cost. Results: ``<out-dir>/baseline_ik[_<task>]-<device>.json`` (no suffix for reach).
+and cost. Results: ``<out-dir>/baseline_ik[_<task>]-<device>.json`` (no suffix for reach); for
+track, ``by_goal_speed`` holds each speed's figures and the top level the task's own speed's.
 """
 
 from __future__ import annotations
@@ -294,6 +301,21 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
 
 
+def eval_paths(robot, env_config, num_episodes: int, seed: int):
+    """(path_end, path_side) (N, 6) float64: the moving goals' loops of :func:`eval_pairs`'s episodes,
+    as the JAX evaluator draws them (:func:`ddpg_jax.evaluation.eval_goal_paths`)."""
+    import jax
+
+    from ddpg_jax import evaluation
+    from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.train import eval_env_config
+
+    probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
+    keys, _, goal_q = evaluation.eval_set(probe, num_episodes, seed)
+    ends, sides = jax.device_get(evaluation.eval_goal_paths(probe, keys, goal_q))
+    return np.asarray(ends, np.float64), np.asarray(sides, np.float64)
+
+
 def _ms_stats(seconds: list[float]) -> dict[str, float] | None:
     if not seconds:
         return None
@@ -301,12 +323,13 @@ def _ms_stats(seconds: list[float]) -> dict[str, float] | None:
     return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "calls": int(ms.size)}
 
 
-def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig()) -> dict[str, Any]:
+def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: int | None = None, paths=None) -> dict[str, Any]:
     """Plan and execute on the C MuJoCo twin for every pair (q0, goal_q) (N, 6); returns the summary.
 
     The metrics are ddpg_jax's evaluator's (``success_rate``, ``final_err``, ``avg_err``, ``jitter``,
-    ``first_reach_step``, ...) plus the planner's (time to goal, path lengths, IK convergence and
-    cost). ``per_episode`` holds the per-episode arrays.
+    ``first_reach_step``, ..., the track or pose figures) plus the planner's (time to goal, path
+    lengths, IK convergence and cost). ``horizon`` and ``paths`` (moving goals' loops, :func:`eval_paths`)
+    as :func:`ddpg_jax.evaluation.evaluate_cpu`'s. ``per_episode`` holds the per-episode arrays.
     """
     import jax
 
@@ -319,13 +342,14 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig()) -> dict[st
     planner = IKPlanner(robot, eval_cfg, config)
     planner.compile(len(q0))
     t0 = time.perf_counter()
-    per_episode = evaluation.evaluate_cpu(robot, eval_cfg, planner, q0, goal_q)
+    per_episode = evaluation.evaluate_cpu(robot, eval_cfg, planner, q0, goal_q, horizon=horizon, paths=paths)
     seconds = time.perf_counter() - t0
     summary = evaluation.summarize(per_episode)
+    horizon = len(planner.q_history)  # one call per control step
 
     dt = eval_cfg.control_dt
     first = np.asarray(per_episode["first_reach_step"])
-    reached = first < eval_cfg.horizon
+    reached = first < horizon
     time_to_goal = (first + 1) * dt  # dist[t] is measured after control step t (0-based)
     qh = np.stack(planner.q_history, axis=1)  # (N, T, 6): the joint angles the planner saw at each step
     fk = CpuReachEnv(robot, eval_cfg)  # MuJoCo's forward kinematics of the TCP site (no compilation)
@@ -340,6 +364,8 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig()) -> dict[st
         **summary,
         "backend": "cpu",
         "goal_mode": eval_cfg.goal_mode,
+        "goal_speed": eval_cfg.goal_speed if planner.moving else None,
+        "horizon": horizon,
         "config": dataclasses.asdict(planner.config),
         "reached_fraction": float(np.mean(reached)),
         "time_to_goal_s_mean": float(np.mean(time_to_goal[reached])) if reached.any() else None,
@@ -378,15 +404,27 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig()) -> dict[st
     return out
 
 
+TASK_ROWS = ("track_rms", "track_p95", "track_success_rate", "pose_success_rate", "final_err_median", "final_rot_err_median_deg")
+"""The task figures :func:`render` adds where a result has them."""
+
+
 def render(result: dict) -> str:
     rows = [{"metric": k, "value": result.get(k)} for k in (
-        "episodes", "success_rate", "final_err", "avg_err", "jitter", "reached_fraction", "time_to_goal_s_mean",
+        "episodes", "success_rate", *TASK_ROWS, "final_err", "avg_err", "jitter", "reached_fraction", "time_to_goal_s_mean",
         "tcp_path_length_m", "joint_path_length_rad", "path_over_straight_line", "ik_converged_fraction",
         "plan_ms_per_arm", "planned_duration_s_mean", "solve_per_step_per_arm_ms")]
     if result.get("solve_per_step_single_arm"):
         s = result["solve_per_step_single_arm"]
         rows.append({"metric": "single-arm solve per step p50 / p99 [ms]", "value": f"{s['median_ms']:.3g} / {s['p99_ms']:.3g}"})
     return _common.markdown_table([r for r in rows if r["value"] is not None], ["metric", "value"])
+
+
+def render_speeds(by_speed: dict[str, dict]) -> str:
+    """The track figures side by side, one row per goal speed."""
+    rows = [{"goal speed [m/s]": speed, **{k: r.get(k) for k in ("track_rms", "track_p95", "track_success_rate", "track_rms_median",
+                                                                  "solve_per_step_per_arm_ms")}} for speed, r in by_speed.items()]
+    return _common.markdown_table(rows, ["goal speed [m/s]", "track_rms", "track_p95", "track_success_rate", "track_rms_median",
+                                         "solve_per_step_per_arm_ms"])
 
 
 def parse_args(argv: list[str] | None = None):
@@ -396,6 +434,10 @@ def parse_args(argv: list[str] | None = None):
     p.add_argument("--episodes", type=int, default=1000, help="start/goal pairs (ddpg_jax's evaluation set)")
     p.add_argument("--eval-seed", type=int, default=12345)
     p.add_argument("--sample-fraction", type=float, default=1.0)
+    p.add_argument("--goal-speeds", type=float, nargs="+", default=None,
+                   help="track: goal speeds [m/s] to report (default: ddpg_jax.evaluation.TRACK_GOAL_SPEEDS, 0.05 0.1 0.2)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="control steps per episode (default: ddpg_jax.evaluation.eval_horizon: 300 for track, the task's 150 otherwise)")
     defaults = IKConfig()
     for field in dataclasses.fields(IKConfig):
         value = getattr(defaults, field.name)
@@ -414,6 +456,10 @@ def parse_args(argv: list[str] | None = None):
         p.error(f"--episodes={args.episodes} is not allowed: a positive integer")
     if not 0 < args.sample_fraction <= 1:
         p.error(f"--sample-fraction={args.sample_fraction} is not allowed: in (0, 1]")
+    if args.goal_speeds is not None and (args.task != "track" or not all(math.isfinite(v) and v > 0 for v in args.goal_speeds)):
+        p.error(f"--goal-speeds={args.goal_speeds} is not allowed: positive speeds [m/s], with --task track only")
+    if args.horizon is not None and args.horizon < 1:
+        p.error(f"--horizon={args.horizon} is not allowed: a positive integer")
     return _common.config_from_args(p, IKConfig, args), args
 
 
@@ -422,15 +468,30 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from ddpg_jax.envs import make_config
     from ddpg_jax.robot import load_robot
 
+    from ddpg_jax import evaluation
+
     robot = load_robot(args.robot)
     env_cfg = make_config(args.task, sample_fraction=args.sample_fraction)
     q0, goal_q = eval_pairs(robot, env_cfg, args.episodes, args.eval_seed)
-    result = run(robot, env_cfg, q0, goal_q, config)
-    payload = {k: v for k, v in result.items() if k != "per_episode"}
+    if env_cfg.goal_mode == "moving":  # the same episodes (starts, goals, loops) at every speed
+        paths = eval_paths(robot, env_cfg, args.episodes, args.eval_seed)
+        speeds = list(args.goal_speeds or evaluation.TRACK_GOAL_SPEEDS)
+        by_speed = {}
+        for speed in speeds:
+            r = run(robot, dataclasses.replace(env_cfg, goal_speed=speed), q0, goal_q, config, args.horizon, paths)
+            by_speed[f"{speed:g}"] = {k: v for k, v in r.items() if k != "per_episode"}
+            print(f"goal speed {speed:g} m/s:\n{render(r)}")
+        own = f"{env_cfg.goal_speed:g}"
+        payload = dict(by_speed.get(own, by_speed[f"{speeds[0]:g}"]), by_goal_speed=by_speed)
+    else:
+        result = run(robot, env_cfg, q0, goal_q, config, args.horizon)
+        payload = {k: v for k, v in result.items() if k != "per_episode"}
+        print(render(result))
     payload.update(robot=args.robot, task=args.task, eval_seed=args.eval_seed, sample_fraction=args.sample_fraction)
     name = NAME if args.task == "reach" else f"{NAME}_{args.task}"
     path = _common.save_results(name, payload, args.out_dir, info=_common.device_info())
-    print(render(result))
+    if env_cfg.goal_mode == "moving":
+        print(render_speeds(payload["by_goal_speed"]))
     print(f"saved {path}")
     return {**payload, "path": str(path)}
 

@@ -2,12 +2,15 @@
 
 Every evaluator uses :func:`ddpg_jax.envs.task.episode_metrics` on the per-step distances, over the
 same start/goal pairs (:func:`eval_set`), on MJX / the kinematic twin (jitted, batched) or on the
-C MuJoCo twin (CPU, numpy).
+C MuJoCo twin (CPU, numpy). The track task adds its tracking figures (:func:`track_metrics`, over
+the last ``TRACK_SCORED_STEPS`` of a ``TRACK_EVAL_HORIZON``-step episode), the pose task its
+success at both tolerances (:func:`pose_metrics`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Callable
 
 import jax
@@ -19,6 +22,72 @@ from ddpg_jax.envs import task
 SUMMARY_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter",
                 "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90")
 """The figures of :func:`summarize` that tables print (``scripts/evaluate.py``, the quickstart notebook)."""
+TRACK_SUMMARY_KEYS = ("track_rms", "track_p95", "track_success_rate", "track_rms_median")
+"""The track task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
+POSE_SUMMARY_KEYS = ("pose_success_rate", "final_err_median", "final_rot_err_median_deg")
+"""The pose task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
+
+TRACK_EVAL_HORIZON = 300
+"""Control steps of a track evaluation episode (the training horizon stays the task's)."""
+TRACK_SCORED_STEPS = 100
+"""The track figures score the last this many control steps of an episode."""
+TRACK_RADIUS = 0.02
+"""A track episode counts as tracked when its RMS distance over the scored steps is under this [m]."""
+TRACK_GOAL_SPEEDS = (0.05, 0.1, 0.2)
+"""Goal speeds [m/s] at which the track figures are reported."""
+RATES = {"success": "success_rate", "track_success": "track_success_rate", "pose_success": "pose_success_rate"}
+"""Per-episode 0/1 figures and the name of their mean in :func:`summarize`."""
+
+
+def summary_keys(env_config) -> tuple[str, ...]:
+    """The figures a table prints for a task: ``SUMMARY_KEYS``, then the track or pose figures."""
+    extra = TRACK_SUMMARY_KEYS if env_config.goal_mode == "moving" else ()
+    extra += tuple(k for k in POSE_SUMMARY_KEYS if env_config.pose_task and k not in SUMMARY_KEYS)
+    return SUMMARY_KEYS + extra
+
+
+def eval_horizon(env_config) -> int:
+    """Control steps of an evaluation episode: ``TRACK_EVAL_HORIZON`` for moving goals, else the task's horizon."""
+    return TRACK_EVAL_HORIZON if env_config.goal_mode == "moving" else env_config.horizon
+
+
+def _horizon(horizon, env_config) -> int:
+    if horizon is None:
+        return eval_horizon(env_config)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)")
+    return horizon
+
+
+def track_metrics(dist, xp, last: int = TRACK_SCORED_STEPS, radius: float = TRACK_RADIUS) -> dict:
+    """Per-episode tracking figures of the distances ``dist`` (..., T) over their last ``last``
+    steps (all of them when T < last): ``track_rms``, ``track_p95`` (95th percentile) and
+    ``track_success`` (1 where the RMS is under ``radius``)."""
+    if isinstance(last, bool) or not isinstance(last, int) or last < 1:
+        raise ValueError(f"last={last!r}; allowed: an integer >= 1 (scored control steps)")
+    scored = dist[..., -last:]
+    rms = xp.sqrt(xp.mean(scored**2, axis=-1))
+    return {"track_rms": rms, "track_p95": xp.percentile(scored, 95.0, axis=-1), "track_success": (rms < radius).astype(xp.float32)}
+
+
+def pose_metrics(dist, rot_err, success_radius: float, tolerance_deg: float, xp) -> dict:
+    """Per-episode pose figures at the last step of ``dist`` [m] and ``rot_err`` [rad] (..., T):
+    ``pose_success`` (1 only where the distance is under ``success_radius`` and the angle under
+    ``tolerance_deg``) and ``final_rot_err_deg``."""
+    final_deg = rot_err[..., -1] * (180.0 / math.pi)
+    ok = (dist[..., -1] < success_radius) & (final_deg < tolerance_deg)
+    return {"pose_success": ok.astype(xp.float32), "final_rot_err_deg": final_deg}
+
+
+def task_metrics(dist, rot_err, env_config, xp) -> dict:
+    """Every per-episode figure of a task: :func:`task.episode_metrics`, plus :func:`track_metrics`
+    for moving goals and :func:`pose_metrics` for the pose task."""
+    metrics = task.episode_metrics(dist, rot_err, env_config.success_radius, xp)
+    if env_config.goal_mode == "moving":
+        metrics.update(track_metrics(dist, xp))
+    if env_config.pose_task:
+        metrics.update(pose_metrics(dist, rot_err, env_config.success_radius, env_config.orientation_tolerance_deg, xp))
+    return metrics
 
 
 def eval_set(env, num_episodes: int, seed: int):
@@ -28,18 +97,28 @@ def eval_set(env, num_episodes: int, seed: int):
     return keys, q0, goal_q
 
 
+def eval_goal_paths(env, keys, goal_q):
+    """(path_end, path_side) (N, 6): the moving goals' loops that ``env.reset_to(keys, q0, goal_q)``
+    draws, for :func:`evaluate_cpu` to run the JAX evaluator's episodes."""
+    return jax.jit(jax.vmap(env.goal_path))(keys, goal_q)
+
+
 NEAR_MISS_RADIUS = 0.05
 """A miss that ends within this distance of the goal [m] counts as a near miss in :func:`summarize`."""
 
 
 def summarize(per_episode: dict) -> dict:
-    """Means over episodes of the per-episode metrics (``success`` becomes ``success_rate``), and
-    where the misses lie: ``reached_rate`` (ever within the success radius), ``left_rate`` (reached
-    it, outside at the end), ``near_miss_rate`` (a miss that ends within ``NEAR_MISS_RADIUS``) and
-    the median and 90th percentile of ``final_err``."""
-    out = {k: float(np.mean(np.asarray(v))) for k, v in per_episode.items() if k != "success"}
+    """Means over episodes of the per-episode metrics (``success``, ``track_success`` and
+    ``pose_success`` become ``*_rate``, see ``RATES``), and where the misses lie: ``reached_rate``
+    (ever within the success radius), ``left_rate`` (reached it, outside at the end),
+    ``near_miss_rate`` (a miss that ends within ``NEAR_MISS_RADIUS``) and the median and 90th
+    percentile of ``final_err``; with track figures the median ``track_rms``, with pose figures
+    the median ``final_rot_err_deg``."""
+    out = {k: float(np.mean(np.asarray(v))) for k, v in per_episode.items() if k not in RATES}
+    for k, rate in RATES.items():
+        if k in per_episode:
+            out[rate] = float(np.mean(np.asarray(per_episode[k]) > 0))
     success = np.asarray(per_episode["success"]) > 0
-    out["success_rate"] = float(np.mean(success))
     out["episodes"] = int(success.shape[0])
     if "hold_fraction" in per_episode:  # the first step inside counts as held, so > 0 <=> reached
         reached = np.asarray(per_episode["hold_fraction"]) > 0
@@ -50,6 +129,10 @@ def summarize(per_episode: dict) -> dict:
         out["near_miss_rate"] = float(np.mean(~success & (final < NEAR_MISS_RADIUS)))
         out["final_err_median"] = float(np.median(final))
         out["final_err_p90"] = float(np.percentile(final, 90))
+    if "track_rms" in per_episode:
+        out["track_rms_median"] = float(np.median(np.asarray(per_episode["track_rms"], np.float64)))
+    if "final_rot_err_deg" in per_episode:
+        out["final_rot_err_median_deg"] = float(np.median(np.asarray(per_episode["final_rot_err_deg"], np.float64)))
     return out
 
 
@@ -58,16 +141,17 @@ def _jitter(actions, xp):
     return xp.mean(xp.sum(xp.abs(xp.diff(actions, axis=-2)), axis=-1), axis=-1)
 
 
-def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int):
-    """A jitted ``evaluate(params) -> per-episode metrics`` on a JAX env (MJX or kinematic).
+def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int, horizon: int | None = None):
+    """A jitted ``evaluate(params) -> per-episode metrics`` (:func:`task_metrics`) on a JAX env (MJX or kinematic).
 
     ``env`` must use the evaluation semantics (``terminate_on_success=False``, no auto-reset);
-    ``policy(params, obs) -> action`` is the deterministic actor.
+    ``policy(params, obs) -> action`` is the deterministic actor; ``horizon``: control steps per
+    episode (default :func:`eval_horizon`; the env's goal keeps moving past its training horizon).
     """
     if env.config.terminate_on_success or env.autoreset:
         raise ValueError("evaluation needs an env with terminate_on_success=False and autoreset=False")
     keys, q0, goal_q = eval_set(env, num_episodes, seed)
-    horizon = env.config.horizon
+    horizon = _horizon(horizon, env.config)
 
     @jax.jit
     def evaluate(params):
@@ -79,33 +163,64 @@ def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int):
             return s, (s.metrics["dist"], s.metrics["rot_err"], action)
 
         _, (dist, rot_err, actions) = jax.lax.scan(body, state, None, length=horizon)
-        metrics = task.episode_metrics(dist.T, rot_err.T, env.config.success_radius, jnp)
+        metrics = task_metrics(dist.T, rot_err.T, env.config, jnp)
         metrics["jitter"] = _jitter(jnp.swapaxes(actions, 0, 1), jnp)
         return metrics
 
     return evaluate
 
 
-def evaluate_cpu(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q) -> dict:
+def evaluate_cpu(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q,
+                 horizon: int | None = None, paths=None) -> dict:
     """The same evaluation on the C MuJoCo twin: one ``CpuReachEnv`` per episode, stepped in lockstep.
 
     ``policy_batch(obs (N, 24)) -> actions (N, 6)`` is called once per control step for all episodes.
+    ``horizon`` as :func:`make_jax_evaluator`'s; ``paths``: moving goals' (path_end, path_side)
+    (N, 6) each (:func:`eval_goal_paths`), default drawn by episode i's env seeded with i.
     """
     from ddpg_jax.envs.cpu import CpuReachEnv
 
     cfg = dataclasses.replace(env_config, terminate_on_success=False)
+    horizon = _horizon(horizon, cfg)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
-    envs = [CpuReachEnv(robot, cfg) for _ in range(len(q0))]
-    obs = np.stack([e.reset_to(q, g) for e, q, g in zip(envs, q0, goal_q)])
-    dist = np.zeros((len(envs), cfg.horizon))
+    envs = [CpuReachEnv(robot, cfg, seed=i) for i in range(len(q0))]
+    if paths is None:
+        obs = np.stack([e.reset_to(q, g) for e, q, g in zip(envs, q0, goal_q)])
+    else:
+        ends, sides = (np.asarray(x, np.float64) for x in paths)
+        obs = np.stack([e.reset_to(q, g, path_end=pe, path_side=ps) for e, q, g, pe, ps in zip(envs, q0, goal_q, ends, sides)])
+    dist = np.zeros((len(envs), horizon))
     rot = np.zeros_like(dist)
-    actions = np.zeros((len(envs), cfg.horizon, task.ACTION_SIZE))
-    for t in range(cfg.horizon):
+    actions = np.zeros((len(envs), horizon, task.ACTION_SIZE))
+    for t in range(horizon):
         act = np.clip(np.asarray(policy_batch(obs.astype(np.float32)), np.float64), -1.0, 1.0)
         actions[:, t] = act
         for i, env in enumerate(envs):
             obs[i], _, _, _, info = env.step(act[i])
             dist[i, t], rot[i, t] = info["dist"], info["rot_err"]
-    metrics = task.episode_metrics(dist, rot, cfg.success_radius, np)
+    metrics = task_metrics(dist, rot, cfg, np)
     metrics["jitter"] = _jitter(actions, np)
     return metrics
+
+
+def evaluate_policy(robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str,
+                    horizon: int | None = None) -> dict:
+    """:func:`summarize` of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs for
+    ``seed``: jitted on ``backend`` mjx / kinematic, or on the C MuJoCo twin ("cpu") with the JAX
+    evaluator's episodes, moving goals' loops included (:func:`eval_goal_paths`)."""
+    from ddpg_jax.envs.reach import ReachEnv
+
+    cfg = dataclasses.replace(env_config, terminate_on_success=False)
+    if backend == "cpu":
+        probe = ReachEnv(robot, cfg, backend="kinematic", autoreset=False)
+        keys, q0, goal_q = eval_set(probe, num_episodes, seed)
+        paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
+        act = jax.jit(policy)
+        per_episode = evaluate_cpu(robot, cfg, lambda obs: np.asarray(act(params, obs)), np.asarray(q0), np.asarray(goal_q),
+                                   horizon=horizon, paths=paths)
+    elif backend in ("mjx", "kinematic"):
+        env = ReachEnv(robot, cfg, backend=backend, autoreset=False)
+        per_episode = jax.device_get(make_jax_evaluator(env, policy, num_episodes, seed, horizon)(params))
+    else:
+        raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, cpu")
+    return {**summarize(per_episode), "backend": backend, "seed": seed}

@@ -293,10 +293,10 @@ def build_metadata(
 ) -> dict:
     """Everything a consumer needs next to the network, from a run's ``config.json`` contents.
 
-    Robot (name, D-H table, generated MJCF), observation order and scalings, action rule and
-    max_step per joint, joint limits, physics step and decimation, control rate, horizon,
-    success radius, orientation-error convention, run id, final evaluation, checkpoint step,
-    format version. Raises :class:`ExportError` when the run's robot or task cannot be rebuilt.
+    Robot (name, D-H table, generated MJCF), the task it was trained for, observation order and
+    scalings, action rule and max_step per joint, joint limits, physics step and decimation,
+    control rate, horizon, success radius, orientation-error convention, run id, final
+    evaluation, checkpoint step, format version. Raises :class:`ExportError` when the run's robot or task cannot be rebuilt.
     """
     try:
         robot: Robot = robot_from_table(dict(run_config["robot"]))
@@ -336,6 +336,7 @@ def build_metadata(
             "train_config": train,
         },
         "evaluation": dict(evaluation) if evaluation is not None else None,
+        "task": task_metadata(env_config, train.get("task")),
         "network": {
             "architecture": architecture(module),
             "input": f"state: float32 (batch, {task.OBS_SIZE}) (the .pt also takes ({task.OBS_SIZE},))",
@@ -412,6 +413,23 @@ def build_metadata(
     if check is not None:
         meta["export_check"] = dict(check)
     return utils.json_safe(meta)
+
+
+def task_metadata(env_config: task.ReachConfig, trained_task: str | None = None) -> dict:
+    """The task a policy was trained for: its name (the run's, else :func:`ddpg_jax.envs.task_of`),
+    what it asks, the goal mode and speed, and the success test."""
+    from ddpg_jax.envs import TASK_DESCRIPTIONS, TASKS, task_of
+
+    name = trained_task if trained_task in TASKS else task_of(env_config)
+    moving = env_config.goal_mode == "moving"
+    return {
+        "name": name,
+        "description": TASK_DESCRIPTIONS[name],
+        "goal_mode": env_config.goal_mode,
+        "goal_speed_m_s": env_config.goal_speed if moving else None,
+        "pose_task": env_config.pose_task,
+        "horizon": env_config.horizon,
+    }
 
 
 def _package_version() -> str:

@@ -54,6 +54,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -293,6 +294,46 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     if not linears or len(linears) != len(layers):
         raise RealtimeError(f"{path}: the module has no net.<i>.weight parameters (not a ddpg_jax.export actor)")
     return ExportedActor(path, module, meta, linears)
+
+
+class TaskMismatchWarning(UserWarning):
+    """An actor is driven with goals of a task it was not trained for (:func:`task_warning`)."""
+
+
+TRACK_SPEED_RANGE = (0.5, 2.0)
+"""A track actor's path speed may be this fraction of its training goal speed, low to high, without a warning."""
+
+
+def trained_task(meta: dict) -> dict:
+    """The task an exported actor was trained for: its metadata's ``task`` (``export.task_metadata``),
+    derived from its ``env_config`` for exports that predate that field."""
+    if isinstance(meta.get("task"), dict) and "name" in meta["task"]:
+        return dict(meta["task"])
+    from ddpg_jax.envs import TASK_DESCRIPTIONS, task_of
+
+    cfg = task.ReachConfig(**meta["env_config"])
+    name = task_of(cfg)
+    return {"name": name, "description": TASK_DESCRIPTIONS[name], "goal_mode": cfg.goal_mode,
+            "goal_speed_m_s": cfg.goal_speed if cfg.goal_mode == "moving" else None, "pose_task": cfg.pose_task}
+
+
+def task_warning(meta: dict, goals: GoalConfig) -> str | None:
+    """Why driving this actor with ``goals`` is not the task it was trained for, or None: moving
+    goals for a fixed-goal (reach, pose) actor, fixed or random goals for a track actor, or a path
+    speed outside ``TRACK_SPEED_RANGE`` of a track actor's training goal speed."""
+    trained = trained_task(meta)
+    name, speed = trained["name"], trained.get("goal_speed_m_s")
+    moving = goals.mode in PATH_MODES
+    if moving and trained["goal_mode"] != "moving":
+        return (f"the actor was trained for the {name} task (fixed goals) and runs mode {goals.mode!r}, a moving goal it was "
+                "not trained on: expect it to lag behind the goal (a track actor is trained with --task track)")
+    if not moving and trained["goal_mode"] == "moving":
+        return (f"the actor was trained for the track task (goals moving at {speed} m/s) and runs mode {goals.mode!r}, fixed goals "
+                "it was not trained to reach and hold (use mode 'circle' or 'figure8', or a reach actor)")
+    if moving and speed and not TRACK_SPEED_RANGE[0] <= goals.speed / speed <= TRACK_SPEED_RANGE[1]:
+        return (f"the actor was trained on goals moving at {speed} m/s and runs a {goals.mode} at {goals.speed} m/s, outside "
+                f"{TRACK_SPEED_RANGE[0]:g} to {TRACK_SPEED_RANGE[1]:g} times its training speed")
+    return None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -910,6 +951,10 @@ def run(
         "tcp_speed": np.zeros(n), "segment": np.zeros(n, np.int32), "swap": np.zeros(n, np.int8),
     }
     notes: list[str] = []
+    mismatch = task_warning(actor.metadata, goals_config)
+    if mismatch:
+        notes.append(f"task: {mismatch}")
+        warnings.warn(mismatch, TaskMismatchWarning, stacklevel=2)
     arm.reset(plan.q0)
     prev_action = np.zeros(6, np.float32)
     obs_t = torch.from_numpy(arm.obs.reshape(1, -1))  # shares the observation buffer
@@ -1034,6 +1079,7 @@ def run(
     garbage = gc.collect() if config.gc_mode != "normal" else None
     report = _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped,
                      stopped_early, learner)
+    report["task"] = {"trained": trained_task(actor.metadata), "goal_mode": plan.mode, "warning": mismatch}
     return RealtimeResult(trace, report, arm, plan)
 
 
@@ -1060,6 +1106,14 @@ def _live(trace, k, period, plan, learner, swaps) -> dict:
     if learner is not None:
         out.update(learner.live())
     return out
+
+
+def tracking_figures(dist: np.ndarray) -> dict[str, float | None]:
+    """RMS and 95th percentile [m] of per-cycle distances to the goal (None for no cycles)."""
+    dist = np.asarray(dist, np.float64)
+    if dist.size == 0:
+        return {"rms": None, "p95": None}
+    return {"rms": float(np.sqrt(np.mean(dist**2))), "p95": float(np.percentile(dist, 95))}
 
 
 def _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped, stopped_early, learner) -> dict:
@@ -1096,9 +1150,11 @@ def _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, g
         "skipped_periods": skipped,
         "tracking_error_m": {
             **{k: v for k, v in _percentiles(dist, 1.0).items() if k in ("p50", "p90", "p99", "max", "mean")},
+            **tracking_figures(dist),
             "final": float(dist[-1]) if n else None,
             "within_success_radius": float(np.mean(dist < radius)) if n else None,
             "mean_after_settling": float(np.mean(dist[settled])) if n and settled.any() else None,
+            **{f"{k}_after_settling": v for k, v in tracking_figures(dist[settled]).items()},
             "settling_s": float(min(1.0, 0.5 * t_sim[-1])) if n else None,
             "success_radius_m": radius,
             "definition": "distance from the TCP (MuJoCo site, = D-H FK of qpos) at the end of each cycle to the goal valid then",
@@ -1209,7 +1265,12 @@ def plot_report(result: RealtimeResult, path: str | os.PathLike) -> Path:
     goals = rep["goals"]
     what = (f"goals reached {goals['goals_reached']}/{goals['goals_total']}" if goals.get("goals_total") is not None
             else f"{goals['mode']}, r {goals['radius']} m at {goals['speed']} m/s, {goals['laps']:.2f} laps")
-    ax.set_title(f"tracking error: mean {tr_err['mean']:.3f} m, p90 {tr_err['p90']:.3f} m, within radius {tr_err['within_success_radius']:.0%} ({what})", fontsize=9)
+    settled = "" if tr_err.get("rms_after_settling") is None else f" (after {tr_err['settling_s']:g} s: RMS {tr_err['rms_after_settling']:.3f}, p95 {tr_err['p95_after_settling']:.3f})"
+    ax.set_title(f"tracking error: RMS {tr_err['rms']:.3f} m, p95 {tr_err['p95']:.3f} m{settled}, mean {tr_err['mean']:.3f} m, "
+                 f"within radius {tr_err['within_success_radius']:.0%}\n({what})", fontsize=9)
+    if result.goals.mode in PATH_MODES:
+        ax.axhline(tr_err["rms"], color="tab:red", ls=":", lw=0.8, label=f"RMS {tr_err['rms']:.3f} m")
+        ax.axhline(tr_err["p95"], color="tab:purple", ls=":", lw=0.8, label=f"p95 {tr_err['p95']:.3f} m")
     ax.legend(fontsize=7)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -1229,6 +1290,7 @@ __all__ = [
     "RealtimeConfig",
     "RealtimeError",
     "RealtimeResult",
+    "TaskMismatchWarning",
     "check_metadata",
     "check_out_dir",
     "load_actor",
@@ -1236,5 +1298,8 @@ __all__ = [
     "plot_report",
     "run",
     "save_report",
+    "task_warning",
+    "tracking_figures",
+    "trained_task",
     "viewer_problem",
 ]

@@ -5,6 +5,11 @@ early stop; prints and saves final_err, avg_err, success rate, final orientation
 step and hold fraction (RUN_DIR/eval_<backend>.json). --backend mjx runs on the GPU (or CPU) with
 MJX, cpu on the C MuJoCo twin, kinematic on the ideal-servo twin; the default is the run's own
 backend on a GPU and the C MuJoCo twin on a CPU-only machine.
+
+Track runs are also scored at each of --goal-speeds (default 0.05 0.1 0.2 m/s) on the same episodes:
+RMS and p95 distance over the last 100 control steps of a 300-step episode and the fraction of
+episodes under 2 cm RMS (ddpg_jax.evaluation.track_metrics), saved under "by_goal_speed"; pose runs
+add success at 2 cm and 10 degrees and the median angle error.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ class Args:
     """Evaluation-set seed (default: the run's eval_seed)."""
     backend: str | None = None
     """mjx, kinematic or cpu (default: the run's backend on a GPU, cpu otherwise)."""
+    goal_speeds: tuple[float, ...] | None = None
+    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluation.TRACK_GOAL_SPEEDS)."""
 
 
 def main(args: Args) -> int:
@@ -37,8 +44,8 @@ def main(args: Args) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from ddpg_jax import evaluation
     from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.evaluation import SUMMARY_KEYS
     from ddpg_jax.run import RunDirError, final_evaluation, load_actor_params
     from ddpg_jax.train import Trainer
 
@@ -48,24 +55,44 @@ def main(args: Args) -> int:
     if args.backend not in (None, "mjx", "kinematic", "cpu"):
         print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
         return 2
+    if args.goal_speeds is not None and not (args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)):
+        print(f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]", file=sys.stderr)
+        return 2
     try:
         params, config, step = load_actor_params(args.run_dir)
     except (RunDirError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.goal_speeds is not None and config.task != "track":
+        print(f"error: --goal-speeds is for track runs; this run's task is {config.task!r}", file=sys.stderr)
         return 2
     backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
     trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
     seed = config.eval_seed if args.seed is None else args.seed
     ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
     ev["checkpoint_step"] = step
+    env_cfg = trainer.env_config
+    by_speed = {}
+    if env_cfg.goal_mode == "moving":
+        for speed in args.goal_speeds or evaluation.TRACK_GOAL_SPEEDS:
+            by_speed[f"{speed:g}"] = evaluation.evaluate_policy(trainer.env.robot, dataclasses.replace(env_cfg, goal_speed=speed),
+                                                                trainer.learner.plain_policy, params, args.episodes, seed, backend)
+        ev["by_goal_speed"] = by_speed
     out = Path(args.run_dir) / f"eval_{backend}.json"
     out.write_text(json.dumps(ev, indent=2))
     table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    for key in SUMMARY_KEYS:
+    for key in evaluation.summary_keys(env_cfg):
         table.add_row(key, f"{ev[key]:.4f}")
     Console().print(table)
+    if by_speed:
+        speeds = Table(title=f"track figures by goal speed (last {evaluation.TRACK_SCORED_STEPS} of {evaluation.TRACK_EVAL_HORIZON} steps)")
+        for col in ("goal speed [m/s]", *evaluation.TRACK_SUMMARY_KEYS):
+            speeds.add_column(col, justify="right")
+        for speed, r in by_speed.items():
+            speeds.add_row(speed, *(f"{r[k]:.4f}" for k in evaluation.TRACK_SUMMARY_KEYS))
+        Console().print(speeds)
     print(f"saved {out}")
     return 0
 

@@ -10,8 +10,10 @@ reachable goals, each held --hold s once reached or given up after --timeout s),
 (a moving goal of --radius m at --speed m/s in --plane around --center, checked reachable by IK).
 
 Live status on stderr; at the end a summary table, and in --out: realtime.json (cycle time
-p50/p99/max, wake-up latency, missed deadlines, inference time, tracking error, goals reached),
-realtime.png and realtime_trace.npz (every cycle).
+p50/p99/max, wake-up latency, missed deadlines, inference time, tracking error with its RMS and p95,
+goals reached), realtime.png and realtime_trace.npz (every cycle). An actor driven with goals of a
+task it was not trained for (a reach actor on a circle, a track actor on fixed goals; the export
+metadata's task) gets a warning on stderr and in the report.
 
   --viewer          MuJoCo's interactive viewer (needs a display)
   --record out.mp4  render the run offscreen afterwards with the goal drawn (EGL/OSMesa; .gif also works)
@@ -30,6 +32,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Literal
 
@@ -200,9 +203,14 @@ def main(args: Args) -> int:
     print(f"{actor.path}: {meta['robot']['name']} run {meta.get('run', {}).get('run_id')}, {meta['control_rate_hz']:.0f} Hz "
           f"(physics {1 / meta['physics_dt']:.0f} Hz x {meta['decimation']}), goal {args.mode}, {args.duration:g} s"
           + (f", learning from {args.learn}" if learner else "") + ("" if config.paced else " (unpaced)"), file=sys.stderr)
+    mismatch = rt.task_warning(meta, plan.config)
+    if mismatch:
+        print(f"warning: {mismatch}", file=sys.stderr)
     status = _Status(not args.quiet)
     try:
-        result = rt.run(actor, config, plan=plan, learner=learner, status=status, viewer=viewer)
+        with warnings.catch_warnings():  # printed above
+            warnings.simplefilter("ignore", rt.TaskMismatchWarning)
+            result = rt.run(actor, config, plan=plan, learner=learner, status=status, viewer=viewer)
     finally:
         status.close()
         if viewer is not None:
@@ -257,8 +265,11 @@ def print_summary(report: dict, paths: dict) -> None:
     if report["paced"]:
         lines.append(f"missed deadlines: {report['missed_deadlines']} of {report['cycles']} ({100 * report['missed_fraction']:.2f}%), "
                      f"schedule re-anchored {report['reanchors']} times")
-    lines.append(f"tracking error: mean {te['mean']:.4f} m, final {te['final']:.4f} m, within {te['success_radius_m'] * 100:.0f} cm "
-                 f"{100 * te['within_success_radius']:.1f}% of the time")
+    lines.append(f"tracking error: RMS {te['rms']:.4f} m, p95 {te['p95']:.4f} m, mean {te['mean']:.4f} m, final {te['final']:.4f} m, "
+                 f"within {te['success_radius_m'] * 100:.0f} cm {100 * te['within_success_radius']:.1f}% of the time")
+    if te.get("rms_after_settling") is not None:
+        lines.append(f"tracking error after the first {te['settling_s']:g} s: RMS {te['rms_after_settling']:.4f} m, "
+                     f"p95 {te['p95_after_settling']:.4f} m")
     goals = report["goals"]
     if goals.get("goals_total") is not None:
         lines.append(f"goals reached: {goals['goals_reached']} of {goals['goals_total']}")

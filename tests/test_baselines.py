@@ -262,18 +262,36 @@ def test_ik_metrics_are_consistent(robot, ik_reach):
 
 
 def test_ik_moving_goals_resolve_every_step(robot):
+    from ddpg_jax import evaluation
     from ddpg_jax.envs import make_config
 
     cfg = make_config("track")
     q0, goal_q = bik.eval_pairs(robot, cfg, N_PAIRS, 12345)
-    r = bik.run(robot, cfg, q0, goal_q, bik.IKConfig(restarts=RESTARTS))
-    assert r["goal_mode"] == "moving"
+    paths = bik.eval_paths(robot, cfg, N_PAIRS, 12345)
+    r = bik.run(robot, cfg, q0, goal_q, bik.IKConfig(restarts=RESTARTS), paths=paths)
+    assert r["goal_mode"] == "moving" and r["goal_speed"] == 0.1 and r["horizon"] == evaluation.TRACK_EVAL_HORIZON == 300
     batched, single = r["solve_per_step_batched"], r["solve_per_step_single_arm"]
-    assert batched["calls"] == single["calls"] == cfg.horizon - 1  # every control step after the planning one
+    assert batched["calls"] == single["calls"] == r["horizon"] - 1  # every control step after the planning one
     assert 0 < single["median_ms"] <= single["p99_ms"] <= single["max_ms"]
     assert math.isclose(r["solve_per_step_per_arm_ms"], batched["median_ms"] / N_PAIRS)
     assert r["single_arm_fits_control_period"] == (single["p99_ms"] < 1e3 * cfg.control_dt)
     assert r["track_pos_err_mean_m"] < 0.05 and r["reached_fraction"] > 0  # the solves follow the goal
+    # The track figures: over the last 100 of 300 steps the re-solving planner stays within a few mm of the goal.
+    pe = r["per_episode"]
+    assert pe["track_rms"].shape == (N_PAIRS,) and np.all(pe["track_p95"] >= 0)
+    assert r["track_rms"] < 0.01 and r["track_success_rate"] == 1.0  # measured: 2.2 mm RMS at 0.1 m/s
+
+
+def test_ik_pose_figures_need_both_tolerances(robot):
+    from ddpg_jax.envs import make_config
+
+    cfg = make_config("pose")
+    q0, goal_q = bik.eval_pairs(robot, cfg, N_PAIRS, 12345)
+    r = bik.run(robot, cfg, q0, goal_q, bik.IKConfig(restarts=RESTARTS))
+    pe = r["per_episode"]
+    expected = (pe["final_err"] < cfg.success_radius) & (pe["final_rot_err_deg"] < cfg.orientation_tolerance_deg)
+    np.testing.assert_array_equal(pe["pose_success"] > 0, expected)
+    assert r["pose_success_rate"] == 1.0 and r["final_rot_err_median_deg"] < 1.0 and r["final_err_median"] < 0.005
 
 
 # ------------------------------------------------------------------------------------ compare.py

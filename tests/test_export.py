@@ -184,6 +184,21 @@ def test_metadata(paths, run_dir, flax_actor):
     assert max(check["max_abs_err_vs_float64"].values()) <= check["float32_bound"]["max"]
     assert check["max_abs_diff_vs_jax"] <= 2 * check["float32_bound"]["max"]
     assert meta["files"] == {"torchscript": "actor.pt", "torch_export": "actor.pt2", "sidecar": "actor.json"}
+    from ddpg_jax.envs import TASK_DESCRIPTIONS
+
+    assert meta["task"] == {"name": "reach", "description": TASK_DESCRIPTIONS["reach"], "goal_mode": "fixed",
+                            "goal_speed_m_s": None, "pose_task": False, "horizon": 150}
+
+
+def test_task_metadata_names_the_trained_task():
+    from ddpg_jax.envs import make_config
+
+    track = export_lib.task_metadata(make_config("track", goal_speed=0.2), "track")
+    assert (track["name"], track["goal_mode"], track["goal_speed_m_s"]) == ("track", "moving", 0.2)
+    assert "moving at goal_speed" in track["description"]
+    pose = export_lib.task_metadata(make_config("pose"))  # no run task: derived from the config
+    assert (pose["name"], pose["pose_task"], pose["goal_speed_m_s"]) == ("pose", True, None)
+    assert export_lib.task_metadata(make_config("reach"), None)["name"] == "reach"
 
 
 def test_archives_hold_no_pickled_objects(paths):

@@ -285,10 +285,21 @@ def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
     script = load_script("realtime")
     out = tmp_path / "report"
     rc = script.main(script.Args(actor=actor_path, duration=0.5, mode="circle", radius=0.05, out=out, quiet=True))
-    text = capsys.readouterr().out
-    assert rc == 0 and "missed deadlines" in text and "laps" in text
+    captured = capsys.readouterr()
+    text = captured.out
+    assert rc == 0 and "missed deadlines" in text and "laps" in text and "tracking error: RMS" in text
+    # A reach actor on a moving goal: warned once on stderr, and the report says so.
+    assert captured.err.count("warning: the actor was trained for the reach task (fixed goals) and runs mode 'circle'") == 1
     report = json.loads((out / "realtime.json").read_text())
     assert report["goals"]["mode"] == "circle" and report["cycles"] == 30
+    assert report["task"]["trained"]["name"] == "reach" and "trained for the reach task" in report["task"]["warning"]
+    trace = np.load(out / "realtime_trace.npz")
+    dist = trace["dist"]
+    te = report["tracking_error_m"]
+    assert te["rms"] == pytest.approx(math.sqrt(np.mean(dist**2)), rel=1e-9) and te["p95"] == pytest.approx(np.percentile(dist, 95), rel=1e-9)
+    settled = np.arange(1, 31) * float(trace["period"]) >= te["settling_s"]  # the second half of the 0.5 s run
+    assert settled.sum() == 16
+    assert te["rms_after_settling"] == pytest.approx(math.sqrt(np.mean(dist[settled] ** 2)), rel=1e-9)
     for args, expect in (
         (dict(actor=tmp_path / "missing.pt"), "no such file"),
         (dict(actor=actor_path, mode="circle", radius=3.0), "no reachable circle"),
@@ -301,6 +312,31 @@ def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and err.startswith("error:") and expect in err, (args, err)
     assert not (tmp_path / "bad").exists()
+
+
+def test_task_warnings_follow_the_trained_task(actor_path):
+    """A reach actor on moving goals, a track actor on fixed goals or at far another speed: warned; matching tasks: not."""
+    from ddpg_jax.envs import make_config
+    from ddpg_jax.export import task_metadata
+
+    reach = rt.load_actor(actor_path).metadata
+    assert reach["task"] == task_metadata(make_config("reach"), "reach") and rt.trained_task(reach)["name"] == "reach"
+    assert rt.task_warning(reach, rt.GoalConfig(mode="random")) is None and rt.task_warning(reach, rt.GoalConfig(mode="fixed")) is None
+    assert "trained for the reach task (fixed goals) and runs mode 'figure8'" in rt.task_warning(reach, rt.GoalConfig(mode="figure8"))
+    track = dict(reach, task=task_metadata(make_config("track"), "track"))
+    assert rt.trained_task(track)["goal_speed_m_s"] == 0.1
+    assert "trained for the track task (goals moving at 0.1 m/s) and runs mode 'random'" in rt.task_warning(track, rt.GoalConfig(mode="random"))
+    for mode in ("circle", "figure8"):
+        assert rt.task_warning(track, rt.GoalConfig(mode=mode, speed=0.15)) is None
+    assert "runs a circle at 0.5 m/s, outside 0.5 to 2 times" in rt.task_warning(track, rt.GoalConfig(mode="circle", speed=0.5))
+    # Exports without the task field: derived from env_config.
+    old = {k: v for k, v in track.items() if k != "task"}
+    old["env_config"] = dict(reach["env_config"], goal_mode="moving", goal_speed=0.2)
+    assert rt.trained_task(old)["name"] == "track" and rt.task_warning(old, rt.GoalConfig(mode="circle", speed=0.2)) is None
+    assert rt.trained_task({k: v for k, v in reach.items() if k != "task"})["name"] == "reach"
+    with pytest.warns(rt.TaskMismatchWarning, match="runs mode 'circle'"):
+        result = rt.run(rt.load_actor(actor_path), rt.RealtimeConfig(duration_s=0.1, paced=False), rt.GoalConfig(mode="circle", radius=0.05))
+    assert any(n.startswith("task: the actor was trained for the reach task") for n in result.report["notes"])
 
 
 def test_config_errors_name_the_field():

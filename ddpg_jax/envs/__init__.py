@@ -22,7 +22,20 @@ TASKS: dict[str, dict] = {
     "track": {"goal_mode": "moving"},
     "pose": {"pose_task": True, "w_orientation": 1.0},
 }
+TASK_DESCRIPTIONS = {
+    "reach": "reach a fixed goal position and stay there",
+    "track": "follow a goal moving at goal_speed along a reachable path",
+    "pose": "reach a fixed goal position and orientation and stay there",
+}
+"""What each task asks of the policy (export metadata, the real-time runner's warnings)."""
 BACKENDS = ("mjx", "kinematic", "cpu")
+
+
+def task_of(config: ReachConfig) -> str:
+    """The task a config is a variant of: track (moving goals), pose (orientation in the success test) or reach."""
+    if config.goal_mode == "moving":
+        return "track"
+    return "pose" if config.pose_task else "reach"
 
 
 def registered_names() -> list[str]:
