@@ -46,7 +46,7 @@ def shipped_robot(request):
 # with one of them alone on a long file. The rest keep their order after these.
 SLOW_FILES = (
     "test_learning.py", "test_run.py", "test_train.py", "test_benchmarks_env.py", "test_export.py",
-    "test_reach_env.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_frozen_replay.py",
+    "test_reach_env.py", "test_track.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_frozen_replay.py",
 )  # fmt: skip
 
 

@@ -128,6 +128,10 @@ def test_cpu_and_kinematic_evaluators_score_the_same_track_episodes(ur5e):
     np.testing.assert_allclose(cpu_m["track_rms"], jax_m["track_rms"], atol=1e-3)  # the held arm sags < 1 mm under gravity
     np.testing.assert_allclose(cpu_m["track_p95"], jax_m["track_p95"], atol=1e-3)
     assert np.all(jax_m["track_rms"] > 0.1)  # far: zero actions do not track
+    # evaluate_policy (scripts/evaluate.py's track speeds) is these two evaluations, summarised.
+    for backend, per_episode in (("kinematic", jax_m), ("cpu", cpu_m)):
+        s = evaluation.evaluate_policy(ur5e, env_cfg, zero, jnp.float32(1.0), N, 12345, backend)
+        assert s["backend"] == backend and s["track_rms"] == pytest.approx(evaluation.summarize(per_episode)["track_rms"], abs=1e-6)
 
 
 # The AUBO i5 (joints +-175 deg) in the central quarter of its joint ranges: a CPU-sized run
