@@ -6,7 +6,6 @@ steps (twice the training horizon: the goal keeps moving) with zero actions; the
 depend on the arm, so one MJX program (8 envs, ``lax.scan``) covers the MJX backend.
 """
 
-import math
 
 import jax
 import jax.numpy as jnp
