@@ -46,7 +46,8 @@ def shipped_robot(request):
 # with one of them alone on a long file. The rest keep their order after these.
 SLOW_FILES = (
     "test_learning.py", "test_train.py", "test_trainer.py", "test_benchmarks_env.py", "test_export.py",
-    "test_reach_env.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_rollout.py", "test_runs.py",
+    "test_reach_env.py", "test_track.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_rollout.py",
+    "test_runs.py",
 )  # fmt: skip
 
 
