@@ -124,7 +124,9 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
-def save_results(name: str, payload: dict[str, Any], out_dir: str | Path = DEFAULT_OUT_DIR, info: dict[str, Any] | None = None) -> Path:
+def save_results(
+    name: str, payload: dict[str, Any], out_dir: str | Path = DEFAULT_OUT_DIR, info: dict[str, Any] | None = None
+) -> Path:
     """Write ``payload`` with the device info and the UTC date to ``<out_dir>/<name>-<device>.json``.
 
     One file per benchmark and device, so H100 and H200 results sit side by side; a rerun on
@@ -184,7 +186,9 @@ def json_object(text: str) -> dict:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'"
+        ) from None
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object of field: value pairs")
     return value
@@ -199,7 +203,9 @@ def config_fields(overrides: dict) -> dict:
     names = set(field_names())
     unknown = sorted(set(overrides) - names)
     if unknown:
-        raise ValueError(f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}")
+        raise ValueError(
+            f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}"
+        )
     return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
 
 

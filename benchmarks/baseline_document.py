@@ -52,15 +52,13 @@ from typing import Any, Callable
 
 T_PROCESS = time.perf_counter()
 _REPO = Path(__file__).resolve().parent.parent
-if str(_REPO) not in sys.path:  # run as a script: make `benchmarks` and `ddpg_jax` importable
-    sys.path.insert(0, str(_REPO))
-
-from benchmarks import _common  # noqa: E402
-from benchmarks.baseline_ik import eval_pairs  # noqa: E402  (the evaluation pairs, shared with the IK baseline)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
+
+from benchmarks import _common  # noqa: E402
+from benchmarks.baseline_ik import eval_pairs  # noqa: E402  (the evaluation pairs, shared with the IK baseline)
 
 OBS_SIZE = 24
 ACTION_SIZE = 6
@@ -142,7 +140,15 @@ class BaselineConfig:
 
         if self.task not in TASKS:
             bad("task", f"one of {sorted(TASKS)}")
-        for field in ("total_steps", "batch_size", "buffer_size", "hidden", "critic_every", "actor_every", "eval_episodes"):
+        for field in (
+            "total_steps",
+            "batch_size",
+            "buffer_size",
+            "hidden",
+            "critic_every",
+            "actor_every",
+            "eval_episodes",
+        ):
             v = getattr(self, field)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(field, "a positive integer")
@@ -253,7 +259,15 @@ class DDPGAgent:
     """The document's section 3.3 agent; its ``update`` split into the critic and the actor part so
     they can run at the document's two frequencies. Counts its updates."""
 
-    def __init__(self, state_dim: int, action_dim: int, max_action: float, config: BaselineConfig, device: torch.device, seed: int = 0):
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        max_action: float,
+        config: BaselineConfig,
+        device: torch.device,
+        seed: int = 0,
+    ):
         self.device = device
         self.actor = Actor(state_dim, action_dim, max_action, config.hidden).to(device)
         self.critic = Critic(state_dim, action_dim, config.hidden).to(device)
@@ -384,8 +398,13 @@ def _reached(curve: list[dict], target: float) -> dict | None:
 
 
 # ------------------------------------------------------------------------------------ training
-def train(config: BaselineConfig, *, t_origin: float | None = None, log: Callable[[str], None] | None = print,
-          final_pairs: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+def train(
+    config: BaselineConfig,
+    *,
+    t_origin: float | None = None,
+    log: Callable[[str], None] | None = print,
+    final_pairs: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, Any]:
     """Train the document's agent; returns the result record (config, rates, curve, final evaluation).
 
     ``t_origin``: the clock the curve's ``wall_s`` counts from (default: now). ``final_pairs``: the
@@ -429,16 +448,28 @@ def train(config: BaselineConfig, *, t_origin: float | None = None, log: Callabl
         ev = evaluate_policy(robot, env_cfg, agent.act_batch, *small_pairs)
         eval_s += clock() - t0
         point = {
-            "transitions": step, "train_s": train_s, "wall_s": clock() - t_origin, "eval_s": eval_s,
-            "critic_updates": agent.critic_updates, "actor_updates": agent.actor_updates,
-            "episodes": episodes, "train_success_rate": float(np.mean(recent_success)) if recent_success else None,
-            "noise_std": config.noise_std(step), "critic_loss": agent.last_critic_loss, "actor_loss": agent.last_actor_loss,
-            **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter", "first_reach_step", "hold_fraction")},
+            "transitions": step,
+            "train_s": train_s,
+            "wall_s": clock() - t_origin,
+            "eval_s": eval_s,
+            "critic_updates": agent.critic_updates,
+            "actor_updates": agent.actor_updates,
+            "episodes": episodes,
+            "train_success_rate": float(np.mean(recent_success)) if recent_success else None,
+            "noise_std": config.noise_std(step),
+            "critic_loss": agent.last_critic_loss,
+            "actor_loss": agent.last_actor_loss,
+            **{
+                k: ev[k]
+                for k in ("success_rate", "final_err", "avg_err", "jitter", "first_reach_step", "hold_fraction")
+            },
         }
         curve.append(point)
-        log(f"eval @ {step:,} transitions ({train_s:.0f} s training, {step / max(train_s, 1e-9):,.0f} transitions/s): "
+        log(
+            f"eval @ {step:,} transitions ({train_s:.0f} s training, {step / max(train_s, 1e-9):,.0f} transitions/s): "
             f"success {point['success_rate']:.1%}, final_err {point['final_err']:.3f} m, avg_err {point['avg_err']:.3f} m, "
-            f"jitter {point['jitter']:.3f}")
+            f"jitter {point['jitter']:.3f}"
+        )
         return point
 
     t_seg = clock()
@@ -496,9 +527,11 @@ def train(config: BaselineConfig, *, t_origin: float | None = None, log: Callabl
                 break
         if clock() - last_log > 10.0:
             last_log = clock()
-            log(f"{step:,} transitions, {step / max(train_s, 1e-9):,.0f}/s, {episodes} episodes, train success "
+            log(
+                f"{step:,} transitions, {step / max(train_s, 1e-9):,.0f}/s, {episodes} episodes, train success "
                 f"{np.mean(recent_success) if recent_success else float('nan'):.1%}, return {np.mean(returns) if returns else float('nan'):.1f}, "
-                f"critic loss {agent.last_critic_loss:.3g}, noise {config.noise_std(step):.3f}")
+                f"critic loss {agent.last_critic_loss:.3g}, noise {config.noise_std(step):.3f}"
+            )
         if config.budget_s and train_s >= config.budget_s:
             stop_reason = "budget"
             break
@@ -543,7 +576,9 @@ def train(config: BaselineConfig, *, t_origin: float | None = None, log: Callabl
 
 # ------------------------------------------------------------------------------------ command line
 def parse_args(argv: list[str] | None = None) -> tuple[BaselineConfig, argparse.Namespace]:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
     defaults = BaselineConfig()
     for field in dataclasses.fields(BaselineConfig):
         flag = "--" + field.name.replace("_", "-")
@@ -552,7 +587,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[BaselineConfig, argparse.
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=value)
         else:
             p.add_argument(flag, type=type(value), default=value)
-    p.add_argument("--tag", default="", help="saved as baseline_document_<tag>-<device>.json (e.g. 'long' for a long CPU run)")
+    p.add_argument(
+        "--tag", default="", help="saved as baseline_document_<tag>-<device>.json (e.g. 'long' for a long CPU run)"
+    )
     p.add_argument("--note", default="", help="free text stored in the JSON (where and how it ran)")
     p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR)
     args = p.parse_args(argv)
@@ -584,20 +621,40 @@ def save(result: dict, out_dir, tag: str = "", note: str = "") -> Path:
 
 def render(result: dict) -> str:
     rows = [{**p, "train_min": p["train_s"] / 60} for p in result["curve"]]
-    table = _common.markdown_table(rows, [("transitions", "transitions"), ("train [min]", "train_min"), ("success", "success_rate"),
-                                          ("final_err [m]", "final_err"), ("avg_err [m]", "avg_err"), ("jitter", "jitter"),
-                                          ("train success", "train_success_rate"), ("critic loss", "critic_loss")])
+    table = _common.markdown_table(
+        rows,
+        [
+            ("transitions", "transitions"),
+            ("train [min]", "train_min"),
+            ("success", "success_rate"),
+            ("final_err [m]", "final_err"),
+            ("avg_err [m]", "avg_err"),
+            ("jitter", "jitter"),
+            ("train success", "train_success_rate"),
+            ("critic loss", "critic_loss"),
+        ],
+    )
     lines = [table, ""]
-    lines.append(f"{result['transitions']:,} transitions in {result['train_s']:.1f} s of training: "
-                 f"{result['transitions_per_s']:,.0f} transitions/s on {result['torch_device']} ({result['torch_threads']} threads); "
-                 f"{result['critic_updates']:,} critic / {result['actor_updates']:,} actor updates; stop: {result['stop_reason']}")
+    lines.append(
+        f"{result['transitions']:,} transitions in {result['train_s']:.1f} s of training: "
+        f"{result['transitions_per_s']:,.0f} transitions/s on {result['torch_device']} ({result['torch_threads']} threads); "
+        f"{result['critic_updates']:,} critic / {result['actor_updates']:,} actor updates; stop: {result['stop_reason']}"
+    )
     reached = result["reached"]
-    lines.append(f"{result['target']:.0%} success: " + (f"reached at {reached['transitions']:,} transitions ({reached['train_s']:.0f} s)"
-                                                        if reached else f"not reached (best {result['best_success'] or 0:.1%})"))
+    lines.append(
+        f"{result['target']:.0%} success: "
+        + (
+            f"reached at {reached['transitions']:,} transitions ({reached['train_s']:.0f} s)"
+            if reached
+            else f"not reached (best {result['best_success'] or 0:.1%})"
+        )
+    )
     if result["final_eval"]:
         f = result["final_eval"]
-        lines.append(f"final evaluation ({f['episodes']} pairs): success {f['success_rate']:.1%}, final_err {f['final_err']:.3f} m, "
-                     f"avg_err {f['avg_err']:.3f} m, jitter {f['jitter']:.3f}")
+        lines.append(
+            f"final evaluation ({f['episodes']} pairs): success {f['success_rate']:.1%}, final_err {f['final_err']:.3f} m, "
+            f"avg_err {f['avg_err']:.3f} m, jitter {f['jitter']:.3f}"
+        )
     return "\n".join(lines)
 
 

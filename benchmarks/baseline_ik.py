@@ -48,12 +48,10 @@ from pathlib import Path
 from typing import Any
 
 _REPO = Path(__file__).resolve().parent.parent
-if str(_REPO) not in sys.path:  # run as a script: make `benchmarks` and `ddpg_jax` importable
-    sys.path.insert(0, str(_REPO))
-
-from benchmarks import _common  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from benchmarks import _common  # noqa: E402
 
 PROFILES = ("linear", "cubic")
 NAME = "baseline_ik"
@@ -109,7 +107,9 @@ def _rotation_from_rotvec(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
-def interpolate(q_start: np.ndarray, q_goal: np.ndarray, max_step: np.ndarray, profile: str = "linear", speed_fraction: float = 1.0):
+def interpolate(
+    q_start: np.ndarray, q_goal: np.ndarray, max_step: np.ndarray, profile: str = "linear", speed_fraction: float = 1.0
+):
     """Joint-space waypoints from ``q_start`` to ``q_goal`` (N, 6) within the velocity limits.
 
     Returns ``(waypoints (N, K + 1, 6), steps (N,))``: ``waypoints[:, k]`` is where each arm should
@@ -170,7 +170,12 @@ class IKPlanner:
         f32 = jnp.float32
         dh = jax.tree.map(lambda x: jnp.asarray(x, f32), robot.dh)
         q_min_j, q_max_j, vel_j = (jnp.asarray(x, f32) for x in (self.q_min, self.q_max, self.vel_max))
-        accept, rot_accept, restarts, with_rot = config.accept_tol, 10 * config.accept_tol, config.restarts, self.with_rot
+        accept, rot_accept, restarts, with_rot = (
+            config.accept_tol,
+            10 * config.accept_tol,
+            config.restarts,
+            self.with_rot,
+        )
 
         def nearest(rand, target_pos, target_rot, q_start):
             """Solve from q_start and the random starts ``rand`` (restarts - 1, N, 6); the accepted
@@ -184,12 +189,16 @@ class IKPlanner:
             res = res._replace(q=nearest_turn(res.q, q_start[None], q_min_j, q_max_j))
             travel = jnp.max(jnp.abs(res.q - q_start[None]) / vel_j, axis=-1)  # seconds at the velocity limits
             cost = jnp.where(ok, travel, jnp.inf)
-            pick = jnp.where(jnp.any(ok, axis=0), jnp.argmin(cost, axis=0), jnp.argmin(res.pos_err + res.rot_err, axis=0))
+            pick = jnp.where(
+                jnp.any(ok, axis=0), jnp.argmin(cost, axis=0), jnp.argmin(res.pos_err + res.rot_err, axis=0)
+            )
             take = lambda x: jnp.take_along_axis(x, pick.reshape((1, n) + (1,) * (x.ndim - 2)), axis=0)[0]  # noqa: E731
             return take(res.q), take(res.pos_err), take(res.rot_err), jnp.any(ok, axis=0)
 
         def track(target_pos, target_rot, q_warm):
-            res = kinematics.solve_ik(dh, q_min_j, q_max_j, target_pos, target_rot if with_rot else None, q_warm, max_iters=config.track_iters)
+            res = kinematics.solve_ik(
+                dh, q_min_j, q_max_j, target_pos, target_rot if with_rot else None, q_warm, max_iters=config.track_iters
+            )
             return res.q, res.pos_err, res.rot_err
 
         self._nearest = jax.jit(nearest)
@@ -241,7 +250,7 @@ class IKPlanner:
         from ddpg_jax.envs.task import OBS_LAYOUT
 
         starts = np.cumsum([0] + [size for _, size, _, _ in OBS_LAYOUT])
-        parts = {name: obs[:, starts[i]:starts[i + 1]] / scale for i, (name, _, scale, _) in enumerate(OBS_LAYOUT)}
+        parts = {name: obs[:, starts[i] : starts[i + 1]] / scale for i, (name, _, scale, _) in enumerate(OBS_LAYOUT)}
         tcp_pos, tcp_rot = (np.asarray(x, np.float64) for x in self._tcp_pose(q.astype(np.float32)))
         goal_pos = tcp_pos - parts["tcp_pos_error"]
         # tcp_rot_error = rotvec(R_goal R_tcp^T), so R_goal = exp(rotvec) R_tcp.
@@ -262,7 +271,9 @@ class IKPlanner:
             self.solution = self.first_solution = np.asarray(sol, np.float64)
             self.converged, self.pos_err, self.rot_err = np.asarray(ok), np.asarray(pe), np.asarray(re)
             if not self.moving:
-                self.waypoints, self.plan_steps = interpolate(q, self.solution, self.max_step, self.config.profile, self.config.speed_fraction)
+                self.waypoints, self.plan_steps = interpolate(
+                    q, self.solution, self.max_step, self.config.profile, self.config.speed_fraction
+                )
         elif self.moving:
             warm = self.solution.astype(np.float32)
             t0 = time.perf_counter()
@@ -292,8 +303,8 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
     import jax
 
     from ddpg_jax import evaluation
-    from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.config import eval_env_config
+    from ddpg_jax.envs.reach import ReachEnv
 
     probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
     _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
@@ -307,8 +318,8 @@ def eval_paths(robot, env_config, num_episodes: int, seed: int):
     import jax
 
     from ddpg_jax import evaluation
-    from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.config import eval_env_config
+    from ddpg_jax.envs.reach import ReachEnv
 
     probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
     keys, _, goal_q = evaluation.eval_set(probe, num_episodes, seed)
@@ -320,10 +331,17 @@ def _ms_stats(seconds: list[float]) -> dict[str, float] | None:
     if not seconds:
         return None
     ms = np.asarray(seconds) * 1e3
-    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "calls": int(ms.size)}
+    return {
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+        "calls": int(ms.size),
+    }
 
 
-def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: int | None = None, paths=None) -> dict[str, Any]:
+def run(
+    robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: int | None = None, paths=None
+) -> dict[str, Any]:
     """Plan and execute on the C MuJoCo twin for every pair (q0, goal_q) (N, 6); returns the summary.
 
     The metrics are ddpg_jax's evaluator's (``success_rate``, ``final_err``, ``avg_err``, ``jitter``,
@@ -334,8 +352,8 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
     import jax
 
     from ddpg_jax import evaluation
-    from ddpg_jax.envs.cpu import CpuReachEnv
     from ddpg_jax.config import eval_env_config
+    from ddpg_jax.envs.cpu import CpuReachEnv
 
     eval_cfg = eval_env_config(env_config)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
@@ -357,9 +375,14 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
     tcp_path = np.sum(np.linalg.norm(np.diff(tcp, axis=1), axis=-1), axis=-1)
     joint_path = np.sum(np.linalg.norm(np.diff(qh, axis=1), axis=-1), axis=-1)
     straight = np.linalg.norm(tcp[:, -1] - tcp[:, 0], axis=-1)
-    per_episode = {**{k: np.asarray(v) for k, v in per_episode.items()}, "tcp_path_length": tcp_path,
-                   "joint_path_length": joint_path, "ik_converged": planner.converged, "ik_pos_err": planner.pos_err,
-                   "ik_solution": planner.first_solution}
+    per_episode = {
+        **{k: np.asarray(v) for k, v in per_episode.items()},
+        "tcp_path_length": tcp_path,
+        "joint_path_length": joint_path,
+        "ik_converged": planner.converged,
+        "ik_pos_err": planner.pos_err,
+        "ik_solution": planner.first_solution,
+    }
     out = {
         **summary,
         "backend": "cpu",
@@ -372,7 +395,9 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
         "time_to_goal_s_median": float(np.median(time_to_goal[reached])) if reached.any() else None,
         "tcp_path_length_m": float(np.mean(tcp_path)),
         "joint_path_length_rad": float(np.mean(joint_path)),
-        "path_over_straight_line": float(np.mean(tcp_path[straight > 1e-3] / straight[straight > 1e-3])) if np.any(straight > 1e-3) else None,
+        "path_over_straight_line": float(np.mean(tcp_path[straight > 1e-3] / straight[straight > 1e-3]))
+        if np.any(straight > 1e-3)
+        else None,
         "ik_converged_fraction": float(np.mean(planner.converged)),
         "ik_pos_err_mean_m": float(np.mean(planner.pos_err)),
         "ik_device": jax.default_backend(),
@@ -396,48 +421,109 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
         out["track_pos_err_mean_m"] = float(np.mean(planner.track_pos_err)) if planner.track_pos_err else None
         single = out["solve_per_step_single_arm"]
         out["single_arm_fits_control_period"] = bool(single["p99_ms"] < dt * 1e3) if single else None
-        out["notes"].append("moving goals: a warm-started DLS solve (track_iters) every control step after the first; "
-                            "solve_per_step_batched times it for all N arms at once, solve_per_step_single_arm for one arm alone")
+        out["notes"].append(
+            "moving goals: a warm-started DLS solve (track_iters) every control step after the first; "
+            "solve_per_step_batched times it for all N arms at once, solve_per_step_single_arm for one arm alone"
+        )
     else:
         out["planned_duration_s_mean"] = float(np.mean(planner.plan_steps) * dt)
     out["per_episode"] = per_episode
     return out
 
 
-TASK_ROWS = ("track_rms", "track_p95", "track_success_rate", "pose_success_rate", "final_err_median", "final_rot_err_median_deg")
+TASK_ROWS = (
+    "track_rms",
+    "track_p95",
+    "track_success_rate",
+    "pose_success_rate",
+    "final_err_median",
+    "final_rot_err_median_deg",
+)
 """The task figures :func:`render` adds where a result has them."""
 
 
 def render(result: dict) -> str:
-    rows = [{"metric": k, "value": result.get(k)} for k in (
-        "episodes", "success_rate", *TASK_ROWS, "final_err", "avg_err", "jitter", "reached_fraction", "time_to_goal_s_mean",
-        "tcp_path_length_m", "joint_path_length_rad", "path_over_straight_line", "ik_converged_fraction",
-        "plan_ms_per_arm", "planned_duration_s_mean", "solve_per_step_per_arm_ms")]
+    rows = [
+        {"metric": k, "value": result.get(k)}
+        for k in (
+            "episodes",
+            "success_rate",
+            *TASK_ROWS,
+            "final_err",
+            "avg_err",
+            "jitter",
+            "reached_fraction",
+            "time_to_goal_s_mean",
+            "tcp_path_length_m",
+            "joint_path_length_rad",
+            "path_over_straight_line",
+            "ik_converged_fraction",
+            "plan_ms_per_arm",
+            "planned_duration_s_mean",
+            "solve_per_step_per_arm_ms",
+        )
+    ]
     if result.get("solve_per_step_single_arm"):
         s = result["solve_per_step_single_arm"]
-        rows.append({"metric": "single-arm solve per step p50 / p99 [ms]", "value": f"{s['median_ms']:.3g} / {s['p99_ms']:.3g}"})
+        rows.append(
+            {"metric": "single-arm solve per step p50 / p99 [ms]", "value": f"{s['median_ms']:.3g} / {s['p99_ms']:.3g}"}
+        )
     return _common.markdown_table([r for r in rows if r["value"] is not None], ["metric", "value"])
 
 
 def render_speeds(by_speed: dict[str, dict]) -> str:
     """The track figures side by side, one row per goal speed."""
-    rows = [{"goal speed [m/s]": speed, **{k: r.get(k) for k in ("track_rms", "track_p95", "track_success_rate", "track_rms_median",
-                                                                  "solve_per_step_per_arm_ms")}} for speed, r in by_speed.items()]
-    return _common.markdown_table(rows, ["goal speed [m/s]", "track_rms", "track_p95", "track_success_rate", "track_rms_median",
-                                         "solve_per_step_per_arm_ms"])
+    rows = [
+        {
+            "goal speed [m/s]": speed,
+            **{
+                k: r.get(k)
+                for k in (
+                    "track_rms",
+                    "track_p95",
+                    "track_success_rate",
+                    "track_rms_median",
+                    "solve_per_step_per_arm_ms",
+                )
+            },
+        }
+        for speed, r in by_speed.items()
+    ]
+    return _common.markdown_table(
+        rows,
+        [
+            "goal speed [m/s]",
+            "track_rms",
+            "track_p95",
+            "track_success_rate",
+            "track_rms_median",
+            "solve_per_step_per_arm_ms",
+        ],
+    )
 
 
 def parse_args(argv: list[str] | None = None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
     p.add_argument("--robot", default="ur5e")
     p.add_argument("--task", default="reach", help="reach, track (moving goals) or pose")
     p.add_argument("--episodes", type=int, default=1000, help="start/goal pairs (ddpg_jax's evaluation set)")
     p.add_argument("--eval-seed", type=int, default=12345)
     p.add_argument("--sample-fraction", type=float, default=1.0)
-    p.add_argument("--goal-speeds", type=float, nargs="+", default=None,
-                   help="track: goal speeds [m/s] to report (default: ddpg_jax.evaluation.TRACK_GOAL_SPEEDS, 0.05 0.1 0.2)")
-    p.add_argument("--horizon", type=int, default=None,
-                   help="control steps per episode (default: ddpg_jax.evaluation.eval_horizon: 300 for track, the task's 150 otherwise)")
+    p.add_argument(
+        "--goal-speeds",
+        type=float,
+        nargs="+",
+        default=None,
+        help="track: goal speeds [m/s] to report (default: ddpg_jax.evaluation.TRACK_GOAL_SPEEDS, 0.05 0.1 0.2)",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="control steps per episode (default: ddpg_jax.evaluation.eval_horizon: 300 for track, the task's 150 otherwise)",
+    )
     defaults = IKConfig()
     for field in dataclasses.fields(IKConfig):
         value = getattr(defaults, field.name)
@@ -456,7 +542,9 @@ def parse_args(argv: list[str] | None = None):
         p.error(f"--episodes={args.episodes} is not allowed: a positive integer")
     if not 0 < args.sample_fraction <= 1:
         p.error(f"--sample-fraction={args.sample_fraction} is not allowed: in (0, 1]")
-    if args.goal_speeds is not None and (args.task != "track" or not all(math.isfinite(v) and v > 0 for v in args.goal_speeds)):
+    if args.goal_speeds is not None and (
+        args.task != "track" or not all(math.isfinite(v) and v > 0 for v in args.goal_speeds)
+    ):
         p.error(f"--goal-speeds={args.goal_speeds} is not allowed: positive speeds [m/s], with --task track only")
     if args.horizon is not None and args.horizon < 1:
         p.error(f"--horizon={args.horizon} is not allowed: a positive integer")
@@ -465,10 +553,9 @@ def parse_args(argv: list[str] | None = None):
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     config, args = parse_args(argv)
+    from ddpg_jax import evaluation
     from ddpg_jax.envs import make_config
     from ddpg_jax.robot import load_robot
-
-    from ddpg_jax import evaluation
 
     robot = load_robot(args.robot)
     env_cfg = make_config(args.task, sample_fraction=args.sample_fraction)

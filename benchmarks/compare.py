@@ -40,45 +40,75 @@ from pathlib import Path
 from typing import Any
 
 _REPO = Path(__file__).resolve().parent.parent
-if str(_REPO) not in sys.path:  # run as a script: make `benchmarks` and `ddpg_jax` importable
-    sys.path.insert(0, str(_REPO))
-
-from benchmarks import _common  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from benchmarks import _common  # noqa: E402
 
 DEFAULT_LONG_RUN_GLOB = "benchmarks/experiments/*/baseline_document_long-*.json"
 
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
     g = p.add_argument_group("ddpg_jax")
     g.add_argument("--num-envs", type=int, default=1024, help="parallel envs (default exactly 1024)")
     g.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
     g.add_argument("--robot", default="ur5e")
-    g.add_argument("--budget-s", type=float, default=180.0, help="training wall-clock budget [s] (compile included, evaluation excluded)")
+    g.add_argument(
+        "--budget-s",
+        type=float,
+        default=180.0,
+        help="training wall-clock budget [s] (compile included, evaluation excluded)",
+    )
     g.add_argument("--eval-every", type=int, default=10, help="evaluate every this many chunks")
-    g.add_argument("--eval-episodes", type=int, default=1000, help="pairs of ddpg_jax's periodic evaluation (its own backend)")
-    g.add_argument("--ddpg-overrides", type=_common.json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
+    g.add_argument(
+        "--eval-episodes", type=int, default=1000, help="pairs of ddpg_jax's periodic evaluation (its own backend)"
+    )
+    g.add_argument(
+        "--ddpg-overrides",
+        type=_common.json_object,
+        default={},
+        help="JSON object of TrainConfig fields over the default preset",
+    )
     b = p.add_argument_group("document baseline")
     b.add_argument("--baseline-budget-s", type=float, default=60.0, help="training wall-clock of the baseline here [s]")
     b.add_argument("--baseline-eval-every", type=int, default=5000, help="evaluate every this many transitions")
     b.add_argument("--baseline-eval-episodes", type=int, default=50, help="pairs of its periodic evaluation")
     b.add_argument("--baseline-device", default="auto", help="torch device: auto, cpu, cuda[:N]")
-    b.add_argument("--baseline-overrides", type=_common.json_object, default={}, help="JSON object of BaselineConfig fields")
-    b.add_argument("--baseline-curve", default="auto",
-                   help=f"JSON of a long baseline run for its steps to the target; 'auto' = newest {DEFAULT_LONG_RUN_GLOB}, 'none' = skip")
+    b.add_argument(
+        "--baseline-overrides", type=_common.json_object, default={}, help="JSON object of BaselineConfig fields"
+    )
+    b.add_argument(
+        "--baseline-curve",
+        default="auto",
+        help=f"JSON of a long baseline run for its steps to the target; 'auto' = newest {DEFAULT_LONG_RUN_GLOB}, 'none' = skip",
+    )
     i = p.add_argument_group("IK baseline")
     i.add_argument("--ik-restarts", type=int, default=8)
     c = p.add_argument_group("common")
     c.add_argument("--target", type=float, default=0.95, help="success rate to reach")
-    c.add_argument("--final-eval-episodes", type=int, default=200, help="pairs of the final C MuJoCo evaluation of all three")
-    c.add_argument("--skip-baseline", action="store_true", help="no document-baseline training here (a --baseline-curve is still read)")
+    c.add_argument(
+        "--final-eval-episodes", type=int, default=200, help="pairs of the final C MuJoCo evaluation of all three"
+    )
+    c.add_argument(
+        "--skip-baseline",
+        action="store_true",
+        help="no document-baseline training here (a --baseline-curve is still read)",
+    )
     c.add_argument("--skip-ik", action="store_true")
     c.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR)
     args = p.parse_args(argv)
-    for name in ("num_envs", "eval_every", "eval_episodes", "baseline_eval_episodes", "final_eval_episodes", "ik_restarts"):
+    for name in (
+        "num_envs",
+        "eval_every",
+        "eval_episodes",
+        "baseline_eval_episodes",
+        "final_eval_episodes",
+        "ik_restarts",
+    ):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} is not allowed: a positive integer")
     if args.baseline_eval_every < 0:
@@ -90,7 +120,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not 0 < args.target <= 1:
         p.error(f"--target={args.target} is not allowed: a success rate in (0, 1]")
     if args.baseline_curve not in ("auto", "none") and not Path(args.baseline_curve).is_file():
-        p.error(f"--baseline-curve={args.baseline_curve!r}: no such file; give a baseline_document JSON, 'auto' or 'none'")
+        p.error(
+            f"--baseline-curve={args.baseline_curve!r}: no such file; give a baseline_document JSON, 'auto' or 'none'"
+        )
     args.long_run = load_long_run(args.baseline_curve, p.error)
     # Build (and so validate) both configs before anything is compiled or trained.
     try:
@@ -115,7 +147,9 @@ def load_long_run(spec: str, error=None) -> dict | None:
     except (OSError, json.JSONDecodeError) as err:
         (error or _raise)(f"--baseline-curve={spec!r} could not be read: {err}")
     if not str(record.get("benchmark", "")).startswith("baseline_document"):
-        (error or _raise)(f"--baseline-curve={spec!r} is a {record.get('benchmark')!r} record, not a baseline_document one")
+        (error or _raise)(
+            f"--baseline-curve={spec!r} is a {record.get('benchmark')!r} record, not a baseline_document one"
+        )
     record["path"] = _common.shown_path(spec)
     return record
 
@@ -133,7 +167,12 @@ def ddpg_config(args):
     except ValueError as err:
         raise ValueError(f"--ddpg-overrides: {err}") from None
     preset = overrides.pop("preset", "default")
-    base = {"num_envs": args.num_envs, "backend": args.backend, "robot": args.robot, "eval_episodes": args.eval_episodes}
+    base = {
+        "num_envs": args.num_envs,
+        "backend": args.backend,
+        "robot": args.robot,
+        "eval_episodes": args.eval_episodes,
+    }
     return preset_config(preset, **{**base, **overrides}).resolved().validate()
 
 
@@ -144,11 +183,19 @@ def baseline_config(args):
     fields = {f.name for f in dataclasses.fields(BaselineConfig)}
     bad = set(args.baseline_overrides) - fields
     if bad:
-        raise ValueError(f"--baseline-overrides: unknown BaselineConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}")
+        raise ValueError(
+            f"--baseline-overrides: unknown BaselineConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}"
+        )
     base = {
-        "robot": args.robot, "task": args.ddpg_config.task, "sample_fraction": args.ddpg_config.env.sample_fraction,
-        "budget_s": args.baseline_budget_s, "eval_every": args.baseline_eval_every, "eval_episodes": args.baseline_eval_episodes,
-        "final_eval_episodes": 0, "target": args.target, "device": args.baseline_device,
+        "robot": args.robot,
+        "task": args.ddpg_config.task,
+        "sample_fraction": args.ddpg_config.env.sample_fraction,
+        "budget_s": args.baseline_budget_s,
+        "eval_every": args.baseline_eval_every,
+        "eval_episodes": args.baseline_eval_episodes,
+        "final_eval_episodes": 0,
+        "target": args.target,
+        "device": args.baseline_device,
     }
     return BaselineConfig(**{**base, **args.baseline_overrides}).validate()
 
@@ -163,10 +210,10 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
     """
     import jax
 
+    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.trainer import Trainer
-    from ddpg_jax.config import eval_env_config
 
     t_start = time.perf_counter()
     trainer = Trainer(config)
@@ -194,13 +241,20 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
             ev = summarize(jax.device_get(evaluate(trainer.policy_actor(state))))
             eval_s += time.perf_counter() - t1
             point = {
-                "chunk": chunk, "transitions": chunk * per_chunk, "train_s": train_s, "wall_s": time.perf_counter() - t_start,
-                "eval_s": eval_s, "updates": int(m["updates"]), "train_success_rate": float(m["success_rate"]),
+                "chunk": chunk,
+                "transitions": chunk * per_chunk,
+                "train_s": train_s,
+                "wall_s": time.perf_counter() - t_start,
+                "eval_s": eval_s,
+                "updates": int(m["updates"]),
+                "train_success_rate": float(m["success_rate"]),
                 **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter")},
             }
             curve.append(point)
-            log(f"ddpg_jax chunk {chunk}: {point['transitions']:,} transitions, {train_s:.1f} s training, "
-                f"success {point['success_rate']:.1%}, final_err {point['final_err']:.3f} m")
+            log(
+                f"ddpg_jax chunk {chunk}: {point['transitions']:,} transitions, {train_s:.1f} s training, "
+                f"success {point['success_rate']:.1%}, final_err {point['final_err']:.3f} m"
+            )
             if point["success_rate"] >= target:
                 reached, stop = point, "target"
                 break
@@ -248,14 +302,22 @@ def to_target(record: dict | None, target: float, rate_here: float | None = None
         out["note"] = "no evaluation in the record"
         return out
     if hit:
-        out.update(transitions=hit["transitions"], train_s=hit["train_s"], success_rate=hit["success_rate"], final_err=hit["final_err"])
+        out.update(
+            transitions=hit["transitions"],
+            train_s=hit["train_s"],
+            success_rate=hit["success_rate"],
+            final_err=hit["final_err"],
+        )
     else:
         last = curve[-1]
         out.update(
-            transitions=record.get("transitions", last["transitions"]), train_s=record.get("train_s", last["train_s"]),
-            success_rate=best["success_rate"], final_err=last["final_err"], best_at_transitions=best["transitions"],
+            transitions=record.get("transitions", last["transitions"]),
+            train_s=record.get("train_s", last["train_s"]),
+            success_rate=best["success_rate"],
+            final_err=last["final_err"],
+            best_at_transitions=best["transitions"],
             note=f"not reached within {record.get('transitions', last['transitions']):,} transitions: best {best['success_rate']:.1%} "
-                 f"at {best['transitions']:,}",
+            f"at {best['transitions']:,}",
         )
     if rate_here:
         out["derived_train_s"] = out["transitions"] / rate_here
@@ -268,7 +330,9 @@ def long_run_mismatch(long_run: dict, ddpg_config) -> list[str]:
     out = []
     for key in ("robot", "task", "sample_fraction", "eval_seed"):
         if key in cfg and cfg[key] != ddpg_config.get(key):
-            out.append(f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {ddpg_config.get(key)!r}")
+            out.append(
+                f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {ddpg_config.get(key)!r}"
+            )
     return out
 
 
@@ -276,7 +340,9 @@ def ratio(a, b):
     return a / b if a is not None and b not in (None, 0) else None
 
 
-def summarize_comparison(ddpg: dict, base: dict | None, long_run: dict | None, finals: dict, ik: dict | None, target: float) -> dict:
+def summarize_comparison(
+    ddpg: dict, base: dict | None, long_run: dict | None, finals: dict, ik: dict | None, target: float
+) -> dict:
     """The three answers (rates, time to target, final quality) with their ratios and sources."""
     base_rate = base["transitions_per_s"] if base else None
     long_rate = long_run.get("transitions_per_s") if long_run else None
@@ -287,8 +353,12 @@ def summarize_comparison(ddpg: dict, base: dict | None, long_run: dict | None, f
     if long_run:
         dev = long_run.get("device", {}).get("device_kind", "?")
         how = "this run's measured baseline rate" if base_rate else f"its own rate ({dev})"
-        t_long = to_target(long_run, target, rate_for_derivation,
-                           source=f"document baseline, long run {long_run['path']} on {dev}; wall-clock derived from {how}")
+        t_long = to_target(
+            long_run,
+            target,
+            rate_for_derivation,
+            source=f"document baseline, long run {long_run['path']} on {dev}; wall-clock derived from {how}",
+        )
     # The baseline's figure to quote: reached here > reached in the long run > best of the long run > best here.
     candidates = [t for t in (t_base, t_long) if t]
     quote = next((t for t in candidates if t.get("reached")), None) or (t_long or t_base)
@@ -305,12 +375,24 @@ def summarize_comparison(ddpg: dict, base: dict | None, long_run: dict | None, f
     elif t_ddpg:
         time_note = "ddpg_jax did not reach the target within its budget: no time ratio"
     return {
-        "transitions_per_s": {"ddpg_jax": ddpg["transitions_per_s"], "baseline": base_rate, "baseline_long_run": long_rate,
-                              "ratio": ratio(ddpg["transitions_per_s"], base_rate)},
-        "to_target": {"ddpg_jax": t_ddpg, "baseline_here": t_base, "baseline_long_run": t_long, "baseline_quoted": quote,
-                      "baseline_quoted_train_s": base_time, "wall_clock_ratio": time_ratio, "note": time_note,
-                      "transitions_ratio": ratio(quote.get("transitions"), t_ddpg.get("transitions")) if quote and t_ddpg and
-                      t_ddpg.get("reached") and quote.get("reached") else None},
+        "transitions_per_s": {
+            "ddpg_jax": ddpg["transitions_per_s"],
+            "baseline": base_rate,
+            "baseline_long_run": long_rate,
+            "ratio": ratio(ddpg["transitions_per_s"], base_rate),
+        },
+        "to_target": {
+            "ddpg_jax": t_ddpg,
+            "baseline_here": t_base,
+            "baseline_long_run": t_long,
+            "baseline_quoted": quote,
+            "baseline_quoted_train_s": base_time,
+            "wall_clock_ratio": time_ratio,
+            "note": time_note,
+            "transitions_ratio": ratio(quote.get("transitions"), t_ddpg.get("transitions"))
+            if quote and t_ddpg and t_ddpg.get("reached") and quote.get("reached")
+            else None,
+        },
         "final": finals,
         "ik": {k: v for k, v in ik.items() if k != "per_episode"} if ik else None,
     }
@@ -323,33 +405,65 @@ FINAL_KEYS = ("episodes", "success_rate", "final_err", "avg_err", "jitter", "fir
 def render(summary: dict) -> str:
     r = summary["transitions_per_s"]
     lines = ["## (1) training env transitions/s", ""]
-    lines.append(_common.markdown_table([
-        {"method": "ddpg_jax", "tps": r["ddpg_jax"]}, {"method": "document baseline (this machine)", "tps": r["baseline"]},
-        {"method": "document baseline (long run's machine)", "tps": r["baseline_long_run"]},
-    ], [("method", "method"), ("transitions/s", "tps")]))
+    lines.append(
+        _common.markdown_table(
+            [
+                {"method": "ddpg_jax", "tps": r["ddpg_jax"]},
+                {"method": "document baseline (this machine)", "tps": r["baseline"]},
+                {"method": "document baseline (long run's machine)", "tps": r["baseline_long_run"]},
+            ],
+            [("method", "method"), ("transitions/s", "tps")],
+        )
+    )
     lines.append(f"\nratio ddpg_jax / baseline: {_fmt_ratio(r['ratio'])}")
     t = summary["to_target"]
     lines += ["", f"## (2) to {_target(summary):.0%} success", ""]
     rows = []
-    for key, label in (("ddpg_jax", "ddpg_jax"), ("baseline_here", "document baseline (this run)"), ("baseline_long_run", "document baseline (long run)")):
+    for key, label in (
+        ("ddpg_jax", "ddpg_jax"),
+        ("baseline_here", "document baseline (this run)"),
+        ("baseline_long_run", "document baseline (long run)"),
+    ):
         v = t.get(key)
         if v:
-            rows.append({"method": label, "reached": v.get("reached"), "transitions": v.get("transitions"), "train_s": v.get("train_s"),
-                         "derived_s": v.get("derived_train_s"), "success": v.get("success_rate"), "final_err": v.get("final_err"),
-                         "source": v.get("source")})
-    lines.append(_common.markdown_table(rows, [("method", "method"), ("reached", "reached"), ("transitions (to target, else run total)", "transitions"),
-                                               ("training s measured", "train_s"), ("training s derived", "derived_s"),
-                                               ("success (best if not reached)", "success"), ("final_err [m] (last eval)", "final_err"),
-                                               ("source", "source")]))
+            rows.append(
+                {
+                    "method": label,
+                    "reached": v.get("reached"),
+                    "transitions": v.get("transitions"),
+                    "train_s": v.get("train_s"),
+                    "derived_s": v.get("derived_train_s"),
+                    "success": v.get("success_rate"),
+                    "final_err": v.get("final_err"),
+                    "source": v.get("source"),
+                }
+            )
+    lines.append(
+        _common.markdown_table(
+            rows,
+            [
+                ("method", "method"),
+                ("reached", "reached"),
+                ("transitions (to target, else run total)", "transitions"),
+                ("training s measured", "train_s"),
+                ("training s derived", "derived_s"),
+                ("success (best if not reached)", "success"),
+                ("final_err [m] (last eval)", "final_err"),
+                ("source", "source"),
+            ],
+        )
+    )
     lines.append(f"\nwall-clock ratio baseline / ddpg_jax: {_fmt_ratio(t['wall_clock_ratio'])} ({t['note']})")
     lines += ["", "## (3) final evaluation (same pairs, C MuJoCo)", ""]
     rows = [{"method": k, **v} for k, v in summary["final"].items() if v]
     lines.append(_common.markdown_table(rows, ["method", *FINAL_KEYS]))
     if summary.get("ik"):
         ik = summary["ik"]
-        lines.append(f"\nIK: time to goal {_num(ik.get('time_to_goal_s_mean'))} s, TCP path {_num(ik.get('tcp_path_length_m'))} m "
-                     f"({_num(ik.get('path_over_straight_line'))} x the straight line), plan {_num(ik.get('plan_ms_per_arm'))} ms per arm "
-                     f"on {ik.get('ik_device')}, IK converged {_num(ik.get('ik_converged_fraction'))}")
+        lines.append(
+            f"\nIK: time to goal {_num(ik.get('time_to_goal_s_mean'))} s, TCP path {_num(ik.get('tcp_path_length_m'))} m "
+            f"({_num(ik.get('path_over_straight_line'))} x the straight line), plan {_num(ik.get('plan_ms_per_arm'))} ms per arm "
+            f"on {ik.get('ik_device')}, IK converged {_num(ik.get('ik_converged_fraction'))}"
+        )
     return "\n".join(lines)
 
 
@@ -366,8 +480,16 @@ def _fmt_ratio(x):
     return "-" if x is None else f"{x:,.1f}x"
 
 
-def plot(path: Path, ddpg: dict, base: dict | None, long_run: dict | None, ik: dict | None, target: float, rate_here: float | None,
-         title: str = "") -> Path:
+def plot(
+    path: Path,
+    ddpg: dict,
+    base: dict | None,
+    long_run: dict | None,
+    ik: dict | None,
+    target: float,
+    rate_here: float | None,
+    title: str = "",
+) -> Path:
     """Success (top) and final_err (bottom) against training wall-clock (left) and transitions (right)."""
     import matplotlib
 
@@ -382,9 +504,13 @@ def plot(path: Path, ddpg: dict, base: dict | None, long_run: dict | None, ik: d
         dev = long_run.get("device", {}).get("device_kind", "?")
         if rate_here:
             pts = [{**p, "derived_s": p["transitions"] / rate_here} for p in long_run["curve"]]
-            series.append((f"document baseline, long run ({dev}), wall-clock at this run's rate", pts, "derived_s", "--", "C1"))
+            series.append(
+                (f"document baseline, long run ({dev}), wall-clock at this run's rate", pts, "derived_s", "--", "C1")
+            )
         else:
-            series.append((f"document baseline, long run ({dev}), its own wall-clock", long_run["curve"], "train_s", "--", "C1"))
+            series.append(
+                (f"document baseline, long run ({dev}), its own wall-clock", long_run["curve"], "train_s", "--", "C1")
+            )
     for row, metric in enumerate(("success_rate", "final_err")):
         for col, xkey in enumerate((None, "transitions")):
             ax = axes[row, col]
@@ -396,7 +522,9 @@ def plot(path: Path, ddpg: dict, base: dict | None, long_run: dict | None, ik: d
                 ax.axhline(target, color="gray", ls=":", lw=1, label=f"target {target:.0%}")
                 ax.set_ylim(-0.02, 1.02)
             if ik:
-                ax.axhline(ik[metric], color="C2", ls="-.", lw=1.2, label=f"IK + interpolation (no training): {ik[metric]:.3g}")
+                ax.axhline(
+                    ik[metric], color="C2", ls="-.", lw=1.2, label=f"IK + interpolation (no training): {ik[metric]:.3g}"
+                )
             ax.set_xscale("log")
             ax.set_ylabel({"success_rate": "evaluation success rate", "final_err": "evaluation final_err [m]"}[metric])
             ax.grid(alpha=0.3)
@@ -424,7 +552,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"device: {info['device_kind']} ({info['backend']}), jax {info['versions']['jax']}", flush=True)
     cfg = args.ddpg_config
 
-    print(f"ddpg_jax: {cfg.num_envs} envs, preset {cfg.preset}, backend {cfg.backend}, budget {args.budget_s:g} s", flush=True)
+    print(
+        f"ddpg_jax: {cfg.num_envs} envs, preset {cfg.preset}, backend {cfg.backend}, budget {args.budget_s:g} s",
+        flush=True,
+    )
     ddpg = train_ddpg_jax(cfg, args.budget_s, args.target, args.eval_every)
     trainer, params = ddpg.pop("trainer"), ddpg.pop("params")
 
@@ -440,11 +571,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     policy = jax.jit(trainer.learner.policy)
     finals: dict[str, Any] = {}
     t0 = time.perf_counter()
-    finals["ddpg_jax"] = baseline_document.evaluate_policy(robot, env_cfg, lambda o: np.asarray(policy(params, o)), q0, goal_q)
+    finals["ddpg_jax"] = baseline_document.evaluate_policy(
+        robot, env_cfg, lambda o: np.asarray(policy(params, o)), q0, goal_q
+    )
     finals["ddpg_jax"]["seconds"] = time.perf_counter() - t0
     if base is not None:
         t0 = time.perf_counter()
-        finals["document baseline (this run)"] = baseline_document.evaluate_policy(robot, env_cfg, agent.act_batch, q0, goal_q)
+        finals["document baseline (this run)"] = baseline_document.evaluate_policy(
+            robot, env_cfg, agent.act_batch, q0, goal_q
+        )
         finals["document baseline (this run)"]["seconds"] = time.perf_counter() - t0
         base["final_eval"] = finals["document baseline (this run)"]
     long_run = args.long_run
@@ -466,16 +601,37 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"warning: {w}", flush=True)
     payload = {
         "config": {
-            "ddpg_jax": ddpg["config"], "baseline": base["config"] if base else None, "baseline_curve": long_run["path"] if long_run else None,
-            "target": args.target, "final_eval_episodes": args.final_eval_episodes, "eval_seed": cfg.eval_seed,
-            "budget_s": args.budget_s, "baseline_budget_s": args.baseline_budget_s,
+            "ddpg_jax": ddpg["config"],
+            "baseline": base["config"] if base else None,
+            "baseline_curve": long_run["path"] if long_run else None,
+            "target": args.target,
+            "final_eval_episodes": args.final_eval_episodes,
+            "eval_seed": cfg.eval_seed,
+            "budget_s": args.budget_s,
+            "baseline_budget_s": args.baseline_budget_s,
         },
         "summary": summary,
         "warnings": warnings,
         "ddpg_jax": ddpg,
         "baseline": base,
-        "baseline_long_run": {k: long_run.get(k) for k in ("path", "date_utc", "device", "transitions", "train_s", "transitions_per_s",
-                                                           "reached", "best_success", "curve", "final_eval", "note")} if long_run else None,
+        "baseline_long_run": {
+            k: long_run.get(k)
+            for k in (
+                "path",
+                "date_utc",
+                "device",
+                "transitions",
+                "train_s",
+                "transitions_per_s",
+                "reached",
+                "best_success",
+                "curve",
+                "final_eval",
+                "note",
+            )
+        }
+        if long_run
+        else None,
         "notes": [
             "train_s: training wall-clock, evaluation excluded; ddpg_jax's includes the trainer's construction and compilation.",
             "transitions_per_s: ddpg_jax's steady rate over the chunks after the first (compiling) one; the baseline's over its whole loop.",
@@ -487,7 +643,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     path = _common.save_results("compare", payload, args.out_dir, info=info)
     title = f"{cfg.robot} {cfg.task}, {info['device_kind']}: ddpg_jax {cfg.num_envs} envs ({cfg.backend}) vs the document's design vs IK"
-    png = plot(path.with_suffix(".png"), ddpg, base, long_run, ik, args.target, summary["transitions_per_s"]["baseline"], title)
+    png = plot(
+        path.with_suffix(".png"), ddpg, base, long_run, ik, args.target, summary["transitions_per_s"]["baseline"], title
+    )
     print()
     print(render(summary))
     print(f"\nsaved {path} and {png}")

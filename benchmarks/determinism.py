@@ -26,9 +26,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import config_fields, json_object  # noqa: E402
 
@@ -45,11 +42,18 @@ def child(args) -> int:
     import jax
     import numpy as np
 
-    from ddpg_jax.trainer import Trainer
     from ddpg_jax.config import preset_config
+    from ddpg_jax.trainer import Trainer
 
-    cfg = preset_config("default", num_envs=args.num_envs, chunk_steps=args.chunk_steps, backend=args.backend,
-                        seed=args.seed, total_steps=args.num_envs * args.chunk_steps * args.chunks, **config_fields(args.overrides))
+    cfg = preset_config(
+        "default",
+        num_envs=args.num_envs,
+        chunk_steps=args.chunk_steps,
+        backend=args.backend,
+        seed=args.seed,
+        total_steps=args.num_envs * args.chunk_steps * args.chunks,
+        **config_fields(args.overrides),
+    )
     trainer = Trainer(cfg)
     state = trainer.init()
     rows, seconds = [], []
@@ -65,12 +69,23 @@ def child(args) -> int:
         x = jax.random.key_data(leaf) if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key) else leaf
         x = np.ascontiguousarray(np.asarray(x))
         digest.update(jax.tree_util.keystr(path).encode() + str(x.dtype).encode() + str(x.shape).encode() + x.tobytes())
-    actor = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state.learner.actor)[0]}
+    actor = {
+        jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state.learner.actor)[0]
+    }
     np.savez(args.params_out, **actor)
     timed = seconds[1:] or seconds
-    print(json.dumps({"sha256": digest.hexdigest(), "metrics": rows, "first_chunk_s": seconds[0],
-                      "transitions_per_s": args.num_envs * args.chunk_steps * len(timed) / sum(timed),
-                      "updates": rows[-1].get("updates"), "device": str(jax.devices()[0].device_kind)}))
+    print(
+        json.dumps(
+            {
+                "sha256": digest.hexdigest(),
+                "metrics": rows,
+                "first_chunk_s": seconds[0],
+                "transitions_per_s": args.num_envs * args.chunk_steps * len(timed) / sum(timed),
+                "updates": rows[-1].get("updates"),
+                "device": str(jax.devices()[0].device_kind),
+            }
+        )
+    )
     return 0
 
 
@@ -96,10 +111,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=2, help="runs per mode (at least 2 to compare)")
-    p.add_argument("--separate-compiles", action="store_true",
-                   help="each run compiles its programs itself (an empty cache per run, as separate cold starts do) instead of "
-                        "the later runs loading the first run's programs from the persistent cache")
-    p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
+    p.add_argument(
+        "--separate-compiles",
+        action="store_true",
+        help="each run compiles its programs itself (an empty cache per run, as separate cold starts do) instead of "
+        "the later runs loading the first run's programs from the persistent cache",
+    )
+    p.add_argument(
+        "--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset"
+    )
     p.add_argument("--out-dir", default="benchmarks/results")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--deterministic", action="store_true", help=argparse.SUPPRESS)
@@ -131,9 +151,27 @@ def main(argv=None) -> int:
                 # One cache per mode: the first run compiles, the others load the same programs, so a difference
                 # between runs is the kernels' own; --separate-compiles adds a compilation's own choices (autotuning).
                 cache = f"{tmp}/cache-{mode}-{i}" if args.separate_compiles else f"{tmp}/cache-{mode}"
-                cmd = [sys.executable, __file__, "--child", "--num-envs", str(args.num_envs), "--chunks", str(args.chunks),
-                       "--chunk-steps", str(args.chunk_steps), "--backend", args.backend, "--seed", str(args.seed),
-                       "--overrides", json.dumps(args.overrides), "--cache-dir", cache, "--params-out", params]
+                cmd = [
+                    sys.executable,
+                    __file__,
+                    "--child",
+                    "--num-envs",
+                    str(args.num_envs),
+                    "--chunks",
+                    str(args.chunks),
+                    "--chunk-steps",
+                    str(args.chunk_steps),
+                    "--backend",
+                    args.backend,
+                    "--seed",
+                    str(args.seed),
+                    "--overrides",
+                    json.dumps(args.overrides),
+                    "--cache-dir",
+                    cache,
+                    "--params-out",
+                    params,
+                ]
                 if mode == "deterministic":
                     cmd.append("--deterministic")
                 out = subprocess.run(cmd, capture_output=True, text=True)
@@ -143,28 +181,55 @@ def main(argv=None) -> int:
                 run = json.loads(out.stdout.strip().splitlines()[-1])
                 run["params"] = dict(np.load(params))
                 runs.append(run)
-                print(f"{mode} run {i}: sha256 {run['sha256'][:16]}..., {run['transitions_per_s']:,.0f} transitions/s", flush=True)
+                print(
+                    f"{mode} run {i}: sha256 {run['sha256'][:16]}..., {run['transitions_per_s']:,.0f} transitions/s",
+                    flush=True,
+                )
             base = runs[0]
-            diffs = [max(float(np.max(np.abs(base["params"][k] - r["params"][k]))) for k in base["params"]) for r in runs[1:]]
+            diffs = [
+                max(float(np.max(np.abs(base["params"][k] - r["params"][k]))) for k in base["params"]) for r in runs[1:]
+            ]
             firsts = [first_difference(base["metrics"], r["metrics"]) for r in runs[1:]]
-            rows.append({
-                "mode": mode,
-                "identical": all(r["sha256"] == base["sha256"] for r in runs[1:]),
-                "first_differing_chunk": min((f for f in firsts if f is not None), default=None),
-                "max_param_diff": max(diffs),
-                "transitions_per_s": float(np.median([r["transitions_per_s"] for r in runs])),
-                "first_chunk_s": [r["first_chunk_s"] for r in runs],
-                "updates": base["updates"],
-                "sha256": [r["sha256"] for r in runs],
-                "final_metrics": [r["metrics"][-1] for r in runs],
-            })
-    settings = {"backend": args.backend, "num_envs": args.num_envs, "chunks": args.chunks, "chunk_steps": args.chunk_steps,
-                "seed": args.seed, "repeats": args.repeats, "separate_compiles": args.separate_compiles, "overrides": args.overrides}
+            rows.append(
+                {
+                    "mode": mode,
+                    "identical": all(r["sha256"] == base["sha256"] for r in runs[1:]),
+                    "first_differing_chunk": min((f for f in firsts if f is not None), default=None),
+                    "max_param_diff": max(diffs),
+                    "transitions_per_s": float(np.median([r["transitions_per_s"] for r in runs])),
+                    "first_chunk_s": [r["first_chunk_s"] for r in runs],
+                    "updates": base["updates"],
+                    "sha256": [r["sha256"] for r in runs],
+                    "final_metrics": [r["metrics"][-1] for r in runs],
+                }
+            )
+    settings = {
+        "backend": args.backend,
+        "num_envs": args.num_envs,
+        "chunks": args.chunks,
+        "chunk_steps": args.chunk_steps,
+        "seed": args.seed,
+        "repeats": args.repeats,
+        "separate_compiles": args.separate_compiles,
+        "overrides": args.overrides,
+    }
     path = save_results("determinism", {**settings, "rows": rows}, args.out_dir, info=info)
-    print(f"\nrun-to-run determinism on {info['device_kind']} ({args.backend}, {args.num_envs} envs, "
-          f"{args.chunks} chunks of {args.chunk_steps} env steps, seed {args.seed})\n")
-    print(markdown_table(rows, [("mode", "mode"), ("identical", "identical"), ("first differing chunk", "first_differing_chunk"),
-                                ("max actor param diff", "max_param_diff"), ("transitions/s", "transitions_per_s")]))
+    print(
+        f"\nrun-to-run determinism on {info['device_kind']} ({args.backend}, {args.num_envs} envs, "
+        f"{args.chunks} chunks of {args.chunk_steps} env steps, seed {args.seed})\n"
+    )
+    print(
+        markdown_table(
+            rows,
+            [
+                ("mode", "mode"),
+                ("identical", "identical"),
+                ("first differing chunk", "first_differing_chunk"),
+                ("max actor param diff", "max_param_diff"),
+                ("transitions/s", "transitions_per_s"),
+            ],
+        )
+    )
     print(f"saved {path}")
     return 0
 

@@ -80,19 +80,45 @@ SCAN_KEYS = {"unroll": int, "substep_unroll": int}
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--env", default="ur5e-reach", help="registered environment name (MJX backend)")
-    p.add_argument("--num-envs", type=int, nargs="+", default=None, help=f"batch sizes (default {' '.join(map(str, DEFAULT_NUM_ENVS))})")
+    p.add_argument(
+        "--num-envs",
+        type=int,
+        nargs="+",
+        default=None,
+        help=f"batch sizes (default {' '.join(map(str, DEFAULT_NUM_ENVS))})",
+    )
     p.add_argument("--steps", type=int, default=None, help="control steps per timed call (default 50)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per program, median reported (default 5)")
     p.add_argument("--actions", choices=("random", "zero"), default="random", help="action stream inside the scan")
-    p.add_argument("--programs", nargs="+", choices=("env", "bare"), default=["env", "bare"], help="which programs to time")
-    p.add_argument("--variants", nargs="*", default=[], help="bare-program settings to try (see the module doc), or 'suggested'")
-    p.add_argument("--variant-num-envs", type=int, nargs="+", default=None, help="sizes for the variants (default: all of --num-envs)")
+    p.add_argument(
+        "--programs", nargs="+", choices=("env", "bare"), default=["env", "bare"], help="which programs to time"
+    )
+    p.add_argument(
+        "--variants", nargs="*", default=[], help="bare-program settings to try (see the module doc), or 'suggested'"
+    )
+    p.add_argument(
+        "--variant-num-envs",
+        type=int,
+        nargs="+",
+        default=None,
+        help="sizes for the variants (default: all of --num-envs)",
+    )
     p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR, help="folder for the JSON results")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--cache", action="store_true", help="use the persistent compilation cache (compile_s then measures cache loads)")
-    p.add_argument("--quick", action="store_true", help=f"tiny CPU run: {QUICK_NUM_ENVS} envs, {QUICK_STEPS} steps, {QUICK_REPEATS} repeats")
+    p.add_argument(
+        "--cache",
+        action="store_true",
+        help="use the persistent compilation cache (compile_s then measures cache loads)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"tiny CPU run: {QUICK_NUM_ENVS} envs, {QUICK_STEPS} steps, {QUICK_REPEATS} repeats",
+    )
     args = p.parse_args(argv)
     if args.num_envs is None:
         args.num_envs = list(QUICK_NUM_ENVS if args.quick else DEFAULT_NUM_ENVS)
@@ -132,7 +158,9 @@ def parse_variant(spec: str) -> dict[str, Any]:
         key = key.strip()
         kinds = {**MODEL_KEYS, **SCAN_KEYS}
         if not eq or key not in kinds:
-            raise ValueError(f"variant {spec!r}: bad item {item!r}; allowed keys: {sorted(kinds) + ['xla_flags']} as key=value")
+            raise ValueError(
+                f"variant {spec!r}: bad item {item!r}; allowed keys: {sorted(kinds) + ['xla_flags']} as key=value"
+            )
         try:
             out[key] = kinds[key](value)
         except ValueError:
@@ -189,7 +217,9 @@ def env_ctrl_fn(env) -> Callable:
     return ctrl
 
 
-def bare_rollout(model, ctrl_fn: Callable, decimation: int, steps: int, actions: str, unroll: int = 1, substep_unroll: int = 1) -> Callable:
+def bare_rollout(
+    model, ctrl_fn: Callable, decimation: int, steps: int, actions: str, unroll: int = 1, substep_unroll: int = 1
+) -> Callable:
     """Jitted ``(data, key) -> data``: per control step set ``ctrl`` and run ``decimation`` ``mjx.step``."""
     import jax
 
@@ -257,7 +287,9 @@ def is_oom(exc: BaseException) -> bool:
     return any(s in text for s in ("resource_exhausted", "out of memory", "resource exhausted", "oom when allocating"))
 
 
-def measure(jitted: Callable, args: tuple, repeats: int, num_envs: int, steps: int, decimation: int) -> tuple[dict[str, Any], Any]:
+def measure(
+    jitted: Callable, args: tuple, repeats: int, num_envs: int, steps: int, decimation: int
+) -> tuple[dict[str, Any], Any]:
     """Compile ahead of time, warm up, time; returns (row, last output)."""
     t0 = time.perf_counter()
     compiled = jitted.lower(*args).compile()
@@ -321,7 +353,14 @@ def run_size(env, num_envs: int, args, variants: list[str]) -> tuple[list[dict],
     ctrl_fn = env_ctrl_fn(env)
     if "env" in args.programs:
         try:
-            row, out = measure(env_rollout(env, args.steps, args.actions), (state0, k_act), args.repeats, num_envs, args.steps, decimation)
+            row, out = measure(
+                env_rollout(env, args.steps, args.actions),
+                (state0, k_act),
+                args.repeats,
+                num_envs,
+                args.steps,
+                decimation,
+            )
             q_env = np.asarray(out.physics.qpos)
             row["episode_resets"] = int(np.sum(np.asarray(out.task.t) != args.steps))
             row["nonfinite_envs"] = _nonfinite(q_env)
@@ -350,7 +389,9 @@ def run_size(env, num_envs: int, args, variants: list[str]) -> tuple[list[dict],
         v = parse_variant(spec)
         try:
             model = tuned_model(env.physics.model, v.get("iterations"), v.get("ls_iterations"), v.get("tolerance"))
-            fn = bare_rollout(model, ctrl_fn, decimation, args.steps, args.actions, v.get("unroll", 1), v.get("substep_unroll", 1))
+            fn = bare_rollout(
+                model, ctrl_fn, decimation, args.steps, args.actions, v.get("unroll", 1), v.get("substep_unroll", 1)
+            )
             row, out = measure(fn, (state0.physics, k_act), args.repeats, num_envs, args.steps, decimation)
             q = np.asarray(out.qpos)
             row["nonfinite_envs"] = _nonfinite(q)
@@ -395,7 +436,10 @@ def run_xla_variant(spec: str, args) -> list[dict]:
         files = list(Path(tmp).glob("env_throughput-*.json"))
         if proc.returncode != 0 or not files:
             tail = (proc.stdout + proc.stderr)[-2000:]
-            return [{"variant": spec, "num_envs": n, "status": "error", "error": f"subprocess rc={proc.returncode}: {tail}"} for n in args.variant_num_envs]
+            return [
+                {"variant": spec, "num_envs": n, "status": "error", "error": f"subprocess rc={proc.returncode}: {tail}"}
+                for n in args.variant_num_envs
+            ]
         sub = json.loads(files[0].read_text())
     print(f"  subprocess for {spec!r}: {time.perf_counter() - t0:.0f} s", flush=True)
     picked = sub["variants"] if inner else [r for r in sub["results"] if r["program"] == "bare"]
@@ -430,7 +474,10 @@ def summarize(rows: list[dict]) -> list[dict]:
 def render(payload: dict) -> str:
     dev = payload["device_kind"]
     cfg = payload["config"]
-    lines = [f"## env_throughput on {dev} ({cfg['env']}, {cfg['steps']} control steps x {cfg['decimation']} substeps, {cfg['actions']} actions)", ""]
+    lines = [
+        f"## env_throughput on {dev} ({cfg['env']}, {cfg['steps']} control steps x {cfg['decimation']} substeps, {cfg['actions']} actions)",
+        "",
+    ]
     table = []
     for s in payload["summary"]:
         table.append({
@@ -484,7 +531,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.cache:
         utils.enable_compilation_cache()
     info = _common.device_info()
-    print(f"device: {info['device_kind']} ({info['backend']} x{info['device_count']}), jax {info['versions']['jax']}", flush=True)
+    print(
+        f"device: {info['device_kind']} ({info['backend']} x{info['device_count']}), jax {info['versions']['jax']}",
+        flush=True,
+    )
     env = make_env(args.env, backend="mjx")
     rows: list[dict] = []
     vrows: list[dict] = []
@@ -494,9 +544,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         r, v = run_size(env, n, args, here)
         rows += r
         vrows += v
-        brief = ", ".join(f"{x['program']} {x['control_steps_per_s']:.4g} ctrl steps/s" if x["status"] == "ok" else f"{x['program']} {x['status']}" for x in r)
+        brief = ", ".join(
+            f"{x['program']} {x['control_steps_per_s']:.4g} ctrl steps/s"
+            if x["status"] == "ok"
+            else f"{x['program']} {x['status']}"
+            for x in r
+        )
         print(f"num_envs={n}: {brief} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    for n in sorted({r["num_envs"] for r in rows} & set(args.variant_num_envs)):  # subprocess rows vs this process's bare
+    for n in sorted(
+        {r["num_envs"] for r in rows} & set(args.variant_num_envs)
+    ):  # subprocess rows vs this process's bare
         bare = next((r for r in rows if r["num_envs"] == n and r["program"] == "bare"), None)
         for r in sub_rows:
             if r["num_envs"] == n:

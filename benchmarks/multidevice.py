@@ -27,21 +27,26 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def measure(devices: int, num_envs: int, batch_size: int, chunks: int, chunk_steps: int, overrides: dict) -> dict:
     """Throughput of the training chunk on ``devices`` devices (compile excluded)."""
     import jax
 
-    from ddpg_jax.trainer import Trainer
     from ddpg_jax.config import preset_config
+    from ddpg_jax.trainer import Trainer
 
     # total_steps only sets the noise schedule's length: fixed, so --chunks does not change the program.
-    cfg = preset_config("default", devices=devices, num_envs=num_envs, batch_size=batch_size, chunk_steps=chunk_steps,
-                        warmup_steps=0, total_steps=num_envs * chunk_steps * 1000, **overrides)
+    cfg = preset_config(
+        "default",
+        devices=devices,
+        num_envs=num_envs,
+        batch_size=batch_size,
+        chunk_steps=chunk_steps,
+        warmup_steps=0,
+        total_steps=num_envs * chunk_steps * 1000,
+        **overrides,
+    )
     trainer = Trainer(cfg)  # validates first: an indivisible size is refused here
     state = trainer.init()
     t0 = time.perf_counter()
@@ -98,19 +103,35 @@ def default_devices(available: int) -> list[int]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--devices", type=int, nargs="+", default=None, help="device counts (default: 1, 2, 4, ... up to all)")
+    p.add_argument(
+        "--devices", type=int, nargs="+", default=None, help="device counts (default: 1, 2, 4, ... up to all)"
+    )
     p.add_argument("--envs-per-device", type=int, default=1024, help="weak scaling: envs per device")
     p.add_argument("--batch-per-device", type=int, default=2048, help="weak scaling: minibatch per device")
-    p.add_argument("--global-envs", type=int, default=None, help="strong scaling: envs in all (default: weak size at the largest count)")
-    p.add_argument("--global-batch", type=int, default=None, help="strong scaling: batch in all (default: weak size at the largest count)")
+    p.add_argument(
+        "--global-envs",
+        type=int,
+        default=None,
+        help="strong scaling: envs in all (default: weak size at the largest count)",
+    )
+    p.add_argument(
+        "--global-batch",
+        type=int,
+        default=None,
+        help="strong scaling: batch in all (default: weak size at the largest count)",
+    )
     p.add_argument("--modes", nargs="+", default=["weak", "strong"], choices=["weak", "strong"])
     p.add_argument("--chunks", type=int, default=3, help="timed chunks per point (median reported)")
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--updates-per-step", type=float, default=None, help="default: the preset's")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="network widths (default: the preset's)")
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
-    p.add_argument("--virtual-cpu-devices", type=int, default=0,
-                   help="run on the CPU split into this many virtual devices (set before JAX starts)")
+    p.add_argument(
+        "--virtual-cpu-devices",
+        type=int,
+        default=0,
+        help="run on the CPU split into this many virtual devices (set before JAX starts)",
+    )
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     for name in ("envs_per_device", "batch_per_device", "chunks", "chunk_steps"):
@@ -147,32 +168,71 @@ def main(argv=None) -> int:
     if args.hidden:
         overrides["hidden"] = tuple(args.hidden)
     virtual = info["backend"] == "cpu" and available > 1
-    note = (f"{available} virtual CPU devices share this machine's {os.cpu_count()} cores (XLA runs each device's program "
-            "on its own thread): they measure the overhead of sharding and collectives; up to the core count the CPU's "
-            "otherwise idle cores add throughput, beyond it nothing does. Not a GPU speed-up" if virtual else None)
+    note = (
+        f"{available} virtual CPU devices share this machine's {os.cpu_count()} cores (XLA runs each device's program "
+        "on its own thread): they measure the overhead of sharding and collectives; up to the core count the CPU's "
+        "otherwise idle cores add throughput, beyond it nothing does. Not a GPU speed-up"
+        if virtual
+        else None
+    )
 
     rows = []
     for mode in args.modes:
         for d in counts:
-            envs, batch = (d * args.envs_per_device, d * args.batch_per_device) if mode == "weak" else (global_envs, global_batch)
+            envs, batch = (
+                (d * args.envs_per_device, d * args.batch_per_device) if mode == "weak" else (global_envs, global_batch)
+            )
             try:
                 row = {"mode": mode, **measure(d, envs, batch, args.chunks, args.chunk_steps, overrides)}
             except Exception as err:  # an indivisible size or out of memory: record and go on
-                row = {"mode": mode, "devices": d, "num_envs": envs, "batch_size": batch, "error": f"{type(err).__name__}: {str(err)[:300]}"}
+                row = {
+                    "mode": mode,
+                    "devices": d,
+                    "num_envs": envs,
+                    "batch_size": batch,
+                    "error": f"{type(err).__name__}: {str(err)[:300]}",
+                }
             rows.append(row)
             print({k: v for k, v in row.items() if k != "chunk_times_s"}, flush=True)
     add_efficiency(rows)
-    payload = {"backend": args.backend, "chunk_steps": args.chunk_steps, "chunks": args.chunks, "overrides": overrides,
-               "virtual_cpu_devices": virtual, "note": note, "load_average_1_5_15min": os.getloadavg(), "rows": rows}
+    payload = {
+        "backend": args.backend,
+        "chunk_steps": args.chunk_steps,
+        "chunks": args.chunks,
+        "overrides": overrides,
+        "virtual_cpu_devices": virtual,
+        "note": note,
+        "load_average_1_5_15min": os.getloadavg(),
+        "rows": rows,
+    }
     path = save_results("multidevice", payload, args.out_dir, info=info)
     changed = ", ".join(f"{k} {v}" for k, v in overrides.items() if k != "backend")
-    print(f"\ndata-parallel training on {info['device_kind']} x{available} ({args.backend}, default preset"
-          f"{'; ' + changed if changed else ''}; chunks of {args.chunk_steps} env steps)\n")
-    rounded = [{k: round(v) if k.endswith("_per_s") else v for k, v in r.items()} for r in rows]  # whole numbers read better
-    print(markdown_table(rounded, [("mode", "mode"), ("devices", "devices"), ("envs", "num_envs"), ("envs/dev", "envs_per_device"),
-                                ("batch", "batch_size"), ("transitions/s", "transitions_per_s"), ("updates/s", "updates_per_s"),
-                                ("samples/s", "samples_per_s"), ("speed-up", "speedup"), ("efficiency", "efficiency"),
-                                ("compile + 1st chunk [s]", "compile_plus_first_chunk_s"), ("error", "error")]))
+    print(
+        f"\ndata-parallel training on {info['device_kind']} x{available} ({args.backend}, default preset"
+        f"{'; ' + changed if changed else ''}; chunks of {args.chunk_steps} env steps)\n"
+    )
+    rounded = [
+        {k: round(v) if k.endswith("_per_s") else v for k, v in r.items()} for r in rows
+    ]  # whole numbers read better
+    print(
+        markdown_table(
+            rounded,
+            [
+                ("mode", "mode"),
+                ("devices", "devices"),
+                ("envs", "num_envs"),
+                ("envs/dev", "envs_per_device"),
+                ("batch", "batch_size"),
+                ("transitions/s", "transitions_per_s"),
+                ("updates/s", "updates_per_s"),
+                ("samples/s", "samples_per_s"),
+                ("speed-up", "speedup"),
+                ("efficiency", "efficiency"),
+                ("compile + 1st chunk [s]", "compile_plus_first_chunk_s"),
+                ("error", "error"),
+            ],
+        )
+    )
     if note:
         print(f"\nnote: {note}.")
     print(f"saved {path}")

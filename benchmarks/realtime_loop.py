@@ -45,15 +45,23 @@ TARGET_MISSED_60_LEARN = 0.01
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--seconds", type=float, default=30.0, help="wall-clock length of each paced case (default 30)")
     p.add_argument("--ablation-seconds", type=float, default=15.0, help="length of each ablation case (default 15)")
     p.add_argument("--unpaced-cycles", type=int, default=6000, help="cycles of the unpaced case (default 6000)")
-    p.add_argument("--sched", choices=["normal", "fifo", "both"], default="both",
-                   help="scheduling of the control thread: normal, SCHED_FIFO 10, or both (default)")
+    p.add_argument(
+        "--sched",
+        choices=["normal", "fifo", "both"],
+        default="both",
+        help="scheduling of the control thread: normal, SCHED_FIFO 10, or both (default)",
+    )
     p.add_argument("--no-ablations", action="store_true", help="skip the switch-interval and gc ablations")
     p.add_argument("--learn-batch", type=int, default=256, help="online minibatch (default 256)")
-    p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)")
+    p.add_argument(
+        "--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)"
+    )
     args = p.parse_args(argv)
     if args.seconds <= 0 or args.ablation_seconds <= 0 or args.unpaced_cycles < 100 or args.learn_batch < 1:
         p.error("need --seconds > 0, --ablation-seconds > 0, --unpaced-cycles >= 100, --learn-batch >= 1")
@@ -67,8 +75,8 @@ def make_run(run_dir: Path, decimation: int) -> Path:
 
     from ddpg_jax import checkpoint
     from ddpg_jax import export as export_lib
-    from ddpg_jax.robot import load_robot
     from ddpg_jax.config import TrainConfig
+    from ddpg_jax.robot import load_robot
     from ddpg_jax.rundir import FORMAT_VERSION, config_json
     from ddpg_jax.trainer import Trainer
 
@@ -92,8 +100,18 @@ def make_run(run_dir: Path, decimation: int) -> Path:
     return result.paths.torchscript
 
 
-def run_case(name: str, actor_path: Path, run_dir: Path, *, seconds: float, paced: bool = True, learn: bool = False,
-             rt_priority: int = 0, learn_batch: int = 256, **overrides) -> dict[str, Any]:
+def run_case(
+    name: str,
+    actor_path: Path,
+    run_dir: Path,
+    *,
+    seconds: float,
+    paced: bool = True,
+    learn: bool = False,
+    rt_priority: int = 0,
+    learn_batch: int = 256,
+    **overrides,
+) -> dict[str, Any]:
     from ddpg_jax import online
     from ddpg_jax import realtime as rt
 
@@ -101,8 +119,12 @@ def run_case(name: str, actor_path: Path, run_dir: Path, *, seconds: float, pace
     learner = None
     if learn:
         with tempfile.TemporaryDirectory() as tmp:
-            learner = online.OnlineLearner(run_dir, online.OnlineConfig(batch_size=learn_batch), out_dir=Path(tmp) / "ft").prepare()
-    config = rt.RealtimeConfig(duration_s=seconds, paced=paced, rt_priority=rt_priority, status_every_s=0.0, **overrides)
+            learner = online.OnlineLearner(
+                run_dir, online.OnlineConfig(batch_size=learn_batch), out_dir=Path(tmp) / "ft"
+            ).prepare()
+    config = rt.RealtimeConfig(
+        duration_s=seconds, paced=paced, rt_priority=rt_priority, status_every_s=0.0, **overrides
+    )
     load_before = os.getloadavg()[0]
     result = rt.run(actor, config, rt.GoalConfig(mode="random", hold_s=0.5, timeout_s=3.0, seed=0), learner=learner)
     rep = result.report
@@ -132,9 +154,14 @@ def run_case(name: str, actor_path: Path, run_dir: Path, *, seconds: float, pace
     }
     if learn:
         st = rep["learning"]
-        row.update(learn_updates=st["updates"], learn_transitions=st["transitions_stored"], weight_swaps=st["weight_swaps"],
-                   update_call_p50_ms=st["update_call_ms_p50"], learner_busy_pct=100 * (st["learner_busy_fraction"] or 0),
-                   learn_error=st["error"])
+        row.update(
+            learn_updates=st["updates"],
+            learn_transitions=st["transitions_stored"],
+            weight_swaps=st["weight_swaps"],
+            update_call_p50_ms=st["update_call_ms_p50"],
+            learner_busy_pct=100 * (st["learner_busy_fraction"] or 0),
+            learn_error=st["error"],
+        )
     return row
 
 
@@ -167,7 +194,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             case("240 Hz + learn, switch 5 ms", 1, switch_interval_s=5e-3, **kw)
             case("240 Hz + learn, gc normal", 1, gc_mode="normal", **kw)
             case("240 Hz + learn, no renice", 1, learn_nice=0, **kw)
-            case("240 Hz + learn, all off", 1, gc_mode="normal", switch_interval_s=5e-3, timer_slack_ns=0, learn_nice=0, **kw)
+            case(
+                "240 Hz + learn, all off",
+                1,
+                gc_mode="normal",
+                switch_interval_s=5e-3,
+                timer_slack_ns=0,
+                learn_nice=0,
+                **kw,
+            )
 
     def pick(case_name, sched):
         return next((r for r in rows if r["case"] == case_name and r["sched"].startswith(sched)), None)
@@ -176,20 +211,39 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for sched in ("normal", "SCHED_FIFO"):
         unpaced, r240, r60 = pick("unpaced", sched), pick("240 Hz", sched), pick("60 Hz + learn", sched)
         if unpaced:
-            targets.append({"target": f"unpaced cycle p99 < {TARGET_UNPACED_P99_MS:g} ms, {sched}", "measured": f"{unpaced['cycle_p99_ms']:.3f} ms",
-                            "met": unpaced["cycle_p99_ms"] < TARGET_UNPACED_P99_MS})
+            targets.append(
+                {
+                    "target": f"unpaced cycle p99 < {TARGET_UNPACED_P99_MS:g} ms, {sched}",
+                    "measured": f"{unpaced['cycle_p99_ms']:.3f} ms",
+                    "met": unpaced["cycle_p99_ms"] < TARGET_UNPACED_P99_MS,
+                }
+            )
         if r240:
-            targets.append({"target": f"240 Hz without learning, {sched}: < {100 * TARGET_MISSED_240_NO_LEARN:g}% missed",
-                            "measured": f"{r240['missed_pct']:.3f}% ({r240['missed']}/{r240['cycles']})",
-                            "met": r240["missed_pct"] < 100 * TARGET_MISSED_240_NO_LEARN})
+            targets.append(
+                {
+                    "target": f"240 Hz without learning, {sched}: < {100 * TARGET_MISSED_240_NO_LEARN:g}% missed",
+                    "measured": f"{r240['missed_pct']:.3f}% ({r240['missed']}/{r240['cycles']})",
+                    "met": r240["missed_pct"] < 100 * TARGET_MISSED_240_NO_LEARN,
+                }
+            )
         if r60:
-            targets.append({"target": f"60 Hz with learning, {sched}: < {100 * TARGET_MISSED_60_LEARN:g}% missed",
-                            "measured": f"{r60['missed_pct']:.3f}% ({r60['missed']}/{r60['cycles']})",
-                            "met": r60["missed_pct"] < 100 * TARGET_MISSED_60_LEARN})
+            targets.append(
+                {
+                    "target": f"60 Hz with learning, {sched}: < {100 * TARGET_MISSED_60_LEARN:g}% missed",
+                    "measured": f"{r60['missed_pct']:.3f}% ({r60['missed']}/{r60['cycles']})",
+                    "met": r60["missed_pct"] < 100 * TARGET_MISSED_60_LEARN,
+                }
+            )
     payload = {
-        "config": {**vars(args), "actor": "untrained 24-256-256-6 (fresh initialisation; timing only)", "robot": "ur5e",
-                   "goals": "random reachable goals, hold 0.5 s, time-out 3 s", "torch_threads": 1,
-                   "xla_flags": os.environ.get("XLA_FLAGS", ""), "wall_s": time.perf_counter() - t_start},
+        "config": {
+            **vars(args),
+            "actor": "untrained 24-256-256-6 (fresh initialisation; timing only)",
+            "robot": "ur5e",
+            "goals": "random reachable goals, hold 0.5 s, time-out 3 s",
+            "torch_threads": 1,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "wall_s": time.perf_counter() - t_start,
+        },
         "results": rows,
         "targets": targets,
         "notes": [
@@ -206,9 +260,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ],
     }
     path = _common.save_results("realtime_loop", payload, args.out_dir, info=info)
-    cols = [("case", "case"), ("sched", "sched"), ("cycles", "cycles"), ("cycle p50 ms", "cycle_p50_ms"), ("cycle p99 ms", "cycle_p99_ms"),
-            ("cycle max ms", "cycle_max_ms"), ("wake p99 ms", "wakeup_p99_ms"), ("missed", "missed"), ("missed %", "missed_pct"),
-            ("updates", "learn_updates"), ("load", "loadavg_1min_before")]
+    cols = [
+        ("case", "case"),
+        ("sched", "sched"),
+        ("cycles", "cycles"),
+        ("cycle p50 ms", "cycle_p50_ms"),
+        ("cycle p99 ms", "cycle_p99_ms"),
+        ("cycle max ms", "cycle_max_ms"),
+        ("wake p99 ms", "wakeup_p99_ms"),
+        ("missed", "missed"),
+        ("missed %", "missed_pct"),
+        ("updates", "learn_updates"),
+        ("load", "loadavg_1min_before"),
+    ]
     print(f"device: {info['cpu_model']} ({info['cpu_count']} cores), shared; actors untrained (timing only)")
     print()
     print(_common.markdown_table(rows, cols))

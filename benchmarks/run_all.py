@@ -47,8 +47,6 @@ from pathlib import Path
 from typing import Any
 
 _REPO = Path(__file__).resolve().parent.parent
-if str(_REPO) not in sys.path:  # run as a script: make `benchmarks` importable
-    sys.path.insert(0, str(_REPO))
 
 from benchmarks import _common  # noqa: E402
 
@@ -56,8 +54,15 @@ BENCH_DIR = _REPO / "benchmarks"
 TARGETS = {"tps_ratio_1024": 2_000.0, "tps_ratio_4096": 10_000.0, "wall_clock_ratio": 100.0}
 
 # The tiny sizes keep every step on the kinematic backend where there is a choice (CPU smoke test).
-_TINY_DDPG = {"chunk_steps": 20, "batch_size": 64, "warmup_steps": 80, "buffer_size": 1024, "total_steps": 480,
-              "hidden": [32, 32], "checkpoint_every": 0}
+_TINY_DDPG = {
+    "chunk_steps": 20,
+    "batch_size": 64,
+    "warmup_steps": 80,
+    "buffer_size": 1024,
+    "total_steps": 480,
+    "hidden": [32, 32],
+    "checkpoint_every": 0,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,38 +84,143 @@ class Step:
 
 
 STEPS: tuple[Step, ...] = (
-    Step("env_throughput", "env_throughput.py", ("--num-envs", "1024", "4096", "16384", "--steps", "50", "--repeats", "3", "--cache"),
-         ("--quick",), 150, ("env_throughput",)),
-    Step("train_throughput", "train_throughput.py", ("--num-envs", "1024", "4096", "--chunks", "3"),
-         ("--num-envs", "8", "--chunks", "1", "--chunk-steps", "5", "--backend", "kinematic"), 150, ("train_throughput",)),
-    Step("inference_latency", "inference_latency.py", (), ("--calls", "200", "--warmup", "20", "--rounds", "2"), 90, ("inference_latency",)),
-    Step("compare", "compare.py", ("--num-envs", "1024", "--budget-s", "120", "--eval-every", "20", "--baseline-budget-s", "40",
-                                   "--final-eval-episodes", "200"),
-         ("--num-envs", "8", "--backend", "kinematic", "--budget-s", "30", "--eval-every", "2", "--eval-episodes", "8",
-          "--ddpg-overrides", json.dumps(_TINY_DDPG), "--baseline-budget-s", "3", "--baseline-eval-every", "200",
-          "--baseline-eval-episodes", "4", "--baseline-overrides", json.dumps({"batch_size": 64, "warmup_steps": 100, "total_steps": 400}),
-          "--final-eval-episodes", "4", "--ik-restarts", "4"), 300, ("compare",)),
+    Step(
+        "env_throughput",
+        "env_throughput.py",
+        ("--num-envs", "1024", "4096", "16384", "--steps", "50", "--repeats", "3", "--cache"),
+        ("--quick",),
+        150,
+        ("env_throughput",),
+    ),
+    Step(
+        "train_throughput",
+        "train_throughput.py",
+        ("--num-envs", "1024", "4096", "--chunks", "3"),
+        ("--num-envs", "8", "--chunks", "1", "--chunk-steps", "5", "--backend", "kinematic"),
+        150,
+        ("train_throughput",),
+    ),
+    Step(
+        "inference_latency",
+        "inference_latency.py",
+        (),
+        ("--calls", "200", "--warmup", "20", "--rounds", "2"),
+        90,
+        ("inference_latency",),
+    ),
+    Step(
+        "compare",
+        "compare.py",
+        (
+            "--num-envs",
+            "1024",
+            "--budget-s",
+            "120",
+            "--eval-every",
+            "20",
+            "--baseline-budget-s",
+            "40",
+            "--final-eval-episodes",
+            "200",
+        ),
+        (
+            "--num-envs",
+            "8",
+            "--backend",
+            "kinematic",
+            "--budget-s",
+            "30",
+            "--eval-every",
+            "2",
+            "--eval-episodes",
+            "8",
+            "--ddpg-overrides",
+            json.dumps(_TINY_DDPG),
+            "--baseline-budget-s",
+            "3",
+            "--baseline-eval-every",
+            "200",
+            "--baseline-eval-episodes",
+            "4",
+            "--baseline-overrides",
+            json.dumps({"batch_size": 64, "warmup_steps": 100, "total_steps": 400}),
+            "--final-eval-episodes",
+            "4",
+            "--ik-restarts",
+            "4",
+        ),
+        300,
+        ("compare",),
+    ),
     # Another file's interface: only the flags its --help lists are passed.
-    Step("realtime_loop", "realtime_loop.py", ("--seconds", "5", "--no-ablations", "--sched", "normal"),
-         ("--seconds", "1", "--unpaced-cycles", "300", "--no-ablations", "--sched", "normal"), 150, ("realtime*",)),
-    Step("multidevice", "multidevice.py", ("--batch-per-device", "8192", "--chunks", "3"),
-         ("--virtual-cpu-devices", "2", "--backend", "kinematic", "--envs-per-device", "8", "--batch-per-device", "64",
-          "--hidden", "32", "32", "--chunk-steps", "10", "--chunks", "1"), 120, ("multidevice",)),
+    Step(
+        "realtime_loop",
+        "realtime_loop.py",
+        ("--seconds", "5", "--no-ablations", "--sched", "normal"),
+        ("--seconds", "1", "--unpaced-cycles", "300", "--no-ablations", "--sched", "normal"),
+        150,
+        ("realtime*",),
+    ),
+    Step(
+        "multidevice",
+        "multidevice.py",
+        ("--batch-per-device", "8192", "--chunks", "3"),
+        (
+            "--virtual-cpu-devices",
+            "2",
+            "--backend",
+            "kinematic",
+            "--envs-per-device",
+            "8",
+            "--batch-per-device",
+            "64",
+            "--hidden",
+            "32",
+            "32",
+            "--chunk-steps",
+            "10",
+            "--chunks",
+            "1",
+        ),
+        120,
+        ("multidevice",),
+    ),
 )
 STEP_NAMES = tuple(s.name for s in STEPS)
 
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--only", nargs="+", default=None, metavar="STEP", help=f"run only these steps, of {list(STEP_NAMES)}")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    )
+    p.add_argument(
+        "--only", nargs="+", default=None, metavar="STEP", help=f"run only these steps, of {list(STEP_NAMES)}"
+    )
     p.add_argument("--skip", nargs="+", default=[], metavar="STEP", help="run all but these steps")
-    p.add_argument("--extra", action="append", default=[], metavar='STEP="FLAGS"', help="flags appended to a step's command (repeatable)")
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar='STEP="FLAGS"',
+        help="flags appended to a step's command (repeatable)",
+    )
     p.add_argument("--tiny", action="store_true", help="CPU smoke sizes (kinematic backend where there is a choice)")
-    p.add_argument("--time-limit-s", type=float, default=570.0, help="wall-clock for all steps together (default 570 s: one 10-minute call)")
-    p.add_argument("--collect-only", action="store_true", help="run nothing; summarise the results already in --out-dir")
-    p.add_argument("--device", default=None, metavar="SLUG",
-                   help="--collect-only: the device whose results to take (e.g. nvidia-h100-80gb-hbm3; default: the newest compare's)")
+    p.add_argument(
+        "--time-limit-s",
+        type=float,
+        default=570.0,
+        help="wall-clock for all steps together (default 570 s: one 10-minute call)",
+    )
+    p.add_argument(
+        "--collect-only", action="store_true", help="run nothing; summarise the results already in --out-dir"
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        metavar="SLUG",
+        help="--collect-only: the device whose results to take (e.g. nvidia-h100-80gb-hbm3; default: the newest compare's)",
+    )
     p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR)
     args = p.parse_args(argv)
     for name in (args.only or []) + args.skip:
@@ -120,7 +230,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for item in args.extra:
         name, eq, flags = item.partition("=")
         if not eq or name not in STEP_NAMES:
-            p.error(f"--extra {item!r}: give STEP=\"FLAGS\" with STEP one of {list(STEP_NAMES)}")
+            p.error(f'--extra {item!r}: give STEP="FLAGS" with STEP one of {list(STEP_NAMES)}')
         try:
             extras.setdefault(name, []).extend(shlex.split(flags))
         except ValueError as err:
@@ -141,7 +251,9 @@ def supported_flags(script: Path, flags: list[str], timeout_s: float = 60.0) -> 
     """``flags`` less the options (and their values) that ``script --help`` does not list: for a
     script whose interface this file does not own. Everything is dropped when --help fails."""
     try:
-        out = subprocess.run([sys.executable, str(script), "--help"], cwd=_REPO, capture_output=True, text=True, timeout=timeout_s)
+        out = subprocess.run(
+            [sys.executable, str(script), "--help"], cwd=_REPO, capture_output=True, text=True, timeout=timeout_s
+        )
         known = out.stdout if out.returncode == 0 else ""
     except (OSError, subprocess.TimeoutExpired):
         known = ""
@@ -194,7 +306,9 @@ CPU_SIDE = ("inference_latency", "realtime*")
 """Steps measured on the host CPU whatever the accelerator: their files carry the CPU's name."""
 
 
-def find_results(out_dir: Path, names: tuple[str, ...], since: float | None = None, device: str | None = None) -> dict[str, Path]:
+def find_results(
+    out_dir: Path, names: tuple[str, ...], since: float | None = None, device: str | None = None
+) -> dict[str, Path]:
     """``{benchmark name: newest <name>-<device>.json}`` in ``out_dir``.
 
     ``since``: only files written after this time (``time.time()``); ``device``: only that device
@@ -222,7 +336,7 @@ def newest_device(out_dir: Path) -> str | None:
     for name in ("compare", "env_throughput", "train_throughput"):
         paths = sorted(out_dir.glob(f"{name}-*.json"), key=os.path.getmtime)
         if paths:
-            return paths[-1].stem[len(name) + 1:]
+            return paths[-1].stem[len(name) + 1 :]
     return None
 
 
@@ -243,7 +357,9 @@ def summarize(results: dict[str, dict]) -> dict[str, Any]:
     if base_tps is None:
         base_tps = _get(cmp_summary, "transitions_per_s", "baseline_long_run")
     out["baseline_transitions_per_s"] = base_tps
-    tt_rows = {r["num_envs"]: r for r in _get(results, "train_throughput", "rows", default=[]) if "transitions_per_s" in r}
+    tt_rows = {
+        r["num_envs"]: r for r in _get(results, "train_throughput", "rows", default=[]) if "transitions_per_s" in r
+    }
     ratios = {}
     for n in sorted(tt_rows):
         ratios[n] = tt_rows[n]["transitions_per_s"] / base_tps if base_tps else None
@@ -251,12 +367,26 @@ def summarize(results: dict[str, dict]) -> dict[str, Any]:
     compare_ratio = _get(cmp_summary, "transitions_per_s", "ratio")
     wall = _get(cmp_summary, "to_target", "wall_clock_ratio")
     checks = [
-        ("training transitions/s at 1024 envs vs the document's baseline (compare)", compare_ratio, TARGETS["tps_ratio_1024"]),
-        ("training transitions/s at 1024 envs vs the baseline (train_throughput)", ratios.get(1024), TARGETS["tps_ratio_1024"]),
-        ("training transitions/s at 4096 envs vs the baseline (train_throughput)", ratios.get(4096), TARGETS["tps_ratio_4096"]),
+        (
+            "training transitions/s at 1024 envs vs the document's baseline (compare)",
+            compare_ratio,
+            TARGETS["tps_ratio_1024"],
+        ),
+        (
+            "training transitions/s at 1024 envs vs the baseline (train_throughput)",
+            ratios.get(1024),
+            TARGETS["tps_ratio_1024"],
+        ),
+        (
+            "training transitions/s at 4096 envs vs the baseline (train_throughput)",
+            ratios.get(4096),
+            TARGETS["tps_ratio_4096"],
+        ),
         ("wall-clock to 95% success, baseline / ddpg_jax", wall, TARGETS["wall_clock_ratio"]),
     ]
-    out["targets"] = [{"what": what, "value": v, "target": t, "met": None if v is None else bool(v >= t)} for what, v, t in checks]
+    out["targets"] = [
+        {"what": what, "value": v, "target": t, "met": None if v is None else bool(v >= t)} for what, v, t in checks
+    ]
     out["wall_clock_note"] = _get(cmp_summary, "to_target", "note")
     return out
 
@@ -269,29 +399,69 @@ def render_markdown(device_kind: str, date: str, steps: list[dict], results: dic
     """The Markdown report: steps, one table per benchmark, the targets."""
     mt = _common.markdown_table
     parts = [f"## Benchmarks: {device_kind}, {date}", ""]
-    parts.append(mt([{**s, "result": ", ".join(s.get("results", [])) or "-"} for s in steps],
-                    [("step", "name"), ("status", "status"), ("seconds", "seconds"), ("result JSON", "result")]))
+    parts.append(
+        mt(
+            [{**s, "result": ", ".join(s.get("results", [])) or "-"} for s in steps],
+            [("step", "name"), ("status", "status"), ("seconds", "seconds"), ("result JSON", "result")],
+        )
+    )
     t = [{**x, "met": "unknown" if x["met"] is None else x["met"], "value": x["value"]} for x in summary["targets"]]
-    parts += ["", "### Targets", "", mt(t, [("what", "what"), ("measured", "value"), ("target", "target"), ("met", "met")])]
+    parts += [
+        "",
+        "### Targets",
+        "",
+        mt(t, [("what", "what"), ("measured", "value"), ("target", "target"), ("met", "met")]),
+    ]
     if summary.get("wall_clock_note"):
         parts.append(f"\nwall-clock: {summary['wall_clock_note']}")
     env = results.get("env_throughput")
     if env:
-        parts += ["", "### Environment throughput (MJX env vs bare physics)", "",
-                  mt(env.get("summary", []), [("envs", "num_envs"), ("env control steps/s", "env_control_steps_per_s"),
-                                              ("bare control steps/s", "bare_control_steps_per_s"),
-                                              ("bare physics steps/s", "bare_physics_steps_per_s"), ("env / bare", "env_over_bare")])]
+        parts += [
+            "",
+            "### Environment throughput (MJX env vs bare physics)",
+            "",
+            mt(
+                env.get("summary", []),
+                [
+                    ("envs", "num_envs"),
+                    ("env control steps/s", "env_control_steps_per_s"),
+                    ("bare control steps/s", "bare_control_steps_per_s"),
+                    ("bare physics steps/s", "bare_physics_steps_per_s"),
+                    ("env / bare", "env_over_bare"),
+                ],
+            ),
+        ]
     tt = results.get("train_throughput")
     if tt:
         ratios = summary["train_throughput_over_baseline"]
         rows = [{**r, "x_baseline": ratios.get(r.get("num_envs"))} for r in tt.get("rows", [])]
-        parts += ["", "### Training throughput (default preset)", "",
-                  mt(rows, [("envs", "num_envs"), ("env steps/s", "env_steps_per_s"), ("transitions/s", "transitions_per_s"),
-                            ("updates/s", "updates_per_s"), ("x document baseline", "x_baseline"), ("error", "error")])]
+        parts += [
+            "",
+            "### Training throughput (default preset)",
+            "",
+            mt(
+                rows,
+                [
+                    ("envs", "num_envs"),
+                    ("env steps/s", "env_steps_per_s"),
+                    ("transitions/s", "transitions_per_s"),
+                    ("updates/s", "updates_per_s"),
+                    ("x document baseline", "x_baseline"),
+                    ("error", "error"),
+                ],
+            ),
+        ]
     lat = results.get("inference_latency")
     if lat:
-        parts += ["", "### Actor inference latency (CPU, batch 1)", "",
-                  mt(lat.get("results", []), [("variant", "variant"), ("p50 us", "p50_us"), ("p99 us", "p99_us"), ("max us", "max_us")])]
+        parts += [
+            "",
+            "### Actor inference latency (CPU, batch 1)",
+            "",
+            mt(
+                lat.get("results", []),
+                [("variant", "variant"), ("p50 us", "p50_us"), ("p99 us", "p99_us"), ("max us", "max_us")],
+            ),
+        ]
     for name, record in results.items():
         if name.startswith("realtime"):
             parts += ["", f"### Real-time loop ({name})", "", generic_table(record)]
@@ -299,7 +469,12 @@ def render_markdown(device_kind: str, date: str, steps: list[dict], results: dic
     if cmp and cmp.get("summary"):
         from benchmarks.compare import render as render_compare
 
-        parts += ["", "### ddpg_jax vs the document's design vs IK (compare)", "", _demote(_demote(render_compare(cmp["summary"])))]
+        parts += [
+            "",
+            "### ddpg_jax vs the document's design vs IK (compare)",
+            "",
+            _demote(_demote(render_compare(cmp["summary"]))),
+        ]
     return "\n".join(parts) + "\n"
 
 
@@ -310,8 +485,11 @@ def generic_table(record: dict) -> str:
         if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
             cols = [k for k in rows[0] if all(not isinstance(r.get(k), (dict, list)) for r in rows)]
             return _common.markdown_table(rows, cols[:10])
-    flat = {k: v for k, v in (record.get("summary") if isinstance(record.get("summary"), dict) else record).items()
-            if isinstance(v, (int, float, str, bool)) and k not in ("benchmark", "date_utc")}
+    flat = {
+        k: v
+        for k, v in (record.get("summary") if isinstance(record.get("summary"), dict) else record).items()
+        if isinstance(v, (int, float, str, bool)) and k not in ("benchmark", "date_utc")
+    }
     return _common.markdown_table([{"key": k, "value": v} for k, v in flat.items()], ["key", "value"])
 
 
@@ -324,7 +502,9 @@ def device_of(results: dict[str, dict]) -> dict:
     return _common.device_info()
 
 
-def collect(out_dir: Path, steps: list[dict], since: float | None, device: str | None = None) -> tuple[Path, Path, dict]:
+def collect(
+    out_dir: Path, steps: list[dict], since: float | None, device: str | None = None
+) -> tuple[Path, Path, dict]:
     """Read the steps' JSON, write ``<device>-<date>.json`` and ``.md``; returns both paths and the record."""
     chosen = {s["name"] for s in steps}
     names = tuple(n for s in STEPS if s.name in chosen for n in s.results)
@@ -332,7 +512,11 @@ def collect(out_dir: Path, steps: list[dict], since: float | None, device: str |
     results = {name: json.loads(path.read_text()) for name, path in paths.items()}
     for s in steps:
         step = next(x for x in STEPS if x.name == s["name"])
-        s["results"] = [_common.shown_path(paths[n]) for n in paths if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)]
+        s["results"] = [
+            _common.shown_path(paths[n])
+            for n in paths
+            if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)
+        ]
     summary = summarize(results)
     info = device_of(results)
     date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
@@ -375,7 +559,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(f"[{k}/{len(todo)}] {step.name}: running (limit {timeout:.0f} s): {shlex.join(cmd[1:])}", flush=True)
             rec = run_step(step.name, cmd, timeout, out_dir / "logs" / f"{step.name}.log")
             steps.append(rec)
-            print(f"[{k}/{len(todo)}] {step.name}: {rec['status']} in {rec['seconds']:.0f} s" + (f" (rc {rec['rc']})" if rec["rc"] else ""), flush=True)
+            print(
+                f"[{k}/{len(todo)}] {step.name}: {rec['status']} in {rec['seconds']:.0f} s"
+                + (f" (rc {rec['rc']})" if rec["rc"] else ""),
+                flush=True,
+            )
             if rec["status"] != "ok":
                 print("    " + rec["tail"][-600:].replace("\n", "\n    "), flush=True)
     device = (args.device or newest_device(out_dir)) if args.collect_only else None

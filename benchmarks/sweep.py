@@ -27,8 +27,6 @@ from pathlib import Path
 
 T_PROCESS = time.perf_counter()
 _REPO = Path(__file__).resolve().parent.parent
-if str(_REPO) not in sys.path:  # run as a script: make `benchmarks` importable
-    sys.path.insert(0, str(_REPO))
 
 from benchmarks._common import config_fields  # noqa: E402
 
@@ -46,7 +44,9 @@ def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, objec
     runs = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
-            raise ValueError(f"sweep entry {i} is {entry!r}: each entry must be an object of TrainConfig fields and a label")
+            raise ValueError(
+                f"sweep entry {i} is {entry!r}: each entry must be an object of TrainConfig fields and a label"
+            )
         entry = dict(entry)
         label = str(entry.pop("label", json.dumps(entry) if entry else "default"))
         fields = config_fields({**base, **entry})
@@ -68,8 +68,14 @@ def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
     return list(groups.values())
 
 
-def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int, eval_episodes: int,
-                target: float | None = None, log=print) -> dict:
+def run_program(
+    runs: list[tuple[str, object]],
+    budget_s: float,
+    eval_every: int,
+    eval_episodes: int,
+    target: float | None = None,
+    log=print,
+) -> dict:
     """Train one program of runs (vmapped when there are several) until its schedule ends, ``budget_s``
     seconds pass (compiles included) or, with ``target``, every run's success reaches it; evaluate
     every run each ``eval_every`` chunks and at the end. Returns the program's record."""
@@ -77,10 +83,10 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
     import numpy as np
 
     from ddpg_jax import utils
+    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.trainer import Trainer
-    from ddpg_jax.config import eval_env_config
 
     t0 = time.perf_counter()
     configs = [c for _, c in runs]
@@ -93,10 +99,13 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
     plain_actor = jax.jit(trainer.plain_actor)
     keys = trainer.run_keys()
     shapes = jax.eval_shape(trainer._init_jit, keys)
-    compiled = utils.compile_concurrently({
-        "init": (trainer._init_jit, (keys,)), "chunk": (trainer.train_chunk, (shapes,)),
-        "eval": (evaluate_all, (jax.eval_shape(trainer.plain_actor, shapes),)),
-    })
+    compiled = utils.compile_concurrently(
+        {
+            "init": (trainer._init_jit, (keys,)),
+            "chunk": (trainer.train_chunk, (shapes,)),
+            "eval": (evaluate_all, (jax.eval_shape(trainer.plain_actor, shapes),)),
+        }
+    )
     compile_s = time.perf_counter() - t0
     state = compiled["init"](keys)
     train_chunk, evaluate_all = compiled["chunk"], compiled["eval"]
@@ -115,19 +124,37 @@ def run_program(runs: list[tuple[str, object]], budget_s: float, eval_every: int
         per_episode = jax.device_get(evaluate_all(plain_actor(state)))
         for i in range(k):
             ev = summarize(jax.tree.map(lambda x: x[i], per_episode) if k > 1 else per_episode)
-            curves[i].append({"chunk": chunk, "transitions": transitions, "train_s": train_s,
-                              "wall_s": time.perf_counter() - t0, **{key: ev[key] for key in POINT_KEYS}})
+            curves[i].append(
+                {
+                    "chunk": chunk,
+                    "transitions": transitions,
+                    "train_s": train_s,
+                    "wall_s": time.perf_counter() - t0,
+                    **{key: ev[key] for key in POINT_KEYS},
+                }
+            )
         success = [c[-1]["success_rate"] for c in curves]
-        log(f"  {transitions:>12,} transitions  {train_s:7.1f} s  success mean {np.mean(success):.1%} "
-            f"min {np.min(success):.1%} max {np.max(success):.1%}", flush=True)
+        log(
+            f"  {transitions:>12,} transitions  {train_s:7.1f} s  success mean {np.mean(success):.1%} "
+            f"min {np.min(success):.1%} max {np.max(success):.1%}",
+            flush=True,
+        )
         if over or (target is not None and min(success) >= target):
             break
     return {
-        "runs": [{"label": label, "seed": c.seed, "curve": curve,
-                  "train_config": utils.json_safe(c.flat())} for (label, c), curve in zip(runs, curves)],
-        "num_runs": k, "compile_s": compile_s, "train_s": train_s, "transitions_per_run": transitions,
-        "transitions_per_s": k * transitions / max(train_s, 1e-9), "wall_s": time.perf_counter() - t0,
-        "robot": cfg.robot, "num_envs": cfg.num_envs, "stopped_by_budget": chunk < cfg.num_chunks,
+        "runs": [
+            {"label": label, "seed": c.seed, "curve": curve, "train_config": utils.json_safe(c.flat())}
+            for (label, c), curve in zip(runs, curves)
+        ],
+        "num_runs": k,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "transitions_per_run": transitions,
+        "transitions_per_s": k * transitions / max(train_s, 1e-9),
+        "wall_s": time.perf_counter() - t0,
+        "robot": cfg.robot,
+        "num_envs": cfg.num_envs,
+        "stopped_by_budget": chunk < cfg.num_chunks,
     }
 
 
@@ -146,16 +173,29 @@ def summarize_configs(records: list[dict], target: float = 0.95) -> list[dict]:
         if last == 0:
             continue
         points = [run["curve"][last - 1] for run, _ in members]
-        row = {"robot": robot, "label": label, "seeds": [run["seed"] for run, _ in members],
-               "transitions": points[0]["transitions"], "train_s": points[0]["train_s"],
-               "program_transitions_per_s": members[0][1]["transitions_per_s"], "program_runs": members[0][1]["num_runs"]}
+        row = {
+            "robot": robot,
+            "label": label,
+            "seeds": [run["seed"] for run, _ in members],
+            "transitions": points[0]["transitions"],
+            "train_s": points[0]["train_s"],
+            "program_transitions_per_s": members[0][1]["transitions_per_s"],
+            "program_runs": members[0][1]["num_runs"],
+        }
         for key in SPREAD_KEYS:
             values = [float(p[key]) for p in points]
-            row[key] = {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)), "per_seed": values}
+            row[key] = {
+                "mean": float(np.mean(values)),
+                "min": float(np.min(values)),
+                "max": float(np.max(values)),
+                "per_seed": values,
+            }
         reached = [next((p for p in run["curve"] if p["success_rate"] >= target), None) for run, _ in members]
         row["target"] = target
-        row["reached"] = [None if p is None else {"transitions": p["transitions"], "train_s": p["train_s"], "wall_s": p["wall_s"]}
-                          for p in reached]
+        row["reached"] = [
+            None if p is None else {"transitions": p["transitions"], "train_s": p["train_s"], "wall_s": p["wall_s"]}
+            for p in reached
+        ]
         out.append(row)
     return out
 
@@ -170,7 +210,13 @@ def plot(records: list[dict], summary: list[dict], path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for row in summary:
-        members = [run for record in records if record["robot"] == row["robot"] for run in record["runs"] if run["label"] == row["label"]]
+        members = [
+            run
+            for record in records
+            if record["robot"] == row["robot"]
+            for run in record["runs"]
+            if run["label"] == row["label"]
+        ]
         n = min(len(run["curve"]) for run in members)
         ys = np.array([[p["success_rate"] for p in run["curve"][:n]] for run in members])
         for ax, x_key in zip(axes, ("transitions", "train_s")):
@@ -179,7 +225,7 @@ def plot(records: list[dict], summary: list[dict], path: Path) -> None:
             ax.fill_between(xs, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
     axes[0].set_xlabel("transitions per run")
     axes[1].set_xlabel("training seconds of the program (compile excluded)")
-    axes[0].set_ylabel(f"evaluation success (mean, min-max over seeds)")
+    axes[0].set_ylabel("evaluation success (mean, min-max over seeds)")
     for ax in axes:
         ax.axhline(0.95, color="gray", ls="--", lw=1)
         ax.set_ylim(0, 1.02)
@@ -194,7 +240,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", type=Path, help="JSON list of entries: a label and TrainConfig overrides each")
     p.add_argument("--seeds", type=int, default=3, help="seeds per entry (0, 1, ... from the entry's seed)")
-    p.add_argument("--robots", nargs="+", default=None, help="cross every entry with each of these arms (default: each entry's own)")
+    p.add_argument(
+        "--robots",
+        nargs="+",
+        default=None,
+        help="cross every entry with each of these arms (default: each entry's own)",
+    )
     p.add_argument("--num-envs", type=int, default=1024)
     p.add_argument("--backend", default=None, choices=["mjx", "kinematic"], help="default: the preset's (mjx)")
     p.add_argument("--total-steps", type=int, default=0, help="transitions per run (0 = the trainer's default length)")
@@ -217,10 +268,16 @@ def main(argv=None) -> int:
     from ddpg_jax import utils
 
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
-    base = {"num_envs": args.num_envs, "total_steps": args.total_steps, **({"backend": args.backend} if args.backend else {})}
+    base = {
+        "num_envs": args.num_envs,
+        "total_steps": args.total_steps,
+        **({"backend": args.backend} if args.backend else {}),
+    }
     robots = args.robots or [None]
     try:
-        runs = [r for robot in robots for r in expand(entries, args.seeds, {**base, **({"robot": robot} if robot else {})})]
+        runs = [
+            r for robot in robots for r in expand(entries, args.seeds, {**base, **({"robot": robot} if robot else {})})
+        ]
     except ValueError as err:
         p.error(str(err))
     from benchmarks._common import device_info, save_results
@@ -230,22 +287,38 @@ def main(argv=None) -> int:
     records = []
     for i, group in enumerate(groups):
         labels = sorted({label for label, _ in group})
-        print(f"program {i + 1}/{len(groups)}: {group[0][1].robot}, {len(group)} runs ({'; '.join(labels)[:120]})", flush=True)
+        print(
+            f"program {i + 1}/{len(groups)}: {group[0][1].robot}, {len(group)} runs ({'; '.join(labels)[:120]})",
+            flush=True,
+        )
         record = run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
-        print(f"  compile {record['compile_s']:.1f} s, {record['transitions_per_s']:,.0f} transitions/s over its {record['num_runs']} runs",
-              flush=True)
+        print(
+            f"  compile {record['compile_s']:.1f} s, {record['transitions_per_s']:,.0f} transitions/s over its {record['num_runs']} runs",
+            flush=True,
+        )
         records.append(record)
         name = args.name or args.sweep.stem
         summary = summarize_configs(records, args.target if args.target is not None else 0.95)
-        payload = {"sweep": entries, "seeds": args.seeds, "robots": robots, "summary": summary, "programs": records,
-                   "cold_cache": args.cold, "complete": i == len(groups) - 1}
-        path = save_results(f"{name}-sweep", payload, args.out_dir, info=device_info())  # after every program: a cut run keeps its results
+        payload = {
+            "sweep": entries,
+            "seeds": args.seeds,
+            "robots": robots,
+            "summary": summary,
+            "programs": records,
+            "cold_cache": args.cold,
+            "complete": i == len(groups) - 1,
+        }
+        path = save_results(
+            f"{name}-sweep", payload, args.out_dir, info=device_info()
+        )  # after every program: a cut run keeps its results
         plot(records, summary, path.with_suffix(".png"))
     for row in summary:
         s = row["success_rate"]
-        print(f"{row['robot']:>8} | {row['label'][:48]:<48} | success {s['mean']:.1%} (min {s['min']:.1%}, max {s['max']:.1%}) | "
-              f"median err {row['final_err_median']['mean'] * 1000:.1f} mm | jitter {row['jitter']['mean']:.2f} | "
-              f"{row['transitions']:,} transitions")
+        print(
+            f"{row['robot']:>8} | {row['label'][:48]:<48} | success {s['mean']:.1%} (min {s['min']:.1%}, max {s['max']:.1%}) | "
+            f"median err {row['final_err_median']['mean'] * 1000:.1f} mm | jitter {row['jitter']['mean']:.2f} | "
+            f"{row['transitions']:,} transitions"
+        )
     print(f"saved {path}")
     return 0
 

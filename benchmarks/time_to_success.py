@@ -23,7 +23,6 @@ seeds' mean / min / max.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -31,13 +30,20 @@ import time
 from pathlib import Path
 
 T_PROCESS = time.perf_counter()
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import config_fields  # noqa: E402
 
-
-CURVE_KEYS = ("success_rate", "final_err", "avg_err", "jitter", "reached_rate", "left_rate", "near_miss_rate",
-              "final_err_median", "final_err_p90")
+CURVE_KEYS = (
+    "success_rate",
+    "final_err",
+    "avg_err",
+    "jitter",
+    "reached_rate",
+    "left_rate",
+    "near_miss_rate",
+    "final_err_median",
+    "final_err_p90",
+)
 """Evaluation figures kept at each point of the curve (``evaluation.summarize``): the success rate and where the misses lie."""
 
 
@@ -50,15 +56,23 @@ def sweep_config(overrides: dict):
     return preset_config(fields.pop("preset", "default"), **fields)
 
 
-def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: int, eval_episodes: int, t_origin: float,
-                  overlap: bool = False, eval_actor: bool = False) -> dict:
+def run_to_target(
+    overrides: dict,
+    budget_s: float,
+    target: float,
+    eval_every: int,
+    eval_episodes: int,
+    t_origin: float,
+    overlap: bool = False,
+    eval_actor: bool = False,
+) -> dict:
     import jax
 
     from ddpg_jax import utils
+    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluation import make_jax_evaluator, summarize
     from ddpg_jax.trainer import Trainer
-    from ddpg_jax.config import eval_env_config
 
     def clock():
         return time.perf_counter() - t_origin
@@ -75,10 +89,13 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
     if overlap:  # the three programs compile at once, from their input shapes
         key = jax.random.PRNGKey(cfg.seed)
         shapes = jax.eval_shape(trainer._init_jit, key)
-        compiled = utils.compile_concurrently({
-            "init": (trainer._init_jit, (key,)), "chunk": (trainer.train_chunk, (shapes,)),
-            "eval": (evaluate, (shapes.learner.actor,)),
-        })
+        compiled = utils.compile_concurrently(
+            {
+                "init": (trainer._init_jit, (key,)),
+                "chunk": (trainer.train_chunk, (shapes,)),
+                "eval": (evaluate, (shapes.learner.actor,)),
+            }
+        )
         phases["compiled_s"] = clock()
         state = compiled["init"](key)
         train_chunk, evaluate = compiled["chunk"], compiled["eval"]
@@ -100,9 +117,12 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
             if "first_eval_s" not in phases:
                 phases["first_eval_s"] = clock() - t_eval  # the evaluator's compile (unless overlapped) and one run
             point = {
-                "wall_s": clock(), "chunk": chunk,
-                "transitions": chunk * cfg.chunk_steps * cfg.num_envs, "updates": int(m["updates"]),
-                "train_success_rate": float(m["success_rate"]), **{k: ev[k] for k in CURVE_KEYS},
+                "wall_s": clock(),
+                "chunk": chunk,
+                "transitions": chunk * cfg.chunk_steps * cfg.num_envs,
+                "updates": int(m["updates"]),
+                "train_success_rate": float(m["success_rate"]),
+                **{k: ev[k] for k in CURVE_KEYS},
             }
             if eval_actor:  # the averaged policy above; the actor itself too
                 ev_actor = summarize(jax.device_get(evaluate(state.learner.actor)))
@@ -113,10 +133,19 @@ def run_to_target(overrides: dict, budget_s: float, target: float, eval_every: i
                 reached = point
                 break
     print("PHASES", json.dumps(phases), flush=True)
-    out = {"config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps}, "target": target, "reached": reached, "curve": curve,
-           "best_success": max((p["success_rate"] for p in curve), default=0.0), "phases": phases, "overlap": overlap}
+    out = {
+        "config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps},
+        "target": target,
+        "reached": reached,
+        "curve": curve,
+        "best_success": max((p["success_rate"] for p in curve), default=0.0),
+        "phases": phases,
+        "overlap": overlap,
+    }
     out["policy_ema"] = cfg.policy_ema
-    out["train_config"] = utils.json_safe(cfg.flat())  # every field as it ran, by its own name: the defaults change over time
+    out["train_config"] = utils.json_safe(
+        cfg.flat()
+    )  # every field as it ran, by its own name: the defaults change over time
     if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
@@ -135,8 +164,14 @@ def plot(results: list[dict], path: Path) -> None:
         ys = [p["success_rate"] for p in r["curve"]]
         (line,) = ax.plot(xs, ys, marker="o", ms=3, label=r.get("label", json.dumps(r["config"]))[:60])
         if r.get("eval_actor"):
-            ax.plot(xs, [p["actor"]["success_rate"] for p in r["curve"]], ls="--", color=line.get_color(), lw=1,
-                    label=f"  its actor itself (the solid line: its average, --policy-ema {r['policy_ema']:g})")
+            ax.plot(
+                xs,
+                [p["actor"]["success_rate"] for p in r["curve"]],
+                ls="--",
+                color=line.get_color(),
+                lw=1,
+                label=f"  its actor itself (the solid line: its average, --policy-ema {r['policy_ema']:g})",
+            )
     ax.axhline(r["target"], color="gray", ls="--", lw=1)
     ax.set_xlabel("wall clock from process start [s]")
     ax.set_ylabel("evaluation success rate")
@@ -156,20 +191,36 @@ def main(argv=None) -> int:
     p.add_argument("--target", type=float, default=0.95)
     p.add_argument("--eval-every", type=int, default=10)
     p.add_argument("--eval-episodes", type=int, default=1000)
-    p.add_argument("--total-steps", type=int, default=0,
-                   help="the run's length in transitions, which sets the noise schedule (0 = the trainer's default, as scripts/train.py)")
+    p.add_argument(
+        "--total-steps",
+        type=int,
+        default=0,
+        help="the run's length in transitions, which sets the noise schedule (0 = the trainer's default, as scripts/train.py)",
+    )
     p.add_argument("--sweep", type=Path, default=None, help="JSON list of override dicts, run one after another")
     p.add_argument("--cold", action="store_true", help="use an empty compilation cache (the honest cold-start figure)")
-    p.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True,
-                   help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently; "
-                        "it saved about 13 s of a cold start on an H100, see the README); "
-                        "--no-overlap compiles each at its first call")
-    p.add_argument("--eval-actor", action="store_true",
-                   help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations "
-                        "count on the clock)")
-    p.add_argument("--deterministic", action="store_true",
-                   help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per config, trained at once in one program (1: the single-run path)")
+    p.add_argument(
+        "--overlap",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently; "
+        "it saved about 13 s of a cold start on an H100, see the README); "
+        "--no-overlap compiles each at its first call",
+    )
+    p.add_argument(
+        "--eval-actor",
+        action="store_true",
+        help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations "
+        "count on the clock)",
+    )
+    p.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic",
+    )
+    p.add_argument(
+        "--seeds", type=int, default=1, help="seeds per config, trained at once in one program (1: the single-run path)"
+    )
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -186,25 +237,53 @@ def main(argv=None) -> int:
     if args.seeds > 1:
         from benchmarks.sweep import expand, programs, run_program, summarize_configs
 
-        records = [run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
-                   for group in programs(expand(sweep, args.seeds, base))]
+        records = [
+            run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
+            for group in programs(expand(sweep, args.seeds, base))
+        ]
         summary = summarize_configs(records, args.target)
-        path = save_results("time_to_success", {"seeds": args.seeds, "target": args.target, "summary": summary, "programs": records,
-                                                "cold_cache": args.cold}, args.out_dir, info=device_info())
+        path = save_results(
+            "time_to_success",
+            {
+                "seeds": args.seeds,
+                "target": args.target,
+                "summary": summary,
+                "programs": records,
+                "cold_cache": args.cold,
+            },
+            args.out_dir,
+            info=device_info(),
+        )
         for row in summary:
-            print("RESULT", json.dumps({"label": row["label"], "success": row["success_rate"], "reached": row["reached"]}), flush=True)
+            print(
+                "RESULT",
+                json.dumps({"label": row["label"], "success": row["success_rate"], "reached": row["reached"]}),
+                flush=True,
+            )
         print(f"saved {path}")
         return 0
     results = []
     for i, extra in enumerate(sweep):
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
         label = extra.pop("label", None) if isinstance(extra, dict) else None
-        res = run_to_target({**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap,
-                            args.eval_actor)
+        res = run_to_target(
+            {**base, **extra},
+            args.budget_s,
+            args.target,
+            args.eval_every,
+            args.eval_episodes,
+            t_origin,
+            args.overlap,
+            args.eval_actor,
+        )
         res["label"] = label or (json.dumps(extra) if extra else "default")
         res["clock_includes_process_start"] = i == 0
         results.append(res)
-        print("RESULT", json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}), flush=True)
+        print(
+            "RESULT",
+            json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}),
+            flush=True,
+        )
     info = device_info()
     path = save_results("time_to_success", {"results": results, "cold_cache": args.cold}, args.out_dir, info=info)
     plot(results, path.with_suffix(".png"))

@@ -20,9 +20,6 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import config_fields, json_object  # noqa: E402
 
@@ -30,11 +27,18 @@ from benchmarks._common import config_fields, json_object  # noqa: E402
 def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict, seeds: int = 1) -> dict:
     import jax
 
-    from ddpg_jax.trainer import Trainer
     from ddpg_jax.config import preset_config
+    from ddpg_jax.trainer import Trainer
 
-    cfg = preset_config("default", num_envs=num_envs, chunk_steps=chunk_steps, warmup_steps=0,
-                        total_steps=num_envs * chunk_steps * (chunks + 2), seeds=seeds, **overrides)
+    cfg = preset_config(
+        "default",
+        num_envs=num_envs,
+        chunk_steps=chunk_steps,
+        warmup_steps=0,
+        total_steps=num_envs * chunk_steps * (chunks + 2),
+        seeds=seeds,
+        **overrides,
+    )
     # Tiny smoke sizes: a batch the first chunk can fill, so updates run from the second chunk on.
     cfg = dataclasses.replace(cfg, batch_size=min(cfg.batch_size, num_envs * chunk_steps))
     trainer = Trainer(cfg)
@@ -71,12 +75,19 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
     p.add_argument("--chunks", type=int, default=3)
-    p.add_argument("--seeds", type=int, nargs="+", default=[1], help="runs per program (vmapped): one row per count and size")
+    p.add_argument(
+        "--seeds", type=int, nargs="+", default=[1], help="runs per program (vmapped): one row per count and size"
+    )
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
-    p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
-    p.add_argument("--deterministic", action="store_true",
-                   help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic")
+    p.add_argument(
+        "--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset"
+    )
+    p.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic",
+    )
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     overrides = config_fields(args.overrides)
@@ -100,12 +111,30 @@ def main(argv=None) -> int:
                 row["gain_over_one_run"] = row["aggregate_transitions_per_s"] / one["aggregate_transitions_per_s"]
             rows.append(row)
             print(row, flush=True)
-    path = save_results("train_throughput", {"backend": args.backend, "overrides": args.overrides, "rows": rows}, args.out_dir, info=info)
-    print(f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset{' + ' + json.dumps(args.overrides) if args.overrides else ''})\n")
-    print(markdown_table(rows, [("envs", "num_envs"), ("runs", "seeds"), ("env steps/s", "env_steps_per_s"),
-                                ("transitions/s per run", "transitions_per_s"), ("transitions/s, all runs", "aggregate_transitions_per_s"),
-                                ("x one run", "gain_over_one_run"), ("updates/s per run", "updates_per_s"),
-                                ("compile + 1st chunk [s]", "compile_plus_first_chunk_s")]))
+    path = save_results(
+        "train_throughput",
+        {"backend": args.backend, "overrides": args.overrides, "rows": rows},
+        args.out_dir,
+        info=info,
+    )
+    print(
+        f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset{' + ' + json.dumps(args.overrides) if args.overrides else ''})\n"
+    )
+    print(
+        markdown_table(
+            rows,
+            [
+                ("envs", "num_envs"),
+                ("runs", "seeds"),
+                ("env steps/s", "env_steps_per_s"),
+                ("transitions/s per run", "transitions_per_s"),
+                ("transitions/s, all runs", "aggregate_transitions_per_s"),
+                ("x one run", "gain_over_one_run"),
+                ("updates/s per run", "updates_per_s"),
+                ("compile + 1st chunk [s]", "compile_plus_first_chunk_s"),
+            ],
+        )
+    )
     print(f"saved {path}")
     return 0
 

@@ -77,7 +77,9 @@ def init(capacity: int, num_envs: int, obs_size: int, action_size: int) -> Repla
     )
 
 
-def insert(buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None, achieved=None, tcp_speed=None) -> ReplayBuffer:
+def insert(
+    buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None, achieved=None, tcp_speed=None
+) -> ReplayBuffer:
     """Write one env step's ``num_envs`` transitions at the cursor and advance it modulo ``slots``.
 
     ``next_obs`` is the observation before any auto-reset (the kept final observation);
@@ -89,8 +91,14 @@ def insert(buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncat
     achieved = jnp.zeros_like(buf.achieved[0]) if achieved is None else achieved
     tcp_speed = jnp.zeros_like(buf.reward[0]) if tcp_speed is None else tcp_speed
     row = {
-        "obs": obs, "action": action, "reward": reward, "next_obs": next_obs, "terminated": terminated,
-        "truncated": truncated, "achieved": achieved, "tcp_speed": tcp_speed,
+        "obs": obs,
+        "action": action,
+        "reward": reward,
+        "next_obs": next_obs,
+        "terminated": terminated,
+        "truncated": truncated,
+        "achieved": achieved,
+        "tcp_speed": tcp_speed,
     }
     updates = {
         name: jax.lax.dynamic_update_index_in_dim(getattr(buf, name), jnp.asarray(value, jnp.float32), buf.cursor, 0)
@@ -128,7 +136,9 @@ def sample_n_step(buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float)
     idx = (start[:, None] + jnp.arange(n)[None, :]) % buf.slots  # (batch, n)
     rows = lambda field: getattr(buf, field)[idx, env[:, None]]  # noqa: E731
     terminated = rows("terminated")
-    return _n_step_batch(buf, start, env, idx, rows("reward"), terminated, jnp.maximum(terminated, rows("truncated")), gamma)
+    return _n_step_batch(
+        buf, start, env, idx, rows("reward"), terminated, jnp.maximum(terminated, rows("truncated")), gamma
+    )
 
 
 def _window_starts(buf: ReplayBuffer, key, batch_size: int, n: int):
@@ -163,8 +173,16 @@ def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_
 
 
 def sample_hindsight(
-    buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float, fraction: float, horizon: int,
-    pos_slice: slice, goal_terms, pos_scale: float = 1.0,
+    buf: ReplayBuffer,
+    key,
+    batch_size: int,
+    n: int,
+    gamma: float,
+    fraction: float,
+    horizon: int,
+    pos_slice: slice,
+    goal_terms,
+    pos_scale: float = 1.0,
 ) -> dict[str, jax.Array]:
     """:func:`sample_n_step`'s windows, a ``fraction`` of them relabelled with a hindsight goal.
 
@@ -215,7 +233,9 @@ def sample_hindsight(
     return _n_step_batch(buf, start, env, idx, rewards, new_terminated, ended, gamma, next_obs_shift=shift)
 
 
-def shift_turns(batch: dict[str, jax.Array], key, probability: float, q_slice: slice, q_scale: float, low, high) -> dict[str, jax.Array]:
+def shift_turns(
+    batch: dict[str, jax.Array], key, probability: float, q_slice: slice, q_scale: float, low, high
+) -> dict[str, jax.Array]:
     """Re-express sampled states a whole turn away: joint angle ``q`` becomes ``q +- 2 pi``.
 
     A revolute joint whose range spans more than one turn (the UR5e's +-360 degrees) reaches every

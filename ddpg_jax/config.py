@@ -21,7 +21,7 @@ import jax
 import tyro
 
 from ddpg_jax import buffer
-from ddpg_jax.envs import TASKS, make_config
+from ddpg_jax.envs import TASKS
 from ddpg_jax.envs.task import ReachConfig
 from ddpg_jax.learner import LearnerConfig
 
@@ -39,8 +39,9 @@ AUTO_UPDATES_CPU_MAX = 4
 
 TRAINING_TASK = ReachConfig(timeout_penalty=0.0, w_precision=2.0)
 """The default preset's task: the document's, with a time-out that bootstraps and the precision term."""
-TRAINING_LEARNER = LearnerConfig(gamma=0.97, tau=0.01, actor_lr=3e-4, max_grad_norm=10.0, preactivation_penalty=1.0,
-                                 critic_v_min=-300.0)
+TRAINING_LEARNER = LearnerConfig(
+    gamma=0.97, tau=0.01, actor_lr=3e-4, max_grad_norm=10.0, preactivation_penalty=1.0, critic_v_min=-300.0
+)
 """The default preset's update: the document's, retuned for thousands of envs (docs/training-notes.md)."""
 
 
@@ -192,8 +193,13 @@ class TrainConfig:
         gpu = on_gpu()
         changes = {}
         if self.total_steps == 0:
-            changes["total_steps"] = (AUTO_TOTAL_STEPS_CPU_PRESET if self.preset == "cpu" else
-                                      AUTO_ENV_STEPS_GPU * self.num_envs if gpu else AUTO_TOTAL_STEPS_CPU)
+            changes["total_steps"] = (
+                AUTO_TOTAL_STEPS_CPU_PRESET
+                if self.preset == "cpu"
+                else AUTO_ENV_STEPS_GPU * self.num_envs
+                if gpu
+                else AUTO_TOTAL_STEPS_CPU
+            )
         batch = self.batch_size or auto_batch_size(self.num_envs, gpu)
         if self.batch_size == 0:
             changes["batch_size"] = batch
@@ -204,8 +210,11 @@ class TrainConfig:
     def auto_choices(self) -> str | None:
         """One line naming the values ``resolved`` chose for the auto fields of this config, or None."""
         done = self.resolved()
-        chosen = [f"{name.replace('_', ' ')} {getattr(done, name):g}" for name in ("batch_size", "updates_per_step", "total_steps")
-                  if getattr(self, name) == 0]
+        chosen = [
+            f"{name.replace('_', ' ')} {getattr(done, name):g}"
+            for name in ("batch_size", "updates_per_step", "total_steps")
+            if getattr(self, name) == 0
+        ]
         if not chosen:
             return None
         return f"auto ({'GPU' if on_gpu() else 'CPU'}, {self.num_envs} envs): " + ", ".join(chosen)
@@ -234,7 +243,9 @@ class TrainConfig:
     def env_config(self) -> ReachConfig:
         """The training task: ``env`` with the task's own settings (``--task``) where ``env`` leaves them at their defaults."""
         base = ReachConfig()
-        return dataclasses.replace(self.env, **{k: v for k, v in TASKS[self.task].items() if getattr(self.env, k) == getattr(base, k)})
+        return dataclasses.replace(
+            self.env, **{k: v for k, v in TASKS[self.task].items() if getattr(self.env, k) == getattr(base, k)}
+        )
 
     # --------------------------------------------------------------- validation
     def validate(self) -> "TrainConfig":
@@ -252,8 +263,10 @@ class TrainConfig:
         for name in ("goal_mode", "pose_task"):  # what the task is, not a weight
             value = TASKS[self.task].get(name, getattr(ReachConfig(), name))
             if getattr(self.env, name) not in (value, getattr(ReachConfig(), name)):
-                raise ValueError(f"--{name.replace('_', '-')}={getattr(self.env, name)!r} is not allowed with --task {self.task}: "
-                                 f"the task sets it ({value!r}); choose the task instead")
+                raise ValueError(
+                    f"--{name.replace('_', '-')}={getattr(self.env, name)!r} is not allowed with --task {self.task}: "
+                    f"the task sets it ({value!r}); choose the task instead"
+                )
         self.env_config().validate()
         self.learner.validate()
         if self.backend not in BACKENDS or self.backend == "cpu":
@@ -276,24 +289,41 @@ class TrainConfig:
             bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
         capacity = buffer.slots_for(self.buffer_size, self.num_envs) * self.num_envs
         if self.seeds > 1 and str(self.devices).strip() != "1":
-            bad("seeds", f"1 with --devices {self.devices} (several runs train in one program on one device; run one process per device instead)")
+            bad(
+                "seeds",
+                f"1 with --devices {self.devices} (several runs train in one program on one device; run one process per device instead)",
+            )
         devices = parallel.resolve_devices(self.devices)  # refuses a bad --devices itself
         if self.num_envs % devices:
             bad("num_envs", f"a multiple of --devices ({devices}): every device steps num_envs / devices envs")
         if self.batch_size % devices:
-            bad("batch_size", f"a multiple of --devices ({devices}): every device samples batch_size / devices per update")
+            bad(
+                "batch_size",
+                f"a multiple of --devices ({devices}): every device samples batch_size / devices per update",
+            )
         if self.n_step > capacity // self.num_envs:
-            bad("n_step", f"at most the replay buffer's {capacity // self.num_envs} env steps per env (--buffer-size / --num-envs)")
+            bad(
+                "n_step",
+                f"at most the replay buffer's {capacity // self.num_envs} env steps per env (--buffer-size / --num-envs)",
+            )
         if self.batch_size > capacity:
-            bad("batch_size", f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)")
+            bad(
+                "batch_size",
+                f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)",
+            )
         if not 0.0 <= self.policy_ema <= 1.0:
             bad("policy_ema", "a number in [0, 1] (0 = deploy the actor itself, 1 = the same)")
         for field in ("reward_scale", "pos_error_gain"):
             if not getattr(self, field) > 0:
                 bad(field, "a positive number")
         ups = self.updates_per_step
-        if ups != 0 and (not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6)):
-            bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25 (or 0 for this machine's default)")
+        if ups != 0 and (
+            not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6)
+        ):
+            bad(
+                "updates_per_step",
+                "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25 (or 0 for this machine's default)",
+            )
         if not (0 <= self.noise_end <= self.noise_start):
             bad("noise_end", f"in [0, --noise-start ({self.noise_start})]")
         if not 0 < self.noise_decay_fraction <= 1:
@@ -308,7 +338,11 @@ class TrainConfig:
             bad("hindsight_fraction", "in [0, 1]")
         if not 0 <= self.turn_augmentation <= 1:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
-        if isinstance(self.hindsight_window, bool) or not isinstance(self.hindsight_window, int) or self.hindsight_window <= 0:
+        if (
+            isinstance(self.hindsight_window, bool)
+            or not isinstance(self.hindsight_window, int)
+            or self.hindsight_window <= 0
+        ):
             bad("hindsight_window", "a positive integer")
         if self.hindsight_fraction > 0:
             from ddpg_jax.envs import task
@@ -321,7 +355,9 @@ class TrainConfig:
 
 NESTED = ("env", "learner")
 """The parts of a TrainConfig that are configs of their own modules."""
-_OWNERS = {f.name: part for part, cls in (("env", ReachConfig), ("learner", LearnerConfig)) for f in dataclasses.fields(cls)}
+_OWNERS = {
+    f.name: part for part, cls in (("env", ReachConfig), ("learner", LearnerConfig)) for f in dataclasses.fields(cls)
+}
 
 
 def owner(name: str) -> str | None:
@@ -342,11 +378,27 @@ def field_names() -> list[str]:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "document": dict(
-        env=ReachConfig(), learner=LearnerConfig(policy_delay=2), batch_size=256, noise_start=0.3, noise_end=0.04,
-        per_env_noise=False, updates_per_step=0.5, warmup_steps=1000, critic_layer_norm=False, n_step=1,
-        critic_joint_features=False, pos_error_gain=1.0, turn_augmentation=0.0, policy_ema=0.0,
+        env=ReachConfig(),
+        learner=LearnerConfig(policy_delay=2),
+        batch_size=256,
+        noise_start=0.3,
+        noise_end=0.04,
+        per_env_noise=False,
+        updates_per_step=0.5,
+        warmup_steps=1000,
+        critic_layer_norm=False,
+        n_step=1,
+        critic_joint_features=False,
+        pos_error_gain=1.0,
+        turn_augmentation=0.0,
+        policy_ema=0.0,
     ),
-    "cpu": dict(backend="kinematic", num_envs=64, hidden=(128, 128), env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25)),
+    "cpu": dict(
+        backend="kinematic",
+        num_envs=64,
+        hidden=(128, 128),
+        env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25),
+    ),
 }
 """Each preset's overrides of the default one: ``document`` is the source document's table (its task
 and update as ``ReachConfig`` and ``LearnerConfig`` define them), ``cpu`` a run that learns on a
@@ -367,16 +419,41 @@ def preset_config(preset: str = "default", **fields) -> TrainConfig:
 
 
 # ------------------------------------------------------------------------------- runs of one program
-TASK_PARAMS = ("w_distance", "w_precision", "w_action_change", "w_settle", "w_joint_range", "success_bonus", "hold_bonus",
-               "terminate_on_success")
-LEARNER_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty",
-                  "actor_lr", "critic_lr", "pos_error_gain")
+TASK_PARAMS = (
+    "w_distance",
+    "w_precision",
+    "w_action_change",
+    "w_settle",
+    "w_joint_range",
+    "success_bonus",
+    "hold_bonus",
+    "terminate_on_success",
+)
+LEARNER_PARAMS = (
+    "gamma",
+    "tau",
+    "target_noise",
+    "target_noise_clip",
+    "preactivation_penalty",
+    "smoothness_penalty",
+    "actor_lr",
+    "critic_lr",
+    "pos_error_gain",
+)
 LOOP_PARAMS = ("noise_start", "noise_end", "noise_decay_fraction", "per_env_noise_min", "reward_scale", "policy_ema")
 RUN_PARAMS = TASK_PARAMS + LEARNER_PARAMS + LOOP_PARAMS
 """Fields that change no shape: the runs of one program may each have their own value (carried in
 ``TrainingState.hparams``); every other field must be the same for all of them."""
-SWITCHES = {"hold_bonus": 0.0, "w_precision": 0.0, "w_settle": 0.0, "w_joint_range": 0.0, "preactivation_penalty": 0.0,
-            "smoothness_penalty": 0.0, "policy_ema": 0.0, "pos_error_gain": 1.0}
+SWITCHES = {
+    "hold_bonus": 0.0,
+    "w_precision": 0.0,
+    "w_settle": 0.0,
+    "w_joint_range": 0.0,
+    "preactivation_penalty": 0.0,
+    "smoothness_penalty": 0.0,
+    "policy_ema": 0.0,
+    "pos_error_gain": 1.0,
+}
 """Run parameters whose value here leaves their part out of the program; runs of one program share
 the part (it is in where any run needs it, and a run with the value here computes it as a no-op)."""
 RUN_FIELDS = ("seed", "seeds") + RUN_PARAMS
@@ -392,8 +469,10 @@ def group_config(runs: Sequence[TrainConfig]) -> TrainConfig:
         other = run.flat()
         for name, value in first.items():
             if name not in RUN_FIELDS and other[name] != value:
-                raise ValueError(f"runs 0 and {i} differ in {name} ({value!r} / {other[name]!r}): "
-                                 f"runs of one program may differ only in {', '.join(RUN_FIELDS)}")
+                raise ValueError(
+                    f"runs 0 and {i} differ in {name} ({value!r} / {other[name]!r}): "
+                    f"runs of one program may differ only in {', '.join(RUN_FIELDS)}"
+                )
     switched = {}
     for name, off in SWITCHES.items():
         on = [run.get(name) for run in runs if run.get(name) != off]

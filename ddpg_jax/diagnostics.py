@@ -543,8 +543,15 @@ def check_oscillation(tcp_pos, goal_pos, config: DiagnosticsConfig) -> dict[str,
     inside = np.flatnonzero(dist < config.oscillation_radius)
     out: dict[str, Any] = {"steps_in_radius": int(inside.size)}
     if inside.size < 3:
-        out.update(flagged=False, crossings=0, axis_crossings=0, radial_reversals=0,
-                   crossing_steps=[], turn_steps=[], principal_direction=None)
+        out.update(
+            flagged=False,
+            crossings=0,
+            axis_crossings=0,
+            radial_reversals=0,
+            crossing_steps=[],
+            turn_steps=[],
+            principal_direction=None,
+        )
         return out
     ei = e[inside]
     # Principal direction of the goal-relative displacement (uncentred: the goal is the origin).
@@ -932,7 +939,9 @@ def analyze_curves(records: Sequence[dict], config: DiagnosticsConfig | None = N
 # ------------------------------------------------------------------------------------------------
 
 
-def summarize(episodes: Sequence[dict], curves: dict | None = None, config: DiagnosticsConfig | None = None) -> dict[str, Any]:
+def summarize(
+    episodes: Sequence[dict], curves: dict | None = None, config: DiagnosticsConfig | None = None
+) -> dict[str, Any]:
     """Overall verdict of a set of analysed episodes (and optionally the curves).
 
     ``"ok"`` when at least ``overall_ok_fraction`` of the episodes are ok and no curve pattern is
@@ -1004,7 +1013,9 @@ def _normalise_result(result: Any) -> dict[str, Any]:
     elif isinstance(result, (list, tuple)):
         result = {"episodes": list(result)}
     elif not isinstance(result, dict):
-        raise TypeError("write_report: pass an analyze_episode dict, a list of them, or {'episodes': [...], 'curves': ...}")
+        raise TypeError(
+            "write_report: pass an analyze_episode dict, a list of them, or {'episodes': [...], 'curves': ...}"
+        )
     out = dict(result)
     out.setdefault("episodes", [])
     if "overall" not in out:
@@ -1161,10 +1172,19 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     if isinstance(plain.get("evaluation"), dict):
         lines += _key_values("Evaluation (means over the episodes)", plain["evaluation"])
     if ov["remedies"]:
-        lines += ["## Remedies", "", REMEDY_FLAGS_NOTE, ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
+        lines += (
+            ["## Remedies", "", REMEDY_FLAGS_NOTE, ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
+        )
     curves = plain.get("curves")
     if curves:
-        lines += ["## Training curves", "", f"Verdict: {curves['verdict']}.", "", "| pattern | detected | hint |", "|---|---|---|"]
+        lines += [
+            "## Training curves",
+            "",
+            f"Verdict: {curves['verdict']}.",
+            "",
+            "| pattern | detected | hint |",
+            "|---|---|---|",
+        ]
         for name, p in curves["patterns"].items():
             det = p["detected"] if p["decided"] else "undecided"
             lines.append(f"| {name} | {det} | {p['hint'] if p['detected'] else '-'} |")

@@ -19,8 +19,20 @@ import numpy as np
 
 from ddpg_jax.envs import task
 
-SUMMARY_KEYS = ("success_rate", "final_err", "avg_err", "final_rot_err", "first_reach_step", "hold_fraction", "jitter",
-                "reached_rate", "left_rate", "near_miss_rate", "final_err_median", "final_err_p90")
+SUMMARY_KEYS = (
+    "success_rate",
+    "final_err",
+    "avg_err",
+    "final_rot_err",
+    "first_reach_step",
+    "hold_fraction",
+    "jitter",
+    "reached_rate",
+    "left_rate",
+    "near_miss_rate",
+    "final_err_median",
+    "final_err_p90",
+)
 """The figures of :func:`summarize` that tables print (``scripts/evaluate.py``, the quickstart notebook)."""
 TRACK_SUMMARY_KEYS = ("track_rms", "track_p95", "track_success_rate", "track_rms_median")
 """The track task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
@@ -55,7 +67,9 @@ def _horizon(horizon, env_config) -> int:
     if horizon is None:
         return eval_horizon(env_config)
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)")
+        raise ValueError(
+            f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)"
+        )
     return horizon
 
 
@@ -67,7 +81,11 @@ def track_metrics(dist, xp, last: int = TRACK_SCORED_STEPS, radius: float = TRAC
         raise ValueError(f"last={last!r}; allowed: an integer >= 1 (scored control steps)")
     scored = dist[..., -last:]
     rms = xp.sqrt(xp.mean(scored**2, axis=-1))
-    return {"track_rms": rms, "track_p95": xp.percentile(scored, 95.0, axis=-1), "track_success": (rms < radius).astype(xp.float32)}
+    return {
+        "track_rms": rms,
+        "track_p95": xp.percentile(scored, 95.0, axis=-1),
+        "track_success": (rms < radius).astype(xp.float32),
+    }
 
 
 def pose_metrics(dist, rot_err, success_radius: float, tolerance_deg: float, xp) -> dict:
@@ -170,8 +188,15 @@ def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int, hori
     return evaluate
 
 
-def evaluate_cpu(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q,
-                 horizon: int | None = None, paths=None) -> dict:
+def evaluate_cpu(
+    robot,
+    env_config,
+    policy_batch: Callable[[np.ndarray], np.ndarray],
+    q0,
+    goal_q,
+    horizon: int | None = None,
+    paths=None,
+) -> dict:
     """The same evaluation on the C MuJoCo twin: one ``CpuReachEnv`` per episode, stepped in lockstep.
 
     ``policy_batch(obs (N, 24)) -> actions (N, 6)`` is called once per control step for all episodes.
@@ -188,7 +213,9 @@ def evaluate_cpu(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndar
         obs = np.stack([e.reset_to(q, g) for e, q, g in zip(envs, q0, goal_q)])
     else:
         ends, sides = (np.asarray(x, np.float64) for x in paths)
-        obs = np.stack([e.reset_to(q, g, path_end=pe, path_side=ps) for e, q, g, pe, ps in zip(envs, q0, goal_q, ends, sides)])
+        obs = np.stack(
+            [e.reset_to(q, g, path_end=pe, path_side=ps) for e, q, g, pe, ps in zip(envs, q0, goal_q, ends, sides)]
+        )
     dist = np.zeros((len(envs), horizon))
     rot = np.zeros_like(dist)
     actions = np.zeros((len(envs), horizon, task.ACTION_SIZE))
@@ -203,8 +230,9 @@ def evaluate_cpu(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndar
     return metrics
 
 
-def evaluate_policy(robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str,
-                    horizon: int | None = None) -> dict:
+def evaluate_policy(
+    robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str, horizon: int | None = None
+) -> dict:
     """:func:`summarize` of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs for
     ``seed``: jitted on ``backend`` mjx / kinematic, or on the C MuJoCo twin ("cpu") with the JAX
     evaluator's episodes, moving goals' loops included (:func:`eval_goal_paths`)."""
@@ -216,8 +244,15 @@ def evaluate_policy(robot, env_config, policy: Callable, params, num_episodes: i
         keys, q0, goal_q = eval_set(probe, num_episodes, seed)
         paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
         act = jax.jit(policy)
-        per_episode = evaluate_cpu(robot, cfg, lambda obs: np.asarray(act(params, obs)), np.asarray(q0), np.asarray(goal_q),
-                                   horizon=horizon, paths=paths)
+        per_episode = evaluate_cpu(
+            robot,
+            cfg,
+            lambda obs: np.asarray(act(params, obs)),
+            np.asarray(q0),
+            np.asarray(goal_q),
+            horizon=horizon,
+            paths=paths,
+        )
     elif backend in ("mjx", "kinematic"):
         env = ReachEnv(robot, cfg, backend=backend, autoreset=False)
         per_episode = jax.device_get(make_jax_evaluator(env, policy, num_episodes, seed, horizon)(params))

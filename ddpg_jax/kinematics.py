@@ -205,9 +205,7 @@ def solve_ik(
         return IKResult(q, pe, re, done(pe, re), iters)
 
     flat = math.prod(batch)
-    out = jax.vmap(solve_one)(
-        target_pos.reshape(flat, 3), target_rot.reshape(flat, 3, 3), q0.reshape(flat, -1)
-    )
+    out = jax.vmap(solve_one)(target_pos.reshape(flat, 3), target_rot.reshape(flat, 3, 3), q0.reshape(flat, -1))
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
@@ -231,12 +229,13 @@ def solve_ik_restarts(
     batch = target_pos.shape[:-1]
     q_min = jnp.asarray(q_min, target_pos.dtype)
     q_max = jnp.asarray(q_max, target_pos.dtype)
-    starts = jax.random.uniform(
-        key, (num_restarts,) + batch + q_min.shape, target_pos.dtype, q_min, q_max
-    )
+    starts = jax.random.uniform(key, (num_restarts,) + batch + q_min.shape, target_pos.dtype, q_min, q_max)
     if q0 is not None:
         starts = starts.at[0].set(jnp.broadcast_to(q0, batch + q_min.shape))
     results = jax.vmap(lambda s: solve_ik(dh, q_min, q_max, target_pos, target_rot, s, **kwargs))(starts)
     cost = results.pos_err + results.rot_err * kwargs.get("rot_weight", 0.5)
     best = jnp.argmin(cost, axis=0)
-    return jax.tree.map(lambda x: jnp.take_along_axis(x, best.reshape((1,) + best.shape + (1,) * (x.ndim - 1 - best.ndim)), axis=0)[0], results)
+    return jax.tree.map(
+        lambda x: jnp.take_along_axis(x, best.reshape((1,) + best.shape + (1,) * (x.ndim - 1 - best.ndim)), axis=0)[0],
+        results,
+    )

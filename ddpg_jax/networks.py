@@ -25,7 +25,6 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-
 FINAL_INIT_SCALE = 3e-3
 """The DDPG paper's initialisation of both output layers, U(-3e-3, 3e-3): the actor starts near
 zero instead of with saturated tanh units (whose gradient vanishes), the critic near Q = 0."""

@@ -91,7 +91,11 @@ class OnlineConfig:
                 bad(name, "a positive integer")
         if isinstance(self.start_after, bool) or not isinstance(self.start_after, int) or self.start_after < 0:
             bad("start_after", "an integer >= 0 (0 = batch size)")
-        if not (isinstance(self.updates_per_transition, (int, float)) and math.isfinite(self.updates_per_transition) and self.updates_per_transition > 0):
+        if not (
+            isinstance(self.updates_per_transition, (int, float))
+            and math.isfinite(self.updates_per_transition)
+            and self.updates_per_transition > 0
+        ):
             bad("updates_per_transition", "a positive number")
         if self.noise_std is not None and not (math.isfinite(self.noise_std) and 0 <= self.noise_std <= 1):
             bad("noise_std", "in [0, 1] (actions are in [-1, 1])")
@@ -118,7 +122,10 @@ def actor_layers_numpy(params) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
     (weight (out, in) C-contiguous float32, bias float32), input to output."""
     names = sorted(params, key=lambda k: int(k.split("_")[-1]))
     return tuple(
-        (np.ascontiguousarray(np.asarray(params[n]["kernel"], np.float32).T), np.array(params[n]["bias"], np.float32, copy=True))
+        (
+            np.ascontiguousarray(np.asarray(params[n]["kernel"], np.float32).T),
+            np.array(params[n]["bias"], np.float32, copy=True),
+        )
         for n in names
     )
 
@@ -180,8 +187,21 @@ class TransitionLabeler:
         success = bool(task.is_success(dist, rot_err, tcp_speed1, cfg, np))
         first = success and not self._reached
         terminated, truncated, timeout_fail = task.outcome(np.bool_(success or self._reached), t, cfg, np)
-        terms = task.reward_terms(dist, rot_err, action0, prev_action, q1, self.q_min, self.q_max, self.reach,
-                                  float(first), float(timeout_fail), tcp_speed1, cfg, np)
+        terms = task.reward_terms(
+            dist,
+            rot_err,
+            action0,
+            prev_action,
+            q1,
+            self.q_min,
+            self.q_max,
+            self.reach,
+            float(first),
+            float(timeout_fail),
+            tcp_speed1,
+            cfg,
+            np,
+        )
         reward = float(sum(float(v) for v in terms.values())) * self.reward_scale
         self._reached = self._reached or success
         self._t = t
@@ -220,11 +240,19 @@ class HostReplay:
         i = self.cursor
         prev = (i - 1) % self.capacity
         self.continues[i] = self.size > 0 and not self.terminated[prev] and np.array_equal(self.next_obs[prev], obs)
-        self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.terminated[i] = obs, action, reward, next_obs, terminated
+        self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.terminated[i] = (
+            obs,
+            action,
+            reward,
+            next_obs,
+            terminated,
+        )
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, calls: int, batch: int, n: int = 1, gamma: float = 0.99) -> dict[str, np.ndarray]:
+    def sample(
+        self, rng: np.random.Generator, calls: int, batch: int, n: int = 1, gamma: float = 0.99
+    ) -> dict[str, np.ndarray]:
         """(calls, batch, ...) n-step transitions, starts uniform with replacement; ``discount`` =
         gamma^m (1 - terminated) of the m rewards summed (the learner's TD target uses it)."""
         oldest = (self.cursor - self.size) % self.capacity
@@ -237,8 +265,12 @@ class HostReplay:
         reward, last_col, terminated, discount = n_step_return(self.reward[idx], self.terminated[idx], cut, gamma, np)
         last = np.take_along_axis(idx, last_col, axis=-1)[..., 0]
         return {
-            "obs": self.obs[start], "action": self.action[start], "reward": reward,
-            "next_obs": self.next_obs[last], "next_obs1": self.next_obs[start], "terminated": terminated,
+            "obs": self.obs[start],
+            "action": self.action[start],
+            "reward": reward,
+            "next_obs": self.next_obs[last],
+            "next_obs1": self.next_obs[start],
+            "terminated": terminated,
             "discount": discount,
         }
 
@@ -246,8 +278,15 @@ class HostReplay:
         """Shapes and dtypes of :meth:`sample`'s output, for compiling an update ahead of time."""
         import jax
 
-        rows = {"obs": self.obs, "action": self.action, "reward": self.reward, "next_obs": self.next_obs,
-                "next_obs1": self.next_obs, "terminated": self.terminated, "discount": self.reward}
+        rows = {
+            "obs": self.obs,
+            "action": self.action,
+            "reward": self.reward,
+            "next_obs": self.next_obs,
+            "next_obs1": self.next_obs,
+            "terminated": self.terminated,
+            "discount": self.reward,
+        }
         return {name: jax.ShapeDtypeStruct((calls, batch, *a.shape[1:]), a.dtype) for name, a in rows.items()}
 
 
@@ -261,9 +300,13 @@ def check_learn_out(out: str | os.PathLike) -> Path:
     out = Path(out)
     if out.exists():
         if not out.is_dir():
-            raise OnlineError(f"--learn-out {out} exists and is not a folder; choose a new folder for the fine-tuned run")
+            raise OnlineError(
+                f"--learn-out {out} exists and is not a folder; choose a new folder for the fine-tuned run"
+            )
         if any(out.iterdir()):
-            raise OnlineError(f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)")
+            raise OnlineError(
+                f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)"
+            )
     elif not out.parent.is_dir():
         raise OnlineError(f"--learn-out {out}: its parent folder {out.parent} does not exist")
     if not os.access(out if out.exists() else out.parent, os.W_OK):
@@ -280,14 +323,22 @@ class OnlineLearner:
     calls both); :meth:`save` writes the fine-tuned run.
     """
 
-    def __init__(self, run_dir: str | os.PathLike, config: OnlineConfig = OnlineConfig(), out_dir: str | os.PathLike | None = None, step: int | None = None):
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        config: OnlineConfig = OnlineConfig(),
+        out_dir: str | os.PathLike | None = None,
+        step: int | None = None,
+    ):
         from ddpg_jax import checkpoint
-        from ddpg_jax.rundir import CONFIG_FILE, RunDirError, train_config, read_run_config
+        from ddpg_jax.rundir import CONFIG_FILE, RunDirError, read_run_config, train_config
 
         self.config = config.validate()
         self.run_dir = Path(run_dir)
         if not self.run_dir.is_dir():
-            raise OnlineError(f"--learn {self.run_dir}: not a folder; pass a training run directory (the --out of scripts/train.py)")
+            raise OnlineError(
+                f"--learn {self.run_dir}: not a folder; pass a training run directory (the --out of scripts/train.py)"
+            )
         try:
             self.run_config = read_run_config(self.run_dir)
             self.train_config = train_config(self.run_config).resolved().validate()
@@ -295,13 +346,19 @@ class OnlineLearner:
         except RunDirError as err:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
         except (KeyError, TypeError, ValueError) as err:
-            raise OnlineError(f"--learn {self.run_dir}/{CONFIG_FILE} cannot be used ({type(err).__name__}: {err})") from err
+            raise OnlineError(
+                f"--learn {self.run_dir}/{CONFIG_FILE} cannot be used ({type(err).__name__}: {err})"
+            ) from err
         latest = checkpoint.latest_step(self.run_dir)
         if latest is None:
-            raise OnlineError(f"--learn {self.run_dir} has no checkpoint: resume the run (scripts/train.py --resume) until it saves one")
+            raise OnlineError(
+                f"--learn {self.run_dir} has no checkpoint: resume the run (scripts/train.py --resume) until it saves one"
+            )
         self.step = latest if step is None else int(step)
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        self.out_dir = check_learn_out(out_dir if out_dir is not None else self.run_dir.parent / f"{self.run_dir.name}-online-{stamp}")
+        self.out_dir = check_learn_out(
+            out_dir if out_dir is not None else self.run_dir.parent / f"{self.run_dir.name}-online-{stamp}"
+        )
         self.noise_std = float(self.train_config.noise_end if config.noise_std is None else config.noise_std)
         self.published: PublishedWeights | None = None
         """The latest actor weights; replaced (never mutated) by the learner thread."""
@@ -347,8 +404,13 @@ class OnlineLearner:
         self.state = state.learner if state.policy is None else state.learner.replace(actor=state.policy)
         self.start_updates = int(jax.device_get(self.state.updates))
         robot = robot_from_table(dict(self.run_config["robot"]))
-        self.labeler = TransitionLabeler(self.env_config, robot.q_min, robot.q_max, float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum()),
-                                         self.train_config.reward_scale)
+        self.labeler = TransitionLabeler(
+            self.env_config,
+            robot.q_min,
+            robot.q_max,
+            float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum()),
+            self.train_config.reward_scale,
+        )
         self.replay = HostReplay(self.config.buffer_size)
         self._rng = np.random.default_rng(self.config.seed)
         self.restore_s = time.perf_counter() - t0
@@ -386,8 +448,10 @@ class OnlineLearner:
         meta = actor.metadata
         run_id = meta.get("run", {}).get("run_id")
         if run_id != self.run_config.get("run_id"):
-            raise OnlineError(f"the actor {actor.path} was exported from run {run_id!r}, but --learn {self.run_dir} is run "
-                              f"{self.run_config.get('run_id')!r}: pass the run the actor came from (or export this run)")
+            raise OnlineError(
+                f"the actor {actor.path} was exported from run {run_id!r}, but --learn {self.run_dir} is run "
+                f"{self.run_config.get('run_id')!r}: pass the run the actor came from (or export this run)"
+            )
         layout = [(r["name"], r["size"], r["scale"]) for r in meta["observation"]["layout"]]
         if layout != [(n, s, sc) for n, s, sc, _ in task.OBS_LAYOUT]:
             raise OnlineError("the actor's observation layout is not this version's task layout: re-export the run")
@@ -414,7 +478,11 @@ class OnlineLearner:
     def live(self) -> dict:
         """A few figures for a live status line (cheap, lock-free reads)."""
         pub = self.published
-        return {"learn_transitions": self.stored, "learn_updates": self.updates, "learn_version": pub.version if pub else None}
+        return {
+            "learn_transitions": self.stored,
+            "learn_updates": self.updates,
+            "learn_version": pub.version if pub else None,
+        }
 
     # ---------------------------------------------------------------- the thread
     def start(self) -> None:
@@ -465,7 +533,13 @@ class OnlineLearner:
                 if self.replay.size < start_after or allowed < cfg.updates_per_call:
                     continue
                 t0 = time.perf_counter()
-                batches = self.replay.sample(self._rng, cfg.updates_per_call, cfg.batch_size, self.train_config.n_step, self.train_config.learner.gamma)
+                batches = self.replay.sample(
+                    self._rng,
+                    cfg.updates_per_call,
+                    cfg.batch_size,
+                    self.train_config.n_step,
+                    self.train_config.learner.gamma,
+                )
                 self.state, metrics = self._update(self.state, batches, np.int32(self.calls))
                 self.updates += cfg.updates_per_call
                 self.calls += 1
@@ -477,7 +551,9 @@ class OnlineLearner:
                     import jax
 
                     row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                    row.update(updates=self.updates, transitions=self.stored, wall_s=time.perf_counter() - self._t_start)
+                    row.update(
+                        updates=self.updates, transitions=self.stored, wall_s=time.perf_counter() - self._t_start
+                    )
                     self.metrics_history.append(row)
         except BaseException as err:  # noqa: BLE001 - reported by stats() and the runner; the control loop goes on
             self.error = err
@@ -533,15 +609,22 @@ class OnlineLearner:
             run_id=uuid.uuid4().hex[:12],
             created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             finetune={
-                "from_run_dir": str(self.run_dir), "from_run_id": self.run_config.get("run_id"), "from_step": self.step,
-                "online_transitions": self.stored, "online_updates": self.updates,
-                "learner_updates_total": int(jax.device_get(self.state.updates)), "config": dataclasses.asdict(self.config),
-                "noise_std": self.noise_std, "published_version": stats["published_version"],
+                "from_run_dir": str(self.run_dir),
+                "from_run_id": self.run_config.get("run_id"),
+                "from_step": self.step,
+                "online_transitions": self.stored,
+                "online_updates": self.updates,
+                "learner_updates_total": int(jax.device_get(self.state.updates)),
+                "config": dataclasses.asdict(self.config),
+                "noise_std": self.noise_std,
+                "published_version": stats["published_version"],
                 "note": "checkpoint step = the source run's (training chunks); online updates are counted here",
             },
         )
         (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
-        (out / ONLINE_FILE).write_text(json.dumps(utils.json_safe({**stats, "metrics": self.metrics_history}), indent=2))
+        (out / ONLINE_FILE).write_text(
+            json.dumps(utils.json_safe({**stats, "metrics": self.metrics_history}), indent=2)
+        )
         return out
 
 

@@ -35,10 +35,12 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 AXIS = "devices"
 """The mesh axis name (a 1-D mesh: data parallelism over environments)."""
+
 
 # ------------------------------------------------------------------------------- device count
 def resolve_devices(devices: int | str) -> int:
@@ -47,6 +49,7 @@ def resolve_devices(devices: int | str) -> int:
     Raises ValueError (naming the value and what is allowed) for anything else, and for more
     devices than JAX sees; with several processes the run must use every device of every host.
     """
+
     def bad(allowed):
         raise ValueError(f"--devices={devices!r} is not allowed: {allowed}")
 
@@ -64,8 +67,11 @@ def resolve_devices(devices: int | str) -> int:
     if count < 1:
         bad("'all' or a positive device count")
     if count > available:
-        hint = (" (on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N before JAX starts makes N virtual devices)"
-                if jax.default_backend() == "cpu" else "")
+        hint = (
+            " (on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N before JAX starts makes N virtual devices)"
+            if jax.default_backend() == "cpu"
+            else ""
+        )
         bad(f"at most the {available} device(s) JAX sees here ({jax.devices()[0].platform}){hint}")
     if jax.process_count() > 1 and count != available:
         bad(f"'all' ({available} devices over {jax.process_count()} processes): a multi-host run uses every device")
@@ -86,12 +92,16 @@ def state_specs(abstract_state: Any, num_envs: int) -> Any:
     ``abstract_state`` is the state's ``jax.eval_shape``. A field this function does not know is
     refused (a new field must say how it shards), as is a leaf without the env axis where it is due.
     """
+
     def env_axis(axis):
         def spec(path, leaf):
             if len(leaf.shape) <= axis or leaf.shape[axis] != num_envs:
-                raise ValueError(f"state field {jax.tree_util.keystr(path)} has shape {leaf.shape}: "
-                                 f"expected the env axis ({num_envs}) at position {axis}")
+                raise ValueError(
+                    f"state field {jax.tree_util.keystr(path)} has shape {leaf.shape}: "
+                    f"expected the env axis ({num_envs}) at position {axis}"
+                )
             return P(*([None] * axis), AXIS)
+
         return spec
 
     def buffer_spec(path, leaf):  # (slots, num_envs, ...) fields; scalar cursor / counters replicated
@@ -111,7 +121,9 @@ def state_specs(abstract_state: Any, num_envs: int) -> Any:
     specs = {}
     for field in dataclasses.fields(abstract_state):
         if field.name not in rules:
-            raise NotImplementedError(f"ddpg_jax.parallel.state_specs: TrainingState.{field.name} has no sharding rule; add one")
+            raise NotImplementedError(
+                f"ddpg_jax.parallel.state_specs: TrainingState.{field.name} has no sharding rule; add one"
+            )
         specs[field.name] = jax.tree_util.tree_map_with_path(rules[field.name], getattr(abstract_state, field.name))
     return abstract_state.replace(**specs)
 
@@ -130,7 +142,11 @@ def device_keys(keys, axis_name: str | None):
     return tuple(jax.random.fold_in(k, index) for k in keys)
 
 
-REDUCTIONS = {"sum": lambda x, axis: jax.lax.psum(x, axis), "mean": lambda x, axis: jax.lax.pmean(x, axis), "same": lambda x, axis: x}
+REDUCTIONS = {
+    "sum": lambda x, axis: jax.lax.psum(x, axis),
+    "mean": lambda x, axis: jax.lax.pmean(x, axis),
+    "same": lambda x, axis: x,
+}
 
 
 def reduce_over_devices(metrics: dict, reductions: dict[str, str], axis_name: str) -> dict:
@@ -138,7 +154,9 @@ def reduce_over_devices(metrics: dict, reductions: dict[str, str], axis_name: st
     (``"sum"``: psum, ``"mean"``: pmean, ``"same"``: equal on every device already)."""
     missing = sorted(set(metrics) - set(reductions))
     if missing:
-        raise NotImplementedError(f"ddpg_jax.parallel: metrics {missing} declare no reduction over devices; add them where they are defined")
+        raise NotImplementedError(
+            f"ddpg_jax.parallel: metrics {missing} declare no reduction over devices; add them where they are defined"
+        )
     return {name: REDUCTIONS[reductions[name]](value, axis_name) for name, value in metrics.items()}
 
 
@@ -179,7 +197,9 @@ def abstract_state(trainer) -> Any:
     abstract = jax.eval_shape(trainer._init, jax.random.PRNGKey(0))
     if trainer.mesh is None:
         return abstract
-    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, trainer.state_shardings)
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, trainer.state_shardings
+    )
 
 
 def place(trainer, state):
@@ -214,8 +234,9 @@ def sync(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None) -> None:
+def initialize_distributed(
+    coordinator_address: str | None = None, num_processes: int | None = None, process_id: int | None = None
+) -> None:
     """``jax.distributed.initialize``: call it in every process before JAX starts a backend.
 
     Without arguments JAX detects SLURM, Open MPI and Kubernetes jobs; otherwise give all three
@@ -223,10 +244,14 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
     """
     given = [v is not None for v in (num_processes, process_id)]
     if any(given) and not all(given):
-        raise ValueError(f"--num-processes={num_processes!r} and --process-id={process_id!r}: give both (or neither, on SLURM / Open MPI)")
+        raise ValueError(
+            f"--num-processes={num_processes!r} and --process-id={process_id!r}: give both (or neither, on SLURM / Open MPI)"
+        )
     if num_processes is not None and (num_processes < 1 or not 0 <= process_id < num_processes):
         raise ValueError(f"--process-id={process_id!r} is not allowed: in [0, --num-processes ({num_processes}))")
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id)
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
+    )
 
 
 def per_device(total: int, count: int) -> int:
@@ -236,5 +261,18 @@ def per_device(total: int, count: int) -> int:
     return total // count
 
 
-__all__ = ["AXIS", "resolve_devices", "make_mesh", "state_specs", "state_shardings", "sharded_chunk", "sharded_init", "abstract_state", "place",
-           "device_copies", "initialize_distributed", "is_main_process", "sync"]
+__all__ = [
+    "AXIS",
+    "resolve_devices",
+    "make_mesh",
+    "state_specs",
+    "state_shardings",
+    "sharded_chunk",
+    "sharded_init",
+    "abstract_state",
+    "place",
+    "device_copies",
+    "initialize_distributed",
+    "is_main_process",
+    "sync",
+]

@@ -139,8 +139,16 @@ class RealtimeConfig:
             ("spin_s", _finite(self.spin_s) and 0 <= self.spin_s <= 0.01, "in [0, 0.01] s"),
             ("max_lag_cycles", _int(self.max_lag_cycles) and self.max_lag_cycles >= 1, "an integer >= 1"),
             ("gc_mode", self.gc_mode in GC_MODES, f"one of {list(GC_MODES)}"),
-            ("switch_interval_s", _finite(self.switch_interval_s) and 0 <= self.switch_interval_s <= 0.1, "in [0, 0.1] s (0 = leave Python's)"),
-            ("timer_slack_ns", _int(self.timer_slack_ns) and self.timer_slack_ns >= 0, "an integer >= 0 (0 = leave it)"),
+            (
+                "switch_interval_s",
+                _finite(self.switch_interval_s) and 0 <= self.switch_interval_s <= 0.1,
+                "in [0, 0.1] s (0 = leave Python's)",
+            ),
+            (
+                "timer_slack_ns",
+                _int(self.timer_slack_ns) and self.timer_slack_ns >= 0,
+                "an integer >= 0 (0 = leave it)",
+            ),
             ("rt_priority", _int(self.rt_priority) and 0 <= self.rt_priority <= 99, "an integer in [0, 99] (0 = off)"),
             ("learn_nice", _int(self.learn_nice) and 0 <= self.learn_nice <= 19, "an integer in [0, 19]"),
             ("torch_threads", _int(self.torch_threads) and self.torch_threads >= 1, "an integer >= 1"),
@@ -193,11 +201,19 @@ class GoalConfig:
         ]
         _raise_first(checks, self)
         if self.goal is not None and self.mode != "fixed":
-            raise RealtimeError(f"a goal position {list(self.goal)} is for mode 'fixed' (this is mode {self.mode!r})", "goal", self.goal,
-                                "only with mode fixed")
+            raise RealtimeError(
+                f"a goal position {list(self.goal)} is for mode 'fixed' (this is mode {self.mode!r})",
+                "goal",
+                self.goal,
+                "only with mode fixed",
+            )
         if self.center is not None and self.mode not in PATH_MODES:
-            raise RealtimeError(f"a path centre {list(self.center)} is for modes 'circle' and 'figure8' (this is mode {self.mode!r})",
-                                "center", self.center, "only with mode circle or figure8")
+            raise RealtimeError(
+                f"a path centre {list(self.center)} is for modes 'circle' and 'figure8' (this is mode {self.mode!r})",
+                "center",
+                self.center,
+                "only with mode circle or figure8",
+            )
         return self
 
 
@@ -221,7 +237,9 @@ def _raise_first(checks, obj):
     for name, ok, allowed in checks:
         if not ok:
             value = getattr(obj, name)
-            raise RealtimeError(f"{type(obj).__name__}.{name}={value!r} is not allowed: {allowed}", name, value, allowed)
+            raise RealtimeError(
+                f"{type(obj).__name__}.{name}={value!r} is not allowed: {allowed}", name, value, allowed
+            )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -242,10 +260,23 @@ class ExportedActor:
 
 
 _REQUIRED_METADATA = (
-    ("format",), ("format_version",), ("robot", "table"), ("mjcf",), ("tcp_site",), ("observation", "layout"),
-    ("observation", "size"), ("orientation_error_convention",), ("action", "mode"), ("action", "max_step"),
-    ("joint_limits", "q_min"), ("joint_limits", "q_max"), ("joint_limits", "effort_max"), ("physics_dt",),
-    ("decimation",), ("control_dt",), ("env_config",),
+    ("format",),
+    ("format_version",),
+    ("robot", "table"),
+    ("mjcf",),
+    ("tcp_site",),
+    ("observation", "layout"),
+    ("observation", "size"),
+    ("orientation_error_convention",),
+    ("action", "mode"),
+    ("action", "max_step"),
+    ("joint_limits", "q_min"),
+    ("joint_limits", "q_max"),
+    ("joint_limits", "effort_max"),
+    ("physics_dt",),
+    ("decimation",),
+    ("control_dt",),
+    ("env_config",),
 )
 
 
@@ -256,13 +287,17 @@ def check_metadata(meta: Any, source: str = "the actor") -> dict:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise RealtimeError(f"{source} carries no {FORMAT} metadata: export it with scripts/export.py")
     if meta.get("format_version") != FORMAT_VERSION:
-        raise RealtimeError(f"{source} has metadata format_version {meta.get('format_version')!r}; this runner reads version "
-                            f"{FORMAT_VERSION}: re-export the run with this version of scripts/export.py")
+        raise RealtimeError(
+            f"{source} has metadata format_version {meta.get('format_version')!r}; this runner reads version "
+            f"{FORMAT_VERSION}: re-export the run with this version of scripts/export.py"
+        )
     for keys in _REQUIRED_METADATA:
         node = meta
         for k in keys:
             if not isinstance(node, dict) or k not in node:
-                raise RealtimeError(f"{source}'s metadata has no {'.'.join(keys)!r}: re-export the run with scripts/export.py")
+                raise RealtimeError(
+                    f"{source}'s metadata has no {'.'.join(keys)!r}: re-export the run with scripts/export.py"
+                )
             node = node[k]
     return meta
 
@@ -277,7 +312,9 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     if path.suffix not in (".pt", ".pt2"):
         raise RealtimeError(f"{path}: expected the actor.pt (TorchScript) or actor.pt2 written by scripts/export.py")
     if not path.is_file():
-        raise RealtimeError(f"{path}: no such file; export a run first: python scripts/export.py RUN_DIR --out {path.with_suffix('.pt')}")
+        raise RealtimeError(
+            f"{path}: no such file; export a run first: python scripts/export.py RUN_DIR --out {path.with_suffix('.pt')}"
+        )
     try:
         from ddpg_jax import export as export_lib  # imports torch
     except ImportError as err:
@@ -286,10 +323,16 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     try:
         module, meta = loader(path)
     except Exception as err:  # torch raises many types for unreadable archives
-        raise RealtimeError(f"{path} could not be loaded ({type(err).__name__}: {err}); re-export it with scripts/export.py") from err
+        raise RealtimeError(
+            f"{path} could not be loaded ({type(err).__name__}: {err}); re-export it with scripts/export.py"
+        ) from err
     check_metadata(meta, str(path))
     params = dict(module.named_parameters())
-    layers = sorted(int(k.split(".")[1]) for k in params if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit())
+    layers = sorted(
+        int(k.split(".")[1])
+        for k in params
+        if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit()
+    )
     linears = [(params[f"net.{i}.weight"], params[f"net.{i}.bias"]) for i in layers if f"net.{i}.bias" in params]
     if not linears or len(linears) != len(layers):
         raise RealtimeError(f"{path}: the module has no net.<i>.weight parameters (not a ddpg_jax.export actor)")
@@ -313,8 +356,13 @@ def trained_task(meta: dict) -> dict:
 
     cfg = task.ReachConfig(**meta["env_config"])
     name = task_of(cfg)
-    return {"name": name, "description": TASK_DESCRIPTIONS[name], "goal_mode": cfg.goal_mode,
-            "goal_speed_m_s": cfg.goal_speed if cfg.goal_mode == "moving" else None, "pose_task": cfg.pose_task}
+    return {
+        "name": name,
+        "description": TASK_DESCRIPTIONS[name],
+        "goal_mode": cfg.goal_mode,
+        "goal_speed_m_s": cfg.goal_speed if cfg.goal_mode == "moving" else None,
+        "pose_task": cfg.pose_task,
+    }
 
 
 def task_warning(meta: dict, goals: GoalConfig) -> str | None:
@@ -325,14 +373,20 @@ def task_warning(meta: dict, goals: GoalConfig) -> str | None:
     name, speed = trained["name"], trained.get("goal_speed_m_s")
     moving = goals.mode in PATH_MODES
     if moving and trained["goal_mode"] != "moving":
-        return (f"the actor was trained for the {name} task (fixed goals) and runs mode {goals.mode!r}, a moving goal it was "
-                "not trained on: expect it to lag behind the goal (a track actor is trained with --task track)")
+        return (
+            f"the actor was trained for the {name} task (fixed goals) and runs mode {goals.mode!r}, a moving goal it was "
+            "not trained on: expect it to lag behind the goal (a track actor is trained with --task track)"
+        )
     if not moving and trained["goal_mode"] == "moving":
-        return (f"the actor was trained for the track task (goals moving at {speed} m/s) and runs mode {goals.mode!r}, fixed goals "
-                "it was not trained to reach and hold (use mode 'circle' or 'figure8', or a reach actor)")
+        return (
+            f"the actor was trained for the track task (goals moving at {speed} m/s) and runs mode {goals.mode!r}, fixed goals "
+            "it was not trained to reach and hold (use mode 'circle' or 'figure8', or a reach actor)"
+        )
     if moving and speed and not TRACK_SPEED_RANGE[0] <= goals.speed / speed <= TRACK_SPEED_RANGE[1]:
-        return (f"the actor was trained on goals moving at {speed} m/s and runs a {goals.mode} at {goals.speed} m/s, outside "
-                f"{TRACK_SPEED_RANGE[0]:g} to {TRACK_SPEED_RANGE[1]:g} times its training speed")
+        return (
+            f"the actor was trained on goals moving at {speed} m/s and runs a {goals.mode} at {goals.speed} m/s, outside "
+            f"{TRACK_SPEED_RANGE[0]:g} to {TRACK_SPEED_RANGE[1]:g} times its training speed"
+        )
     return None
 
 
@@ -358,9 +412,13 @@ class RealtimeArm:
         try:
             env_config = task.ReachConfig(**meta["env_config"]).validate()
         except (TypeError, ValueError) as err:
-            raise RealtimeError(f"the actor's env_config is not a task config of this version ({err}); re-export the run") from err
+            raise RealtimeError(
+                f"the actor's env_config is not a task config of this version ({err}); re-export the run"
+            ) from err
         if abs(meta["physics_dt"] - env_config.physics_dt) > 1e-15 or meta["decimation"] != env_config.decimation:
-            raise RealtimeError("the actor's physics_dt / decimation disagree with its env_config: the metadata is corrupt; re-export the run")
+            raise RealtimeError(
+                "the actor's physics_dt / decimation disagree with its env_config: the metadata is corrupt; re-export the run"
+            )
         expected = mjcf.generate_mjcf(robot, timestep=env_config.physics_dt, actuator=env_config.action_mode)
         if expected != meta["mjcf"]:
             raise RealtimeError(
@@ -370,7 +428,11 @@ class RealtimeArm:
         self.robot: Robot = robot
         self.env_config = env_config
         # The runner sets goals itself and carries no payload; the physics is the trained one.
-        self.env = CpuReachEnv(robot, dataclasses.replace(env_config, goal_mode="fixed", payload_mass_max=0.0, terminate_on_success=False), seed=seed)
+        self.env = CpuReachEnv(
+            robot,
+            dataclasses.replace(env_config, goal_mode="fixed", payload_mass_max=0.0, terminate_on_success=False),
+            seed=seed,
+        )
         self.model, self.data = self.env.model, self.env.data
         self.site = self.model.site(meta["tcp_site"]).id
         self.control_dt = float(meta["control_dt"])
@@ -383,10 +445,14 @@ class RealtimeArm:
         self.q_max = self._joint_vector(meta["joint_limits"]["q_max"], "joint_limits.q_max")
         self.effort_max = self._joint_vector(meta["joint_limits"]["effort_max"], "joint_limits.effort_max")
         if not np.allclose(self.max_step, task.max_step(self.env.vel_max, env_config), rtol=1e-9, atol=0):
-            raise RealtimeError("the actor's max_step disagrees with its robot's speed limits x control period: re-export the run")
+            raise RealtimeError(
+                "the actor's max_step disagrees with its robot's speed limits x control period: re-export the run"
+            )
         if meta["orientation_error_convention"] != task.ORIENTATION_ERROR_CONVENTION:
-            raise RealtimeError(f"the actor's orientation error is {meta['orientation_error_convention']!r}; this runner builds "
-                                f"{task.ORIENTATION_ERROR_CONVENTION!r}: re-export the run")
+            raise RealtimeError(
+                f"the actor's orientation error is {meta['orientation_error_convention']!r}; this runner builds "
+                f"{task.ORIENTATION_ERROR_CONVENTION!r}: re-export the run"
+            )
         self.layout = self._read_layout(meta["observation"])
         self.obs_size = int(meta["observation"]["size"])
         self._obs64 = np.zeros(self.obs_size)
@@ -413,13 +479,19 @@ class RealtimeArm:
         for row in observation["layout"]:
             name, size, scale = row.get("name"), row.get("size"), row.get("scale")
             if name not in OBS_PARTS:
-                raise RealtimeError(f"the actor's observation has a part {name!r} this runner cannot build; known: {sorted(OBS_PARTS)}")
+                raise RealtimeError(
+                    f"the actor's observation has a part {name!r} this runner cannot build; known: {sorted(OBS_PARTS)}"
+                )
             if size != OBS_PARTS[name] or not _finite(scale) or row.get("start") != stop:
-                raise RealtimeError(f"the actor's observation part {row!r} is inconsistent (size {OBS_PARTS[name]} expected, contiguous)")
+                raise RealtimeError(
+                    f"the actor's observation part {row!r} is inconsistent (size {OBS_PARTS[name]} expected, contiguous)"
+                )
             rows.append((name, slice(stop, stop + size), float(scale)))
             stop += size
         if stop != observation["size"]:
-            raise RealtimeError(f"the actor's observation layout covers {stop} values; its size is {observation['size']}")
+            raise RealtimeError(
+                f"the actor's observation layout covers {stop} values; its size is {observation['size']}"
+            )
         return rows
 
     # ---------------------------------------------------------------- state
@@ -559,7 +631,9 @@ class GoalPlan:
         if config.start is not None:
             q0 = np.asarray(config.start, np.float64)
             if np.any(q0 < arm.q_min) or np.any(q0 > arm.q_max):
-                raise RealtimeError(f"--start {q0.tolist()} is outside the joint limits {arm.q_min.tolist()} .. {arm.q_max.tolist()}")
+                raise RealtimeError(
+                    f"--start {q0.tolist()} is outside the joint limits {arm.q_min.tolist()} .. {arm.q_max.tolist()}"
+                )
         else:
             q0 = None
         self.details: dict[str, Any] = {"mode": self.mode}
@@ -572,7 +646,9 @@ class GoalPlan:
                 if err > IK_TOLERANCE:
                     q_goal, err = self._ik_restarts(config.goal, err)
                 if err > IK_TOLERANCE:
-                    raise RealtimeError(f"--goal {list(config.goal)} is out of reach: the nearest TCP position is {err:.3f} m away; choose a goal inside the workspace")
+                    raise RealtimeError(
+                        f"--goal {list(config.goal)} is out of reach: the nearest TCP position is {err:.3f} m away; choose a goal inside the workspace"
+                    )
                 pos, rot = arm.tcp_pose(q_goal)
                 self._set_goal(np.asarray(config.goal, np.float64), rot)
             else:
@@ -606,8 +682,17 @@ class GoalPlan:
         self.goal_rot[:] = rot
 
     def _new_event(self, t: float) -> None:
-        self.events.append({"segment": self.segment, "t_start": t, "goal": self.goal_pos.tolist(), "reached": False,
-                            "t_reached": None, "time_to_reach_s": None, "min_dist_m": math.inf})
+        self.events.append(
+            {
+                "segment": self.segment,
+                "t_start": t,
+                "goal": self.goal_pos.tolist(),
+                "reached": False,
+                "t_reached": None,
+                "time_to_reach_s": None,
+                "min_dist_m": math.inf,
+            }
+        )
 
     # ---------------------------------------------------------------- paths
     def _path_points(self, center, n: int) -> tuple[np.ndarray, float]:
@@ -656,8 +741,14 @@ class GoalPlan:
         dq = np.abs(np.diff(np.vstack([qs, qs[:1]]), axis=0)) / (lap_s / PATH_SAMPLES)
         ratio = float(np.max(dq / arm.env.vel_max))
         if ratio > PATH_SPEED_MARGIN or float(np.max(closing)) > 0.5:
-            return None, None, (f"the path needs joint speeds up to {ratio:.0%} of the limits (at most {PATH_SPEED_MARGIN:.0%}): "
-                                "lower --speed or --radius, or move --center")
+            return (
+                None,
+                None,
+                (
+                    f"the path needs joint speeds up to {ratio:.0%} of the limits (at most {PATH_SPEED_MARGIN:.0%}): "
+                    "lower --speed or --radius, or move --center"
+                ),
+            )
         return qs, rots, ""
 
     def _plan_path(self, q0) -> None:
@@ -672,8 +763,10 @@ class GoalPlan:
                 raise RealtimeError(f"--center {list(cfg.center)} is out of reach (nearest TCP {err:.3f} m away)")
             qs, rots, why = self._solve_path(center, q_center)
             if qs is None:
-                raise RealtimeError(f"the {cfg.mode} of radius {cfg.radius} m around {list(cfg.center)} in the {cfg.plane} plane "
-                                    f"cannot be followed: {why}")
+                raise RealtimeError(
+                    f"the {cfg.mode} of radius {cfg.radius} m around {list(cfg.center)} in the {cfg.plane} plane "
+                    f"cannot be followed: {why}"
+                )
         else:
             why = ""
             for _ in range(100):
@@ -686,8 +779,10 @@ class GoalPlan:
                 if qs is not None:
                     break
             else:
-                raise RealtimeError(f"no reachable {cfg.mode} of radius {cfg.radius} m at {cfg.speed} m/s was found around 100 random "
-                                    f"configurations (last: {why}); lower --radius or --speed, or give --center")
+                raise RealtimeError(
+                    f"no reachable {cfg.mode} of radius {cfg.radius} m at {cfg.speed} m/s was found around 100 random "
+                    f"configurations (last: {why}); lower --radius or --speed, or give --center"
+                )
         self._center = center
         _, lap_s = self._path_points(center, 8)
         self.lap_s = lap_s
@@ -695,8 +790,16 @@ class GoalPlan:
         self._rots = rots
         self.q0 = q0 if q0 is not None else q_center
         self._set_goal(self.path_point(0.0), rots[0])
-        self.details.update(center=center.tolist(), radius=cfg.radius, speed=cfg.speed, plane=cfg.plane, lap_s=lap_s,
-                            max_joint_speed_fraction=float(np.max(np.abs(np.diff(qs, axis=0)) / (lap_s / PATH_SAMPLES) / arm.env.vel_max)))
+        self.details.update(
+            center=center.tolist(),
+            radius=cfg.radius,
+            speed=cfg.speed,
+            plane=cfg.plane,
+            lap_s=lap_s,
+            max_joint_speed_fraction=float(
+                np.max(np.abs(np.diff(qs, axis=0)) / (lap_s / PATH_SAMPLES) / arm.env.vel_max)
+            ),
+        )
         self._horizon_steps = arm.env_config.horizon
         self._new_event(0.0)
 
@@ -740,7 +843,11 @@ class GoalPlan:
             out.update(laps=t_end / self.lap_s, goals_reached=None, goals_total=None)
             return out
         # A goal chosen by the very last cycle was never driven to: it is not part of the run.
-        events = [dict(e, min_dist_m=float(e["min_dist_m"])) for e in self.events if e["t_start"] < t_end or e is self.events[0]]
+        events = [
+            dict(e, min_dist_m=float(e["min_dist_m"]))
+            for e in self.events
+            if e["t_start"] < t_end or e is self.events[0]
+        ]
         out.update(goals_reached=sum(e["reached"] for e in events), goals_total=len(events), per_goal=events)
         return out
 
@@ -809,8 +916,10 @@ def loop_settings(config: RealtimeConfig, learning: bool, notes: list[str], keep
                     applied["sched"] = f"SCHED_FIFO {config.rt_priority}"
                 except OSError as err:
                     old_sched = None
-                    notes.append(f"rt_priority {config.rt_priority}: SCHED_FIFO refused ({err.strerror}); normal scheduling "
-                                 "(run as root or grant CAP_SYS_NICE)")
+                    notes.append(
+                        f"rt_priority {config.rt_priority}: SCHED_FIFO refused ({err.strerror}); normal scheduling "
+                        "(run as root or grant CAP_SYS_NICE)"
+                    )
         applied.setdefault("sched", "normal")
         yield applied
     finally:
@@ -844,8 +953,10 @@ def _thread_ids() -> list[int]:
 def viewer_problem() -> str | None:
     """None when MuJoCo's interactive viewer can open here, else what is missing."""
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and sys.platform.startswith("linux"):
-        return ("--viewer needs a display, and this session has none (DISPLAY and WAYLAND_DISPLAY are unset); run it in a "
-                "desktop session, or use --record out.mp4 for an offscreen video")
+        return (
+            "--viewer needs a display, and this session has none (DISPLAY and WAYLAND_DISPLAY are unset); run it in a "
+            "desktop session, or use --record out.mp4 for an offscreen video"
+        )
     gl = os.environ.get("MUJOCO_GL", "").lower()
     if gl in ("egl", "osmesa"):
         return f"--viewer needs an on-screen OpenGL context, but MUJOCO_GL={gl}: unset MUJOCO_GL (or set it to glfw)"
@@ -874,8 +985,14 @@ class PassiveViewer:
         with self.handle.lock():
             scn = self.handle.user_scn
             scn.ngeom = 1
-            mujoco.mjv_initGeom(scn.geoms[0], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([self.radius, 0, 0]), np.asarray(goal_pos, np.float64),
-                                np.eye(3).ravel(), np.array([0.1, 0.9, 0.2, 0.6], np.float32))
+            mujoco.mjv_initGeom(
+                scn.geoms[0],
+                mujoco.mjtGeom.mjGEOM_SPHERE,
+                np.array([self.radius, 0, 0]),
+                np.asarray(goal_pos, np.float64),
+                np.eye(3).ravel(),
+                np.array([0.1, 0.9, 0.2, 0.6], np.float32),
+            )
         self.handle.sync()
 
     def close(self) -> None:
@@ -906,7 +1023,14 @@ def _percentiles(x: np.ndarray, scale: float = 1e3) -> dict[str, float | None]:
         return {k: None for k in ("p50", "p90", "p99", "p99_9", "max", "mean")}
     v = np.asarray(x, np.float64) * scale
     p50, p90, p99, p999 = np.percentile(v, [50, 90, 99, 99.9])
-    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "p99_9": float(p999), "max": float(v.max()), "mean": float(v.mean())}
+    return {
+        "p50": float(p50),
+        "p90": float(p90),
+        "p99": float(p99),
+        "p99_9": float(p999),
+        "max": float(v.max()),
+        "mean": float(v.mean()),
+    }
 
 
 def missed_deadlines(scheduled: np.ndarray, end: np.ndarray, period: float) -> np.ndarray:
@@ -946,9 +1070,17 @@ def run(
     period = arm.control_dt
     n = max(1, int(round(config.duration_s / period)))
     trace = {
-        "scheduled": np.zeros(n), "start": np.zeros(n), "end": np.zeros(n), "infer": np.zeros(n),
-        "qpos": np.zeros((n, 6)), "goal_pos": np.zeros((n, 3)), "dist": np.zeros(n), "action": np.zeros((n, 6), np.float32),
-        "tcp_speed": np.zeros(n), "segment": np.zeros(n, np.int32), "swap": np.zeros(n, np.int8),
+        "scheduled": np.zeros(n),
+        "start": np.zeros(n),
+        "end": np.zeros(n),
+        "infer": np.zeros(n),
+        "qpos": np.zeros((n, 6)),
+        "goal_pos": np.zeros((n, 3)),
+        "dist": np.zeros(n),
+        "action": np.zeros((n, 6), np.float32),
+        "tcp_speed": np.zeros(n),
+        "segment": np.zeros(n, np.int32),
+        "swap": np.zeros(n, np.int8),
     }
     notes: list[str] = []
     mismatch = task_warning(actor.metadata, goals_config)
@@ -990,7 +1122,11 @@ def run(
         learner.start()
     try:
         keep = (learner.thread_id,) if learner is not None and learner.thread_id else ()
-        with utils.StopFlag() as stop, loop_settings(config, learner is not None, notes, keep) as applied, torch.inference_mode():
+        with (
+            utils.StopFlag() as stop,
+            loop_settings(config, learner is not None, notes, keep) as applied,
+            torch.inference_mode(),
+        ):
             t0 = clock() + 0.002
             base = t0  # deadlines: base + (k - k_base) * period
             k_base = 0
@@ -1077,8 +1213,23 @@ def run(
     for key in trace:
         trace[key] = trace[key][:k]
     garbage = gc.collect() if config.gc_mode != "normal" else None
-    report = _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped,
-                     stopped_early, learner)
+    report = _report(
+        actor,
+        arm,
+        plan,
+        config,
+        applied,
+        trace,
+        period,
+        notes,
+        gc_times,
+        garbage,
+        swaps,
+        reanchors,
+        skipped,
+        stopped_early,
+        learner,
+    )
     report["task"] = {"trained": trained_task(actor.metadata), "goal_mode": plan.mode, "warning": mismatch}
     return RealtimeResult(trace, report, arm, plan)
 
@@ -1098,10 +1249,17 @@ def _live(trace, k, period, plan, learner, swaps) -> dict:
     cyc = (trace["end"][lo:k] - trace["start"][lo:k]) * 1e3
     missed = int(np.sum(missed_deadlines(trace["scheduled"][:k], trace["end"][:k], period)))
     out = {
-        "t": float(trace["end"][k - 1]), "cycles": k, "cycle_p50_ms": float(np.percentile(cyc, 50)), "cycle_p99_ms": float(np.percentile(cyc, 99)),
-        "cycle_max_ms": float(cyc.max()), "missed": missed, "dist_m": float(trace["dist"][k - 1]), "segment": int(plan.segment),
+        "t": float(trace["end"][k - 1]),
+        "cycles": k,
+        "cycle_p50_ms": float(np.percentile(cyc, 50)),
+        "cycle_p99_ms": float(np.percentile(cyc, 99)),
+        "cycle_max_ms": float(cyc.max()),
+        "missed": missed,
+        "dist_m": float(trace["dist"][k - 1]),
+        "segment": int(plan.segment),
         "goals_reached": sum(e["reached"] for e in plan.events) if plan.mode not in PATH_MODES else None,
-        "infer_p50_ms": float(np.percentile(trace["infer"][lo:k], 50) * 1e3), "swaps": swaps,
+        "infer_p50_ms": float(np.percentile(trace["infer"][lo:k], 50) * 1e3),
+        "swaps": swaps,
     }
     if learner is not None:
         out.update(learner.live())
@@ -1116,7 +1274,23 @@ def tracking_figures(dist: np.ndarray) -> dict[str, float | None]:
     return {"rms": float(np.sqrt(np.mean(dist**2))), "p95": float(np.percentile(dist, 95))}
 
 
-def _report(actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped, stopped_early, learner) -> dict:
+def _report(
+    actor,
+    arm,
+    plan,
+    config,
+    applied,
+    trace,
+    period,
+    notes,
+    gc_times,
+    garbage,
+    swaps,
+    reanchors,
+    skipped,
+    stopped_early,
+    learner,
+) -> dict:
     meta = actor.metadata
     cycles = trace["end"] - trace["start"]
     n = int(cycles.size)
@@ -1230,13 +1404,24 @@ def plot_report(result: RealtimeResult, path: str | os.PathLike) -> Path:
         ax.axhline(period_ms, color="black", lw=0.8, ls="--", label=f"period {period_ms:.2f} ms")
     swaps = tr["swap"] > 0
     if swaps.any():
-        ax.scatter(t[swaps], cyc[swaps], color="tab:purple", s=8, marker="^", zorder=3, label=f"weight swaps ({int(swaps.sum())})")
+        ax.scatter(
+            t[swaps],
+            cyc[swaps],
+            color="tab:purple",
+            s=8,
+            marker="^",
+            zorder=3,
+            label=f"weight swaps ({int(swaps.sum())})",
+        )
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("ms")
     c = rep["cycle_ms"]
-    ax.set_title(f"{rep['control_rate_hz']:.0f} Hz, {rep['cycles']} cycles: cycle p50 {c['p50']:.3f} / p99 {c['p99']:.3f} / max {c['max']:.3f} ms"
-                 + (f", missed {rep['missed_deadlines']}" if rep["paced"] else " (unpaced)"), fontsize=9)
+    ax.set_title(
+        f"{rep['control_rate_hz']:.0f} Hz, {rep['cycles']} cycles: cycle p50 {c['p50']:.3f} / p99 {c['p99']:.3f} / max {c['max']:.3f} ms"
+        + (f", missed {rep['missed_deadlines']}" if rep["paced"] else " (unpaced)"),
+        fontsize=9,
+    )
     ax.legend(fontsize=7, loc="upper right")
     ax = fig.add_subplot(grid[0, 2])
     ax.hist(cyc, bins=60, color="tab:blue", alpha=0.8, label="cycle")
@@ -1257,17 +1442,34 @@ def plot_report(result: RealtimeResult, path: str | os.PathLike) -> Path:
             ax.axvline(t_sim[i - 1], color="grey", lw=0.6, alpha=0.6)
         reached = [e["t_reached"] for e in result.goals.events if e["reached"]]
         if reached:
-            ax.scatter(reached, [radius] * len(reached), marker="v", color="tab:green", zorder=3, label=f"reached ({len(reached)})")
+            ax.scatter(
+                reached,
+                [radius] * len(reached),
+                marker="v",
+                color="tab:green",
+                zorder=3,
+                label=f"reached ({len(reached)})",
+            )
     ax.set_yscale("log")
     ax.set_xlabel("sim time [s]")
     ax.set_ylabel("m")
     tr_err = rep["tracking_error_m"]
     goals = rep["goals"]
-    what = (f"goals reached {goals['goals_reached']}/{goals['goals_total']}" if goals.get("goals_total") is not None
-            else f"{goals['mode']}, r {goals['radius']} m at {goals['speed']} m/s, {goals['laps']:.2f} laps")
-    settled = "" if tr_err.get("rms_after_settling") is None else f" (after {tr_err['settling_s']:g} s: RMS {tr_err['rms_after_settling']:.3f}, p95 {tr_err['p95_after_settling']:.3f})"
-    ax.set_title(f"tracking error: RMS {tr_err['rms']:.3f} m, p95 {tr_err['p95']:.3f} m{settled}, mean {tr_err['mean']:.3f} m, "
-                 f"within radius {tr_err['within_success_radius']:.0%}\n({what})", fontsize=9)
+    what = (
+        f"goals reached {goals['goals_reached']}/{goals['goals_total']}"
+        if goals.get("goals_total") is not None
+        else f"{goals['mode']}, r {goals['radius']} m at {goals['speed']} m/s, {goals['laps']:.2f} laps"
+    )
+    settled = (
+        ""
+        if tr_err.get("rms_after_settling") is None
+        else f" (after {tr_err['settling_s']:g} s: RMS {tr_err['rms_after_settling']:.3f}, p95 {tr_err['p95_after_settling']:.3f})"
+    )
+    ax.set_title(
+        f"tracking error: RMS {tr_err['rms']:.3f} m, p95 {tr_err['p95']:.3f} m{settled}, mean {tr_err['mean']:.3f} m, "
+        f"within radius {tr_err['within_success_radius']:.0%}\n({what})",
+        fontsize=9,
+    )
     if result.goals.mode in PATH_MODES:
         ax.axhline(tr_err["rms"], color="tab:red", ls=":", lw=0.8, label=f"RMS {tr_err['rms']:.3f} m")
         ax.axhline(tr_err["p95"], color="tab:purple", ls=":", lw=0.8, label=f"p95 {tr_err['p95']:.3f} m")

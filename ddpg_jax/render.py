@@ -82,7 +82,14 @@ def _working_backend() -> tuple[str | None, tuple[str, ...]]:
     tried = []
     for backend in candidates:
         try:
-            proc = subprocess.run([sys.executable, "-c", _PROBE], env=_child_env(backend), capture_output=True, text=True, timeout=60, close_fds=False)
+            proc = subprocess.run(
+                [sys.executable, "-c", _PROBE],
+                env=_child_env(backend),
+                capture_output=True,
+                text=True,
+                timeout=60,
+                close_fds=False,
+            )
         except subprocess.TimeoutExpired:
             tried.append(f"MUJOCO_GL={backend}: timed out")
             continue
@@ -97,8 +104,10 @@ def _mp4_writer_problem() -> str | None:
     import importlib.util
 
     if importlib.util.find_spec("imageio_ffmpeg") is None:
-        return ("writing MP4 needs imageio-ffmpeg (it ships an ffmpeg binary): pip install 'ddpg_jax[render]' "
-                "(or pip install imageio-ffmpeg); a .gif needs only Pillow")
+        return (
+            "writing MP4 needs imageio-ffmpeg (it ships an ffmpeg binary): pip install 'ddpg_jax[render]' "
+            "(or pip install imageio-ffmpeg); a .gif needs only Pillow"
+        )
     return None
 
 
@@ -138,8 +147,18 @@ def _array(name: str, value, cols: int) -> np.ndarray:
     return arr
 
 
-def render_video(robot, qpos, goal_pos, out_path, fps, width: int = 640, height: int = 480, *, goal_radius: float = DEFAULT_GOAL_RADIUS,
-                 timeout_s: float | None = None) -> Path:
+def render_video(
+    robot,
+    qpos,
+    goal_pos,
+    out_path,
+    fps,
+    width: int = 640,
+    height: int = 480,
+    *,
+    goal_radius: float = DEFAULT_GOAL_RADIUS,
+    timeout_s: float | None = None,
+) -> Path:
     """Render joint trajectory ``qpos`` (T, 6) [rad] of ``robot`` (a :class:`ddpg_jax.robot.Robot`)
     with the goal at ``goal_pos`` (T, 3) [m] drawn in each frame, at ``fps`` frames per second, to
     ``out_path`` (``.mp4`` or ``.gif``). Returns the path written.
@@ -151,7 +170,9 @@ def render_video(robot, qpos, goal_pos, out_path, fps, width: int = 640, height:
     from ddpg_jax.robot import Robot
 
     if not isinstance(robot, Robot):
-        raise ValueError(f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}")
+        raise ValueError(
+            f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}"
+        )
     qpos = _array("qpos", qpos, robot.num_joints)
     goal_pos = _array("goal_pos", goal_pos, 3)
     if qpos.shape[0] != goal_pos.shape[0]:
@@ -179,15 +200,30 @@ def render_video(robot, qpos, goal_pos, out_path, fps, width: int = 640, height:
         os.close(fd)
         try:
             np.savez(Path(tmp) / "frames.npz", qpos=qpos, goal_pos=goal_pos)
-            job = {"table": robot.to_table(), "npz": str(Path(tmp) / "frames.npz"), "out": partial, "fps": float(fps),
-                   "width": width, "height": height, "goal_radius": float(goal_radius)}
+            job = {
+                "table": robot.to_table(),
+                "npz": str(Path(tmp) / "frames.npz"),
+                "out": partial,
+                "fps": float(fps),
+                "width": width,
+                "height": height,
+                "goal_radius": float(goal_radius),
+            }
             (Path(tmp) / "job.json").write_text(json.dumps(job))
             limit = timeout_s if timeout_s is not None else 120.0 + 0.2 * qpos.shape[0]
             try:
-                proc = subprocess.run([sys.executable, "-m", "ddpg_jax.render", str(Path(tmp) / "job.json")], env=_child_env(backend),
-                                      capture_output=True, text=True, timeout=limit, close_fds=False)
+                proc = subprocess.run(
+                    [sys.executable, "-m", "ddpg_jax.render", str(Path(tmp) / "job.json")],
+                    env=_child_env(backend),
+                    capture_output=True,
+                    text=True,
+                    timeout=limit,
+                    close_fds=False,
+                )
             except subprocess.TimeoutExpired as err:
-                raise RenderError(f"rendering {qpos.shape[0]} frames took longer than {limit:.0f} s; render fewer or smaller frames") from err
+                raise RenderError(
+                    f"rendering {qpos.shape[0]} frames took longer than {limit:.0f} s; render fewer or smaller frames"
+                ) from err
             if proc.returncode != 0:
                 tail = "\n".join(proc.stderr.strip().splitlines()[-6:])
                 raise RenderError(f"rendering failed (MUJOCO_GL={backend}, exit code {proc.returncode}):\n{tail}")
@@ -218,8 +254,14 @@ def _camera(mujoco, robot, goal_pos):
 def _add_geom(mujoco, scene, kind, size, pos, rgba, mat=None) -> None:
     if scene.ngeom >= scene.maxgeom:
         return
-    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], kind, np.asarray(size, np.float64), np.asarray(pos, np.float64),
-                        np.eye(3).ravel() if mat is None else mat, np.asarray(rgba, np.float32))
+    mujoco.mjv_initGeom(
+        scene.geoms[scene.ngeom],
+        kind,
+        np.asarray(size, np.float64),
+        np.asarray(pos, np.float64),
+        np.eye(3).ravel() if mat is None else mat,
+        np.asarray(rgba, np.float32),
+    )
     scene.ngeom += 1
 
 
@@ -249,7 +291,9 @@ def _render_job(job: dict) -> None:
     if out.lower().endswith(".mp4"):
         import imageio_ffmpeg
 
-        writer = imageio_ffmpeg.write_frames(out, (width, height), fps=fps, macro_block_size=2, output_params=["-f", "mp4"])
+        writer = imageio_ffmpeg.write_frames(
+            out, (width, height), fps=fps, macro_block_size=2, output_params=["-f", "mp4"]
+        )
         writer.send(None)
     try:
         for q, g in zip(qpos, goal_pos):
@@ -278,7 +322,9 @@ def _render_job(job: dict) -> None:
         from PIL import Image
 
         images = [Image.fromarray(f) for f in gif_frames]
-        images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0)
+        images[0].save(
+            out, format="GIF", save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

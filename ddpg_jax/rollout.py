@@ -126,9 +126,23 @@ class RolloutConfig:
 
         checks = [
             ("episodes", count(self.episodes, False, 1), "an integer >= 1"),
-            ("seed", self.seed is None or (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0), "None or an integer >= 0"),
-            ("step", self.step is None or (isinstance(self.step, int) and not isinstance(self.step, bool) and self.step >= 0), "None or a saved checkpoint step"),
-            ("success_radius", self.success_radius is None or (_finite(self.success_radius) and self.success_radius > 0), "None or > 0 [m]"),
+            (
+                "seed",
+                self.seed is None
+                or (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0),
+                "None or an integer >= 0",
+            ),
+            (
+                "step",
+                self.step is None
+                or (isinstance(self.step, int) and not isinstance(self.step, bool) and self.step >= 0),
+                "None or a saved checkpoint step",
+            ),
+            (
+                "success_radius",
+                self.success_radius is None or (_finite(self.success_radius) and self.success_radius > 0),
+                "None or > 0 [m]",
+            ),
             ("plot_episodes", count(self.plot_episodes, True, 0), "an integer >= 0 or 'all'"),
             ("video_episodes", count(self.video_episodes, True, 1), "an integer >= 1 or 'all'"),
             ("video_fps", self.video_fps is None or (_finite(self.video_fps) and self.video_fps > 0), "None or > 0"),
@@ -196,7 +210,9 @@ def _env_config(values: Any, where: str) -> task.ReachConfig:
     known = {f.name for f in dataclasses.fields(task.ReachConfig)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise RolloutError(f"{where}: unknown task config fields {unknown}; roll it out with the ddpg_jax version that trained it")
+        raise RolloutError(
+            f"{where}: unknown task config fields {unknown}; roll it out with the ddpg_jax version that trained it"
+        )
     try:
         return task.ReachConfig(**values).validate()
     except (TypeError, ValueError) as err:
@@ -226,14 +242,18 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
     try:
         saved = read_run_config(run_dir)
     except RunDirError as err:
-        raise RolloutError(f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt") from err
+        raise RolloutError(
+            f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt"
+        ) from err
     except (OSError, json.JSONDecodeError) as err:
         raise RolloutError(f"{run_dir / CONFIG_FILE} is not readable JSON ({err})") from err
     where = str(run_dir / CONFIG_FILE)
     try:
         train = flat_train(saved) if saved.get("train") else {}
     except (KeyError, TypeError, ValueError) as err:
-        raise RolloutError(f"{where}: its training config cannot be read ({err}); roll it out with the ddpg_jax version that trained it") from err
+        raise RolloutError(
+            f"{where}: its training config cannot be read ({err}); roll it out with the ddpg_jax version that trained it"
+        ) from err
     steps = _saved_steps(run_dir)
     latest = checkpoint.latest_step(run_dir) if steps else None
     if latest is None:
@@ -268,24 +288,38 @@ def read_actor_metadata(path: Path) -> dict:
         with zipfile.ZipFile(path) as archive:
             names = [n for n in archive.namelist() if n.endswith("/extra/metadata.json")]
             if not names:
-                raise RolloutError(f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it")
+                raise RolloutError(
+                    f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it"
+                )
             return json.loads(archive.read(names[0]).decode())
     except zipfile.BadZipFile as err:
-        raise RolloutError(f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py") from err
+        raise RolloutError(
+            f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py"
+        ) from err
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise RolloutError(f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor") from err
+        raise RolloutError(
+            f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor"
+        ) from err
 
 
 def _actor_spec(path: Path, step: int | None) -> SourceSpec:
     if step is not None:
-        raise RolloutError(f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)")
+        raise RolloutError(
+            f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)"
+        )
     meta = read_actor_metadata(path)
     if meta.get("format") != ACTOR_FORMAT:
-        raise RolloutError(f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py")
+        raise RolloutError(
+            f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py"
+        )
     layout = [(r.get("name"), r.get("size"), r.get("scale")) for r in (meta.get("observation") or {}).get("layout", [])]
     expected = [(name, size, scale) for name, size, scale, _ in task.OBS_LAYOUT]
-    if len(layout) != len(expected) or any(a[:2] != b[:2] or not math.isclose(a[2] or 0.0, b[2], rel_tol=1e-12) for a, b in zip(layout, expected)):
-        raise RolloutError(f"{path}: its observation layout {layout} differs from this version's {expected}; roll it out with the version that exported it")
+    if len(layout) != len(expected) or any(
+        a[:2] != b[:2] or not math.isclose(a[2] or 0.0, b[2], rel_tol=1e-12) for a, b in zip(layout, expected)
+    ):
+        raise RolloutError(
+            f"{path}: its observation layout {layout} differs from this version's {expected}; roll it out with the version that exported it"
+        )
     run = meta.get("run") or {}
     train = run.get("train_config") or {}
     where = f"{path} (metadata)"
@@ -316,11 +350,15 @@ def inspect_source(source: str | Path, step: int | None = None) -> SourceSpec:
     """
     path = Path(source)
     if not path.exists():
-        raise RolloutError(f"{path} does not exist: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt (scripts/export.py)")
+        raise RolloutError(
+            f"{path} does not exist: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt (scripts/export.py)"
+        )
     if path.is_dir():
         return _run_spec(path, step)
     if path.suffix == ".pt2":
-        raise RolloutError(f"{path}: the rollout reads the TorchScript actor; pass {path.with_suffix('.pt')} (written beside it by scripts/export.py)")
+        raise RolloutError(
+            f"{path}: the rollout reads the TorchScript actor; pass {path.with_suffix('.pt')} (written beside it by scripts/export.py)"
+        )
     if path.suffix != ".pt":
         raise RolloutError(f"{path} is neither a run directory nor an exported actor (*.pt)")
     return _actor_spec(path, step)
@@ -365,7 +403,9 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
         try:
             return PolicySource(spec, _torch_policy(spec.path))
         except ImportError as err:
-            raise RolloutError(f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'") from err
+            raise RolloutError(
+                f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'"
+            ) from err
     if params is None:
         from ddpg_jax.checkpoint import CheckpointError
         from ddpg_jax.rundir import load_actor_params
@@ -390,7 +430,9 @@ def rollout_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
     return dataclasses.replace(env_config, terminate_on_success=False)
 
 
-def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def start_goal_pairs(
+    robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluation.eval_set`'s pairs.
 
     Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (run.final_evaluation).
@@ -452,10 +494,14 @@ def rollout(
         rec["obs"][:, t] = obs
         actions = np.asarray(policy(obs.astype(np.float32)), np.float64)
         if actions.shape != (n, task.ACTION_SIZE):
-            raise RolloutError(f"the policy returned actions of shape {actions.shape} for {n} observations; expected ({n}, {task.ACTION_SIZE})")
+            raise RolloutError(
+                f"the policy returned actions of shape {actions.shape} for {n} observations; expected ({n}, {task.ACTION_SIZE})"
+            )
         if not np.all(np.isfinite(actions)):
             bad = sorted(set(np.flatnonzero(~np.all(np.isfinite(actions), axis=1)).tolist()))
-            raise RolloutError(f"the policy returned non-finite actions at step {t} (episodes {bad}): the checkpoint holds a diverged actor")
+            raise RolloutError(
+                f"the policy returned non-finite actions at step {t} (episodes {bad}): the checkpoint holds a diverged actor"
+            )
         actions = np.clip(actions, -1.0, 1.0)
         rec["action"][:, t] = actions
         for i, env in enumerate(envs):
@@ -463,8 +509,16 @@ def rollout(
             rec["q"][i, t], rec["qdot"][i, t] = env.q, env.qdot
             rec["tcp_pos"][i, t], rec["tcp_rot"][i, t] = env.tcp_pos, env.tcp_rot
             rec["goal_pos"][i, t], rec["goal_rot"][i, t] = env.goal_pos, env.goal_rot
-            rec["dist"][i, t], rec["rot_err"][i, t], rec["tcp_speed"][i, t] = info["dist"], info["rot_err"], info["tcp_speed"]
-            rec["reward"][i, t], rec["is_success"][i, t], rec["nonfinite"][i, t] = reward, info["is_success"], info["nonfinite"]
+            rec["dist"][i, t], rec["rot_err"][i, t], rec["tcp_speed"][i, t] = (
+                info["dist"],
+                info["rot_err"],
+                info["tcp_speed"],
+            )
+            rec["reward"][i, t], rec["is_success"][i, t], rec["nonfinite"][i, t] = (
+                reward,
+                info["is_success"],
+                info["nonfinite"],
+            )
         if on_step is not None:
             on_step(t + 1, horizon)
     quality = diagnostics.kinematic_quality(robot.dh, rec["q"].reshape(-1, 6))
@@ -524,7 +578,12 @@ def worst_first(episodes: Sequence[dict]) -> list[int]:
     larger final_err first within each."""
     return sorted(
         range(len(episodes)),
-        key=lambda i: (-_SEVERITY[episodes[i]["verdict"]], -len(episodes[i]["failures"]), -episodes[i]["metrics"]["final_err"], i),
+        key=lambda i: (
+            -_SEVERITY[episodes[i]["verdict"]],
+            -len(episodes[i]["failures"]),
+            -episodes[i]["metrics"]["final_err"],
+            i,
+        ),
     )
 
 
@@ -587,7 +646,9 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
     if out.exists() and not out.is_dir():
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
-        raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
+        raise RolloutError(
+            f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out"
+        )
     if not config.overwrite:
         existing = [p for p in (out / REPORT_MD, out / REPORT_JSON, out / NPZ_FILE) if p.exists()]
         if existing:
@@ -600,7 +661,9 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
         if video.is_dir():
             raise RolloutError(f"--video {video} is a folder; pass a file name ending in .mp4")
         if not video.parent.is_dir():
-            raise RolloutError(f"--video {video}: folder {video.parent} does not exist; create it or choose another path")
+            raise RolloutError(
+                f"--video {video}: folder {video.parent} does not exist; create it or choose another path"
+            )
         if video.exists() and not config.overwrite:
             raise RolloutError(f"--video {video} exists: pass --overwrite to replace it, or choose another path")
 
@@ -628,7 +691,9 @@ def render_rollout(robot: Robot, record: dict, episodes: Sequence[int], path: Pa
     try:
         return Path(render.render_video(robot, qpos, goal, path, fps))
     except Exception as err:  # the renderer's failures (GL, encoder, disk) become one clear message
-        raise RolloutError(f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written") from err
+        raise RolloutError(
+            f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written"
+        ) from err
 
 
 def _clear_old_plots(folder: Path) -> None:
@@ -676,7 +741,7 @@ def rollout_and_report(
     "video" (frames; before and after rendering) and "plots" (episodes).
     """
     config.validate()
-    diag = (diagnostics_config or DiagnosticsConfig())
+    diag = diagnostics_config or DiagnosticsConfig()
     try:
         diag.validate()
     except ValueError as err:
@@ -717,7 +782,11 @@ def rollout_and_report(
     plots_dir = out / PLOTS_DIR
     if config.overwrite:
         _clear_old_plots(plots_dir)
-    meta_json = json.dumps(diagnostics.to_plain({**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(rollout_env_config(source_.env_config))}))
+    meta_json = json.dumps(
+        diagnostics.to_plain(
+            {**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(rollout_env_config(source_.env_config))}
+        )
+    )
     np.savez_compressed(out / NPZ_FILE, **record, meta=np.array(meta_json))
     plotted = _pick(episodes, config.plot_episodes)
     all_plots: list[Path] = []
@@ -730,7 +799,9 @@ def rollout_and_report(
     if curve_rows and config.plot_curves:
         from ddpg_jax import plots
 
-        top_plots.append(plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})"))
+        top_plots.append(
+            plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})")
+        )
     elif curve_rows and (spec.path / PLOTS_DIR / CURVES_PNG).is_file():
         top_plots.append(spec.path / PLOTS_DIR / CURVES_PNG)
     from ddpg_jax import evaluation

@@ -46,8 +46,17 @@ class RunDirError(ValueError):
 
 
 # Fields added after the first runs were saved, with the value those runs trained with.
-_ADDED = {"critic_joint_features": False, "pos_error_gain": 1.0, "w_precision": 0.0, "w_action_change": 0.05,
-          "turn_augmentation": 0.0, "smoothness_penalty": 0.0, "w_settle": 0.0, "policy_ema": 0.0, "critic_atoms": 0}
+_ADDED = {
+    "critic_joint_features": False,
+    "pos_error_gain": 1.0,
+    "w_precision": 0.0,
+    "w_action_change": 0.05,
+    "turn_augmentation": 0.0,
+    "smoothness_penalty": 0.0,
+    "w_settle": 0.0,
+    "policy_ema": 0.0,
+    "critic_atoms": 0,
+}
 _RENAMED = {"replay_episodes": "rollout_episodes"}
 
 
@@ -97,7 +106,9 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
     has_run = (run_dir / CONFIG_FILE).is_file()
     if resume:
         if not has_run:
-            raise RunDirError(f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one")
+            raise RunDirError(
+                f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one"
+            )
         saved = train_config(read_run_config(run_dir))
         if checkpoint.latest_step(run_dir) is None:
             raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")
@@ -117,8 +128,17 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
         import shutil
 
         old_seeds = [p.name for p in seed_dirs(run_dir)]
-        for name in (CONFIG_FILE, METRICS_FILE, SUMMARY_FILE, checkpoint.CHECKPOINT_DIR, "tb", "plots", "rollout", *old_seeds,
-                     *[p.name for p in run_dir.glob("eval*.json")]):
+        for name in (
+            CONFIG_FILE,
+            METRICS_FILE,
+            SUMMARY_FILE,
+            checkpoint.CHECKPOINT_DIR,
+            "tb",
+            "plots",
+            "rollout",
+            *old_seeds,
+            *[p.name for p in run_dir.glob("eval*.json")],
+        ):
             path = run_dir / name
             if path.is_dir():
                 shutil.rmtree(path)
@@ -140,8 +160,10 @@ def seed_dirs(run_dir: Path) -> list[Path]:
 
 def _plural(run_dir: Path, what: str) -> RunDirError:
     dirs = seed_dirs(run_dir)
-    return RunDirError(f"{run_dir} holds {len(dirs)} runs trained at once; {what} one of them: "
-                       f"{', '.join(str(d) for d in dirs[:3])}{', ...' if len(dirs) > 3 else ''}")
+    return RunDirError(
+        f"{run_dir} holds {len(dirs)} runs trained at once; {what} one of them: "
+        f"{', '.join(str(d) for d in dirs[:3])}{', ...' if len(dirs) > 3 else ''}"
+    )
 
 
 def load_trainer_config(run_dir: Path) -> TrainConfig:
@@ -152,8 +174,8 @@ def load_trainer_config(run_dir: Path) -> TrainConfig:
 def load_actor_params(run_dir: Path, step: int | None = None):
     """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's
     device. The params are the plain document-layout actor's (any position-error gain folded in)."""
-    from ddpg_jax.learner import Learner
     from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
+    from ddpg_jax.learner import Learner
 
     config = load_trainer_config(run_dir)
     if config.seeds > 1:
@@ -166,13 +188,26 @@ def load_actor_params(run_dir: Path, step: int | None = None):
 
 def load_policy(run_dir: Path, step: int | None = None) -> Callable:
     """A jitted ``obs (..., 24) -> action (..., 6)`` in [-1, 1] from a run's checkpoint."""
-    from ddpg_jax.networks import Actor
     from ddpg_jax.envs.task import ACTION_SIZE
+    from ddpg_jax.networks import Actor
 
     params, config, _ = load_actor_params(run_dir, step)
     actor = Actor(action_size=ACTION_SIZE, hidden=tuple(config.hidden))
     return jax.jit(lambda obs: actor.apply({"params": params}, obs))
 
 
-__all__ = ["CONFIG_FILE", "METRICS_FILE", "EVAL_FILE", "SUMMARY_FILE", "RunDirError", "train_config", "read_run_config",
-           "prepare_run_dir", "seed_dir", "seed_dirs", "load_trainer_config", "load_actor_params", "load_policy"]
+__all__ = [
+    "CONFIG_FILE",
+    "METRICS_FILE",
+    "EVAL_FILE",
+    "SUMMARY_FILE",
+    "RunDirError",
+    "train_config",
+    "read_run_config",
+    "prepare_run_dir",
+    "seed_dir",
+    "seed_dirs",
+    "load_trainer_config",
+    "load_actor_params",
+    "load_policy",
+]

@@ -23,8 +23,17 @@ import numpy as np
 from ddpg_jax import checkpoint, evaluation, parallel, utils
 from ddpg_jax.config import TrainConfig, eval_env_config, update_to_data_ratio
 from ddpg_jax.progress import Progress
-from ddpg_jax.rundir import (CONFIG_FILE, EVAL_FILE, FORMAT_VERSION, METRICS_FILE, SUMMARY_FILE, config_json, prepare_run_dir,
-                             read_run_config, seed_dir)
+from ddpg_jax.rundir import (
+    CONFIG_FILE,
+    EVAL_FILE,
+    FORMAT_VERSION,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    config_json,
+    prepare_run_dir,
+    read_run_config,
+    seed_dir,
+)
 from ddpg_jax.trainer import Trainer
 
 
@@ -123,8 +132,14 @@ class Evaluators:
         return evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, num_episodes, seed)
 
 
-def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None,
-                     evaluators: Evaluators | None = None) -> dict:
+def final_evaluation(
+    trainer: Trainer,
+    actor_params,
+    num_episodes: int,
+    seed: int,
+    backend: str | None = None,
+    evaluators: Evaluators | None = None,
+) -> dict:
     """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
     ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin
     (:func:`evaluation_backend`). ``evaluators`` keeps the jitted evaluators of repeated calls."""
@@ -136,7 +151,13 @@ def final_evaluation(trainer: Trainer, actor_params, num_episodes: int, seed: in
         probe = ReachEnv(trainer.env.robot, env_cfg, backend="kinematic", autoreset=False)
         _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
         policy = jax.jit(trainer.learner.plain_policy)
-        per_episode = evaluation.evaluate_cpu(trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q))
+        per_episode = evaluation.evaluate_cpu(
+            trainer.env.robot,
+            env_cfg,
+            lambda o: np.asarray(policy(actor_params, o)),
+            np.asarray(q0),
+            np.asarray(goal_q),
+        )
     else:
         evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
         per_episode = jax.device_get(evaluate(actor_params))
@@ -209,12 +230,19 @@ def train(
     meta["train"] = config_json(config)
     meta["format_version"] = FORMAT_VERSION
     if multi:
-        meta["runs"] = [{"seed": r.seed, "dir": d.name, "run_id": f"{meta['run_id']}-s{r.seed}"} for r, d in zip(runs, dirs)]
+        meta["runs"] = [
+            {"seed": r.seed, "dir": d.name, "run_id": f"{meta['run_id']}-s{r.seed}"} for r, d in zip(runs, dirs)
+        ]
     if main:
         (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
         for r, d, sub in zip(runs, dirs, meta.get("runs", [])):
             d.mkdir(exist_ok=True)
-            own = {**meta, "run_id": sub["run_id"], "train": config_json(r), "group": {"run_id": meta["run_id"], "dir": ".."}}
+            own = {
+                **meta,
+                "run_id": sub["run_id"],
+                "train": config_json(r),
+                "group": {"run_id": meta["run_id"], "dir": ".."},
+            }
             own.pop("runs")
             (d / CONFIG_FILE).write_text(json.dumps(utils.json_safe(own), indent=2))
     loggers = [Logger(d, resuming, chunk, write=main) for d in dirs]
@@ -250,13 +278,25 @@ def train(
                 row = {k: float(np.asarray(v)[i] if multi else v) for k, v in metrics.items()}
                 row.update(common, utd=update_to_data_ratio(int(row["updates"]), config.batch_size, transitions))
                 if evaluate_now:
-                    ev = final_evaluation(trainer, _host(actors[i]), min(config.eval_episodes, 256), config.eval_seed,
-                                          evaluators=evaluators)
+                    ev = final_evaluation(
+                        trainer,
+                        _host(actors[i]),
+                        min(config.eval_episodes, 256),
+                        config.eval_seed,
+                        evaluators=evaluators,
+                    )
                     row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
                 loggers[i].log(row)
                 rows.append(row)
-            shown = rows[0] if not multi else {**rows[0], "success_rate": [r["success_rate"] for r in rows],
-                                                "transitions_per_s": len(rows) * common["transitions_per_s"]}
+            shown = (
+                rows[0]
+                if not multi
+                else {
+                    **rows[0],
+                    "success_rate": [r["success_rate"] for r in rows],
+                    "transitions_per_s": len(rows) * common["transitions_per_s"],
+                }
+            )
             bar.update(shown)
             if on_chunk is not None:
                 on_chunk(rows[0] if not multi else rows)
@@ -273,7 +313,13 @@ def train(
     for logger in loggers:
         logger.close()
 
-    result: dict[str, Any] = {"config": config, "state": state, "rows": loggers[0].rows, "stopped": stopped, "run_dir": out}
+    result: dict[str, Any] = {
+        "config": config,
+        "state": state,
+        "rows": loggers[0].rows,
+        "stopped": stopped,
+        "run_dir": out,
+    }
     per_run = [{"seed": r.seed, "run_dir": d, "rows": lg.rows} for r, d, lg in zip(runs, dirs, loggers)]
     if main:
         for d, lg in zip(dirs, loggers):
@@ -337,8 +383,6 @@ def plot_curves(out: Path, rows: list[dict]) -> Path | None:
 
     (out / "plots").mkdir(exist_ok=True)
     return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")
-
-
 
 
 __all__ = ["train", "final_evaluation", "Evaluators", "summarize_runs"]

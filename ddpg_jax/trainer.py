@@ -43,14 +43,23 @@ class TrainingState:
 
 
 CHUNK_METRICS = (
-    "reward", "dist", "episodes", "episode_return", "success_rate", "nonfinite", "critic_loss", "actor_loss",
-    "q_mean", "noise_std", "updates",
+    "reward",
+    "dist",
+    "episodes",
+    "episode_return",
+    "success_rate",
+    "nonfinite",
+    "critic_loss",
+    "actor_loss",
+    "q_mean",
+    "noise_std",
+    "updates",
 )
+
 
 def hparams_of(config: TrainConfig) -> dict[str, jax.Array]:
     """A run's ``TrainingState.hparams``: its RUN_PARAMS values as float32 scalars."""
     return {name: jnp.asarray(float(config.get(name)), jnp.float32) for name in RUN_PARAMS}
-
 
 
 class Trainer:
@@ -73,7 +82,11 @@ class Trainer:
         self.env = make_env_for(config, self.env_config)
         q_slice, q_scale = task.obs_slice("q")
         self.learner = Learner(
-            config.learner, self.env.observation_size, self.env.action_size, config.hidden, config.critic_layer_norm,
+            config.learner,
+            self.env.observation_size,
+            self.env.action_size,
+            config.hidden,
+            config.critic_layer_norm,
             critic_hidden=config.critic_hidden or None,
             critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
             input_scale=network_input_scale(config.pos_error_gain),
@@ -119,8 +132,10 @@ class Trainer:
         key, k_learner, k_env, k_scale = jax.random.split(key, 4)
         env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
         learner = self.learner.init(k_learner)
-        learner = learner.replace(actor_opt=with_learning_rate(learner.actor_opt, hp["actor_lr"]),
-                                  critic_opt=with_learning_rate(learner.critic_opt, hp["critic_lr"]))
+        learner = learner.replace(
+            actor_opt=with_learning_rate(learner.actor_opt, hp["actor_lr"]),
+            critic_opt=with_learning_rate(learner.critic_opt, hp["critic_lr"]),
+        )
         state = TrainingState(
             learner=learner,
             buffer=buffer.init(cfg.buffer_size, cfg.num_envs, self.env.observation_size, self.env.action_size),
@@ -161,7 +176,9 @@ class Trainer:
         hp = hparams_of(self.config) if hp is None else hp
         k = (env_steps - self.config.warmup_env_steps).astype(jnp.float32)
         # policy_ema 0 (a run of a program whose other runs average): the actor itself, weight 1.
-        return jnp.where((k >= 1) & (hp["policy_ema"] > 0), jnp.maximum(hp["policy_ema"], 1.0 / jnp.maximum(k, 1.0)), 1.0)
+        return jnp.where(
+            (k >= 1) & (hp["policy_ema"] > 0), jnp.maximum(hp["policy_ema"], 1.0 / jnp.maximum(k, 1.0)), 1.0
+        )
 
     def policy_actor(self, ts: TrainingState):
         """The actor params (learner layout) of the policy that leaves training: the average with
@@ -172,12 +189,16 @@ class Trainer:
         """The plain document-layout params of the policy that leaves training (:meth:`policy_actor`,
         each run's input scale folded in): what checkpoints save as ``actor`` and the export writes."""
         return self._per_run(lambda actor, hp: self.learner.plain_actor_params(actor, self._learner_hp(hp)))(
-            self.policy_actor(ts), ts.hparams)
+            self.policy_actor(ts), ts.hparams
+        )
 
     def _task_weights(self, hp):
         """The reward fields of a run's hparams, as ``ReachEnv.step`` takes them (switched-on terms only)."""
-        return {name: (hp[name] > 0 if name == "terminate_on_success" else hp[name]) for name in TASK_PARAMS
-                if name not in SWITCHES or task.enabled(getattr(self.env_config, name))}
+        return {
+            name: (hp[name] > 0 if name == "terminate_on_success" else hp[name])
+            for name in TASK_PARAMS
+            if name not in SWITCHES or task.enabled(getattr(self.env_config, name))
+        }
 
     def _learner_hp(self, hp):
         """The update's values of a run's hparams (``Learner.update``'s ``hp``)."""
@@ -213,17 +234,25 @@ class Trainer:
         # the schedule, so this is one branch for all of them, not a select of both.
         cfg = self.config
         env_steps = self._shared(ts.env_steps)
-        learn = ((env_steps > cfg.warmup_env_steps) & (env_steps % cfg.update_every == 0)
-                 & (self._shared(ts.buffer.filled) >= cfg.n_step))
+        learn = (
+            (env_steps > cfg.warmup_env_steps)
+            & (env_steps % cfg.update_every == 0)
+            & (self._shared(ts.buffer.filled) >= cfg.n_step)
+        )
         updates = functools.partial(self._updates, axis_name=axis_name, batch_size=batch_size)
-        learner, lmetrics = jax.lax.cond(learn, self._per_run(updates), self._per_run(self._no_updates),
-                                         ts.learner, ts.buffer, k_update, ts.hparams)
+        learner, lmetrics = jax.lax.cond(
+            learn, self._per_run(updates), self._per_run(self._no_updates), ts.learner, ts.buffer, k_update, ts.hparams
+        )
         ts = ts.replace(learner=learner)
         if ts.policy is not None:
             average = lambda policy, actor, steps, hp: soft_update(policy, actor, self.policy_weight(steps, hp))  # noqa: E731
             ts = ts.replace(policy=self._per_run(average)(ts.policy, learner.actor, ts.env_steps, ts.hparams))
         learned = learn.astype(jnp.float32)
-        step_metrics = {**step_metrics, "learned": learned if self.runs is None else jnp.full((self.num_runs,), learned), **lmetrics}
+        step_metrics = {
+            **step_metrics,
+            "learned": learned if self.runs is None else jnp.full((self.num_runs,), learned),
+            **lmetrics,
+        }
         if axis_name is not None:  # per-device sums and means -> those of all envs
             step_metrics = parallel.reduce_over_devices(step_metrics, STEP_REDUCTIONS, axis_name)
         return ts, step_metrics
@@ -250,12 +279,21 @@ class Trainer:
         env_state = jax.vmap(lambda s, a: self.env.step(s, a, weights))(ts.env, action)
         done = (env_state.terminated + env_state.truncated) > 0
         buf = buffer.insert(
-            ts.buffer, obs, action, hp["reward_scale"] * env_state.reward, env_state.info["final_obs"], env_state.terminated,
-            env_state.truncated, env_state.info["achieved"], env_state.metrics["tcp_speed"],
+            ts.buffer,
+            obs,
+            action,
+            hp["reward_scale"] * env_state.reward,
+            env_state.info["final_obs"],
+            env_state.terminated,
+            env_state.truncated,
+            env_state.info["achieved"],
+            env_state.metrics["tcp_speed"],
         )
         noise = jnp.where(done[:, None], 0.0, noise)
         noise_scale = jnp.where(done, self._draw_scales(k_scale, hp, ts.noise_scale.shape[0]), ts.noise_scale)
-        ts = ts.replace(env=env_state, buffer=buf, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
+        ts = ts.replace(
+            env=env_state, buffer=buf, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1
+        )
 
         m = env_state.metrics
         step_metrics = {
@@ -274,7 +312,9 @@ class Trainer:
 
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            return self.learner.update(carry, self.sample(buf, k_batch, hp, batch_size), k_target, axis_name=axis_name, hp=lhp)
+            return self.learner.update(
+                carry, self.sample(buf, k_batch, hp, batch_size), k_target, axis_name=axis_name, hp=lhp
+            )
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
         return learner, {
@@ -291,8 +331,15 @@ class Trainer:
             key, k_turns = jax.random.split(key)
             q_slice, q_scale = task.obs_slice("q")
             low, high = task.sample_range(self.env.q_min, self.env.q_max, self.env_config)
-            return buffer.shift_turns(self._sample(buf, key, hp, batch_size), k_turns, self.config.turn_augmentation, q_slice, q_scale,
-                                      low, high)
+            return buffer.shift_turns(
+                self._sample(buf, key, hp, batch_size),
+                k_turns,
+                self.config.turn_augmentation,
+                q_slice,
+                q_scale,
+                low,
+                high,
+            )
         return self._sample(buf, key, hp, batch_size)
 
     def _sample(self, buf, key, hp=None, batch_size: int | None = None):
@@ -309,8 +356,16 @@ class Trainer:
                 return hp["reward_scale"] * terms, success
 
             return buffer.sample_hindsight(
-                buf, key, batch_size, cfg.n_step, hp["gamma"], cfg.hindsight_fraction, cfg.hindsight_window,
-                pos_slice, goal_terms, pos_scale,
+                buf,
+                key,
+                batch_size,
+                cfg.n_step,
+                hp["gamma"],
+                cfg.hindsight_fraction,
+                cfg.hindsight_window,
+                pos_slice,
+                goal_terms,
+                pos_scale,
             )
         if cfg.n_step == 1:
             return buffer.sample(buf, key, batch_size)
@@ -322,9 +377,17 @@ class Trainer:
 
 
 STEP_REDUCTIONS = {
-    "reward": "mean", "dist": "mean",  # means over equal-sized env shards: the mean of the means
-    "episodes": "sum", "episode_return_sum": "sum", "episode_success_sum": "sum", "nonfinite": "sum",
-    "noise_std": "same", "learned": "same", "critic_loss": "same", "actor_loss": "same", "q_mean": "same",  # equal on every device
+    "reward": "mean",
+    "dist": "mean",  # means over equal-sized env shards: the mean of the means
+    "episodes": "sum",
+    "episode_return_sum": "sum",
+    "episode_success_sum": "sum",
+    "nonfinite": "sum",
+    "noise_std": "same",
+    "learned": "same",
+    "critic_loss": "same",
+    "actor_loss": "same",
+    "q_mean": "same",  # equal on every device
 }
 """How each per-step metric of a per-device program combines over the devices."""
 
@@ -336,7 +399,9 @@ def chunk_metrics(per_step: dict, updates) -> dict:
     learned = per_step["learned"] > 0
 
     def masked_mean(x):
-        return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(jnp.sum(learned & jnp.isfinite(x)), 1)
+        return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(
+            jnp.sum(learned & jnp.isfinite(x)), 1
+        )
 
     return {
         "reward": jnp.mean(per_step["reward"]),
@@ -379,8 +444,6 @@ def input_scale_array(pos_error_gain):
     pos = task.obs_slice("tcp_pos_error")[0]
     mask = jnp.zeros((task.OBS_SIZE,), bool).at[pos].set(True)
     return jnp.where(mask, jnp.asarray(pos_error_gain, jnp.float32), jnp.float32(1.0))
-
-
 
 
 __all__ = ["TrainingState", "Trainer", "hparams_of", "make_env_for", "network_input_scale"]

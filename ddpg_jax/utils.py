@@ -65,8 +65,10 @@ def request_deterministic_ops() -> str:
     if "--xla_gpu_deterministic_ops" in flags:
         return flags
     if xla_bridge.backends_are_initialized():
-        raise RuntimeError("request_deterministic_ops() came after JAX started its backends, where XLA_FLAGS no longer "
-                           "applies: call it first, or start the process with XLA_FLAGS=" + DETERMINISTIC_FLAG)
+        raise RuntimeError(
+            "request_deterministic_ops() came after JAX started its backends, where XLA_FLAGS no longer "
+            "applies: call it first, or start the process with XLA_FLAGS=" + DETERMINISTIC_FLAG
+        )
     os.environ["XLA_FLAGS"] = with_xla_flag(flags, DETERMINISTIC_FLAG)
     return os.environ["XLA_FLAGS"]
 

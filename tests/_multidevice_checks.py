@@ -25,9 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.sharding import Mesh, PartitionSpec as P  # noqa: E402
-
 from _small_run import SMALL, to_numpy  # noqa: E402
+from jax.sharding import Mesh  # noqa: E402
+from jax.sharding import PartitionSpec as P
+
 from ddpg_jax import checkpoint, parallel, utils  # noqa: E402
 from ddpg_jax.learner import Learner, LearnerConfig  # noqa: E402
 
@@ -48,8 +49,10 @@ def rel_err(a, b) -> float:
 def trees_equal(a, b) -> bool:
     la, ta = jax.tree.flatten(a)
     lb, tb = jax.tree.flatten(b)
-    return ta == tb and all(np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-                            for x, y in zip(la, lb))
+    return ta == tb and all(
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(la, lb)
+    )
 
 
 def replicas_identical(tree) -> bool:
@@ -97,21 +100,37 @@ def update_equivalence() -> dict:
         k_init, k_noise = jax.random.split(key)
         init = learner.init(k_init)
         leaves, treedef = jax.tree.flatten((init.actor, init.critic))
-        noisy = [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(k_noise, len(leaves)))]
+        noisy = [
+            x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(k_noise, len(leaves)))
+        ]
         actor, critic = jax.tree.unflatten(treedef, noisy)
-        return init.replace(actor=actor, critic=critic, target_actor=actor, target_critic=critic,
-                            actor_opt=learner.actor_tx.init(actor), critic_opt=learner.critic_tx.init(critic))
+        return init.replace(
+            actor=actor,
+            critic=critic,
+            target_actor=actor,
+            target_critic=critic,
+            actor_opt=learner.actor_tx.init(actor),
+            critic_opt=learner.critic_tx.init(critic),
+        )
 
     @jax.jit  # the state and the one-device update in one program (one compile)
     def one_device(key, batch):
         state = perturbed_state(key)
         return (state, *learner.update(state, batch, key))
 
-    four = jax.jit(jax.shard_map(lambda s, b, k: learner.update(s, b, k, axis_name=parallel.AXIS), mesh=mesh,
-                                 in_specs=(P(), P(parallel.AXIS), P()), out_specs=(P(), P()), check_vma=False))
+    four = jax.jit(
+        jax.shard_map(
+            lambda s, b, k: learner.update(s, b, k, axis_name=parallel.AXIS),
+            mesh=mesh,
+            in_specs=(P(), P(parallel.AXIS), P()),
+            out_specs=(P(), P()),
+            check_vma=False,
+        )
+    )
     key = jax.random.PRNGKey(7)
     state, s1, m1 = one_device(key, batch)
     s4, m4 = four(state, batch, key)
+
     def part(tree, name):
         """The leaves of Adam's first moments ("mu": the gradient), second ("nu": its square) or the rest."""
         kinds = {}
@@ -120,14 +139,16 @@ def update_equivalence() -> dict:
             kinds.setdefault("mu" if ".mu" in key else "nu" if ".nu" in key else "params", []).append(x)
         return kinds[name]
 
-    return {"ddpg": {
-        "state_rel_err": rel_err(s4, s1),
-        **{f"{name}_rel_err": rel_err(part(s4, name), part(s1, name)) for name in ("params", "mu", "nu")},
-        "metrics_err": metric_err(m4, m1),
-        "moved_rel": rel_err((s1.actor, s1.critic), (state.actor, state.critic)),  # far beyond the tolerance
-        "replicas_identical": replicas_identical(s4),
-        "updates": int(s4.updates),
-    }}
+    return {
+        "ddpg": {
+            "state_rel_err": rel_err(s4, s1),
+            **{f"{name}_rel_err": rel_err(part(s4, name), part(s1, name)) for name in ("params", "mu", "nu")},
+            "metrics_err": metric_err(m4, m1),
+            "moved_rel": rel_err((s1.actor, s1.critic), (state.actor, state.critic)),  # far beyond the tolerance
+            "replicas_identical": replicas_identical(s4),
+            "updates": int(s4.updates),
+        }
+    }
 
 
 # ------------------------------------------------------------------------------- validation
@@ -161,8 +182,8 @@ def _lap(what, t0=[time.perf_counter(), time.process_time()]):  # noqa: B006 - c
 
 
 def runs(out: Path) -> dict:
-    from ddpg_jax.train import train
     from ddpg_jax.config import TrainConfig
+    from ddpg_jax.train import train
     from ddpg_jax.trainer import Trainer
 
     def config(devices):
@@ -173,12 +194,19 @@ def runs(out: Path) -> dict:
     _lap("4 devices, 2 chunks")
     state2 = first["state"]
     saved = to_numpy(state2)
-    plain = Trainer(config(1)).learner.plain_actor_params(saved.policy)  # what the checkpoint holds as "actor" (the averaged policy)
+    plain = Trainer(config(1)).learner.plain_actor_params(
+        saved.policy
+    )  # what the checkpoint holds as "actor" (the averaged policy)
     np.savez(out / "four_actor.npz", *jax.tree.leaves(plain))
     res["four"] = {
-        "rows": [{k: r[k] for k in ("chunk", "updates", "critic_loss", "actor_loss", "episodes", "reward")} for r in first["rows"]],
+        "rows": [
+            {k: r[k] for k in ("chunk", "updates", "critic_loss", "actor_loss", "episodes", "reward")}
+            for r in first["rows"]
+        ],
         "learner_replicas_identical": replicas_identical(state2.learner),
-        "key_and_counters_replicated": replicas_identical((state2.key, state2.env_steps, state2.buffer.cursor, state2.buffer.filled)),
+        "key_and_counters_replicated": replicas_identical(
+            (state2.key, state2.env_steps, state2.buffer.cursor, state2.buffer.filled)
+        ),
         "buffer_shard_shape": list(state2.buffer.obs.addressable_shards[0].data.shape),
         "env_obs_shard_shape": list(state2.env.obs.addressable_shards[0].data.shape),
         "buffer_devices": len(state2.buffer.obs.sharding.device_set),
@@ -203,12 +231,24 @@ def runs(out: Path) -> dict:
 
     # A zero-size leaf (MJX's Data.act when a model has no activations; orbax skips them) comes
     # back with the mesh's sharding, like the rest.
-    mesh_sharding = jax.sharding.NamedSharding(Mesh(np.asarray(jax.devices()[:DEVICES]), (parallel.AXIS,)), P(parallel.AXIS))
-    tree = {"obs": jax.device_put(np.arange(8.0, dtype=np.float32), mesh_sharding), "act": jax.device_put(np.zeros((8, 0), np.float32), mesh_sharding)}
+    mesh_sharding = jax.sharding.NamedSharding(
+        Mesh(np.asarray(jax.devices()[:DEVICES]), (parallel.AXIS,)), P(parallel.AXIS)
+    )
+    tree = {
+        "obs": jax.device_put(np.arange(8.0, dtype=np.float32), mesh_sharding),
+        "act": jax.device_put(np.zeros((8, 0), np.float32), mesh_sharding),
+    }
     checkpoint.save(out / "zero_size", 1, tree, {"w": np.ones(3, np.float32)})
-    back, _ = checkpoint.restore(out / "zero_size", "state", jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree))
-    res["zero_size_leaf"] = {"shape": list(back["act"].shape), "sharded": back["act"].sharding == mesh_sharding,
-                             "other_equal": bool(np.array_equal(np.asarray(back["obs"]), np.arange(8.0)))}
+    back, _ = checkpoint.restore(
+        out / "zero_size",
+        "state",
+        jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree),
+    )
+    res["zero_size_leaf"] = {
+        "shape": list(back["act"].shape),
+        "sharded": back["act"].sharding == mesh_sharding,
+        "other_equal": bool(np.array_equal(np.asarray(back["obs"]), np.arange(8.0))),
+    }
 
     # Same count: save, restore and continue is continuing in memory, bit for bit.
     straight, _ = Trainer(config(4)).train_chunk(state2)  # (donates state2)

@@ -4,7 +4,6 @@ Both files use it so the chunk is compiled once (and loaded from the persistent 
 """
 
 import importlib.util
-import sys
 from pathlib import Path
 
 import jax
@@ -16,11 +15,27 @@ REPO = Path(__file__).resolve().parents[1]
 # episode ends (150-step horizon) in chunk 2, and the 128-slot buffer wraps in chunk 2, so a stop
 # after 2 chunks has updates, auto-resets and a wrapped buffer.
 SMALL = dict(
-    backend="kinematic", num_envs=8, chunk_steps=80, batch_size=64, warmup_steps=80, buffer_size=1024,
-    total_steps=4 * 80 * 8, hidden=(32, 32), eval_episodes=8, checkpoint_every=0, noise_decay_fraction=0.5,
+    backend="kinematic",
+    num_envs=8,
+    chunk_steps=80,
+    batch_size=64,
+    warmup_steps=80,
+    buffer_size=1024,
+    total_steps=4 * 80 * 8,
+    hidden=(32, 32),
+    eval_episodes=8,
+    checkpoint_every=0,
+    noise_decay_fraction=0.5,
     # Pinned (not left to the defaults) because the assertions depend on them.
-    algo="ddpg", updates_per_step=2.0, noise_type="gaussian", noise_start=0.3, noise_end=0.04, per_env_noise=True,
-    per_env_noise_min=0.1, ou_theta=0.15, seed=0,
+    algo="ddpg",
+    updates_per_step=2.0,
+    noise_type="gaussian",
+    noise_start=0.3,
+    noise_end=0.04,
+    per_env_noise=True,
+    per_env_noise_min=0.1,
+    ou_theta=0.15,
+    seed=0,
     preset="default",  # the GPU preset's values under these (on a CPU a command naming no preset takes --preset cpu)
     rollout_episodes=0,  # the end-of-run rollout is tested in test_learning.py and test_rollout.py
 )
@@ -51,14 +66,8 @@ def assert_trees_equal(a, b, what="state"):
 
 
 def load_script(name: str):
-    """scripts/<name>.py as a module (registered in sys.modules: its dataclasses need that)."""
-    module_name = f"_ddpg_jax_script_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, REPO / "scripts" / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
+    """The module of command ``name`` (ddpg_jax/cli/<name>.py: what scripts/<name>.py and ddpg-jax-<name> run)."""
+    return importlib.import_module(f"ddpg_jax.cli.{name}")
 
 
 def cli_args(values: dict) -> list[str]:

@@ -20,8 +20,6 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # benchmarks/ is imported from the repository root
-    sys.path.insert(0, str(REPO))
 
 from _small_run import SMALL  # noqa: E402  (tests/ is on sys.path)
 
@@ -31,7 +29,15 @@ from benchmarks import compare, run_all  # noqa: E402
 
 N_PAIRS = 4  # every IK solve here has this batch shape (compiled once)
 RESTARTS = 4
-TINY_BASELINE = dict(total_steps=300, batch_size=64, warmup_steps=100, eval_every=150, eval_episodes=N_PAIRS, device="cpu", torch_threads=1)
+TINY_BASELINE = dict(
+    total_steps=300,
+    batch_size=64,
+    warmup_steps=100,
+    eval_every=150,
+    eval_episodes=N_PAIRS,
+    device="cpu",
+    torch_threads=1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +55,12 @@ def out_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def baseline_run(out_dir):
     """The document baseline's command line: 300 transitions, evaluations at 150 and 300, saved as a 'long' run."""
-    args = [f"--{k.replace('_', '-')}={v}" for k, v in TINY_BASELINE.items()] + [f"--final-eval-episodes={N_PAIRS}", "--tag=long",
-                                                                                  "--note=test", f"--out-dir={out_dir}"]
+    args = [f"--{k.replace('_', '-')}={v}" for k, v in TINY_BASELINE.items()] + [
+        f"--final-eval-episodes={N_PAIRS}",
+        "--tag=long",
+        "--note=test",
+        f"--out-dir={out_dir}",
+    ]
     t0 = time.perf_counter()
     result = bd.main(args)
     result["seconds"] = time.perf_counter() - t0
@@ -62,9 +72,29 @@ def test_defaults_are_the_documents_table_and_preset():
     from ddpg_jax.config import preset_config
 
     c, doc = bd.BaselineConfig(), preset_config("document")
-    assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (1e-4, 1e-3, 0.99, 0.005, 256, 1_000_000)
-    for f in ("actor_lr", "critic_lr", "gamma", "tau", "batch_size", "buffer_size", "noise_start", "noise_end",
-              "noise_decay_fraction", "warmup_steps", "timeout_penalty", "sample_fraction", "eval_seed"):
+    assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (
+        1e-4,
+        1e-3,
+        0.99,
+        0.005,
+        256,
+        1_000_000,
+    )
+    for f in (
+        "actor_lr",
+        "critic_lr",
+        "gamma",
+        "tau",
+        "batch_size",
+        "buffer_size",
+        "noise_start",
+        "noise_end",
+        "noise_decay_fraction",
+        "warmup_steps",
+        "timeout_penalty",
+        "sample_fraction",
+        "eval_seed",
+    ):
         assert getattr(c, f) == doc.get(f), f
     # --preset document: a critic update every 1 / updates_per_step env steps, the actor every policy_delay of those.
     assert c.critic_every == round(1 / doc.updates_per_step) == 2
@@ -78,8 +108,19 @@ def test_defaults_are_the_documents_table_and_preset():
 def test_networks_are_the_documents():
     actor, critic = bd.Actor(24, 6, 1.0), bd.Critic(24, 6)
     layers = [(type(m).__name__, getattr(m, "in_features", None), getattr(m, "out_features", None)) for m in actor.net]
-    assert layers == [("Linear", 24, 256), ("ReLU", None, None), ("Linear", 256, 256), ("ReLU", None, None), ("Linear", 256, 6), ("Tanh", None, None)]
-    assert [(m.in_features, m.out_features) for m in (critic.fc1, critic.fc2, critic.fc3)] == [(30, 256), (256, 256), (256, 1)]
+    assert layers == [
+        ("Linear", 24, 256),
+        ("ReLU", None, None),
+        ("Linear", 256, 256),
+        ("ReLU", None, None),
+        ("Linear", 256, 6),
+        ("Tanh", None, None),
+    ]
+    assert [(m.in_features, m.out_features) for m in (critic.fc1, critic.fc2, critic.fc3)] == [
+        (30, 256),
+        (256, 256),
+        (256, 1),
+    ]
     import torch
 
     with torch.no_grad():
@@ -92,7 +133,9 @@ def test_replay_is_a_deque_sampled_without_replacement():
     rb = bd.ReplayBuffer(capacity=5, seed=0)
     assert isinstance(rb.buffer, collections.deque) and rb.buffer.maxlen == 5
     for i in range(8):
-        rb.push(np.full(24, i, np.float32), np.full(6, -i, np.float64), float(i), np.full(24, i + 1, np.float32), i % 2 == 1)
+        rb.push(
+            np.full(24, i, np.float32), np.full(6, -i, np.float64), float(i), np.full(24, i + 1, np.float32), i % 2 == 1
+        )
     assert len(rb) == 5
     assert [int(x[0][0]) for x in rb.buffer] == [3, 4, 5, 6, 7]  # the oldest three went first
     assert [x[4] for x in rb.buffer] == [1.0, 0.0, 1.0, 0.0, 1.0] and all(type(x[4]) is float for x in rb.buffer)
@@ -101,7 +144,9 @@ def test_replay_is_a_deque_sampled_without_replacement():
     assert all(str(t.dtype) == "torch.float32" for t in (s, a, r, s2, d))
     rows = sorted(int(v) for v in r[:, 0])
     assert rows == [3, 4, 5, 6, 7]  # all five, each once
-    assert np.array_equal(s2[:, 0].numpy(), s[:, 0].numpy() + 1) and np.array_equal(d[:, 0].numpy(), (s[:, 0].numpy() % 2 == 1).astype(np.float32))
+    assert np.array_equal(s2[:, 0].numpy(), s[:, 0].numpy() + 1) and np.array_equal(
+        d[:, 0].numpy(), (s[:, 0].numpy() % 2 == 1).astype(np.float32)
+    )
     with pytest.raises(ValueError):
         rb.sample(6)
 
@@ -117,9 +162,17 @@ def test_soft_update_with_the_actor_update():
     old_t = [p.detach().clone() for p in agent.target_actor.parameters()]
     old_tc = [p.detach().clone() for p in agent.target_critic.parameters()]
     old_critic = [p.detach().clone() for p in agent.critic.parameters()]
-    batch = (torch.randn(16, 24), torch.rand(16, 6) * 2 - 1, torch.randn(16, 1), torch.randn(16, 24), torch.zeros(16, 1))
+    batch = (
+        torch.randn(16, 24),
+        torch.rand(16, 6) * 2 - 1,
+        torch.randn(16, 1),
+        torch.randn(16, 24),
+        torch.zeros(16, 1),
+    )
     agent.update_critic(batch)
-    assert [torch.equal(a, b) for a, b in zip(old_t, agent.target_actor.parameters())] == [True] * len(old_t)  # critic only: targets stay
+    assert [torch.equal(a, b) for a, b in zip(old_t, agent.target_actor.parameters())] == [True] * len(
+        old_t
+    )  # critic only: targets stay
     assert not all(torch.equal(a, b) for a, b in zip(old_critic, agent.critic.parameters()))
     agent.update_actor(batch)
     tau = agent.tau
@@ -144,13 +197,21 @@ def test_trains_with_the_documents_schedule(baseline_run, out_dir):
     assert r["episodes"] == 2 and r["config"]["total_steps"] == 300  # 150-step time-outs (terminal with -50)
     assert r["final_eval"]["episodes"] == N_PAIRS and all(p["eval_s"] > 0 for p in r["curve"])
     saved = json.loads(Path(r["path"]).read_text())
-    assert saved["device"]["torch_device"] == "cpu" and saved["device"]["torch_threads"] == 1 and saved["note"] == "test"
-    assert Path(r["path"]).name.startswith("baseline_document_long-cpu-") and saved["curve"] == json.loads(json.dumps(r["curve"]))
+    assert (
+        saved["device"]["torch_device"] == "cpu" and saved["device"]["torch_threads"] == 1 and saved["note"] == "test"
+    )
+    assert Path(r["path"]).name.startswith("baseline_document_long-cpu-") and saved["curve"] == json.loads(
+        json.dumps(r["curve"])
+    )
 
 
 def test_bad_input_exits_2_naming_the_value(capsys):
-    for args, word in ((["--batch-size", "0"], "--batch-size=0"), (["--task", "fly"], "--task='fly'"),
-                       (["--noise-end", "0.5"], "--noise-end=0.5"), (["--tag", "Bad Tag"], "--tag='Bad Tag'")):
+    for args, word in (
+        (["--batch-size", "0"], "--batch-size=0"),
+        (["--task", "fly"], "--task='fly'"),
+        (["--noise-end", "0.5"], "--noise-end=0.5"),
+        (["--tag", "Bad Tag"], "--tag='Bad Tag'"),
+    ):
         with pytest.raises(SystemExit) as e:
             bd.parse_args(args)
         assert e.value.code == 2
@@ -172,9 +233,9 @@ def test_evaluation_matches_ddpg_jax_cpu_evaluator(robot):
     """The same policy (Flax weights copied into the baseline's torch Actor) scores the same on the same pairs."""
     import torch
 
+    from ddpg_jax.config import preset_config
     from ddpg_jax.train import final_evaluation
     from ddpg_jax.trainer import Trainer
-    from ddpg_jax.config import preset_config
 
     trainer = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=8))
     params = _flax_actor_with_signal()
@@ -186,7 +247,9 @@ def test_evaluation_matches_ddpg_jax_cpu_evaluator(robot):
         for lin, name in zip(linears, ("Dense_0", "Dense_1", "Dense_2")):
             lin.weight.copy_(torch.from_numpy(np.asarray(params[name]["kernel"]).T.copy()))
             lin.bias.copy_(torch.from_numpy(np.array(params[name]["bias"])))
-    ours = bd.evaluate_policy(robot, cfg.env_config(), agent.act_batch, *bik.eval_pairs(robot, cfg.env_config(), N_PAIRS, cfg.eval_seed))
+    ours = bd.evaluate_policy(
+        robot, cfg.env_config(), agent.act_batch, *bik.eval_pairs(robot, cfg.env_config(), N_PAIRS, cfg.eval_seed)
+    )
     ref = final_evaluation(trainer, params, N_PAIRS, cfg.eval_seed, backend="cpu")
     assert ours["episodes"] == ref["episodes"] == N_PAIRS
     assert ours["jitter"] > 0.05  # the policy moves: the comparison is not between two idle arms
@@ -270,7 +333,9 @@ def test_ik_moving_goals_resolve_every_step(robot):
     q0, goal_q = bik.eval_pairs(robot, cfg, N_PAIRS, 12345)
     paths = bik.eval_paths(robot, cfg, N_PAIRS, 12345)
     r = bik.run(robot, cfg, q0, goal_q, bik.IKConfig(restarts=RESTARTS), paths=paths)
-    assert r["goal_mode"] == "moving" and r["goal_speed"] == 0.1 and r["horizon"] == evaluation.TRACK_EVAL_HORIZON == 300
+    assert (
+        r["goal_mode"] == "moving" and r["goal_speed"] == 0.1 and r["horizon"] == evaluation.TRACK_EVAL_HORIZON == 300
+    )
     batched, single = r["solve_per_step_batched"], r["solve_per_step_single_arm"]
     assert batched["calls"] == single["calls"] == r["horizon"] - 1  # every control step after the planning one
     assert 0 < single["median_ms"] <= single["p99_ms"] <= single["max_ms"]
@@ -298,14 +363,45 @@ def test_ik_pose_figures_need_both_tolerances(robot):
 # ------------------------------------------------------------------------------------ compare.py
 @pytest.fixture(scope="module")
 def compared(out_dir, baseline_run):
-    overrides = {k: (list(v) if isinstance(v, tuple) else v) for k, v in SMALL.items() if k not in ("num_envs", "backend")}
+    overrides = {
+        k: (list(v) if isinstance(v, tuple) else v) for k, v in SMALL.items() if k not in ("num_envs", "backend")
+    }
     args = [
-        "--num-envs", "8", "--backend", "kinematic", "--budget-s", "120", "--eval-every", "2", "--eval-episodes", str(SMALL["eval_episodes"]),
-        "--ddpg-overrides", json.dumps(overrides),
-        "--baseline-budget-s", "60", "--baseline-eval-every", "100", "--baseline-eval-episodes", str(N_PAIRS),
-        "--baseline-overrides", json.dumps({**{k: v for k, v in TINY_BASELINE.items() if k not in ("eval_every", "eval_episodes", "device")}, "total_steps": 200}),
-        "--baseline-device", "cpu", "--baseline-curve", baseline_run["path"],
-        "--final-eval-episodes", str(N_PAIRS), "--ik-restarts", str(RESTARTS), "--out-dir", str(out_dir),
+        "--num-envs",
+        "8",
+        "--backend",
+        "kinematic",
+        "--budget-s",
+        "120",
+        "--eval-every",
+        "2",
+        "--eval-episodes",
+        str(SMALL["eval_episodes"]),
+        "--ddpg-overrides",
+        json.dumps(overrides),
+        "--baseline-budget-s",
+        "60",
+        "--baseline-eval-every",
+        "100",
+        "--baseline-eval-episodes",
+        str(N_PAIRS),
+        "--baseline-overrides",
+        json.dumps(
+            {
+                **{k: v for k, v in TINY_BASELINE.items() if k not in ("eval_every", "eval_episodes", "device")},
+                "total_steps": 200,
+            }
+        ),
+        "--baseline-device",
+        "cpu",
+        "--baseline-curve",
+        baseline_run["path"],
+        "--final-eval-episodes",
+        str(N_PAIRS),
+        "--ik-restarts",
+        str(RESTARTS),
+        "--out-dir",
+        str(out_dir),
     ]
     return compare.main(args)
 
@@ -318,7 +414,12 @@ def test_compare_runs_end_to_end(compared):
     assert base["transitions"] == 200 and base["critic_updates"] == 50 and base["actor_updates"] == 25
     r = s["transitions_per_s"]
     assert r["ddpg_jax"] > 0 and r["baseline"] > 0 and math.isclose(r["ratio"], r["ddpg_jax"] / r["baseline"])
-    assert set(s["final"]) == {"ddpg_jax", "document baseline (this run)", f"document baseline (long run, {N_PAIRS} pairs)", "IK + interpolation"}
+    assert set(s["final"]) == {
+        "ddpg_jax",
+        "document baseline (this run)",
+        f"document baseline (long run, {N_PAIRS} pairs)",
+        "IK + interpolation",
+    }
     for name in ("ddpg_jax", "document baseline (this run)", "IK + interpolation"):
         assert s["final"][name]["episodes"] == N_PAIRS
     assert s["final"]["IK + interpolation"]["success_rate"] == 1.0
@@ -329,26 +430,40 @@ def test_compare_reports_not_reached_honestly(compared, baseline_run):
     t = compared["summary"]["to_target"]
     assert t["ddpg_jax"]["reached"] is False and t["wall_clock_ratio"] is None and "did not reach" in t["note"]
     long = t["baseline_long_run"]
-    assert long["reached"] is False and long["transitions"] == 300 and "not reached within 300 transitions" in long["note"]
+    assert (
+        long["reached"] is False and long["transitions"] == 300 and "not reached within 300 transitions" in long["note"]
+    )
     rate_here = compared["summary"]["transitions_per_s"]["baseline"]
     assert math.isclose(long["derived_train_s"], 300 / rate_here) and "derived" in long["source"]
     assert long["train_s"] == baseline_run["train_s"]
 
 
 def test_to_target_reads_a_reached_curve():
-    curve = [{"transitions": n, "train_s": n / 100, "success_rate": s, "final_err": 0.1} for n, s in ((1000, 0.2), (2000, 0.96), (3000, 0.99))]
+    curve = [
+        {"transitions": n, "train_s": n / 100, "success_rate": s, "final_err": 0.1}
+        for n, s in ((1000, 0.2), (2000, 0.96), (3000, 0.99))
+    ]
     out = compare.to_target({"curve": curve, "transitions": 3000, "train_s": 30.0}, 0.95, rate_here=400.0, source="x")
     assert out["reached"] and out["transitions"] == 2000 and out["train_s"] == 20.0 and out["derived_train_s"] == 5.0
-    ddpg = {"curve": [{"transitions": 10_000, "train_s": 0.05, "success_rate": 0.97, "final_err": 0.01}], "transitions_per_s": 2e5}
+    ddpg = {
+        "curve": [{"transitions": 10_000, "train_s": 0.05, "success_rate": 0.97, "final_err": 0.01}],
+        "transitions_per_s": 2e5,
+    }
     base = {"curve": curve, "transitions": 3000, "train_s": 30.0, "transitions_per_s": 100.0}
     s = compare.summarize_comparison(ddpg, base, None, {}, None, 0.95)
-    assert s["to_target"]["wall_clock_ratio"] == pytest.approx(20.0 / 0.05) and s["to_target"]["transitions_ratio"] == pytest.approx(0.2)
+    assert s["to_target"]["wall_clock_ratio"] == pytest.approx(20.0 / 0.05) and s["to_target"][
+        "transitions_ratio"
+    ] == pytest.approx(0.2)
     assert s["transitions_per_s"]["ratio"] == pytest.approx(2000.0)
 
 
 def test_compare_bad_input_exits_2(capsys):
-    for args, word in ((["--num-envs", "0"], "--num-envs=0"), (["--ddpg-overrides", "[1]"], "JSON object"),
-                       (["--ddpg-overrides", '{"nope": 1}'], "nope"), (["--baseline-curve", "/no/such.json"], "no such file")):
+    for args, word in (
+        (["--num-envs", "0"], "--num-envs=0"),
+        (["--ddpg-overrides", "[1]"], "JSON object"),
+        (["--ddpg-overrides", '{"nope": 1}'], "nope"),
+        (["--baseline-curve", "/no/such.json"], "no such file"),
+    ):
         with pytest.raises(SystemExit) as e:
             compare.parse_args(args)
         assert e.value.code == 2 and word in capsys.readouterr().err
@@ -356,11 +471,25 @@ def test_compare_bad_input_exits_2(capsys):
 
 # ------------------------------------------------------------------------------------ run_all.py
 def test_run_all_plan_and_commands(tmp_path):
-    args = run_all.parse_args(["--tiny", "--skip", "env_throughput", "--extra", "compare=--budget-s 5 --target 0.5", "--out-dir", str(tmp_path)])
+    args = run_all.parse_args(
+        [
+            "--tiny",
+            "--skip",
+            "env_throughput",
+            "--extra",
+            "compare=--budget-s 5 --target 0.5",
+            "--out-dir",
+            str(tmp_path),
+        ]
+    )
     names = [s.name for s in run_all.plan(args)]
     assert names == ["train_throughput", "inference_latency", "compare", "realtime_loop", "multidevice"]
     cmd = run_all.command(next(s for s in run_all.STEPS if s.name == "compare"), args)
-    assert cmd[1].endswith("benchmarks/compare.py") and "--backend" in cmd and cmd[-4:] == ["--budget-s", "5", "--target", "0.5"]
+    assert (
+        cmd[1].endswith("benchmarks/compare.py")
+        and "--backend" in cmd
+        and cmd[-4:] == ["--budget-s", "5", "--target", "0.5"]
+    )
     assert cmd[cmd.index("--out-dir") + 1] == str(tmp_path.resolve())
     for bad in (["--only", "nosuch"], ["--extra", "compare"], ["--time-limit-s", "0"]):
         with pytest.raises(SystemExit) as e:
@@ -391,5 +520,7 @@ def test_run_all_collects_a_table(compared, out_dir):
     targets = {t["what"]: t for t in record["summary"]["targets"]}
     tps = targets["training transitions/s at 1024 envs vs the document's baseline (compare)"]
     assert tps["value"] == pytest.approx(s["ratio"]) and tps["met"] == (s["ratio"] >= 2000)
-    assert targets["training transitions/s at 4096 envs vs the baseline (train_throughput)"]["met"] is None  # no such result here
+    assert (
+        targets["training transitions/s at 4096 envs vs the baseline (train_throughput)"]["met"] is None
+    )  # no such result here
     assert "| compare | collected |" in md and "IK + interpolation" in md

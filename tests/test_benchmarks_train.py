@@ -1,7 +1,6 @@
 """The time-to-success benchmark runs end to end on the CPU (kinematic backend, 8 envs) and records
 its curve and the whole config each run trained, so a result still says what ran once the defaults move."""
 
-import dataclasses
 import json
 
 import pytest
@@ -17,10 +16,43 @@ def record(request, tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("tts")
     sweep = tmp / "sweep.json"
-    sweep.write_text(json.dumps([{"label": "small", "backend": "kinematic", "hidden": [32, 32], "batch_size": 64,
-                                  "warmup_steps": 80, "chunk_steps": 20, "buffer_size": 2048, "eval_episodes": 8}]))
-    assert time_to_success.main(["--num-envs", "8", "--total-steps", "960", "--eval-episodes", "8", "--eval-every", "3",
-                                 "--budget-s", "600", "--sweep", str(sweep), "--out-dir", str(tmp / "out")]) == 0
+    sweep.write_text(
+        json.dumps(
+            [
+                {
+                    "label": "small",
+                    "backend": "kinematic",
+                    "hidden": [32, 32],
+                    "batch_size": 64,
+                    "warmup_steps": 80,
+                    "chunk_steps": 20,
+                    "buffer_size": 2048,
+                    "eval_episodes": 8,
+                }
+            ]
+        )
+    )
+    assert (
+        time_to_success.main(
+            [
+                "--num-envs",
+                "8",
+                "--total-steps",
+                "960",
+                "--eval-episodes",
+                "8",
+                "--eval-every",
+                "3",
+                "--budget-s",
+                "600",
+                "--sweep",
+                str(sweep),
+                "--out-dir",
+                str(tmp / "out"),
+            ]
+        )
+        == 0
+    )
     mp.undo()
     (path,) = (tmp / "out").glob("time_to_success-*.json")
     assert path.with_suffix(".png").stat().st_size > 0

@@ -177,7 +177,9 @@ def _goal_terms_jnp(dist, speed):
 def test_hindsight_goals_come_from_the_same_episode_and_relabel_obs_reward_and_termination():
     gamma, n, horizon = 0.9, 3, 4
     buf = _hindsight_ring()
-    sample = jax.jit(lambda b, key: buffer.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp))
+    sample = jax.jit(
+        lambda b, key: buffer.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp)
+    )
     batch = jax.device_get(sample(buf, jax.random.PRNGKey(0)))
     achieved = np.asarray(buf.achieved[:, 0])
     seen_terminal = seen_truncated_cut = 0
@@ -233,12 +235,19 @@ def test_hindsight_leaves_a_non_finite_reset_terminal_with_its_zero_reward():
         after = np.array([0.1 * t, 0, 0])
         terms, _ = _goal_terms_np(np.linalg.norm(after - goal), 1.0)
         buf = buffer.insert(
-            buf, obs=jnp.asarray([[*(after - [0.1, 0, 0] - goal), t]], jnp.float32), action=jnp.zeros((1, 1)),
+            buf,
+            obs=jnp.asarray([[*(after - [0.1, 0, 0] - goal), t]], jnp.float32),
+            action=jnp.zeros((1, 1)),
             reward=jnp.asarray([terms if reward is None else reward], jnp.float32),
-            next_obs=jnp.asarray([[*(after - goal), t + 0.5]], jnp.float32), terminated=jnp.asarray([term]),
-            truncated=jnp.zeros(1), achieved=jnp.asarray([after], jnp.float32), tcp_speed=jnp.ones(1),
+            next_obs=jnp.asarray([[*(after - goal), t + 0.5]], jnp.float32),
+            terminated=jnp.asarray([term]),
+            truncated=jnp.zeros(1),
+            achieved=jnp.asarray([after], jnp.float32),
+            tcp_speed=jnp.ones(1),
         )
-    batch = jax.device_get(buffer.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp))
+    batch = jax.device_get(
+        buffer.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp)
+    )
     starts = batch["obs"][:, 3].astype(int)
     assert set(starts.tolist()) == {0, 1}
     for k in range(256):
@@ -260,7 +269,13 @@ def _turn_batch(num=4096, seed=0):
     q = jax.random.uniform(k_q, (num, 6), jnp.float32, q_min, q_max)
     obs = jnp.concatenate([q / np.pi, jax.random.normal(k_rest, (num, 18))], axis=1)
     step = 0.05 * jax.random.normal(k_step, obs.shape)
-    batch = {"obs": obs, "next_obs": obs + step, "next_obs1": obs + 0.5 * step, "action": jnp.ones((num, 6)), "reward": jnp.arange(num, dtype=jnp.float32)}
+    batch = {
+        "obs": obs,
+        "next_obs": obs + step,
+        "next_obs1": obs + 0.5 * step,
+        "action": jnp.ones((num, 6)),
+        "reward": jnp.arange(num, dtype=jnp.float32),
+    }
     return batch, q_min, q_max
 
 
@@ -277,7 +292,9 @@ def test_turn_shift_moves_joint_angles_a_whole_turn_inside_the_range():
     assert abs(turned[:, :5].mean() - 0.5) < 0.02  # each joint with a second copy turns with probability 0.5
     # The same turn in both observations: the window's motion and everything else are kept.
     for name in ("next_obs", "next_obs1"):
-        np.testing.assert_allclose(np.asarray(out[name] - out["obs"]), np.asarray(batch[name] - batch["obs"]), atol=2e-6)
+        np.testing.assert_allclose(
+            np.asarray(out[name] - out["obs"]), np.asarray(batch[name] - batch["obs"]), atol=2e-6
+        )
     np.testing.assert_array_equal(np.asarray(out["obs"][:, 6:]), np.asarray(batch["obs"][:, 6:]))
     for name in ("action", "reward"):
         np.testing.assert_array_equal(np.asarray(out[name]), np.asarray(batch[name]))
@@ -296,8 +313,14 @@ def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
     q = np.asarray(batch["obs"][:, :5]) * np.pi
     assert np.all(np.sign(delta[:, :5]) == -np.sign(q))
     # Starts and goals from the central quarter (--sample-fraction 0.25, +-90 deg): no copy lies inside.
-    central = {**batch, "obs": batch["obs"].at[:, :6].multiply(0.25), "next_obs": batch["next_obs"].at[:, :6].multiply(0.25)}
-    quarter = buffer.shift_turns(central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max)
+    central = {
+        **batch,
+        "obs": batch["obs"].at[:, :6].multiply(0.25),
+        "next_obs": batch["next_obs"].at[:, :6].multiply(0.25),
+    }
+    quarter = buffer.shift_turns(
+        central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max
+    )
     np.testing.assert_array_equal(np.asarray(quarter["obs"]), np.asarray(central["obs"]))
 
 
@@ -310,7 +333,10 @@ def test_n_step_return_is_the_same_in_numpy_and_jax():
     cut = np.array([[0, 0], [0, 1], [1, 0]], np.float32)  # row 1 ends after its terminal step 1, row 2 after step 0
     gamma = 0.5
     for xp in (np, jnp):
-        reward, last, last_term, discount = (np.asarray(v) for v in n_step_return(xp.asarray(rewards), xp.asarray(terminated), xp.asarray(cut), gamma, xp))
+        reward, last, last_term, discount = (
+            np.asarray(v)
+            for v in n_step_return(xp.asarray(rewards), xp.asarray(terminated), xp.asarray(cut), gamma, xp)
+        )
         np.testing.assert_array_equal(reward, [1 + 1 + 1, 1 + 1, 1])
         np.testing.assert_array_equal(last[:, 0], [2, 1, 0])
         np.testing.assert_array_equal(last_term, [0, 1, 0])

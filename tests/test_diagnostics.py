@@ -147,8 +147,10 @@ def test_jitter_fires_at_the_planted_steps_and_joints(reach):
     d = smooth[40] - smooth[39]
     assert j["events"][0]["change"] == pytest.approx(np.abs(d).sum() - abs(d[2]) + abs(0.8 + d[2]))
     assert j["events"][2]["joint_changes"] == [pytest.approx(0.5 + smooth[70, 4] - smooth[69, 4])]
-    assert j["events"][3]["joint_changes"] == [pytest.approx(0.6 + smooth[110, 0] - smooth[109, 0]),
-                                               pytest.approx(-0.6 + smooth[110, 5] - smooth[109, 5])]
+    assert j["events"][3]["joint_changes"] == [
+        pytest.approx(0.6 + smooth[110, 0] - smooth[109, 0]),
+        pytest.approx(-0.6 + smooth[110, 5] - smooth[109, 5]),
+    ]
     assert j["chatter_joints"] == []
     assert res["failures"] == ["jitter"] and res["verdict"] == D.VERDICT_POOR
     assert "0.05" in res["remedies"]["jitter"]
@@ -221,8 +223,16 @@ def test_tcp_jump_near_the_ur5e_wrist_singularity(ur5e):
     assert kq.manipulability[50] < 1e-12 and kq.cond[50] > 1e8
     assert kq.cond[120] < 15
 
-    res = D.analyze_episode(tcp_pos=tcp, goal_pos=tcp[-1], q=q, actions=np.zeros((T, 6)), q_min=ur5e.q_min,
-                            q_max=ur5e.q_max, manipulability=kq.manipulability, cond=kq.cond)
+    res = D.analyze_episode(
+        tcp_pos=tcp,
+        goal_pos=tcp[-1],
+        q=q,
+        actions=np.zeros((T, 6)),
+        q_min=ur5e.q_min,
+        q_max=ur5e.q_max,
+        manipulability=kq.manipulability,
+        cond=kq.cond,
+    )
     jump = res["checks"]["jump"]
     assert jump["steps"] == [50, 120]
     assert [e["near_singular"] for e in jump["events"]] == [True, False]
@@ -402,8 +412,13 @@ def sigmoid(x):
 
 def records(ret, critic, actor, success, step=100_000):
     return [
-        {"transitions": (i + 1) * step, "episode_return": ret[i], "critic_loss": critic[i], "actor_loss": actor[i],
-         "success_rate": success[i]}
+        {
+            "transitions": (i + 1) * step,
+            "episode_return": ret[i],
+            "critic_loss": critic[i],
+            "actor_loss": actor[i],
+            "success_rate": success[i],
+        }
         for i in range(len(ret))
     ]
 
@@ -533,10 +548,16 @@ def test_plots_write_pngs(tmp_path, reach):
     res = D.analyze_episode(**{**reach, "actions": a})
     dist = np.linalg.norm(reach["tcp_pos"] - reach["goal_pos"], axis=1)
     out = [
-        plots.plot_tcp_path_3d(reach["tcp_pos"], reach["goal_pos"], res["checks"]["jitter"]["steps"], tmp_path / "p" / "tcp.png"),
+        plots.plot_tcp_path_3d(
+            reach["tcp_pos"], reach["goal_pos"], res["checks"]["jitter"]["steps"], tmp_path / "p" / "tcp.png"
+        ),
         plots.plot_distance(dist, 0.02, tmp_path / "dist.png"),
-        plots.plot_actions(a, tmp_path / "actions.png", res["checks"]["jitter"]["steps"],
-                           threshold=res["checks"]["jitter"]["threshold"]),
+        plots.plot_actions(
+            a,
+            tmp_path / "actions.png",
+            res["checks"]["jitter"]["steps"],
+            threshold=res["checks"]["jitter"]["threshold"],
+        ),
         plots.plot_manipulability(reach["manipulability"], tmp_path / "manip.png", cond=reach["cond"], threshold=2e-3),
         plots.plot_training_curves(healthy_curves() + [{"transitions": 7e6}], tmp_path / "curves.png"),
         plots.plot_training_curves([], tmp_path / "empty.png"),
@@ -580,7 +601,10 @@ def test_every_remedy_names_flags_of_the_train_script():
         flags["--" + name.replace("_", "-")] = name
         if isinstance(value, bool):
             flags["--no-" + name.replace("_", "-")] = name
-    texts = {**{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()}, **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()}}
+    texts = {
+        **{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()},
+        **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()},
+    }
     texts["REMEDY_FLAGS_NOTE"] = D.REMEDY_FLAGS_NOTE
     used = set()
     for where, text in texts.items():

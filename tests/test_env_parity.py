@@ -78,8 +78,13 @@ def _scenarios(robot, cpu: CpuReachEnv) -> dict[str, np.ndarray]:
         actions[i, k] = np.clip(0.8 * (f32(goal_q[i]) - cpu.q) / max_step, -0.5, 0.5)
         cpu.step(actions[i, k])
     return {
-        "q0": f32(q0), "goal_q": f32(goal_q), "qdot": f32(qdot), "prev_action": f32(prev),
-        "t0": t0, "payload": f32(payload), "actions": f32(actions),
+        "q0": f32(q0),
+        "goal_q": f32(goal_q),
+        "qdot": f32(qdot),
+        "prev_action": f32(prev),
+        "t0": t0,
+        "payload": f32(payload),
+        "actions": f32(actions),
     }
 
 
@@ -94,8 +99,16 @@ def _jax_rollout(env: ReachEnv, sc: dict):
         def body(s, a):
             s = env.step(s, a)
             q, qd = env.physics.joints(s.physics)
-            return s, {"obs": s.obs, "reward": s.reward, "terminated": s.terminated, "truncated": s.truncated,
-                       "q": q, "qd": qd, "goal_pos": s.task.goal_pos, "metrics": s.metrics}
+            return s, {
+                "obs": s.obs,
+                "reward": s.reward,
+                "terminated": s.terminated,
+                "truncated": s.truncated,
+                "q": q,
+                "qd": qd,
+                "goal_pos": s.task.goal_pos,
+                "metrics": s.metrics,
+            }
 
         _, out = jax.lax.scan(body, s, actions)
         return s0.obs, out
@@ -112,8 +125,15 @@ def _cpu_rollout(cpu: CpuReachEnv, sc: dict, lane: int):
     out = {k: [] for k in ("obs", "reward", "terminated", "truncated", "q", "qd", "metrics")}
     for a in sc["actions"][lane]:
         obs, reward, terminated, truncated, info = cpu.step(a)
-        for k, v in (("obs", obs), ("reward", reward), ("terminated", terminated), ("truncated", truncated),
-                     ("q", cpu.q), ("qd", cpu.qdot), ("metrics", info["metrics"])):
+        for k, v in (
+            ("obs", obs),
+            ("reward", reward),
+            ("terminated", terminated),
+            ("truncated", truncated),
+            ("q", cpu.q),
+            ("qd", cpu.qdot),
+            ("metrics", info["metrics"]),
+        ):
             out[k].append(v)
     out = {k: (v if k == "metrics" else np.array(v)) for k, v in out.items()}
     out["metrics"] = {name: np.array([m[name] for m in out["metrics"]]) for name in out["metrics"][0]}
@@ -139,7 +159,9 @@ def test_reset_observations_agree(rollouts):
     for lane in range(N):
         cpu_obs0 = rollouts["cpu"][lane][0]
         for backend in ("mjx", "kinematic"):
-            np.testing.assert_allclose(cpu_obs0, _lane(rollouts[backend], lane)[0], atol=OBS_TOL, err_msg=f"{backend} lane {lane}")
+            np.testing.assert_allclose(
+                cpu_obs0, _lane(rollouts[backend], lane)[0], atol=OBS_TOL, err_msg=f"{backend} lane {lane}"
+            )
 
 
 def test_same_physics_state_gives_the_same_observation(rollouts):
@@ -169,7 +191,9 @@ def test_reward_flags_and_metrics_agree_across_all_backends(rollouts, name):
         np.testing.assert_array_equal(cpu_out["truncated"], out["truncated"] > 0, err_msg=backend)
         assert set(cpu_out["metrics"]) == set(out["metrics"])
         for metric, values in out["metrics"].items():
-            np.testing.assert_allclose(cpu_out["metrics"][metric], values, atol=REWARD_TOL, err_msg=f"{backend} {metric}")
+            np.testing.assert_allclose(
+                cpu_out["metrics"][metric], values, atol=REWARD_TOL, err_msg=f"{backend} {metric}"
+            )
     m = cpu_out["metrics"]
     if name == "at_goal":  # +100 on step 1 only; the episode is over from then on
         np.testing.assert_array_equal(m["reward/success"], [100.0] + [0.0] * (T - 1))

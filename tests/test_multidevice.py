@@ -22,12 +22,12 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-
 from _small_run import SMALL, cli_args, load_script, updates_after  # noqa: E402  (tests/ is on sys.path)
+
 from ddpg_jax import parallel
+from ddpg_jax.config import TrainConfig
 from ddpg_jax.rundir import load_actor_params, load_policy
 from ddpg_jax.train import train
-from ddpg_jax.config import TrainConfig
 from ddpg_jax.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,8 +39,13 @@ def checks(tmp_path_factory):
     out = tmp_path_factory.mktemp("multidevice")
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
-    proc = subprocess.run([sys.executable, str(REPO / "tests" / "_multidevice_checks.py"), str(out)],
-                          env=env, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tests" / "_multidevice_checks.py"), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, f"the 4-device checks failed:\n{proc.stderr[-6000:]}"
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["device_count"] == 4
@@ -142,7 +147,12 @@ def test_policy_and_export_of_a_four_device_run_on_one_device(checks, tmp_path):
         assert len(leaf.sharding.device_set) == 1
     obs = np.random.default_rng(0).normal(size=(5, 24)).astype(np.float32)
     trainer = Trainer(TrainConfig.from_fields(**SMALL))
-    np.testing.assert_allclose(np.asarray(load_policy(out / "four")(obs)), np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(load_policy(out / "four")(obs)),
+        np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)),
+        rtol=1e-6,
+        atol=1e-7,
+    )
 
     pytest.importorskip("torch")
     from ddpg_jax import export
@@ -163,12 +173,15 @@ def test_device_count_and_divisibility_refused(checks):
     assert (v["devices_all"], v["devices_str_2"]) == (4, 2)
 
 
-@pytest.mark.parametrize("devices,message", [
-    (2, "--devices=2 is not allowed: at most the 1 device(s)"),
-    (True, "--devices=True is not allowed: 'all' or a positive device count"),
-    (-1, "--devices=-1 is not allowed: 'all' or a positive device count"),
-    ("1.5", "--devices='1.5' is not allowed: 'all' or a positive device count"),
-])
+@pytest.mark.parametrize(
+    "devices,message",
+    [
+        (2, "--devices=2 is not allowed: at most the 1 device(s)"),
+        (True, "--devices=True is not allowed: 'all' or a positive device count"),
+        (-1, "--devices=-1 is not allowed: 'all' or a positive device count"),
+        ("1.5", "--devices='1.5' is not allowed: 'all' or a positive device count"),
+    ],
+)
 def test_more_devices_than_exist_refused(devices, message):
     with pytest.raises(ValueError) as err:
         TrainConfig.from_fields(**{**SMALL, "devices": devices}).validate()

@@ -73,7 +73,9 @@ def test_autoreset_keeps_the_final_observation_and_truncation_path():
     state = step(state, action)
     assert float(state.truncated) == 1 and float(state.terminated) == 0
     # The final observation is the one the time-out step produced (the arm moved), the new obs a fresh start.
-    expected_q = np.clip(np.asarray(before.obs[:6]) * np.pi + 0.5 * np.asarray(env.vel_max) / 60.0, env.robot.q_min, env.robot.q_max)
+    expected_q = np.clip(
+        np.asarray(before.obs[:6]) * np.pi + 0.5 * np.asarray(env.vel_max) / 60.0, env.robot.q_min, env.robot.q_max
+    )
     np.testing.assert_allclose(np.asarray(state.info["final_obs"][:6]) * np.pi, expected_q, atol=1e-5)
     assert not np.allclose(state.info["final_obs"], state.obs)
     np.testing.assert_array_equal(np.asarray(state.obs[18:]), 0.0)  # new episode: previous action zero
@@ -89,14 +91,20 @@ def test_timeout_with_penalty_is_terminal_and_penalised():
     state = env.step(state, jnp.zeros(6))
     assert float(state.terminated) == 1 and float(state.truncated) == 0
     assert float(state.metrics["reward/timeout"]) == -50.0
-    np.testing.assert_allclose(float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6)
+    np.testing.assert_allclose(
+        float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6
+    )
 
 
 def test_success_terminates_with_bonus_once():
     env = make_env("ur5e-reach", backend="kinematic", config=make_config("reach"))
     state = env.reset(jax.random.PRNGKey(4))
     # Put the goal at the current TCP: the first (zero) action succeeds (at rest, in radius).
-    state = state.replace(task=state.task.replace(goal_pos=state.info["final_obs"][12:15] * 0 + _tcp(env, state), goal_rot=_rot(env, state)))
+    state = state.replace(
+        task=state.task.replace(
+            goal_pos=state.info["final_obs"][12:15] * 0 + _tcp(env, state), goal_rot=_rot(env, state)
+        )
+    )
     state = env.step(state, jnp.zeros(6))
     assert float(state.terminated) == 1 and float(state.metrics["reward/success"]) == 100.0
     assert float(state.metrics["episode_success"]) == 1.0
@@ -115,7 +123,11 @@ def test_hold_bonus_is_paid_on_every_settled_step_and_the_success_bonus_once():
         state = env.step(state, action)
         assert float(state.terminated) == 0
         paid.append((float(state.metrics["reward/success"]), float(state.metrics["reward/hold"])))
-        np.testing.assert_allclose(float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6)
+        np.testing.assert_allclose(
+            float(state.reward),
+            sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")),
+            rtol=1e-6,
+        )
     assert paid == [(100.0, 3.0), (0.0, 3.0), (0.0, 3.0), (0.0, 0.0)]  # a full step away: neither
     assert "reward/hold" not in make_env("ur5e-reach", backend="kinematic").metric_names()  # off by default
     with pytest.raises(ValueError, match="--hold-bonus=-1.0 is not allowed"):
@@ -149,12 +161,14 @@ def test_evaluation_summary_says_where_the_misses_lie():
     from ddpg_jax.envs import task
     from ddpg_jax.evaluation import summarize
 
-    dist = np.array([
-        [0.10, 0.03, 0.01, 0.01, 0.01],  # success
-        [0.05, 0.01, 0.03, 0.04, 0.04],  # reached, then left: a near miss
-        [0.50, 0.40, 0.30, 0.20, 0.10],  # never reached, far
-        [0.20, 0.10, 0.06, 0.05, 0.03],  # never reached, a near miss
-    ])
+    dist = np.array(
+        [
+            [0.10, 0.03, 0.01, 0.01, 0.01],  # success
+            [0.05, 0.01, 0.03, 0.04, 0.04],  # reached, then left: a near miss
+            [0.50, 0.40, 0.30, 0.20, 0.10],  # never reached, far
+            [0.20, 0.10, 0.06, 0.05, 0.03],  # never reached, a near miss
+        ]
+    )
     s = summarize(task.episode_metrics(dist, np.zeros_like(dist), 0.02, np))
     assert s["episodes"] == 4 and s["success_rate"] == 0.25
     assert s["reached_rate"] == 0.5 and s["left_rate"] == 0.25 and s["near_miss_rate"] == 0.5

@@ -18,23 +18,41 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
 
+from ddpg_jax.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
 from ddpg_jax.rundir import RunDirError, load_policy, seed_dirs
 from ddpg_jax.train import train
-from ddpg_jax.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
 from ddpg_jax.trainer import Trainer
-
-from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = TrainConfig.from_fields(**SMALL)
 CHUNKS = 2
 # Every run parameter moved off SMALL's value (switches on where SMALL has them off).
 VARIED = dict(
-    w_distance=2.5, w_precision=1.0, w_action_change=0.1, w_settle=0.5, w_joint_range=0.3, success_bonus=50.0,
-    hold_bonus=2.0, terminate_on_success=False, gamma=0.9, tau=0.02, target_noise=0.1, target_noise_clip=0.3,
-    preactivation_penalty=0.5, smoothness_penalty=0.2, actor_lr=1e-4, critic_lr=5e-4, pos_error_gain=2.0,
-    noise_start=0.5, noise_end=0.1, noise_decay_fraction=0.8, per_env_noise_min=0.3, reward_scale=0.5, policy_ema=0.01,
+    w_distance=2.5,
+    w_precision=1.0,
+    w_action_change=0.1,
+    w_settle=0.5,
+    w_joint_range=0.3,
+    success_bonus=50.0,
+    hold_bonus=2.0,
+    terminate_on_success=False,
+    gamma=0.9,
+    tau=0.02,
+    target_noise=0.1,
+    target_noise_clip=0.3,
+    preactivation_penalty=0.5,
+    smoothness_penalty=0.2,
+    actor_lr=1e-4,
+    critic_lr=5e-4,
+    pos_error_gain=2.0,
+    noise_start=0.5,
+    noise_end=0.1,
+    noise_decay_fraction=0.8,
+    per_env_noise_min=0.3,
+    reward_scale=0.5,
+    policy_ema=0.01,
 )
 
 
@@ -60,7 +78,10 @@ def common_metrics(state, other):
 
 def max_relative_difference(a, b) -> float:
     """The largest max|a - b| / max|b| over the arrays of the learner's parameters (actor, critic, targets)."""
-    leaves = lambda s: jax.tree.leaves((s.learner.actor, s.learner.critic, s.learner.target_actor, s.learner.target_critic))  # noqa: E731
+
+    def leaves(s):
+        return jax.tree.leaves((s.learner.actor, s.learner.critic, s.learner.target_actor, s.learner.target_critic))
+
     return max(float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-6)) for x, y in zip(leaves(a), leaves(b)))
 
 
@@ -80,8 +101,11 @@ def test_runs_are_their_seeds_alone_bit_for_bit_until_learning_starts(seeds3):
         # The warm-up's transitions (random actions, before any update) are written bit for bit.
         rows = slice(0, WARMUP_ENV_STEPS)
         for field in ("obs", "action", "reward", "next_obs", "terminated", "achieved"):
-            np.testing.assert_array_equal(getattr(mine[1].buffer, field)[rows], getattr(alone[i][1].buffer, field)[rows],
-                                          err_msg=f"seed {i}'s warm-up {field}")
+            np.testing.assert_array_equal(
+                getattr(mine[1].buffer, field)[rows],
+                getattr(alone[i][1].buffer, field)[rows],
+                err_msg=f"seed {i}'s warm-up {field}",
+            )
         np.testing.assert_array_equal(mine[-1].env_steps, alone[i][-1].env_steps)
         np.testing.assert_array_equal(mine[-1].learner.updates, alone[i][-1].learner.updates)
         np.testing.assert_array_equal(mine[-1].key, alone[i][-1].key)
@@ -110,12 +134,18 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     alone_a, alone_b = train_chunks(Trainer(a)), train_chunks(Trainer(b))
     mine_a, mine_b = run_of(together, 0), run_of(together, 1)
     for mine, alone, name in ((mine_a, alone_a, "the first config"), (mine_b, alone_b, "the varied config")):
-        assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
+        assert_trees_equal(
+            common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state"
+        )
         assert max_relative_difference(mine[-1], alone[-1]) < 1e-3, f"{name} in the program drifted from {name} alone"
-        np.testing.assert_array_equal(mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS])
+        np.testing.assert_array_equal(
+            mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS]
+        )
         # Per-run weights are batched values in the program, scalars alone: XLA may fuse their
         # products and sums otherwise, so the warm-up's rewards agree to float32 rounding.
-        np.testing.assert_allclose(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6)
+        np.testing.assert_allclose(
+            mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6
+        )
     assert max_relative_difference(mine_b[-1], alone_a[-1]) > 0.1
     # The first run has no averaged policy: in the program (where the other run averages) its "average" is its actor.
     assert alone_a[-1].policy is None
@@ -128,7 +158,10 @@ def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes()
     assert group.seeds == 2 and group.get("hold_bonus") == 3.0 and group.get("w_precision") == CONFIG.get("w_precision")
     for name, off in SWITCHES.items():
         assert name in RUN_PARAMS and isinstance(off, float)
-    with pytest.raises(ValueError, match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds"):
+    with pytest.raises(
+        ValueError,
+        match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds",
+    ):
         group_config([a, dataclasses.replace(CONFIG, batch_size=128)])
 
 
@@ -179,18 +212,34 @@ def test_resume_of_several_seeds_is_bit_exact(seed_runs):
     whole, resumed = seed_runs
     assert_trees_equal(to_numpy(resumed["state"]), to_numpy(whole["state"]), "resumed state")
     for a, b in zip(resumed["runs"], whole["runs"]):
-        assert a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
+        assert (
+            a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
+        )
         rows_a = [json.loads(x) for x in (a["run_dir"] / "metrics.jsonl").read_text().splitlines()]
         rows_b = [json.loads(x) for x in (b["run_dir"] / "metrics.jsonl").read_text().splitlines()]
         volatile = {"wall_s", "env_steps_per_s", "transitions_per_s"}
-        assert [{k: v for k, v in r.items() if k not in volatile} for r in rows_a] == \
-               [{k: v for k, v in r.items() if k not in volatile} for r in rows_b]
+        assert [{k: v for k, v in r.items() if k not in volatile} for r in rows_a] == [
+            {k: v for k, v in r.items() if k not in volatile} for r in rows_b
+        ]
 
 
 def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
     whole, _ = seed_runs
-    out = subprocess.run([sys.executable, str(REPO / "scripts" / "evaluate.py"), str(whole["run_dir"]), "--episodes", "4",
-                          "--backend", "kinematic"], capture_output=True, text=True, cwd=REPO, timeout=600)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "scripts" / "evaluate.py"),
+            str(whole["run_dir"]),
+            "--episodes",
+            "4",
+            "--backend",
+            "kinematic",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr
     for name in ("seed_0", "seed_1", "seed_2", "mean", "min", "max"):
         assert name in out.stdout
@@ -201,7 +250,9 @@ def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
 def test_export_script_exports_every_seed_into_its_own_folder(seed_runs):
     whole, _ = seed_runs
     script = [sys.executable, str(REPO / "scripts" / "export.py"), str(whole["run_dir"])]
-    refused = subprocess.run([*script, "--out", str(whole["run_dir"] / "a.pt")], capture_output=True, text=True, cwd=REPO, timeout=300)
+    refused = subprocess.run(
+        [*script, "--out", str(whole["run_dir"] / "a.pt")], capture_output=True, text=True, cwd=REPO, timeout=300
+    )
     assert refused.returncode == 2 and "holds 3 seeds, each exported into its own folder" in refused.stderr
     out = subprocess.run(script, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert out.returncode == 0, out.stderr

@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 
 from ddpg_jax import checkpoint
+from ddpg_jax.config import TrainConfig
 from ddpg_jax.evaluation import SUMMARY_KEYS
 from ddpg_jax.rundir import RunDirError, load_actor_params, load_policy, load_trainer_config
 from ddpg_jax.train import train
-from ddpg_jax.config import TrainConfig
 from ddpg_jax.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,7 +95,9 @@ def test_stop_after_two_chunks_has_updates_and_resets(runs):
     assert [r["chunk"] for r in rows] == [1, 2]
     assert sum(r["episodes"] for r in rows) > 0, "the stop must come after episode auto-resets"
     assert rows[-1]["updates"] == updates_after(160) > 0
-    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, "buffer wrapped"
+    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, (
+        "buffer wrapped"
+    )
     assert runs.stopped_latest_step == 2, "a max_chunks stop saves a checkpoint"
     assert not runs.stopped_dir_had_eval, "a stopped run is not evaluated"
 
@@ -140,8 +142,20 @@ def test_run_directory_contents(runs):
     rows = read_rows(d)
     assert len(rows) == CONFIG.num_chunks == 4
     for i, r in enumerate(rows, start=1):
-        assert {"transitions", "updates", "utd", "chunk", "env_steps", "critic_loss", "actor_loss", "episode_return",
-                "success_rate", "noise_std", "wall_s", "transitions_per_s"} <= set(r)
+        assert {
+            "transitions",
+            "updates",
+            "utd",
+            "chunk",
+            "env_steps",
+            "critic_loss",
+            "actor_loss",
+            "episode_return",
+            "success_rate",
+            "noise_std",
+            "wall_s",
+            "transitions_per_s",
+        } <= set(r)
         assert r["transitions"] == i * TRANSITIONS_PER_CHUNK and r["env_steps"] == i * 80
         assert r["updates"] == updates_after(i * 80)
         assert r["utd"] == pytest.approx(r["updates"] * CONFIG.batch_size / r["transitions"])
@@ -210,7 +224,9 @@ def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
     evaluators.precompile("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
     evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
     assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
-    ev = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators)
+    ev = final_evaluation(
+        trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators
+    )
     train_ev = json.loads((runs.straight / "eval.json").read_text())
     for k in EVAL_KEYS:
         assert ev[k] == train_ev[k], k
@@ -286,8 +302,12 @@ def test_out_that_is_a_file_refused(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize(
     "overrides,match",
-    [({"num_envs": 0}, r"--num-envs=0 is not allowed"), ({"updates_per_step": 1.5}, r"--updates-per-step=1.5"),
-     ({"gamma": 1.0}, r"--gamma=1.0 is not allowed: a number in \(0, 1\)"), ({"algo": "sac"}, r"--algo='sac'")],
+    [
+        ({"num_envs": 0}, r"--num-envs=0 is not allowed"),
+        ({"updates_per_step": 1.5}, r"--updates-per-step=1.5"),
+        ({"gamma": 1.0}, r"--gamma=1.0 is not allowed: a number in \(0, 1\)"),
+        ({"algo": "sac"}, r"--algo='sac'"),
+    ],
     ids=["num_envs", "updates_per_step", "gamma", "algo"],
 )
 def test_invalid_config_refused_before_the_run_dir(tmp_path, monkeypatch, overrides, match):
@@ -357,7 +377,9 @@ def test_resume_after_a_crash_is_bit_exact(crashed, runs):
 def test_resume_after_a_crash_drops_rows_past_the_checkpoint(crashed, runs):
     d, _, resumed = crashed
     assert [r["chunk"] for r in read_rows(d)] == [1, 2, 3, 4]
-    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [without(r, TIMING_FIELDS) for r in read_rows(runs.straight)]
+    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [
+        without(r, TIMING_FIELDS) for r in read_rows(runs.straight)
+    ]
 
 
 # ---------------------------------------------------------------------------------------- the CLI on resume
@@ -387,7 +409,9 @@ def trainer_config_of_cli(monkeypatch, capsys):
 
 def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli):
     before = snapshot(runs.straight)
-    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)])
+    config = trainer_config_of_cli(
+        ["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)]
+    )
     assert config == dataclasses.replace(CONFIG, total_steps=8 * TRANSITIONS_PER_CHUNK)
     assert snapshot(runs.straight) == before
 
@@ -419,7 +443,11 @@ def test_cli_default_total_steps_is_resolved(tmp_path, trainer_config_of_cli):
 # depends on total_steps (decay over noise_decay_fraction * env_steps = 160 env steps in both), so
 # 512x the steps with 1/512 the fraction (exact in binary) is the same program: the subprocess
 # loads it from the persistent compilation cache instead of compiling for ~20 s.
-CTRL_C = {**SMALL, "total_steps": SMALL["total_steps"] * 512, "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512}
+CTRL_C = {
+    **SMALL,
+    "total_steps": SMALL["total_steps"] * 512,
+    "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512,
+}
 
 
 def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` first: the compiled program is cached
@@ -499,8 +527,16 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
 def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
     from ddpg_jax.rundir import train_config
 
-    added = ("pos_error_gain", "w_precision", "w_action_change", "turn_augmentation", "smoothness_penalty", "w_settle", "policy_ema",
-             "critic_atoms")
+    added = (
+        "pos_error_gain",
+        "w_precision",
+        "w_action_change",
+        "turn_augmentation",
+        "smoothness_penalty",
+        "w_settle",
+        "policy_ema",
+        "critic_atoms",
+    )
     old = flat_meta(CONFIG, drop=added)
     assert train_config(old).pos_error_gain == 1.0
     assert train_config(old).env_config().w_precision == 0.0
@@ -509,12 +545,16 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert train_config(old).learner.smoothness_penalty == 0.0  # ... and without the actor's smoothness term
     assert train_config(flat_meta(CONFIG, drop=added, smoothness_penalty=1.0)).learner.smoothness_penalty == 1.0
     assert train_config(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
-    assert train_config(old).policy_ema == 0.0  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
+    assert (
+        train_config(old).policy_ema == 0.0
+    )  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
     assert jax.eval_shape(Trainer(train_config(old))._init, jax.random.PRNGKey(0)).policy is None
     assert train_config(flat_meta(CONFIG, drop=added, w_settle=2.0)).env_config().w_settle == 2.0
     assert train_config(flat_meta(CONFIG, drop=added, policy_ema=0.01)).policy_ema == 0.01
     assert train_config(old).learner.critic_atoms == 0  # ... and its scalar critic
-    new = train_config(flat_meta(CONFIG, drop=added, pos_error_gain=4.0, w_precision=1.0, w_action_change=0.5, turn_augmentation=0.5))
+    new = train_config(
+        flat_meta(CONFIG, drop=added, pos_error_gain=4.0, w_precision=1.0, w_action_change=0.5, turn_augmentation=0.5)
+    )
     assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
     assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5
 
@@ -537,7 +577,11 @@ def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
     refused from its metadata with the counts and the differing arrays, and stays on disk."""
     import jax.numpy as jnp
 
-    saved = {"buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))}, "critic": jnp.ones((30, 4)), "empty": jnp.zeros((0,))}
+    saved = {
+        "buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))},
+        "critic": jnp.ones((30, 4)),
+        "empty": jnp.zeros((0,)),
+    }
     checkpoint.save(tmp_path, 3, saved, {"w": jnp.ones(2)})
     back, step = checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: saved))
     assert step == 3 and float(back["critic"].sum()) == 120.0
@@ -546,8 +590,14 @@ def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
         checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: older))
     msg = str(err.value)
     assert "checkpoint 3 of" in msg and "3 arrays saved, 2 expected" in msg
-    assert "array 1 (['critic'] here): saved (8, 24), expected (42, 4)" in msg and "array 2 (['empty'] here): saved (30, 4), expected nothing" in msg
+    assert (
+        "array 1 (['critic'] here): saved (8, 24), expected (42, 4)" in msg
+        and "array 2 (['empty'] here): saved (30, 4), expected nothing" in msg
+    )
     assert "evaluation, export and rollout read only the actor" in msg
-    with pytest.raises(checkpoint.CheckpointError, match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)"):
+    with pytest.raises(
+        checkpoint.CheckpointError,
+        match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)",
+    ):
         checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: {"w": jnp.ones(3)}))
     assert checkpoint.latest_step(tmp_path) == 3  # nothing removed

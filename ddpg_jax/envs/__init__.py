@@ -62,7 +62,9 @@ def make_config(task_name: str = "reach", **overrides) -> ReachConfig:
     return dataclasses.replace(ReachConfig(**TASKS[task_name]), **overrides).validate()
 
 
-def make_env(name: str | Path, backend: str = "mjx", task: str | None = None, config: ReachConfig | None = None, **kwargs):
+def make_env(
+    name: str | Path, backend: str = "mjx", task: str | None = None, config: ReachConfig | None = None, **kwargs
+):
     """Build an environment by registered name, or from a D-H table path with ``task=``."""
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; allowed: {list(BACKENDS)}")

@@ -71,7 +71,9 @@ class CpuReachEnv:
     def metric_names(self) -> list[str]:
         return task.metric_names(self.config)
 
-    def __init__(self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None):
+    def __init__(
+        self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None
+    ):
         self.robot = robot
         self.config = config.validate()
         self.model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
@@ -204,7 +206,9 @@ class CpuReachEnv:
 
     def observation(self) -> np.ndarray:
         """The (24,) float32 observation of the current state, in :data:`task.OBS_LAYOUT` order."""
-        return task.observe(self.q, self.qdot, self._tcp_pos, self._tcp_rot, self._goal_pos, self._goal_rot, self._prev_action, np)
+        return task.observe(
+            self.q, self.qdot, self._tcp_pos, self._tcp_rot, self._goal_pos, self._goal_rot, self._prev_action, np
+        )
 
     # ---------------------------------------------------------------- sampling
     def sample_start_goal(self, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -255,8 +259,10 @@ class CpuReachEnv:
             path_side = _vector("path_side", path_side, 6)
             limit = task.goal_side_limit(goal_q, path_end, self.q_min, self.q_max, np)
             if np.any(np.abs(path_side) > limit + 1e-6):
-                raise ValueError(f"path_side={path_side.tolist()} takes the goal loop outside the joint limits; "
-                                 f"allowed: |path_side| <= {np.round(limit, 6).tolist()} per joint (task.goal_side_limit)")
+                raise ValueError(
+                    f"path_side={path_side.tolist()} takes the goal loop outside the joint limits; "
+                    f"allowed: |path_side| <= {np.round(limit, 6).tolist()} per joint (task.goal_side_limit)"
+                )
             path_rate = self._pose_rate(*task.goal_loop(goal_q, path_end, path_side, 0.0, np))[2]
         else:
             if path_end is not None or path_side is not None:
@@ -355,7 +361,9 @@ class CpuReachEnv:
         mass = self._payload_mass
         for _ in range(cfg.decimation):
             if mass > 0:
-                task.payload_wrench(self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np)
+                task.payload_wrench(
+                    self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np
+                )
             mujoco.mj_step(m, d)
         finite = not any(w.number for w in self._warnings)
         finite = finite and bool(np.all(np.isfinite(self._qpos)) and np.all(np.isfinite(self._qvel)))
@@ -369,7 +377,15 @@ class CpuReachEnv:
         t = self._t + 1
         if self._goal_moves:
             self._path_angle, self._goal_pos, self._goal_rot, self._path_rate = task.advance_goal(
-                self._path_angle, self._path_rate, self._path_start, self._path_end, self._path_side, self._pose_rate, cfg, np)
+                self._path_angle,
+                self._path_rate,
+                self._path_start,
+                self._path_end,
+                self._path_side,
+                self._pose_rate,
+                cfg,
+                np,
+            )
             self._path_angle = float(self._path_angle)
         goal_pos, goal_rot = self._goal_pos, self._goal_rot
 
@@ -385,8 +401,19 @@ class CpuReachEnv:
         first_success = success_now & ~self._reached
         terminated, truncated, timeout_fail = task.outcome(success_now | self._reached, t, cfg, np)
         terms = task.reward_terms(
-            dist, rot_err, action, self._prev_action, q1, self.q_min, self.q_max, self.reach,
-            float(first_success), float(timeout_fail), tcp_speed, cfg, np,
+            dist,
+            rot_err,
+            action,
+            self._prev_action,
+            q1,
+            self.q_min,
+            self.q_max,
+            self.reach,
+            float(first_success),
+            float(timeout_fail),
+            tcp_speed,
+            cfg,
+            np,
         )
         terms = {k: float(v) for k, v in terms.items()}  # float64 (a float32 term would make the sum float32)
         reward = sum(terms.values())

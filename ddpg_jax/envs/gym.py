@@ -159,8 +159,12 @@ class ReachGymEnv(gymnasium.Env):
         scene = self._renderer.scene
         if scene.ngeom < scene.maxgeom:  # the goal, as a green sphere
             mujoco.mjv_initGeom(
-                scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.025, 0.0, 0.0]),
-                self.env.goal_pos, np.eye(3).ravel(), np.array([0.1, 0.9, 0.2, 0.8], np.float32),
+                scene.geoms[scene.ngeom],
+                mujoco.mjtGeom.mjGEOM_SPHERE,
+                np.array([0.025, 0.0, 0.0]),
+                self.env.goal_pos,
+                np.eye(3).ravel(),
+                np.array([0.1, 0.9, 0.2, 0.8], np.float32),
             )
             scene.ngeom += 1
         return self._renderer.render()

@@ -22,7 +22,6 @@ from ddpg_jax.envs.task import ReachConfig, payload_wrench
 from ddpg_jax.robot import Robot
 
 
-
 @struct.dataclass
 class TaskState:
     """Per-env task variables carried between steps."""
@@ -118,7 +117,16 @@ class MJXPhysics:
 
         def substep(d, _):
             if self.with_payload:
-                d = d.replace(xfrc_applied=payload_wrench(d.xfrc_applied, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, payload_mass, jnp))
+                d = d.replace(
+                    xfrc_applied=payload_wrench(
+                        d.xfrc_applied,
+                        d.site_xpos[self.tcp_site],
+                        d.xipos[self.tcp_body],
+                        self.tcp_body,
+                        payload_mass,
+                        jnp,
+                    )
+                )
             return self._mjx.step(self.model, d), None
 
         data, _ = jax.lax.scan(substep, data, None, length=self.decimation)
@@ -192,7 +200,9 @@ class ReachEnv:
         lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
         goal_q = jnp.asarray(goal_q, jnp.float32)
         path_end = jax.random.uniform(k_end, (6,), jnp.float32, lo, hi)
-        side = jax.random.uniform(k_side, (6,), jnp.float32, -1.0, 1.0) * task.goal_side_limit(goal_q, path_end, lo, hi, jnp)
+        side = jax.random.uniform(k_side, (6,), jnp.float32, -1.0, 1.0) * task.goal_side_limit(
+            goal_q, path_end, lo, hi, jnp
+        )
         return path_end, side
 
     def _pose_rate(self, q, dq):
@@ -212,7 +222,9 @@ class ReachEnv:
             path_side = drawn_side if path_side is None else jnp.asarray(path_side, jnp.float32)
             path_rate = self._pose_rate(*task.goal_loop(goal_q, path_end, path_side, zero, jnp))[2]
         elif path_end is not None or path_side is not None:
-            raise ValueError(f"path_end / path_side: a goal loop needs goal_mode='moving' (this env's goal_mode is {self.config.goal_mode!r})")
+            raise ValueError(
+                f"path_end / path_side: a goal loop needs goal_mode='moving' (this env's goal_mode is {self.config.goal_mode!r})"
+            )
         else:
             path_end, path_side, path_rate = goal_q, jnp.zeros(6, jnp.float32), zero
         key, _, k_payload = jax.random.split(key, 3)
@@ -265,7 +277,8 @@ class ReachEnv:
         t = ts.t + 1
         if cfg.goal_mode == "moving":
             angle, goal_pos, goal_rot, rate = task.advance_goal(
-                ts.path_angle, ts.path_rate, ts.path_start, ts.path_end, ts.path_side, self._pose_rate, cfg, jnp)
+                ts.path_angle, ts.path_rate, ts.path_start, ts.path_end, ts.path_side, self._pose_rate, cfg, jnp
+            )
             ts = ts.replace(path_angle=angle, path_rate=rate)
         else:
             goal_pos, goal_rot = ts.goal_pos, ts.goal_rot
@@ -278,8 +291,19 @@ class ReachEnv:
         first_success = success_now & ~ts.reached
         terminated, truncated, timeout_fail = task.outcome(success_now | ts.reached, t, cfg, jnp)
         terms = task.reward_terms(
-            dist, rot_err, action, ts.prev_action, q1, self.q_min, self.q_max, self.reach,
-            first_success.astype(jnp.float32), timeout_fail.astype(jnp.float32), tcp_speed, cfg, jnp,
+            dist,
+            rot_err,
+            action,
+            ts.prev_action,
+            q1,
+            self.q_min,
+            self.q_max,
+            self.reach,
+            first_success.astype(jnp.float32),
+            timeout_fail.astype(jnp.float32),
+            tcp_speed,
+            cfg,
+            jnp,
         )
         reward = sum(terms.values())
         ts = ts.replace(goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=ts.reached | success_now)
@@ -305,7 +329,16 @@ class ReachEnv:
             episode_return=f32(jnp.where(done, episode_return, 0.0)),
             episode_success=f32(done & ts.reached),
         )
-        new = EnvState(phys, ts, obs, f32(reward), f32(terminated), f32(truncated & ~terminated), metrics, {"final_obs": obs, "achieved": tcp_pos})
+        new = EnvState(
+            phys,
+            ts,
+            obs,
+            f32(reward),
+            f32(terminated),
+            f32(truncated & ~terminated),
+            metrics,
+            {"final_obs": obs, "achieved": tcp_pos},
+        )
         if not self.autoreset:
             return new
         key, k_reset = jax.random.split(ts.key)

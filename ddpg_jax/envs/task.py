@@ -211,7 +211,21 @@ def joint_range_penalty(q, q_min, q_max, margin, xp):
     return xp.sum(excess**2, axis=-1)
 
 
-def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, tcp_speed, config: ReachConfig, xp):
+def reward_terms(
+    dist,
+    rot_err,
+    action,
+    prev_action,
+    q,
+    q_min,
+    q_max,
+    reach,
+    success,
+    timeout_fail,
+    tcp_speed,
+    config: ReachConfig,
+    xp,
+):
     """Named, weighted reward terms (each already multiplied by its weight); their sum is the reward."""
     change = xp.linalg.norm(action - prev_action, axis=-1)
     c, o = change, rot_err
@@ -229,7 +243,9 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
     if enabled(config.w_orientation):
         terms["orientation"] = -config.w_orientation * o
     if enabled(config.w_joint_range):
-        terms["joint_range"] = -config.w_joint_range * joint_range_penalty(q, q_min, q_max, config.joint_range_margin, xp)
+        terms["joint_range"] = -config.w_joint_range * joint_range_penalty(
+            q, q_min, q_max, config.joint_range_margin, xp
+        )
     return terms
 
 
@@ -386,14 +402,27 @@ def advance_goal(angle, rate, path_start, path_end, path_side, pose_rate, config
 
 def metric_names(config: ReachConfig) -> list[str]:
     """Names of the per-step metrics every backend reports (reward terms first)."""
-    terms = ["distance", "action_change", "success", "timeout", *(["hold"] if config.hold_bonus else []),
-             *shaping_terms(0.0, 0.0, config, math)]
+    terms = [
+        "distance",
+        "action_change",
+        "success",
+        "timeout",
+        *(["hold"] if config.hold_bonus else []),
+        *shaping_terms(0.0, 0.0, config, math),
+    ]
     if config.w_orientation:
         terms.append("orientation")
     if config.w_joint_range:
         terms.append("joint_range")
     return [f"reward/{t}" for t in terms] + [
-        "dist", "rot_err", "tcp_speed", "is_success", "nonfinite", "episode_done", "episode_return", "episode_success",
+        "dist",
+        "rot_err",
+        "tcp_speed",
+        "is_success",
+        "nonfinite",
+        "episode_done",
+        "episode_return",
+        "episode_success",
     ]
 
 
@@ -405,7 +434,13 @@ def payload_wrench(xfrc, flange_pos, link_com, body, mass, xp):
     """
     force = xp.stack([xp.zeros_like(mass), xp.zeros_like(mass), -GRAVITY * mass])
     arm = flange_pos - link_com
-    torque = xp.stack([arm[1] * force[2] - arm[2] * force[1], arm[2] * force[0] - arm[0] * force[2], arm[0] * force[1] - arm[1] * force[0]])
+    torque = xp.stack(
+        [
+            arm[1] * force[2] - arm[2] * force[1],
+            arm[2] * force[0] - arm[0] * force[2],
+            arm[0] * force[1] - arm[1] * force[0],
+        ]
+    )
     wrench = xp.concatenate([force, torque])
     if hasattr(xfrc, "at"):
         return xfrc.at[body].set(wrench.astype(xfrc.dtype))

@@ -1,0 +1,138 @@
+"""Evaluate a trained run: python scripts/evaluate.py RUN_DIR [--episodes 1000] [--backend cpu]
+
+Deterministic policy (exploration off), a fixed seed, N start/goal pairs, a fixed horizon with no
+early stop; prints and saves final_err, avg_err, success rate, final orientation error, first-reach
+step and hold fraction (RUN_DIR/eval_<backend>.json). --backend mjx runs on the GPU (or CPU) with
+MJX, cpu on the C MuJoCo twin, kinematic on the ideal-servo twin; the default is the run's own
+backend on a GPU and the C MuJoCo twin on a CPU-only machine.
+
+Track runs are also scored at each of --goal-speeds (default 0.05 0.1 0.2 m/s) on the same episodes:
+RMS and p95 distance over the last 100 control steps of a 300-step episode and the fraction of
+episodes under 2 cm RMS (ddpg_jax.evaluation.track_metrics), saved under "by_goal_speed"; pose runs
+add success at 2 cm and 10 degrees and the median angle error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    run_dir: tyro.conf.Positional[Path]
+    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed."""
+    episodes: int = 1000
+    """Start/goal pairs to evaluate."""
+    seed: int | None = None
+    """Evaluation-set seed (default: the run's eval_seed)."""
+    backend: str | None = None
+    """mjx, kinematic or cpu (default: the run's backend on a GPU, cpu otherwise)."""
+    goal_speeds: tuple[float, ...] | None = None
+    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluation.TRACK_GOAL_SPEEDS)."""
+
+
+def main(args: Args) -> int:
+    from ddpg_jax import utils
+
+    utils.enable_compilation_cache()
+    import jax
+    from rich.console import Console
+    from rich.table import Table
+
+    from ddpg_jax import evaluation
+    from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.rundir import RunDirError, load_actor_params, seed_dirs
+    from ddpg_jax.train import final_evaluation
+    from ddpg_jax.trainer import Trainer
+
+    if args.episodes <= 0:
+        print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)
+        return 2
+    if args.backend not in (None, "mjx", "kinematic", "cpu"):
+        print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
+        return 2
+    if args.goal_speeds is not None and not (
+        args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)
+    ):
+        print(
+            f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        dirs = seed_dirs(args.run_dir) if (Path(args.run_dir) / "config.json").is_file() else []
+        loaded = [(d, *load_actor_params(d)) for d in (dirs or [args.run_dir])]
+    except (RunDirError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    config = loaded[0][2]
+    if args.goal_speeds is not None and config.task != "track":
+        print(f"error: --goal-speeds is for track runs; this run's task is {config.task!r}", file=sys.stderr)
+        return 2
+    backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
+    trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
+    seed = config.eval_seed if args.seed is None else args.seed
+    env_cfg = trainer.env_config
+    keys = evaluation.summary_keys(env_cfg)
+    evals = []
+    for run_dir, params, _, step in loaded:
+        ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
+        ev["checkpoint_step"] = step
+        if env_cfg.goal_mode == "moving":
+            ev["by_goal_speed"] = {
+                f"{speed:g}": evaluation.evaluate_policy(
+                    trainer.env.robot,
+                    dataclasses.replace(env_cfg, goal_speed=speed),
+                    trainer.learner.plain_policy,
+                    params,
+                    args.episodes,
+                    seed,
+                    backend,
+                )
+                for speed in args.goal_speeds or evaluation.TRACK_GOAL_SPEEDS
+            }
+        out = Path(run_dir) / f"eval_{backend}.json"
+        out.write_text(json.dumps(ev, indent=2))
+        evals.append(ev)
+        print(f"saved {out}")
+    step = loaded[0][3]
+    table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
+    table.add_column("metric")
+    if len(loaded) == 1:
+        table.add_column("value", justify="right")
+        for key in keys:
+            table.add_row(key, f"{evals[0][key]:.4f}")
+    else:  # several seeds: one column each, then mean / min / max
+        names = [Path(d).name for d, *_ in loaded]
+        for name in (*names, "mean", "min", "max"):
+            table.add_column(name, justify="right")
+        for key in keys:
+            values = [ev[key] for ev in evals]
+            table.add_row(key, *[f"{v:.4f}" for v in (*values, sum(values) / len(values), min(values), max(values))])
+    Console().print(table)
+    for (run_dir, *_), ev in zip(loaded, evals):
+        if ev.get("by_goal_speed"):
+            speeds = Table(
+                title=f"{Path(run_dir).name}: track figures by goal speed "
+                f"(last {evaluation.TRACK_SCORED_STEPS} of {evaluation.TRACK_EVAL_HORIZON} steps)"
+            )
+            for col in ("goal speed [m/s]", *evaluation.TRACK_SUMMARY_KEYS):
+                speeds.add_column(col, justify="right")
+            for speed, r in ev["by_goal_speed"].items():
+                speeds.add_row(speed, *(f"{r[k]:.4f}" for k in evaluation.TRACK_SUMMARY_KEYS))
+            Console().print(speeds)
+    return 0
+
+
+def cli() -> int:
+    """The command: parse the arguments, run, return the exit code."""
+    return main(tyro.cli(Args, description=__doc__))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,123 @@
+"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR [--out actor.pt] [--step N] [--overwrite]
+
+Writes three files side by side (default RUN_DIR/actor.pt):
+
+  actor.pt    TorchScript (torch.jit.load), metadata inside as the extra file metadata.json
+  actor.pt2   torch.export program with a dynamic batch (torch.export.load), same metadata
+  actor.json  the metadata alone: robot and D-H table, MJCF, observation layout and scalings,
+              action rule and max_step, limits, timing, success radius, run id, evaluation
+
+Neither model file needs ddpg_jax or JAX to load. TorchScript is deprecated upstream: prefer the
+.pt2. Needs PyTorch: pip install ".[export]" in a clone (pip install "ddpg_jax[export]" where the
+package is installed). Exit codes: 0 done, 2 bad input (no run directory, no or corrupt
+checkpoint, unwritable output, an earlier export without --overwrite), with a message saying what
+to do; existing files are never left half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    run_dir: tyro.conf.Positional[Path]
+    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed's."""
+    out: Path | None = None
+    """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt
+    (several seeds: RUN_DIR/seed_<seed>/actor.pt each)."""
+    step: int | None = None
+    """Checkpoint step to export (default: the latest)."""
+    overwrite: bool = False
+    """Replace an earlier export's actor.pt, actor.pt2 and actor.json."""
+
+
+def existing_outputs(out: Path) -> list[Path]:
+    """The files of an earlier export that writing ``out`` (``*.pt``) would replace: it, its .pt2 and .json."""
+    if out.suffix != ".pt":
+        return []  # the export refuses the name itself (ddpg_jax.export.check_output)
+    return [p for p in (out, out.with_suffix(".pt2"), out.with_suffix(".json")) if p.is_file()]
+
+
+def seed_run_dirs(run_dir: Path) -> list[Path]:
+    """The seeds' run directories of a run that trained several at once (empty otherwise; read without JAX)."""
+    try:
+        runs = json.loads((Path(run_dir) / "config.json").read_text()).get("runs") or []
+    except (OSError, ValueError, AttributeError):
+        return []  # no or no readable run: export_run says so
+    return [Path(run_dir) / r["dir"] for r in runs]
+
+
+def main(args: Args) -> int:
+    seeds = seed_run_dirs(args.run_dir)
+    if seeds and args.out is not None:
+        print(
+            f"error: --out {args.out}: {args.run_dir} holds {len(seeds)} seeds, each exported into its own folder; "
+            f"drop --out, or export one seed: python scripts/export.py {seeds[0]} --out {args.out}",
+            file=sys.stderr,
+        )
+        return 2
+    jobs = [(d, d / "actor.pt") for d in seeds] or [
+        (args.run_dir, args.out if args.out is not None else args.run_dir / "actor.pt")
+    ]
+    for _, out in jobs:
+        existing = existing_outputs(out)
+        if existing and not args.overwrite:  # before torch, JAX or the checkpoint are loaded
+            names = ", ".join(p.name for p in existing)
+            print(
+                f"error: --out {out}: an earlier export is there ({names}); pass --overwrite to replace it, or choose another --out",
+                file=sys.stderr,
+            )
+            return 2
+    try:
+        from ddpg_jax import export as export_lib
+    except ImportError as err:  # torch is an optional dependency
+        if (err.name or "").split(".")[0] != "torch":
+            print(
+                f'error: ddpg_jax.export cannot be imported ({err}); reinstall ddpg_jax (pip install ".[export]" in a clone)',
+                file=sys.stderr,
+            )
+            return 2
+        print(f"error: the export needs PyTorch ({err}); install it with pip install \".[export]\" in a clone of ddpg_jax, "
+              f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
+        return 2
+    from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.rundir import RunDirError
+
+    for run_dir, out in jobs:
+        try:
+            export_lib.check_output(out)  # before anything heavy
+            result = export_lib.export_run(run_dir, out, step=args.step)
+        except (export_lib.ExportError, RunDirError, CheckpointError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except OSError as err:
+            print(
+                f"error: could not write the export ({err}); existing files were left as they were; check --out and free space",
+                file=sys.stderr,
+            )
+            return 2
+        meta = result.metadata
+        print(
+            f"exported {run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
+            f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e} "
+            f"(float32 rounding allows up to {meta['export_check']['float32_bound']['max']:.2e} here; tensors bit-exact)"
+        )
+        print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
+        print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")
+        print(f"  {result.paths.sidecar}  metadata")
+    return 0
+
+
+def cli() -> int:
+    """The command: parse the arguments, run, return the exit code."""
+    return main(tyro.cli(Args, description=__doc__))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
