@@ -391,54 +391,32 @@ class CpuReachEnv:
 
         self._update_kinematics()
         tcp_pos, tcp_rot, tcp_speed = self._tcp_pos, self._tcp_rot, self._tcp_speed
-        # The observation does not depend on the outcome; computing it first lets the orientation
-        # error (the costly part, rotvec of R_goal R_tcp^T) be taken from it instead of twice.
-        obs = task.observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, np)
-        dist = math.sqrt(float(np.dot(tcp_pos - goal_pos, tcp_pos - goal_pos)))
-        rot_vec = obs[_ROT_SLICE].astype(np.float64) / _ROT_SCALE
-        rot_err = math.sqrt(float(np.dot(rot_vec, rot_vec)))
-        success_now = np.bool_(task.is_success(dist, rot_err, tcp_speed, cfg, np))
-        first_success = success_now & ~self._reached
-        terminated, truncated, timeout_fail = task.outcome(success_now | self._reached, t, cfg, np)
-        terms = task.reward_terms(
-            dist,
-            rot_err,
+        out = task.transition(
+            q1,
+            qd1,
+            finite,
+            tcp_pos,
+            tcp_rot,
+            tcp_speed,
+            goal_pos,
+            goal_rot,
             action,
             self._prev_action,
-            q1,
+            t,
+            self._reached,
+            self._episode_return,
             self.q_min,
             self.q_max,
             self.reach,
-            float(first_success),
-            float(timeout_fail),
-            tcp_speed,
             cfg,
             np,
         )
-        terms = {k: float(v) for k, v in terms.items()}  # float64 (a float32 term would make the sum float32)
-        reward = sum(terms.values())
         self._prev_action = action
         self._t = t
-        self._reached = self._reached | success_now
-
-        # A non-finite physics state ends the episode as terminal with no reward (as in ReachEnv).
-        terminated = bool(terminated) or not finite
-        reward = reward if finite else 0.0
-        truncated = bool(truncated) and not terminated
-        done = terminated or truncated
-        self._episode_return += reward
-
-        metrics = {f"reward/{k}": v for k, v in terms.items()}
-        metrics.update(
-            dist=dist,
-            rot_err=rot_err,
-            tcp_speed=tcp_speed,
-            is_success=float(success_now),
-            nonfinite=float(not finite),
-            episode_done=float(done),
-            episode_return=self._episode_return if done else 0.0,
-            episode_success=float(done and bool(self._reached)),
-        )
+        self._reached = out["reached"]
+        self._episode_return = out["episode_return"]
+        obs, reward, terminated, truncated = out["obs"], out["reward"], out["terminated"], out["truncated"]
+        dist, rot_err, success_now, metrics = out["dist"], out["rot_err"], out["success"], out["metrics"]
         info = {
             "metrics": metrics,
             "dist": dist,

@@ -285,58 +285,44 @@ class ReachEnv:
 
         tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q1)
         tcp_speed = jnp.linalg.norm(kinematics.geometric_jacobian(self.dh, q1)[:3] @ qd1)
-        dist = jnp.linalg.norm(tcp_pos - goal_pos)
-        rot_err = jnp.linalg.norm(kinematics.orientation_error(goal_rot, tcp_rot))
-        success_now = task.is_success(dist, rot_err, tcp_speed, cfg, jnp)
-        first_success = success_now & ~ts.reached
-        terminated, truncated, timeout_fail = task.outcome(success_now | ts.reached, t, cfg, jnp)
-        terms = task.reward_terms(
-            dist,
-            rot_err,
+        out = task.transition(
+            q1,
+            qd1,
+            finite,
+            tcp_pos,
+            tcp_rot,
+            tcp_speed,
+            goal_pos,
+            goal_rot,
             action,
             ts.prev_action,
-            q1,
+            t,
+            ts.reached,
+            ts.episode_return,
             self.q_min,
             self.q_max,
             self.reach,
-            first_success.astype(jnp.float32),
-            timeout_fail.astype(jnp.float32),
-            tcp_speed,
             cfg,
             jnp,
         )
-        reward = sum(terms.values())
-        ts = ts.replace(goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=ts.reached | success_now)
-        obs = task.observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, jnp)
-
-        # A non-finite physics state ends the episode as terminal, with no reward and the last
-        # finite observation; the env alone is reset and the event counted.
-        terminated = jnp.where(finite, terminated, True)
-        reward = jnp.where(finite, reward, 0.0)
-        done = terminated | truncated
-        episode_return = ts.episode_return + reward
-        ts = ts.replace(episode_return=episode_return)
-
-        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        metrics = {f"reward/{k}": f32(v) for k, v in terms.items()}
-        metrics.update(
-            dist=f32(dist),
-            rot_err=f32(rot_err),
-            tcp_speed=f32(tcp_speed),
-            is_success=f32(success_now),
-            nonfinite=f32(~finite),
-            episode_done=f32(done),
-            episode_return=f32(jnp.where(done, episode_return, 0.0)),
-            episode_success=f32(done & ts.reached),
+        ts = ts.replace(
+            goal_pos=goal_pos,
+            goal_rot=goal_rot,
+            prev_action=action,
+            t=t,
+            reached=out["reached"],
+            episode_return=out["episode_return"],
         )
+        obs, done = out["obs"], out["done"]
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         new = EnvState(
             phys,
             ts,
             obs,
-            f32(reward),
-            f32(terminated),
-            f32(truncated & ~terminated),
-            metrics,
+            out["reward"],
+            f32(out["terminated"]),
+            f32(out["truncated"]),
+            out["metrics"],
             {"final_obs": obs, "achieved": tcp_pos},
         )
         if not self.autoreset:

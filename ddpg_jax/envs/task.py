@@ -329,6 +329,108 @@ def outcome(success, t, config: ReachConfig, xp):
     return terminated, truncated, timeout_fail
 
 
+def _norm(v, xp):
+    """Euclidean norm of a vector (numpy: of a 3-vector as one float, the cheap way a real-time step needs)."""
+    if xp.__name__ == "numpy":
+        return math.sqrt(float(xp.dot(v, v)))
+    return xp.linalg.norm(v)
+
+
+def transition(
+    q1,
+    qd1,
+    finite,
+    tcp_pos,
+    tcp_rot,
+    tcp_speed,
+    goal_pos,
+    goal_rot,
+    action,
+    prev_action,
+    t,
+    reached,
+    episode_return,
+    q_min,
+    q_max,
+    reach,
+    config: ReachConfig,
+    xp,
+) -> dict[str, Any]:
+    """The task's part of a control step, once for every backend: from the state its physics reached
+    (joints ``q1``, ``qd1``, ``finite`` False if it went non-finite and was reset to the last finite
+    joints; the TCP's pose and speed; the goal) to the observation, reward, flags and metrics.
+
+    ``t``: the control step's number in its episode (1-based); ``reached``: success so far in the
+    episode; ``episode_return``: the reward summed before this step. A non-finite step ends the
+    episode as terminal with no reward. Returns ``obs``, ``reward``, ``terminated``, ``truncated``,
+    ``done``, ``reached``, ``episode_return`` (with this step's reward), ``success`` (this step's
+    test), ``dist``, ``rot_err`` and ``metrics`` (:func:`metric_names`): float32 arrays over ``jnp``,
+    Python floats and bools over ``numpy``.
+    """
+    numpy = xp.__name__ == "numpy"
+    obs = observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, xp)
+    rot_slice, rot_scale = obs_slice("tcp_rot_error")
+    dist = _norm(tcp_pos - goal_pos, xp)
+    rot_err = _norm(obs[rot_slice].astype(xp.float64 if numpy else xp.float32) / rot_scale, xp)
+    success = is_success(dist, rot_err, tcp_speed, config, xp)
+    if numpy:
+        success = xp.bool_(success)
+    first_success = success & ~reached
+    terminated, truncated, timeout_fail = outcome(success | reached, t, config, xp)
+    cast = float if numpy else (lambda x: xp.asarray(x, xp.float32))
+    terms = reward_terms(
+        dist,
+        rot_err,
+        action,
+        prev_action,
+        q1,
+        q_min,
+        q_max,
+        reach,
+        cast(first_success),
+        cast(timeout_fail),
+        tcp_speed,
+        config,
+        xp,
+    )
+    if numpy:
+        terms = {k: float(v) for k, v in terms.items()}  # float64 (a float32 term would make the sum float32)
+    reward = sum(terms.values())
+    reached = reached | success
+    if numpy:
+        terminated, reward = bool(terminated) or not finite, reward if finite else 0.0
+        truncated = bool(truncated) and not terminated
+    else:
+        terminated, reward = xp.where(finite, terminated, True), xp.where(finite, reward, 0.0)
+        truncated = truncated & ~terminated
+    done = terminated | truncated
+    episode_return = episode_return + reward
+    metrics = {f"reward/{k}": cast(v) for k, v in terms.items()}
+    metrics.update(
+        dist=cast(dist),
+        rot_err=cast(rot_err),
+        tcp_speed=cast(tcp_speed),
+        is_success=cast(success),
+        nonfinite=cast(not finite if numpy else ~finite),
+        episode_done=cast(done),
+        episode_return=cast((episode_return if done else 0.0) if numpy else xp.where(done, episode_return, 0.0)),
+        episode_success=cast(done & reached),
+    )
+    return {
+        "obs": obs,
+        "reward": cast(reward),
+        "terminated": terminated,
+        "truncated": truncated,
+        "done": done,
+        "reached": reached,
+        "episode_return": episode_return,
+        "success": success,
+        "dist": dist,
+        "rot_err": rot_err,
+        "metrics": metrics,
+    }
+
+
 def episode_metrics(dist, rot_err, success_radius: float, xp) -> dict[str, Any]:
     """Evaluation semantics shared by every evaluator: a fixed horizon with no early stop.
 
