@@ -124,21 +124,14 @@ def _jsonable(x: Any) -> Any:
     return str(x)
 
 
-def save_results(
-    name: str, payload: dict[str, Any], out_dir: str | Path = DEFAULT_OUT_DIR, info: dict[str, Any] | None = None
-) -> Path:
+def save_results(name: str, payload: dict[str, Any], out_dir: str | Path = DEFAULT_OUT_DIR, info: dict[str, Any] | None = None) -> Path:
     """Write ``payload`` with the device info and the UTC date to ``<out_dir>/<name>-<device>.json``.
 
     One file per benchmark and device, so H100 and H200 results sit side by side; a rerun on
     the same device replaces its file. Returns the path written.
     """
     info = info or device_info()
-    record = {
-        "benchmark": name,
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "device": info,
-        **payload,
-    }
+    record = {"benchmark": name, "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "device": info, **payload}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}-{device_slug(info)}.json"
@@ -170,13 +163,7 @@ def time_fn(fn: Callable, *args, repeats: int = 5, warmup: int = 1, **kwargs) ->
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(*args, **kwargs))
         times.append(time.perf_counter() - t0)
-    return {
-        "times_s": times,
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "warmup_s": warm,
-        "output": out,
-    }
+    return {"times_s": times, "median_s": statistics.median(times), "min_s": min(times), "warmup_s": warm, "output": out}
 
 
 def json_object(text: str) -> dict:
@@ -186,9 +173,7 @@ def json_object(text: str) -> dict:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as err:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'"
-        ) from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not JSON ({err}); pass an object such as '{{\"batch_size\": 1024}}'") from None
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object of field: value pairs")
     return value
@@ -203,9 +188,7 @@ def config_fields(overrides: dict) -> dict:
     names = set(field_names())
     unknown = sorted(set(overrides) - names)
     if unknown:
-        raise ValueError(
-            f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}"
-        )
+        raise ValueError(f"{', '.join(map(repr, unknown))}: not TrainConfig fields; allowed: {', '.join(sorted(names))}")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
 
 
@@ -243,10 +226,7 @@ def markdown_table(rows: Iterable[dict[str, Any]], columns: Sequence[str | tuple
     Missing values print as ``-``, floats with 3 significant digits (large ones in full).
     """
     cols = [(c, c) if isinstance(c, str) else (c[0], c[1]) for c in columns]
-    lines = [
-        "| " + " | ".join(h for h, _ in cols) + " |",
-        "| " + " | ".join("---" for _ in cols) + " |",
-    ]
+    lines = ["| " + " | ".join(h for h, _ in cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
     for row in rows:
         lines.append("| " + " | ".join(_cell(row.get(k)) for _, k in cols) + " |")
     return "\n".join(lines)

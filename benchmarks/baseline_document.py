@@ -140,15 +140,7 @@ class BaselineConfig:
 
         if self.task not in TASKS:
             bad("task", f"one of {sorted(TASKS)}")
-        for field in (
-            "total_steps",
-            "batch_size",
-            "buffer_size",
-            "hidden",
-            "critic_every",
-            "actor_every",
-            "eval_episodes",
-        ):
+        for field in ("total_steps", "batch_size", "buffer_size", "hidden", "critic_every", "actor_every", "eval_episodes"):
             v = getattr(self, field)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(field, "a positive integer")
@@ -259,15 +251,7 @@ class DDPGAgent:
     """The document's section 3.3 agent; its ``update`` split into the critic and the actor part so
     they can run at the document's two frequencies. Counts its updates."""
 
-    def __init__(
-        self,
-        state_dim: int,
-        action_dim: int,
-        max_action: float,
-        config: BaselineConfig,
-        device: torch.device,
-        seed: int = 0,
-    ):
+    def __init__(self, state_dim: int, action_dim: int, max_action: float, config: BaselineConfig, device: torch.device, seed: int = 0):
         self.device = device
         self.actor = Actor(state_dim, action_dim, max_action, config.hidden).to(device)
         self.critic = Critic(state_dim, action_dim, config.hidden).to(device)
@@ -459,10 +443,7 @@ def train(
             "noise_std": config.noise_std(step),
             "critic_loss": agent.last_critic_loss,
             "actor_loss": agent.last_actor_loss,
-            **{
-                k: ev[k]
-                for k in ("success_rate", "final_err", "avg_err", "jitter", "first_reach_step", "hold_fraction")
-            },
+            **{k: ev[k] for k in ("success_rate", "final_err", "avg_err", "jitter", "first_reach_step", "hold_fraction")},
         }
         curve.append(point)
         log(
@@ -576,9 +557,7 @@ def train(
 
 # ------------------------------------------------------------------------------------ command line
 def parse_args(argv: list[str] | None = None) -> tuple[BaselineConfig, argparse.Namespace]:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     defaults = BaselineConfig()
     for field in dataclasses.fields(BaselineConfig):
         flag = "--" + field.name.replace("_", "-")
@@ -587,9 +566,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[BaselineConfig, argparse.
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=value)
         else:
             p.add_argument(flag, type=type(value), default=value)
-    p.add_argument(
-        "--tag", default="", help="saved as baseline_document_<tag>-<device>.json (e.g. 'long' for a long CPU run)"
-    )
+    p.add_argument("--tag", default="", help="saved as baseline_document_<tag>-<device>.json (e.g. 'long' for a long CPU run)")
     p.add_argument("--note", default="", help="free text stored in the JSON (where and how it ran)")
     p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR)
     args = p.parse_args(argv)

@@ -107,9 +107,7 @@ def _rotation_from_rotvec(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
-def interpolate(
-    q_start: np.ndarray, q_goal: np.ndarray, max_step: np.ndarray, profile: str = "linear", speed_fraction: float = 1.0
-):
+def interpolate(q_start: np.ndarray, q_goal: np.ndarray, max_step: np.ndarray, profile: str = "linear", speed_fraction: float = 1.0):
     """Joint-space waypoints from ``q_start`` to ``q_goal`` (N, 6) within the velocity limits.
 
     Returns ``(waypoints (N, K + 1, 6), steps (N,))``: ``waypoints[:, k]`` is where each arm should
@@ -170,12 +168,7 @@ class IKPlanner:
         f32 = jnp.float32
         dh = jax.tree.map(lambda x: jnp.asarray(x, f32), robot.dh)
         q_min_j, q_max_j, vel_j = (jnp.asarray(x, f32) for x in (self.q_min, self.q_max, self.vel_max))
-        accept, rot_accept, restarts, with_rot = (
-            config.accept_tol,
-            10 * config.accept_tol,
-            config.restarts,
-            self.with_rot,
-        )
+        accept, rot_accept, restarts, with_rot = (config.accept_tol, 10 * config.accept_tol, config.restarts, self.with_rot)
 
         def nearest(rand, target_pos, target_rot, q_start):
             """Solve from q_start and the random starts ``rand`` (restarts - 1, N, 6); the accepted
@@ -189,9 +182,7 @@ class IKPlanner:
             res = res._replace(q=nearest_turn(res.q, q_start[None], q_min_j, q_max_j))
             travel = jnp.max(jnp.abs(res.q - q_start[None]) / vel_j, axis=-1)  # seconds at the velocity limits
             cost = jnp.where(ok, travel, jnp.inf)
-            pick = jnp.where(
-                jnp.any(ok, axis=0), jnp.argmin(cost, axis=0), jnp.argmin(res.pos_err + res.rot_err, axis=0)
-            )
+            pick = jnp.where(jnp.any(ok, axis=0), jnp.argmin(cost, axis=0), jnp.argmin(res.pos_err + res.rot_err, axis=0))
             take = lambda x: jnp.take_along_axis(x, pick.reshape((1, n) + (1,) * (x.ndim - 2)), axis=0)[0]  # noqa: E731
             return take(res.q), take(res.pos_err), take(res.rot_err), jnp.any(ok, axis=0)
 
@@ -331,17 +322,10 @@ def _ms_stats(seconds: list[float]) -> dict[str, float] | None:
     if not seconds:
         return None
     ms = np.asarray(seconds) * 1e3
-    return {
-        "median_ms": float(np.median(ms)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "max_ms": float(ms.max()),
-        "calls": int(ms.size),
-    }
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "calls": int(ms.size)}
 
 
-def run(
-    robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: int | None = None, paths=None
-) -> dict[str, Any]:
+def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: int | None = None, paths=None) -> dict[str, Any]:
     """Plan and execute on the C MuJoCo twin for every pair (q0, goal_q) (N, 6); returns the summary.
 
     The metrics are ddpg_jax's evaluator's (``success_rate``, ``final_err``, ``avg_err``, ``jitter``,
@@ -431,14 +415,7 @@ def run(
     return out
 
 
-TASK_ROWS = (
-    "track_rms",
-    "track_p95",
-    "track_success_rate",
-    "pose_success_rate",
-    "final_err_median",
-    "final_rot_err_median_deg",
-)
+TASK_ROWS = ("track_rms", "track_p95", "track_success_rate", "pose_success_rate", "final_err_median", "final_rot_err_median_deg")
 """The task figures :func:`render` adds where a result has them."""
 
 
@@ -465,9 +442,7 @@ def render(result: dict) -> str:
     ]
     if result.get("solve_per_step_single_arm"):
         s = result["solve_per_step_single_arm"]
-        rows.append(
-            {"metric": "single-arm solve per step p50 / p99 [ms]", "value": f"{s['median_ms']:.3g} / {s['p99_ms']:.3g}"}
-        )
+        rows.append({"metric": "single-arm solve per step p50 / p99 [ms]", "value": f"{s['median_ms']:.3g} / {s['p99_ms']:.3g}"})
     return _common.markdown_table([r for r in rows if r["value"] is not None], ["metric", "value"])
 
 
@@ -476,36 +451,17 @@ def render_speeds(by_speed: dict[str, dict]) -> str:
     rows = [
         {
             "goal speed [m/s]": speed,
-            **{
-                k: r.get(k)
-                for k in (
-                    "track_rms",
-                    "track_p95",
-                    "track_success_rate",
-                    "track_rms_median",
-                    "solve_per_step_per_arm_ms",
-                )
-            },
+            **{k: r.get(k) for k in ("track_rms", "track_p95", "track_success_rate", "track_rms_median", "solve_per_step_per_arm_ms")},
         }
         for speed, r in by_speed.items()
     ]
     return _common.markdown_table(
-        rows,
-        [
-            "goal speed [m/s]",
-            "track_rms",
-            "track_p95",
-            "track_success_rate",
-            "track_rms_median",
-            "solve_per_step_per_arm_ms",
-        ],
+        rows, ["goal speed [m/s]", "track_rms", "track_p95", "track_success_rate", "track_rms_median", "solve_per_step_per_arm_ms"]
     )
 
 
 def parse_args(argv: list[str] | None = None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     p.add_argument("--robot", default="ur5e")
     p.add_argument("--task", default="reach", help="reach, track (moving goals) or pose")
     p.add_argument("--episodes", type=int, default=1000, help="start/goal pairs (ddpg_jax's evaluation set)")
@@ -542,9 +498,7 @@ def parse_args(argv: list[str] | None = None):
         p.error(f"--episodes={args.episodes} is not allowed: a positive integer")
     if not 0 < args.sample_fraction <= 1:
         p.error(f"--sample-fraction={args.sample_fraction} is not allowed: in (0, 1]")
-    if args.goal_speeds is not None and (
-        args.task != "track" or not all(math.isfinite(v) and v > 0 for v in args.goal_speeds)
-    ):
+    if args.goal_speeds is not None and (args.task != "track" or not all(math.isfinite(v) and v > 0 for v in args.goal_speeds)):
         p.error(f"--goal-speeds={args.goal_speeds} is not allowed: positive speeds [m/s], with --task track only")
     if args.horizon is not None and args.horizon < 1:
         p.error(f"--horizon={args.horizon} is not allowed: a positive integer")

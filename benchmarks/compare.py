@@ -50,37 +50,23 @@ DEFAULT_LONG_RUN_GLOB = "benchmarks/experiments/*/baseline_document_long-*.json"
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     g = p.add_argument_group("ddpg_jax")
     g.add_argument("--num-envs", type=int, default=1024, help="parallel envs (default exactly 1024)")
     g.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
     g.add_argument("--robot", default="ur5e")
-    g.add_argument(
-        "--budget-s",
-        type=float,
-        default=180.0,
-        help="training wall-clock budget [s] (compile included, evaluation excluded)",
-    )
+    g.add_argument("--budget-s", type=float, default=180.0, help="training wall-clock budget [s] (compile included, evaluation excluded)")
     g.add_argument("--eval-every", type=int, default=10, help="evaluate every this many chunks")
+    g.add_argument("--eval-episodes", type=int, default=1000, help="pairs of ddpg_jax's periodic evaluation (its own backend)")
     g.add_argument(
-        "--eval-episodes", type=int, default=1000, help="pairs of ddpg_jax's periodic evaluation (its own backend)"
-    )
-    g.add_argument(
-        "--ddpg-overrides",
-        type=_common.json_object,
-        default={},
-        help="JSON object of TrainConfig fields over the default preset",
+        "--ddpg-overrides", type=_common.json_object, default={}, help="JSON object of TrainConfig fields over the default preset"
     )
     b = p.add_argument_group("document baseline")
     b.add_argument("--baseline-budget-s", type=float, default=60.0, help="training wall-clock of the baseline here [s]")
     b.add_argument("--baseline-eval-every", type=int, default=5000, help="evaluate every this many transitions")
     b.add_argument("--baseline-eval-episodes", type=int, default=50, help="pairs of its periodic evaluation")
     b.add_argument("--baseline-device", default="auto", help="torch device: auto, cpu, cuda[:N]")
-    b.add_argument(
-        "--baseline-overrides", type=_common.json_object, default={}, help="JSON object of BaselineConfig fields"
-    )
+    b.add_argument("--baseline-overrides", type=_common.json_object, default={}, help="JSON object of BaselineConfig fields")
     b.add_argument(
         "--baseline-curve",
         default="auto",
@@ -90,25 +76,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     i.add_argument("--ik-restarts", type=int, default=8)
     c = p.add_argument_group("common")
     c.add_argument("--target", type=float, default=0.95, help="success rate to reach")
-    c.add_argument(
-        "--final-eval-episodes", type=int, default=200, help="pairs of the final C MuJoCo evaluation of all three"
-    )
-    c.add_argument(
-        "--skip-baseline",
-        action="store_true",
-        help="no document-baseline training here (a --baseline-curve is still read)",
-    )
+    c.add_argument("--final-eval-episodes", type=int, default=200, help="pairs of the final C MuJoCo evaluation of all three")
+    c.add_argument("--skip-baseline", action="store_true", help="no document-baseline training here (a --baseline-curve is still read)")
     c.add_argument("--skip-ik", action="store_true")
     c.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR)
     args = p.parse_args(argv)
-    for name in (
-        "num_envs",
-        "eval_every",
-        "eval_episodes",
-        "baseline_eval_episodes",
-        "final_eval_episodes",
-        "ik_restarts",
-    ):
+    for name in ("num_envs", "eval_every", "eval_episodes", "baseline_eval_episodes", "final_eval_episodes", "ik_restarts"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} is not allowed: a positive integer")
     if args.baseline_eval_every < 0:
@@ -120,9 +93,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not 0 < args.target <= 1:
         p.error(f"--target={args.target} is not allowed: a success rate in (0, 1]")
     if args.baseline_curve not in ("auto", "none") and not Path(args.baseline_curve).is_file():
-        p.error(
-            f"--baseline-curve={args.baseline_curve!r}: no such file; give a baseline_document JSON, 'auto' or 'none'"
-        )
+        p.error(f"--baseline-curve={args.baseline_curve!r}: no such file; give a baseline_document JSON, 'auto' or 'none'")
     args.long_run = load_long_run(args.baseline_curve, p.error)
     # Build (and so validate) both configs before anything is compiled or trained.
     try:
@@ -147,9 +118,7 @@ def load_long_run(spec: str, error=None) -> dict | None:
     except (OSError, json.JSONDecodeError) as err:
         (error or _raise)(f"--baseline-curve={spec!r} could not be read: {err}")
     if not str(record.get("benchmark", "")).startswith("baseline_document"):
-        (error or _raise)(
-            f"--baseline-curve={spec!r} is a {record.get('benchmark')!r} record, not a baseline_document one"
-        )
+        (error or _raise)(f"--baseline-curve={spec!r} is a {record.get('benchmark')!r} record, not a baseline_document one")
     record["path"] = _common.shown_path(spec)
     return record
 
@@ -167,12 +136,7 @@ def ddpg_config(args):
     except ValueError as err:
         raise ValueError(f"--ddpg-overrides: {err}") from None
     preset = overrides.pop("preset", "default")
-    base = {
-        "num_envs": args.num_envs,
-        "backend": args.backend,
-        "robot": args.robot,
-        "eval_episodes": args.eval_episodes,
-    }
+    base = {"num_envs": args.num_envs, "backend": args.backend, "robot": args.robot, "eval_episodes": args.eval_episodes}
     return preset_config(preset, **{**base, **overrides}).resolved().validate()
 
 
@@ -183,9 +147,7 @@ def baseline_config(args):
     fields = {f.name for f in dataclasses.fields(BaselineConfig)}
     bad = set(args.baseline_overrides) - fields
     if bad:
-        raise ValueError(
-            f"--baseline-overrides: unknown BaselineConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}"
-        )
+        raise ValueError(f"--baseline-overrides: unknown BaselineConfig field(s) {sorted(bad)}; allowed: {sorted(fields)}")
     base = {
         "robot": args.robot,
         "task": args.ddpg_config.task,
@@ -302,12 +264,7 @@ def to_target(record: dict | None, target: float, rate_here: float | None = None
         out["note"] = "no evaluation in the record"
         return out
     if hit:
-        out.update(
-            transitions=hit["transitions"],
-            train_s=hit["train_s"],
-            success_rate=hit["success_rate"],
-            final_err=hit["final_err"],
-        )
+        out.update(transitions=hit["transitions"], train_s=hit["train_s"], success_rate=hit["success_rate"], final_err=hit["final_err"])
     else:
         last = curve[-1]
         out.update(
@@ -330,9 +287,7 @@ def long_run_mismatch(long_run: dict, ddpg_config) -> list[str]:
     out = []
     for key in ("robot", "task", "sample_fraction", "eval_seed"):
         if key in cfg and cfg[key] != ddpg_config.get(key):
-            out.append(
-                f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {ddpg_config.get(key)!r}"
-            )
+            out.append(f"the long baseline run ({long_run['path']}) has {key}={cfg[key]!r}, ddpg_jax here {ddpg_config.get(key)!r}")
     return out
 
 
@@ -340,9 +295,7 @@ def ratio(a, b):
     return a / b if a is not None and b not in (None, 0) else None
 
 
-def summarize_comparison(
-    ddpg: dict, base: dict | None, long_run: dict | None, finals: dict, ik: dict | None, target: float
-) -> dict:
+def summarize_comparison(ddpg: dict, base: dict | None, long_run: dict | None, finals: dict, ik: dict | None, target: float) -> dict:
     """The three answers (rates, time to target, final quality) with their ratios and sources."""
     base_rate = base["transitions_per_s"] if base else None
     long_rate = long_run.get("transitions_per_s") if long_run else None
@@ -504,13 +457,9 @@ def plot(
         dev = long_run.get("device", {}).get("device_kind", "?")
         if rate_here:
             pts = [{**p, "derived_s": p["transitions"] / rate_here} for p in long_run["curve"]]
-            series.append(
-                (f"document baseline, long run ({dev}), wall-clock at this run's rate", pts, "derived_s", "--", "C1")
-            )
+            series.append((f"document baseline, long run ({dev}), wall-clock at this run's rate", pts, "derived_s", "--", "C1"))
         else:
-            series.append(
-                (f"document baseline, long run ({dev}), its own wall-clock", long_run["curve"], "train_s", "--", "C1")
-            )
+            series.append((f"document baseline, long run ({dev}), its own wall-clock", long_run["curve"], "train_s", "--", "C1"))
     for row, metric in enumerate(("success_rate", "final_err")):
         for col, xkey in enumerate((None, "transitions")):
             ax = axes[row, col]
@@ -522,9 +471,7 @@ def plot(
                 ax.axhline(target, color="gray", ls=":", lw=1, label=f"target {target:.0%}")
                 ax.set_ylim(-0.02, 1.02)
             if ik:
-                ax.axhline(
-                    ik[metric], color="C2", ls="-.", lw=1.2, label=f"IK + interpolation (no training): {ik[metric]:.3g}"
-                )
+                ax.axhline(ik[metric], color="C2", ls="-.", lw=1.2, label=f"IK + interpolation (no training): {ik[metric]:.3g}")
             ax.set_xscale("log")
             ax.set_ylabel({"success_rate": "evaluation success rate", "final_err": "evaluation final_err [m]"}[metric])
             ax.grid(alpha=0.3)
@@ -552,10 +499,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"device: {info['device_kind']} ({info['backend']}), jax {info['versions']['jax']}", flush=True)
     cfg = args.ddpg_config
 
-    print(
-        f"ddpg_jax: {cfg.num_envs} envs, preset {cfg.preset}, backend {cfg.backend}, budget {args.budget_s:g} s",
-        flush=True,
-    )
+    print(f"ddpg_jax: {cfg.num_envs} envs, preset {cfg.preset}, backend {cfg.backend}, budget {args.budget_s:g} s", flush=True)
     ddpg = train_ddpg_jax(cfg, args.budget_s, args.target, args.eval_every)
     trainer, params = ddpg.pop("trainer"), ddpg.pop("params")
 
@@ -571,15 +515,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     policy = jax.jit(trainer.learner.policy)
     finals: dict[str, Any] = {}
     t0 = time.perf_counter()
-    finals["ddpg_jax"] = baseline_document.evaluate_policy(
-        robot, env_cfg, lambda o: np.asarray(policy(params, o)), q0, goal_q
-    )
+    finals["ddpg_jax"] = baseline_document.evaluate_policy(robot, env_cfg, lambda o: np.asarray(policy(params, o)), q0, goal_q)
     finals["ddpg_jax"]["seconds"] = time.perf_counter() - t0
     if base is not None:
         t0 = time.perf_counter()
-        finals["document baseline (this run)"] = baseline_document.evaluate_policy(
-            robot, env_cfg, agent.act_batch, q0, goal_q
-        )
+        finals["document baseline (this run)"] = baseline_document.evaluate_policy(robot, env_cfg, agent.act_batch, q0, goal_q)
         finals["document baseline (this run)"]["seconds"] = time.perf_counter() - t0
         base["final_eval"] = finals["document baseline (this run)"]
     long_run = args.long_run
@@ -643,9 +583,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     path = _common.save_results("compare", payload, args.out_dir, info=info)
     title = f"{cfg.robot} {cfg.task}, {info['device_kind']}: ddpg_jax {cfg.num_envs} envs ({cfg.backend}) vs the document's design vs IK"
-    png = plot(
-        path.with_suffix(".png"), ddpg, base, long_run, ik, args.target, summary["transitions_per_s"]["baseline"], title
-    )
+    png = plot(path.with_suffix(".png"), ddpg, base, long_run, ik, args.target, summary["transitions_per_s"]["baseline"], title)
     print()
     print(render(summary))
     print(f"\nsaved {path} and {png}")

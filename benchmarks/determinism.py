@@ -69,9 +69,7 @@ def child(args) -> int:
         x = jax.random.key_data(leaf) if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key) else leaf
         x = np.ascontiguousarray(np.asarray(x))
         digest.update(jax.tree_util.keystr(path).encode() + str(x.dtype).encode() + str(x.shape).encode() + x.tobytes())
-    actor = {
-        jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state.learner.actor)[0]
-    }
+    actor = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(state.learner.actor)[0]}
     np.savez(args.params_out, **actor)
     timed = seconds[1:] or seconds
     print(
@@ -117,9 +115,7 @@ def main(argv=None) -> int:
         help="each run compiles its programs itself (an empty cache per run, as separate cold starts do) instead of "
         "the later runs loading the first run's programs from the persistent cache",
     )
-    p.add_argument(
-        "--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset"
-    )
+    p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument("--out-dir", default="benchmarks/results")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--deterministic", action="store_true", help=argparse.SUPPRESS)
@@ -181,14 +177,9 @@ def main(argv=None) -> int:
                 run = json.loads(out.stdout.strip().splitlines()[-1])
                 run["params"] = dict(np.load(params))
                 runs.append(run)
-                print(
-                    f"{mode} run {i}: sha256 {run['sha256'][:16]}..., {run['transitions_per_s']:,.0f} transitions/s",
-                    flush=True,
-                )
+                print(f"{mode} run {i}: sha256 {run['sha256'][:16]}..., {run['transitions_per_s']:,.0f} transitions/s", flush=True)
             base = runs[0]
-            diffs = [
-                max(float(np.max(np.abs(base["params"][k] - r["params"][k]))) for k in base["params"]) for r in runs[1:]
-            ]
+            diffs = [max(float(np.max(np.abs(base["params"][k] - r["params"][k]))) for k in base["params"]) for r in runs[1:]]
             firsts = [first_difference(base["metrics"], r["metrics"]) for r in runs[1:]]
             rows.append(
                 {

@@ -80,44 +80,20 @@ SCAN_KEYS = {"unroll": int, "substep_unroll": int}
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ur5e-reach", help="registered environment name (MJX backend)")
-    p.add_argument(
-        "--num-envs",
-        type=int,
-        nargs="+",
-        default=None,
-        help=f"batch sizes (default {' '.join(map(str, DEFAULT_NUM_ENVS))})",
-    )
+    p.add_argument("--num-envs", type=int, nargs="+", default=None, help=f"batch sizes (default {' '.join(map(str, DEFAULT_NUM_ENVS))})")
     p.add_argument("--steps", type=int, default=None, help="control steps per timed call (default 50)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per program, median reported (default 5)")
     p.add_argument("--actions", choices=("random", "zero"), default="random", help="action stream inside the scan")
-    p.add_argument(
-        "--programs", nargs="+", choices=("env", "bare"), default=["env", "bare"], help="which programs to time"
-    )
-    p.add_argument(
-        "--variants", nargs="*", default=[], help="bare-program settings to try (see the module doc), or 'suggested'"
-    )
-    p.add_argument(
-        "--variant-num-envs",
-        type=int,
-        nargs="+",
-        default=None,
-        help="sizes for the variants (default: all of --num-envs)",
-    )
+    p.add_argument("--programs", nargs="+", choices=("env", "bare"), default=["env", "bare"], help="which programs to time")
+    p.add_argument("--variants", nargs="*", default=[], help="bare-program settings to try (see the module doc), or 'suggested'")
+    p.add_argument("--variant-num-envs", type=int, nargs="+", default=None, help="sizes for the variants (default: all of --num-envs)")
     p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR, help="folder for the JSON results")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache", action="store_true", help="use the persistent compilation cache (compile_s then measures cache loads)")
     p.add_argument(
-        "--cache",
-        action="store_true",
-        help="use the persistent compilation cache (compile_s then measures cache loads)",
-    )
-    p.add_argument(
-        "--quick",
-        action="store_true",
-        help=f"tiny CPU run: {QUICK_NUM_ENVS} envs, {QUICK_STEPS} steps, {QUICK_REPEATS} repeats",
+        "--quick", action="store_true", help=f"tiny CPU run: {QUICK_NUM_ENVS} envs, {QUICK_STEPS} steps, {QUICK_REPEATS} repeats"
     )
     args = p.parse_args(argv)
     if args.num_envs is None:
@@ -158,9 +134,7 @@ def parse_variant(spec: str) -> dict[str, Any]:
         key = key.strip()
         kinds = {**MODEL_KEYS, **SCAN_KEYS}
         if not eq or key not in kinds:
-            raise ValueError(
-                f"variant {spec!r}: bad item {item!r}; allowed keys: {sorted(kinds) + ['xla_flags']} as key=value"
-            )
+            raise ValueError(f"variant {spec!r}: bad item {item!r}; allowed keys: {sorted(kinds) + ['xla_flags']} as key=value")
         try:
             out[key] = kinds[key](value)
         except ValueError:
@@ -217,9 +191,7 @@ def env_ctrl_fn(env) -> Callable:
     return ctrl
 
 
-def bare_rollout(
-    model, ctrl_fn: Callable, decimation: int, steps: int, actions: str, unroll: int = 1, substep_unroll: int = 1
-) -> Callable:
+def bare_rollout(model, ctrl_fn: Callable, decimation: int, steps: int, actions: str, unroll: int = 1, substep_unroll: int = 1) -> Callable:
     """Jitted ``(data, key) -> data``: per control step set ``ctrl`` and run ``decimation`` ``mjx.step``."""
     import jax
 
@@ -287,9 +259,7 @@ def is_oom(exc: BaseException) -> bool:
     return any(s in text for s in ("resource_exhausted", "out of memory", "resource exhausted", "oom when allocating"))
 
 
-def measure(
-    jitted: Callable, args: tuple, repeats: int, num_envs: int, steps: int, decimation: int
-) -> tuple[dict[str, Any], Any]:
+def measure(jitted: Callable, args: tuple, repeats: int, num_envs: int, steps: int, decimation: int) -> tuple[dict[str, Any], Any]:
     """Compile ahead of time, warm up, time; returns (row, last output)."""
     t0 = time.perf_counter()
     compiled = jitted.lower(*args).compile()
@@ -353,14 +323,7 @@ def run_size(env, num_envs: int, args, variants: list[str]) -> tuple[list[dict],
     ctrl_fn = env_ctrl_fn(env)
     if "env" in args.programs:
         try:
-            row, out = measure(
-                env_rollout(env, args.steps, args.actions),
-                (state0, k_act),
-                args.repeats,
-                num_envs,
-                args.steps,
-                decimation,
-            )
+            row, out = measure(env_rollout(env, args.steps, args.actions), (state0, k_act), args.repeats, num_envs, args.steps, decimation)
             q_env = np.asarray(out.physics.qpos)
             row["episode_resets"] = int(np.sum(np.asarray(out.task.t) != args.steps))
             row["nonfinite_envs"] = _nonfinite(q_env)
@@ -389,9 +352,7 @@ def run_size(env, num_envs: int, args, variants: list[str]) -> tuple[list[dict],
         v = parse_variant(spec)
         try:
             model = tuned_model(env.physics.model, v.get("iterations"), v.get("ls_iterations"), v.get("tolerance"))
-            fn = bare_rollout(
-                model, ctrl_fn, decimation, args.steps, args.actions, v.get("unroll", 1), v.get("substep_unroll", 1)
-            )
+            fn = bare_rollout(model, ctrl_fn, decimation, args.steps, args.actions, v.get("unroll", 1), v.get("substep_unroll", 1))
             row, out = measure(fn, (state0.physics, k_act), args.repeats, num_envs, args.steps, decimation)
             q = np.asarray(out.qpos)
             row["nonfinite_envs"] = _nonfinite(q)
@@ -531,10 +492,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.cache:
         utils.enable_compilation_cache()
     info = _common.device_info()
-    print(
-        f"device: {info['device_kind']} ({info['backend']} x{info['device_count']}), jax {info['versions']['jax']}",
-        flush=True,
-    )
+    print(f"device: {info['device_kind']} ({info['backend']} x{info['device_count']}), jax {info['versions']['jax']}", flush=True)
     env = make_env(args.env, backend="mjx")
     rows: list[dict] = []
     vrows: list[dict] = []
@@ -545,15 +503,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows += r
         vrows += v
         brief = ", ".join(
-            f"{x['program']} {x['control_steps_per_s']:.4g} ctrl steps/s"
-            if x["status"] == "ok"
-            else f"{x['program']} {x['status']}"
+            f"{x['program']} {x['control_steps_per_s']:.4g} ctrl steps/s" if x["status"] == "ok" else f"{x['program']} {x['status']}"
             for x in r
         )
         print(f"num_envs={n}: {brief} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    for n in sorted(
-        {r["num_envs"] for r in rows} & set(args.variant_num_envs)
-    ):  # subprocess rows vs this process's bare
+    for n in sorted({r["num_envs"] for r in rows} & set(args.variant_num_envs)):  # subprocess rows vs this process's bare
         bare = next((r for r in rows if r["num_envs"] == n and r["program"] == "bare"), None)
         for r in sub_rows:
             if r["num_envs"] == n:

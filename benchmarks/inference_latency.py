@@ -46,31 +46,17 @@ PERCENTILES = (50, 90, 99, 99.9)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument(
-        "--run-dir",
-        type=Path,
-        default=None,
-        help="export this training run on the fly (default: a fresh default actor)",
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run-dir", type=Path, default=None, help="export this training run on the fly (default: a fresh default actor)")
     p.add_argument("--calls", type=int, default=20_000, help="timed calls per variant (default 20,000)")
     p.add_argument("--warmup", type=int, default=2_000, help="untimed calls per variant first (default 2,000)")
-    p.add_argument(
-        "--rounds", type=int, default=10, help="interleaved rounds the timed calls are split into (default 10)"
-    )
+    p.add_argument("--rounds", type=int, default=10, help="interleaved rounds the timed calls are split into (default 10)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument(
-        "--variants",
-        nargs="+",
-        default=None,
-        help="subset of: torchscript torchscript+numpy torch.export 'torch.export graph' eager jax",
+        "--variants", nargs="+", default=None, help="subset of: torchscript torchscript+numpy torch.export 'torch.export graph' eager jax"
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)"
-    )
+    p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)")
     args = p.parse_args(argv)
     if args.calls < args.rounds or args.rounds < 1 or args.warmup < 0 or args.threads < 1:
         p.error("need --calls >= --rounds >= 1, --warmup >= 0, --threads >= 1")
@@ -250,9 +236,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     path = _common.save_results("inference_latency", payload, args.out_dir, info=info)
     print(f"device: {info['cpu_model']} ({info['cpu_count']} cores), torch {torch.__version__}, threads {args.threads}")
-    print(
-        f"model: {model_info['architecture']} ({'run ' + str(model_info['run_dir']) if model_info['run_dir'] else 'fresh actor'})"
-    )
+    print(f"model: {model_info['architecture']} ({'run ' + str(model_info['run_dir']) if model_info['run_dir'] else 'fresh actor'})")
     print()
     print(render(payload))
     print(f"\nsaved {path}")

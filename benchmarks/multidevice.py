@@ -103,23 +103,11 @@ def default_devices(available: int) -> list[int]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--devices", type=int, nargs="+", default=None, help="device counts (default: 1, 2, 4, ... up to all)"
-    )
+    p.add_argument("--devices", type=int, nargs="+", default=None, help="device counts (default: 1, 2, 4, ... up to all)")
     p.add_argument("--envs-per-device", type=int, default=1024, help="weak scaling: envs per device")
     p.add_argument("--batch-per-device", type=int, default=2048, help="weak scaling: minibatch per device")
-    p.add_argument(
-        "--global-envs",
-        type=int,
-        default=None,
-        help="strong scaling: envs in all (default: weak size at the largest count)",
-    )
-    p.add_argument(
-        "--global-batch",
-        type=int,
-        default=None,
-        help="strong scaling: batch in all (default: weak size at the largest count)",
-    )
+    p.add_argument("--global-envs", type=int, default=None, help="strong scaling: envs in all (default: weak size at the largest count)")
+    p.add_argument("--global-batch", type=int, default=None, help="strong scaling: batch in all (default: weak size at the largest count)")
     p.add_argument("--modes", nargs="+", default=["weak", "strong"], choices=["weak", "strong"])
     p.add_argument("--chunks", type=int, default=3, help="timed chunks per point (median reported)")
     p.add_argument("--chunk-steps", type=int, default=50)
@@ -127,10 +115,7 @@ def main(argv=None) -> int:
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="network widths (default: the preset's)")
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
     p.add_argument(
-        "--virtual-cpu-devices",
-        type=int,
-        default=0,
-        help="run on the CPU split into this many virtual devices (set before JAX starts)",
+        "--virtual-cpu-devices", type=int, default=0, help="run on the CPU split into this many virtual devices (set before JAX starts)"
     )
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
@@ -179,9 +164,7 @@ def main(argv=None) -> int:
     rows = []
     for mode in args.modes:
         for d in counts:
-            envs, batch = (
-                (d * args.envs_per_device, d * args.batch_per_device) if mode == "weak" else (global_envs, global_batch)
-            )
+            envs, batch = (d * args.envs_per_device, d * args.batch_per_device) if mode == "weak" else (global_envs, global_batch)
             try:
                 row = {"mode": mode, **measure(d, envs, batch, args.chunks, args.chunk_steps, overrides)}
             except Exception as err:  # an indivisible size or out of memory: record and go on
@@ -211,9 +194,7 @@ def main(argv=None) -> int:
         f"\ndata-parallel training on {info['device_kind']} x{available} ({args.backend}, default preset"
         f"{'; ' + changed if changed else ''}; chunks of {args.chunk_steps} env steps)\n"
     )
-    rounded = [
-        {k: round(v) if k.endswith("_per_s") else v for k, v in r.items()} for r in rows
-    ]  # whole numbers read better
+    rounded = [{k: round(v) if k.endswith("_per_s") else v for k, v in r.items()} for r in rows]  # whole numbers read better
     print(
         markdown_table(
             rounded,

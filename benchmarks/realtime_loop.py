@@ -45,9 +45,7 @@ TARGET_MISSED_60_LEARN = 0.01
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=30.0, help="wall-clock length of each paced case (default 30)")
     p.add_argument("--ablation-seconds", type=float, default=15.0, help="length of each ablation case (default 15)")
     p.add_argument("--unpaced-cycles", type=int, default=6000, help="cycles of the unpaced case (default 6000)")
@@ -59,9 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--no-ablations", action="store_true", help="skip the switch-interval and gc ablations")
     p.add_argument("--learn-batch", type=int, default=256, help="online minibatch (default 256)")
-    p.add_argument(
-        "--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)"
-    )
+    p.add_argument("--out-dir", default=_common.DEFAULT_OUT_DIR, help="where the JSON goes (default benchmarks/results)")
     args = p.parse_args(argv)
     if args.seconds <= 0 or args.ablation_seconds <= 0 or args.unpaced_cycles < 100 or args.learn_batch < 1:
         p.error("need --seconds > 0, --ablation-seconds > 0, --unpaced-cycles >= 100, --learn-batch >= 1")
@@ -119,12 +115,8 @@ def run_case(
     learner = None
     if learn:
         with tempfile.TemporaryDirectory() as tmp:
-            learner = online.OnlineLearner(
-                run_dir, online.OnlineConfig(batch_size=learn_batch), out_dir=Path(tmp) / "ft"
-            ).prepare()
-    config = rt.RealtimeConfig(
-        duration_s=seconds, paced=paced, rt_priority=rt_priority, status_every_s=0.0, **overrides
-    )
+            learner = online.OnlineLearner(run_dir, online.OnlineConfig(batch_size=learn_batch), out_dir=Path(tmp) / "ft").prepare()
+    config = rt.RealtimeConfig(duration_s=seconds, paced=paced, rt_priority=rt_priority, status_every_s=0.0, **overrides)
     load_before = os.getloadavg()[0]
     result = rt.run(actor, config, rt.GoalConfig(mode="random", hold_s=0.5, timeout_s=3.0, seed=0), learner=learner)
     rep = result.report
@@ -194,15 +186,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             case("240 Hz + learn, switch 5 ms", 1, switch_interval_s=5e-3, **kw)
             case("240 Hz + learn, gc normal", 1, gc_mode="normal", **kw)
             case("240 Hz + learn, no renice", 1, learn_nice=0, **kw)
-            case(
-                "240 Hz + learn, all off",
-                1,
-                gc_mode="normal",
-                switch_interval_s=5e-3,
-                timer_slack_ns=0,
-                learn_nice=0,
-                **kw,
-            )
+            case("240 Hz + learn, all off", 1, gc_mode="normal", switch_interval_s=5e-3, timer_slack_ns=0, learn_nice=0, **kw)
 
     def pick(case_name, sched):
         return next((r for r in rows if r["case"] == case_name and r["sched"].startswith(sched)), None)

@@ -101,28 +101,12 @@ STEPS: tuple[Step, ...] = (
         ("train_throughput",),
     ),
     Step(
-        "inference_latency",
-        "inference_latency.py",
-        (),
-        ("--calls", "200", "--warmup", "20", "--rounds", "2"),
-        90,
-        ("inference_latency",),
+        "inference_latency", "inference_latency.py", (), ("--calls", "200", "--warmup", "20", "--rounds", "2"), 90, ("inference_latency",)
     ),
     Step(
         "compare",
         "compare.py",
-        (
-            "--num-envs",
-            "1024",
-            "--budget-s",
-            "120",
-            "--eval-every",
-            "20",
-            "--baseline-budget-s",
-            "40",
-            "--final-eval-episodes",
-            "200",
-        ),
+        ("--num-envs", "1024", "--budget-s", "120", "--eval-every", "20", "--baseline-budget-s", "40", "--final-eval-episodes", "200"),
         (
             "--num-envs",
             "8",
@@ -191,30 +175,15 @@ STEP_NAMES = tuple(s.name for s in STEPS)
 
 # ------------------------------------------------------------------------------------ arguments
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
-    )
-    p.add_argument(
-        "--only", nargs="+", default=None, metavar="STEP", help=f"run only these steps, of {list(STEP_NAMES)}"
-    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--only", nargs="+", default=None, metavar="STEP", help=f"run only these steps, of {list(STEP_NAMES)}")
     p.add_argument("--skip", nargs="+", default=[], metavar="STEP", help="run all but these steps")
-    p.add_argument(
-        "--extra",
-        action="append",
-        default=[],
-        metavar='STEP="FLAGS"',
-        help="flags appended to a step's command (repeatable)",
-    )
+    p.add_argument("--extra", action="append", default=[], metavar='STEP="FLAGS"', help="flags appended to a step's command (repeatable)")
     p.add_argument("--tiny", action="store_true", help="CPU smoke sizes (kinematic backend where there is a choice)")
     p.add_argument(
-        "--time-limit-s",
-        type=float,
-        default=570.0,
-        help="wall-clock for all steps together (default 570 s: one 10-minute call)",
+        "--time-limit-s", type=float, default=570.0, help="wall-clock for all steps together (default 570 s: one 10-minute call)"
     )
-    p.add_argument(
-        "--collect-only", action="store_true", help="run nothing; summarise the results already in --out-dir"
-    )
+    p.add_argument("--collect-only", action="store_true", help="run nothing; summarise the results already in --out-dir")
     p.add_argument(
         "--device",
         default=None,
@@ -251,9 +220,7 @@ def supported_flags(script: Path, flags: list[str], timeout_s: float = 60.0) -> 
     """``flags`` less the options (and their values) that ``script --help`` does not list: for a
     script whose interface this file does not own. Everything is dropped when --help fails."""
     try:
-        out = subprocess.run(
-            [sys.executable, str(script), "--help"], cwd=_REPO, capture_output=True, text=True, timeout=timeout_s
-        )
+        out = subprocess.run([sys.executable, str(script), "--help"], cwd=_REPO, capture_output=True, text=True, timeout=timeout_s)
         known = out.stdout if out.returncode == 0 else ""
     except (OSError, subprocess.TimeoutExpired):
         known = ""
@@ -306,9 +273,7 @@ CPU_SIDE = ("inference_latency", "realtime*")
 """Steps measured on the host CPU whatever the accelerator: their files carry the CPU's name."""
 
 
-def find_results(
-    out_dir: Path, names: tuple[str, ...], since: float | None = None, device: str | None = None
-) -> dict[str, Path]:
+def find_results(out_dir: Path, names: tuple[str, ...], since: float | None = None, device: str | None = None) -> dict[str, Path]:
     """``{benchmark name: newest <name>-<device>.json}`` in ``out_dir``.
 
     ``since``: only files written after this time (``time.time()``); ``device``: only that device
@@ -357,9 +322,7 @@ def summarize(results: dict[str, dict]) -> dict[str, Any]:
     if base_tps is None:
         base_tps = _get(cmp_summary, "transitions_per_s", "baseline_long_run")
     out["baseline_transitions_per_s"] = base_tps
-    tt_rows = {
-        r["num_envs"]: r for r in _get(results, "train_throughput", "rows", default=[]) if "transitions_per_s" in r
-    }
+    tt_rows = {r["num_envs"]: r for r in _get(results, "train_throughput", "rows", default=[]) if "transitions_per_s" in r}
     ratios = {}
     for n in sorted(tt_rows):
         ratios[n] = tt_rows[n]["transitions_per_s"] / base_tps if base_tps else None
@@ -367,26 +330,12 @@ def summarize(results: dict[str, dict]) -> dict[str, Any]:
     compare_ratio = _get(cmp_summary, "transitions_per_s", "ratio")
     wall = _get(cmp_summary, "to_target", "wall_clock_ratio")
     checks = [
-        (
-            "training transitions/s at 1024 envs vs the document's baseline (compare)",
-            compare_ratio,
-            TARGETS["tps_ratio_1024"],
-        ),
-        (
-            "training transitions/s at 1024 envs vs the baseline (train_throughput)",
-            ratios.get(1024),
-            TARGETS["tps_ratio_1024"],
-        ),
-        (
-            "training transitions/s at 4096 envs vs the baseline (train_throughput)",
-            ratios.get(4096),
-            TARGETS["tps_ratio_4096"],
-        ),
+        ("training transitions/s at 1024 envs vs the document's baseline (compare)", compare_ratio, TARGETS["tps_ratio_1024"]),
+        ("training transitions/s at 1024 envs vs the baseline (train_throughput)", ratios.get(1024), TARGETS["tps_ratio_1024"]),
+        ("training transitions/s at 4096 envs vs the baseline (train_throughput)", ratios.get(4096), TARGETS["tps_ratio_4096"]),
         ("wall-clock to 95% success, baseline / ddpg_jax", wall, TARGETS["wall_clock_ratio"]),
     ]
-    out["targets"] = [
-        {"what": what, "value": v, "target": t, "met": None if v is None else bool(v >= t)} for what, v, t in checks
-    ]
+    out["targets"] = [{"what": what, "value": v, "target": t, "met": None if v is None else bool(v >= t)} for what, v, t in checks]
     out["wall_clock_note"] = _get(cmp_summary, "to_target", "note")
     return out
 
@@ -406,12 +355,7 @@ def render_markdown(device_kind: str, date: str, steps: list[dict], results: dic
         )
     )
     t = [{**x, "met": "unknown" if x["met"] is None else x["met"], "value": x["value"]} for x in summary["targets"]]
-    parts += [
-        "",
-        "### Targets",
-        "",
-        mt(t, [("what", "what"), ("measured", "value"), ("target", "target"), ("met", "met")]),
-    ]
+    parts += ["", "### Targets", "", mt(t, [("what", "what"), ("measured", "value"), ("target", "target"), ("met", "met")])]
     if summary.get("wall_clock_note"):
         parts.append(f"\nwall-clock: {summary['wall_clock_note']}")
     env = results.get("env_throughput")
@@ -457,10 +401,7 @@ def render_markdown(device_kind: str, date: str, steps: list[dict], results: dic
             "",
             "### Actor inference latency (CPU, batch 1)",
             "",
-            mt(
-                lat.get("results", []),
-                [("variant", "variant"), ("p50 us", "p50_us"), ("p99 us", "p99_us"), ("max us", "max_us")],
-            ),
+            mt(lat.get("results", []), [("variant", "variant"), ("p50 us", "p50_us"), ("p99 us", "p99_us"), ("max us", "max_us")]),
         ]
     for name, record in results.items():
         if name.startswith("realtime"):
@@ -469,12 +410,7 @@ def render_markdown(device_kind: str, date: str, steps: list[dict], results: dic
     if cmp and cmp.get("summary"):
         from benchmarks.compare import render as render_compare
 
-        parts += [
-            "",
-            "### ddpg_jax vs the document's design vs IK (compare)",
-            "",
-            _demote(_demote(render_compare(cmp["summary"]))),
-        ]
+        parts += ["", "### ddpg_jax vs the document's design vs IK (compare)", "", _demote(_demote(render_compare(cmp["summary"])))]
     return "\n".join(parts) + "\n"
 
 
@@ -502,9 +438,7 @@ def device_of(results: dict[str, dict]) -> dict:
     return _common.device_info()
 
 
-def collect(
-    out_dir: Path, steps: list[dict], since: float | None, device: str | None = None
-) -> tuple[Path, Path, dict]:
+def collect(out_dir: Path, steps: list[dict], since: float | None, device: str | None = None) -> tuple[Path, Path, dict]:
     """Read the steps' JSON, write ``<device>-<date>.json`` and ``.md``; returns both paths and the record."""
     chosen = {s["name"] for s in steps}
     names = tuple(n for s in STEPS if s.name in chosen for n in s.results)
@@ -513,9 +447,7 @@ def collect(
     for s in steps:
         step = next(x for x in STEPS if x.name == s["name"])
         s["results"] = [
-            _common.shown_path(paths[n])
-            for n in paths
-            if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)
+            _common.shown_path(paths[n]) for n in paths if any(n == r or (r.endswith("*") and n.startswith(r[:-1])) for r in step.results)
         ]
     summary = summarize(results)
     info = device_of(results)
@@ -560,8 +492,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             rec = run_step(step.name, cmd, timeout, out_dir / "logs" / f"{step.name}.log")
             steps.append(rec)
             print(
-                f"[{k}/{len(todo)}] {step.name}: {rec['status']} in {rec['seconds']:.0f} s"
-                + (f" (rc {rec['rc']})" if rec["rc"] else ""),
+                f"[{k}/{len(todo)}] {step.name}: {rec['status']} in {rec['seconds']:.0f} s" + (f" (rc {rec['rc']})" if rec["rc"] else ""),
                 flush=True,
             )
             if rec["status"] != "ok":

@@ -44,9 +44,7 @@ def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, objec
     runs = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):
-            raise ValueError(
-                f"sweep entry {i} is {entry!r}: each entry must be an object of TrainConfig fields and a label"
-            )
+            raise ValueError(f"sweep entry {i} is {entry!r}: each entry must be an object of TrainConfig fields and a label")
         entry = dict(entry)
         label = str(entry.pop("label", json.dumps(entry) if entry else "default"))
         fields = config_fields({**base, **entry})
@@ -69,12 +67,7 @@ def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
 
 
 def run_program(
-    runs: list[tuple[str, object]],
-    budget_s: float,
-    eval_every: int,
-    eval_episodes: int,
-    target: float | None = None,
-    log=print,
+    runs: list[tuple[str, object]], budget_s: float, eval_every: int, eval_episodes: int, target: float | None = None, log=print
 ) -> dict:
     """Train one program of runs (vmapped when there are several) until its schedule ends, ``budget_s``
     seconds pass (compiles included) or, with ``target``, every run's success reaches it; evaluate
@@ -184,17 +177,11 @@ def summarize_configs(records: list[dict], target: float = 0.95) -> list[dict]:
         }
         for key in SPREAD_KEYS:
             values = [float(p[key]) for p in points]
-            row[key] = {
-                "mean": float(np.mean(values)),
-                "min": float(np.min(values)),
-                "max": float(np.max(values)),
-                "per_seed": values,
-            }
+            row[key] = {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)), "per_seed": values}
         reached = [next((p for p in run["curve"] if p["success_rate"] >= target), None) for run, _ in members]
         row["target"] = target
         row["reached"] = [
-            None if p is None else {"transitions": p["transitions"], "train_s": p["train_s"], "wall_s": p["wall_s"]}
-            for p in reached
+            None if p is None else {"transitions": p["transitions"], "train_s": p["train_s"], "wall_s": p["wall_s"]} for p in reached
         ]
         out.append(row)
     return out
@@ -210,13 +197,7 @@ def plot(records: list[dict], summary: list[dict], path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for row in summary:
-        members = [
-            run
-            for record in records
-            if record["robot"] == row["robot"]
-            for run in record["runs"]
-            if run["label"] == row["label"]
-        ]
+        members = [run for record in records if record["robot"] == row["robot"] for run in record["runs"] if run["label"] == row["label"]]
         n = min(len(run["curve"]) for run in members)
         ys = np.array([[p["success_rate"] for p in run["curve"][:n]] for run in members])
         for ax, x_key in zip(axes, ("transitions", "train_s")):
@@ -240,12 +221,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", type=Path, help="JSON list of entries: a label and TrainConfig overrides each")
     p.add_argument("--seeds", type=int, default=3, help="seeds per entry (0, 1, ... from the entry's seed)")
-    p.add_argument(
-        "--robots",
-        nargs="+",
-        default=None,
-        help="cross every entry with each of these arms (default: each entry's own)",
-    )
+    p.add_argument("--robots", nargs="+", default=None, help="cross every entry with each of these arms (default: each entry's own)")
     p.add_argument("--num-envs", type=int, default=1024)
     p.add_argument("--backend", default=None, choices=["mjx", "kinematic"], help="default: the preset's (mjx)")
     p.add_argument("--total-steps", type=int, default=0, help="transitions per run (0 = the trainer's default length)")
@@ -268,16 +244,10 @@ def main(argv=None) -> int:
     from ddpg_jax import utils
 
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
-    base = {
-        "num_envs": args.num_envs,
-        "total_steps": args.total_steps,
-        **({"backend": args.backend} if args.backend else {}),
-    }
+    base = {"num_envs": args.num_envs, "total_steps": args.total_steps, **({"backend": args.backend} if args.backend else {})}
     robots = args.robots or [None]
     try:
-        runs = [
-            r for robot in robots for r in expand(entries, args.seeds, {**base, **({"robot": robot} if robot else {})})
-        ]
+        runs = [r for robot in robots for r in expand(entries, args.seeds, {**base, **({"robot": robot} if robot else {})})]
     except ValueError as err:
         p.error(str(err))
     from benchmarks._common import device_info, save_results
@@ -287,10 +257,7 @@ def main(argv=None) -> int:
     records = []
     for i, group in enumerate(groups):
         labels = sorted({label for label, _ in group})
-        print(
-            f"program {i + 1}/{len(groups)}: {group[0][1].robot}, {len(group)} runs ({'; '.join(labels)[:120]})",
-            flush=True,
-        )
+        print(f"program {i + 1}/{len(groups)}: {group[0][1].robot}, {len(group)} runs ({'; '.join(labels)[:120]})", flush=True)
         record = run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
         print(
             f"  compile {record['compile_s']:.1f} s, {record['transitions_per_s']:,.0f} transitions/s over its {record['num_runs']} runs",
@@ -308,9 +275,7 @@ def main(argv=None) -> int:
             "cold_cache": args.cold,
             "complete": i == len(groups) - 1,
         }
-        path = save_results(
-            f"{name}-sweep", payload, args.out_dir, info=device_info()
-        )  # after every program: a cut run keeps its results
+        path = save_results(f"{name}-sweep", payload, args.out_dir, info=device_info())  # after every program: a cut run keeps its results
         plot(records, summary, path.with_suffix(".png"))
     for row in summary:
         s = row["success_rate"]

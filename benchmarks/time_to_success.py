@@ -90,11 +90,7 @@ def run_to_target(
         key = jax.random.PRNGKey(cfg.seed)
         shapes = jax.eval_shape(trainer._init_jit, key)
         compiled = utils.compile_concurrently(
-            {
-                "init": (trainer._init_jit, (key,)),
-                "chunk": (trainer.train_chunk, (shapes,)),
-                "eval": (evaluate, (shapes.learner.actor,)),
-            }
+            {"init": (trainer._init_jit, (key,)), "chunk": (trainer.train_chunk, (shapes,)), "eval": (evaluate, (shapes.learner.actor,))}
         )
         phases["compiled_s"] = clock()
         state = compiled["init"](key)
@@ -143,9 +139,7 @@ def run_to_target(
         "overlap": overlap,
     }
     out["policy_ema"] = cfg.policy_ema
-    out["train_config"] = utils.json_safe(
-        cfg.flat()
-    )  # every field as it ran, by its own name: the defaults change over time
+    out["train_config"] = utils.json_safe(cfg.flat())  # every field as it ran, by its own name: the defaults change over time
     if eval_actor:
         out["eval_actor"] = True
         out["best_actor_success"] = max((p["actor"]["success_rate"] for p in curve), default=0.0)
@@ -210,17 +204,14 @@ def main(argv=None) -> int:
     p.add_argument(
         "--eval-actor",
         action="store_true",
-        help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations "
-        "count on the clock)",
+        help="with --policy-ema (the default) also evaluate the actor itself at every point (its evaluations count on the clock)",
     )
     p.add_argument(
         "--deterministic",
         action="store_true",
         help="XLA's run-to-run deterministic GPU kernels (utils.request_deterministic_ops), as scripts/train.py --deterministic",
     )
-    p.add_argument(
-        "--seeds", type=int, default=1, help="seeds per config, trained at once in one program (1: the single-run path)"
-    )
+    p.add_argument("--seeds", type=int, default=1, help="seeds per config, trained at once in one program (1: the single-run path)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -244,22 +235,12 @@ def main(argv=None) -> int:
         summary = summarize_configs(records, args.target)
         path = save_results(
             "time_to_success",
-            {
-                "seeds": args.seeds,
-                "target": args.target,
-                "summary": summary,
-                "programs": records,
-                "cold_cache": args.cold,
-            },
+            {"seeds": args.seeds, "target": args.target, "summary": summary, "programs": records, "cold_cache": args.cold},
             args.out_dir,
             info=device_info(),
         )
         for row in summary:
-            print(
-                "RESULT",
-                json.dumps({"label": row["label"], "success": row["success_rate"], "reached": row["reached"]}),
-                flush=True,
-            )
+            print("RESULT", json.dumps({"label": row["label"], "success": row["success_rate"], "reached": row["reached"]}), flush=True)
         print(f"saved {path}")
         return 0
     results = []
@@ -267,23 +248,12 @@ def main(argv=None) -> int:
         t_origin = T_PROCESS if i == 0 else time.perf_counter()
         label = extra.pop("label", None) if isinstance(extra, dict) else None
         res = run_to_target(
-            {**base, **extra},
-            args.budget_s,
-            args.target,
-            args.eval_every,
-            args.eval_episodes,
-            t_origin,
-            args.overlap,
-            args.eval_actor,
+            {**base, **extra}, args.budget_s, args.target, args.eval_every, args.eval_episodes, t_origin, args.overlap, args.eval_actor
         )
         res["label"] = label or (json.dumps(extra) if extra else "default")
         res["clock_includes_process_start"] = i == 0
         results.append(res)
-        print(
-            "RESULT",
-            json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}),
-            flush=True,
-        )
+        print("RESULT", json.dumps({"label": res["label"], "reached": res["reached"], "best": res["best_success"]}), flush=True)
     info = device_info()
     path = save_results("time_to_success", {"results": results, "cold_cache": args.cold}, args.out_dir, info=info)
     plot(results, path.with_suffix(".png"))

@@ -75,14 +75,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
     p.add_argument("--chunks", type=int, default=3)
-    p.add_argument(
-        "--seeds", type=int, nargs="+", default=[1], help="runs per program (vmapped): one row per count and size"
-    )
+    p.add_argument("--seeds", type=int, nargs="+", default=[1], help="runs per program (vmapped): one row per count and size")
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
-    p.add_argument(
-        "--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset"
-    )
+    p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument(
         "--deterministic",
         action="store_true",
@@ -111,12 +107,7 @@ def main(argv=None) -> int:
                 row["gain_over_one_run"] = row["aggregate_transitions_per_s"] / one["aggregate_transitions_per_s"]
             rows.append(row)
             print(row, flush=True)
-    path = save_results(
-        "train_throughput",
-        {"backend": args.backend, "overrides": args.overrides, "rows": rows},
-        args.out_dir,
-        info=info,
-    )
+    path = save_results("train_throughput", {"backend": args.backend, "overrides": args.overrides, "rows": rows}, args.out_dir, info=info)
     print(
         f"\ntrain throughput on {info['device_kind']} ({args.backend}, default preset{' + ' + json.dumps(args.overrides) if args.overrides else ''})\n"
     )

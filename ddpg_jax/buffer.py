@@ -77,9 +77,7 @@ def init(capacity: int, num_envs: int, obs_size: int, action_size: int) -> Repla
     )
 
 
-def insert(
-    buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None, achieved=None, tcp_speed=None
-) -> ReplayBuffer:
+def insert(buf: ReplayBuffer, obs, action, reward, next_obs, terminated, truncated=None, achieved=None, tcp_speed=None) -> ReplayBuffer:
     """Write one env step's ``num_envs`` transitions at the cursor and advance it modulo ``slots``.
 
     ``next_obs`` is the observation before any auto-reset (the kept final observation);
@@ -104,11 +102,7 @@ def insert(
         name: jax.lax.dynamic_update_index_in_dim(getattr(buf, name), jnp.asarray(value, jnp.float32), buf.cursor, 0)
         for name, value in row.items()
     }
-    return buf.replace(
-        **updates,
-        cursor=(buf.cursor + 1) % buf.slots,
-        filled=jnp.minimum(buf.filled + 1, buf.slots),
-    )
+    return buf.replace(**updates, cursor=(buf.cursor + 1) % buf.slots, filled=jnp.minimum(buf.filled + 1, buf.slots))
 
 
 def sample(buf: ReplayBuffer, key, batch_size: int) -> dict[str, jax.Array]:
@@ -136,9 +130,7 @@ def sample_n_step(buf: ReplayBuffer, key, batch_size: int, n: int, gamma: float)
     idx = (start[:, None] + jnp.arange(n)[None, :]) % buf.slots  # (batch, n)
     rows = lambda field: getattr(buf, field)[idx, env[:, None]]  # noqa: E731
     terminated = rows("terminated")
-    return _n_step_batch(
-        buf, start, env, idx, rows("reward"), terminated, jnp.maximum(terminated, rows("truncated")), gamma
-    )
+    return _n_step_batch(buf, start, env, idx, rows("reward"), terminated, jnp.maximum(terminated, rows("truncated")), gamma)
 
 
 def _window_starts(buf: ReplayBuffer, key, batch_size: int, n: int):
@@ -163,13 +155,7 @@ def _n_step_batch(buf, start, env, idx, rewards, terminated, ended, gamma, next_
     }
     if next_obs_shift is not None:
         observations = {name: observations[name] + next_obs_shift for name in OBS_KEYS}
-    return {
-        **observations,
-        "action": buf.action[start, env],
-        "reward": reward,
-        "terminated": last_terminated,
-        "discount": discount,
-    }
+    return {**observations, "action": buf.action[start, env], "reward": reward, "terminated": last_terminated, "discount": discount}
 
 
 def sample_hindsight(
@@ -233,9 +219,7 @@ def sample_hindsight(
     return _n_step_batch(buf, start, env, idx, rewards, new_terminated, ended, gamma, next_obs_shift=shift)
 
 
-def shift_turns(
-    batch: dict[str, jax.Array], key, probability: float, q_slice: slice, q_scale: float, low, high
-) -> dict[str, jax.Array]:
+def shift_turns(batch: dict[str, jax.Array], key, probability: float, q_slice: slice, q_scale: float, low, high) -> dict[str, jax.Array]:
     """Re-express sampled states a whole turn away: joint angle ``q`` becomes ``q +- 2 pi``.
 
     A revolute joint whose range spans more than one turn (the UR5e's +-360 degrees) reaches every

@@ -33,9 +33,7 @@ def _manager(run_dir: Path, create: bool, max_to_keep: int = 3):
 
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not create and not directory.is_dir():
-        raise CheckpointError(
-            f"{run_dir} has no {CHECKPOINT_DIR}/ folder: it is not a training run directory (or it never saved)"
-        )
+        raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder: it is not a training run directory (or it never saved)")
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False)
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "actor"))
 
@@ -56,9 +54,7 @@ def _unpack(abstract: Any, packed: dict) -> Any:
     def empty(leaf):
         sharding = getattr(leaf, "sharding", None)
         if isinstance(sharding, jax.sharding.NamedSharding):  # a multi-device state: laid out like the rest
-            return jax.make_array_from_callback(
-                leaf.shape, sharding, lambda index: np.zeros(leaf.shape, leaf.dtype)[index]
-            )
+            return jax.make_array_from_callback(leaf.shape, sharding, lambda index: np.zeros(leaf.shape, leaf.dtype)[index])
         return jnp.zeros(leaf.shape, leaf.dtype)
 
     out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 else empty(leaf) for i, leaf in enumerate(leaves)]
@@ -157,9 +153,7 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
     step = mngr.latest_step() if step is None else step
     if step is None:
         mngr.close()
-        raise CheckpointError(
-            f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)"
-        )
+        raise CheckpointError(f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)")
     saved = saved_shapes(run_dir, step, item)
     difference = None if saved is None else layout_difference(abstract, saved)
     if difference is not None:
@@ -179,9 +173,7 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
         placed = _on_local_devices(abstract)
         restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed))}))
     except Exception as err:  # orbax raises many types for unreadable data
-        raise CheckpointError(
-            f"checkpoint {step} of {run_dir} could not be read ({type(err).__name__}: {err})"
-        ) from err
+        raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({type(err).__name__}: {err})") from err
     finally:
         mngr.close()
     return _unpack(placed, restored[item]), step

@@ -39,9 +39,7 @@ AUTO_UPDATES_CPU_MAX = 4
 
 TRAINING_TASK = ReachConfig(timeout_penalty=0.0, w_precision=2.0)
 """The default preset's task: the document's, with a time-out that bootstraps and the precision term."""
-TRAINING_LEARNER = LearnerConfig(
-    gamma=0.97, tau=0.01, actor_lr=3e-4, max_grad_norm=10.0, preactivation_penalty=1.0, critic_v_min=-300.0
-)
+TRAINING_LEARNER = LearnerConfig(gamma=0.97, tau=0.01, actor_lr=3e-4, max_grad_norm=10.0, preactivation_penalty=1.0, critic_v_min=-300.0)
 """The default preset's update: the document's, retuned for thousands of envs (docs/training-notes.md)."""
 
 
@@ -194,11 +192,7 @@ class TrainConfig:
         changes = {}
         if self.total_steps == 0:
             changes["total_steps"] = (
-                AUTO_TOTAL_STEPS_CPU_PRESET
-                if self.preset == "cpu"
-                else AUTO_ENV_STEPS_GPU * self.num_envs
-                if gpu
-                else AUTO_TOTAL_STEPS_CPU
+                AUTO_TOTAL_STEPS_CPU_PRESET if self.preset == "cpu" else AUTO_ENV_STEPS_GPU * self.num_envs if gpu else AUTO_TOTAL_STEPS_CPU
             )
         batch = self.batch_size or auto_batch_size(self.num_envs, gpu)
         if self.batch_size == 0:
@@ -243,9 +237,7 @@ class TrainConfig:
     def env_config(self) -> ReachConfig:
         """The training task: ``env`` with the task's own settings (``--task``) where ``env`` leaves them at their defaults."""
         base = ReachConfig()
-        return dataclasses.replace(
-            self.env, **{k: v for k, v in TASKS[self.task].items() if getattr(self.env, k) == getattr(base, k)}
-        )
+        return dataclasses.replace(self.env, **{k: v for k, v in TASKS[self.task].items() if getattr(self.env, k) == getattr(base, k)})
 
     # --------------------------------------------------------------- validation
     def validate(self) -> "TrainConfig":
@@ -297,33 +289,19 @@ class TrainConfig:
         if self.num_envs % devices:
             bad("num_envs", f"a multiple of --devices ({devices}): every device steps num_envs / devices envs")
         if self.batch_size % devices:
-            bad(
-                "batch_size",
-                f"a multiple of --devices ({devices}): every device samples batch_size / devices per update",
-            )
+            bad("batch_size", f"a multiple of --devices ({devices}): every device samples batch_size / devices per update")
         if self.n_step > capacity // self.num_envs:
-            bad(
-                "n_step",
-                f"at most the replay buffer's {capacity // self.num_envs} env steps per env (--buffer-size / --num-envs)",
-            )
+            bad("n_step", f"at most the replay buffer's {capacity // self.num_envs} env steps per env (--buffer-size / --num-envs)")
         if self.batch_size > capacity:
-            bad(
-                "batch_size",
-                f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)",
-            )
+            bad("batch_size", f"at most the replay capacity ({capacity} transitions: --buffer-size rounded down to whole env steps)")
         if not 0.0 <= self.policy_ema <= 1.0:
             bad("policy_ema", "a number in [0, 1] (0 = deploy the actor itself, 1 = the same)")
         for field in ("reward_scale", "pos_error_gain"):
             if not getattr(self, field) > 0:
                 bad(field, "a positive number")
         ups = self.updates_per_step
-        if ups != 0 and (
-            not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6)
-        ):
-            bad(
-                "updates_per_step",
-                "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25 (or 0 for this machine's default)",
-            )
+        if ups != 0 and (not ups > 0 or (ups >= 1 and ups != int(ups)) or (ups < 1 and abs(1 / ups - round(1 / ups)) > 1e-6)):
+            bad("updates_per_step", "an integer >= 1 or a fraction 1/k such as 0.5 or 0.25 (or 0 for this machine's default)")
         if not (0 <= self.noise_end <= self.noise_start):
             bad("noise_end", f"in [0, --noise-start ({self.noise_start})]")
         if not 0 < self.noise_decay_fraction <= 1:
@@ -338,11 +316,7 @@ class TrainConfig:
             bad("hindsight_fraction", "in [0, 1]")
         if not 0 <= self.turn_augmentation <= 1:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
-        if (
-            isinstance(self.hindsight_window, bool)
-            or not isinstance(self.hindsight_window, int)
-            or self.hindsight_window <= 0
-        ):
+        if isinstance(self.hindsight_window, bool) or not isinstance(self.hindsight_window, int) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
         if self.hindsight_fraction > 0:
             from ddpg_jax.envs import task
@@ -355,9 +329,7 @@ class TrainConfig:
 
 NESTED = ("env", "learner")
 """The parts of a TrainConfig that are configs of their own modules."""
-_OWNERS = {
-    f.name: part for part, cls in (("env", ReachConfig), ("learner", LearnerConfig)) for f in dataclasses.fields(cls)
-}
+_OWNERS = {f.name: part for part, cls in (("env", ReachConfig), ("learner", LearnerConfig)) for f in dataclasses.fields(cls)}
 
 
 def owner(name: str) -> str | None:
@@ -393,12 +365,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         turn_augmentation=0.0,
         policy_ema=0.0,
     ),
-    "cpu": dict(
-        backend="kinematic",
-        num_envs=64,
-        hidden=(128, 128),
-        env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25),
-    ),
+    "cpu": dict(backend="kinematic", num_envs=64, hidden=(128, 128), env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25)),
 }
 """Each preset's overrides of the default one: ``document`` is the source document's table (its task
 and update as ``ReachConfig`` and ``LearnerConfig`` define them), ``cpu`` a run that learns on a

@@ -544,13 +544,7 @@ def check_oscillation(tcp_pos, goal_pos, config: DiagnosticsConfig) -> dict[str,
     out: dict[str, Any] = {"steps_in_radius": int(inside.size)}
     if inside.size < 3:
         out.update(
-            flagged=False,
-            crossings=0,
-            axis_crossings=0,
-            radial_reversals=0,
-            crossing_steps=[],
-            turn_steps=[],
-            principal_direction=None,
+            flagged=False, crossings=0, axis_crossings=0, radial_reversals=0, crossing_steps=[], turn_steps=[], principal_direction=None
         )
         return out
     ei = e[inside]
@@ -652,15 +646,7 @@ def check_sprint(metrics: dict, config: DiagnosticsConfig) -> dict[str, Any]:
 
 
 def analyze_episode(
-    actions,
-    tcp_pos,
-    goal_pos,
-    q,
-    q_min,
-    q_max,
-    manipulability=None,
-    cond=None,
-    config: DiagnosticsConfig | None = None,
+    actions, tcp_pos, goal_pos, q, q_min, q_max, manipulability=None, cond=None, config: DiagnosticsConfig | None = None
 ) -> dict[str, Any]:
     """Check one recorded episode; returns every check's verdict and details plus the verdict.
 
@@ -686,8 +672,7 @@ def analyze_episode(
     q = np.asarray(q, dtype=np.float64)
     if actions.ndim != 2 or tcp.shape != (t_len, 3) or q.shape[0] != t_len or len(actions) != t_len:
         raise ValueError(
-            f"analyze_episode: expected actions (T, n), tcp_pos (T, 3), q (T, n) with one T; got "
-            f"{actions.shape}, {tcp.shape}, {q.shape}"
+            f"analyze_episode: expected actions (T, n), tcp_pos (T, 3), q (T, n) with one T; got {actions.shape}, {tcp.shape}, {q.shape}"
         )
     for name, arr in (("manipulability", manipulability), ("cond", cond)):
         if arr is not None and np.shape(arr) != (t_len,):
@@ -733,14 +718,7 @@ def analyze_episode(
         remedies["near_singular"] = REMEDIES["near_singular"]
     if "did_not_converge" not in failures:
         verdict = VERDICT_POOR if failures else VERDICT_OK
-    return {
-        "verdict": verdict,
-        "failures": failures,
-        "warnings": warnings,
-        "remedies": remedies,
-        "metrics": metrics,
-        "checks": checks,
-    }
+    return {"verdict": verdict, "failures": failures, "warnings": warnings, "remedies": remedies, "metrics": metrics, "checks": checks}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -939,9 +917,7 @@ def analyze_curves(records: Sequence[dict], config: DiagnosticsConfig | None = N
 # ------------------------------------------------------------------------------------------------
 
 
-def summarize(
-    episodes: Sequence[dict], curves: dict | None = None, config: DiagnosticsConfig | None = None
-) -> dict[str, Any]:
+def summarize(episodes: Sequence[dict], curves: dict | None = None, config: DiagnosticsConfig | None = None) -> dict[str, Any]:
     """Overall verdict of a set of analysed episodes (and optionally the curves).
 
     ``"ok"`` when at least ``overall_ok_fraction`` of the episodes are ok and no curve pattern is
@@ -1013,9 +989,7 @@ def _normalise_result(result: Any) -> dict[str, Any]:
     elif isinstance(result, (list, tuple)):
         result = {"episodes": list(result)}
     elif not isinstance(result, dict):
-        raise TypeError(
-            "write_report: pass an analyze_episode dict, a list of them, or {'episodes': [...], 'curves': ...}"
-        )
+        raise TypeError("write_report: pass an analyze_episode dict, a list of them, or {'episodes': [...], 'curves': ...}")
     out = dict(result)
     out.setdefault("episodes", [])
     if "overall" not in out:
@@ -1118,10 +1092,7 @@ def _image(path: Any, out_dir: Path) -> str:
 
 
 def _summary_table(episodes: Sequence[dict]) -> list[str]:
-    lines = [
-        "| episode | verdict | final_err [m] | avg_err [m] | first reach | failures | warnings |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    lines = ["| episode | verdict | final_err [m] | avg_err [m] | first reach | failures | warnings |", "|---|---|---|---|---|---|---|"]
     for i, ep in enumerate(episodes):
         m = ep["metrics"]
         lines.append(
@@ -1172,19 +1143,10 @@ def write_report(result: Any, out_dir: str | Path) -> dict[str, Path]:
     if isinstance(plain.get("evaluation"), dict):
         lines += _key_values("Evaluation (means over the episodes)", plain["evaluation"])
     if ov["remedies"]:
-        lines += (
-            ["## Remedies", "", REMEDY_FLAGS_NOTE, ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
-        )
+        lines += ["## Remedies", "", REMEDY_FLAGS_NOTE, ""] + [f"- **{k}**: {v}" for k, v in ov["remedies"].items()] + [""]
     curves = plain.get("curves")
     if curves:
-        lines += [
-            "## Training curves",
-            "",
-            f"Verdict: {curves['verdict']}.",
-            "",
-            "| pattern | detected | hint |",
-            "|---|---|---|",
-        ]
+        lines += ["## Training curves", "", f"Verdict: {curves['verdict']}.", "", "| pattern | detected | hint |", "|---|---|---|"]
         for name, p in curves["patterns"].items():
             det = p["detected"] if p["decided"] else "undecided"
             lines.append(f"| {name} | {det} | {p['hint'] if p['detected'] else '-'} |")

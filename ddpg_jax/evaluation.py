@@ -67,9 +67,7 @@ def _horizon(horizon, env_config) -> int:
     if horizon is None:
         return eval_horizon(env_config)
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(
-            f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)"
-        )
+        raise ValueError(f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)")
     return horizon
 
 
@@ -81,11 +79,7 @@ def track_metrics(dist, xp, last: int = TRACK_SCORED_STEPS, radius: float = TRAC
         raise ValueError(f"last={last!r}; allowed: an integer >= 1 (scored control steps)")
     scored = dist[..., -last:]
     rms = xp.sqrt(xp.mean(scored**2, axis=-1))
-    return {
-        "track_rms": rms,
-        "track_p95": xp.percentile(scored, 95.0, axis=-1),
-        "track_success": (rms < radius).astype(xp.float32),
-    }
+    return {"track_rms": rms, "track_p95": xp.percentile(scored, 95.0, axis=-1), "track_success": (rms < radius).astype(xp.float32)}
 
 
 def pose_metrics(dist, rot_err, success_radius: float, tolerance_deg: float, xp) -> dict:
@@ -189,13 +183,7 @@ def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int, hori
 
 
 def evaluate_cpu(
-    robot,
-    env_config,
-    policy_batch: Callable[[np.ndarray], np.ndarray],
-    q0,
-    goal_q,
-    horizon: int | None = None,
-    paths=None,
+    robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q, horizon: int | None = None, paths=None
 ) -> dict:
     """The same evaluation on the C MuJoCo twin: one ``CpuReachEnv`` per episode, stepped in lockstep.
 
@@ -213,9 +201,7 @@ def evaluate_cpu(
         obs = np.stack([e.reset_to(q, g) for e, q, g in zip(envs, q0, goal_q)])
     else:
         ends, sides = (np.asarray(x, np.float64) for x in paths)
-        obs = np.stack(
-            [e.reset_to(q, g, path_end=pe, path_side=ps) for e, q, g, pe, ps in zip(envs, q0, goal_q, ends, sides)]
-        )
+        obs = np.stack([e.reset_to(q, g, path_end=pe, path_side=ps) for e, q, g, pe, ps in zip(envs, q0, goal_q, ends, sides)])
     dist = np.zeros((len(envs), horizon))
     rot = np.zeros_like(dist)
     actions = np.zeros((len(envs), horizon, task.ACTION_SIZE))
@@ -245,13 +231,7 @@ def evaluate_policy(
         paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
         act = jax.jit(policy)
         per_episode = evaluate_cpu(
-            robot,
-            cfg,
-            lambda obs: np.asarray(act(params, obs)),
-            np.asarray(q0),
-            np.asarray(goal_q),
-            horizon=horizon,
-            paths=paths,
+            robot, cfg, lambda obs: np.asarray(act(params, obs)), np.asarray(q0), np.asarray(goal_q), horizon=horizon, paths=paths
         )
     elif backend in ("mjx", "kinematic"):
         env = ReachEnv(robot, cfg, backend=backend, autoreset=False)

@@ -160,18 +160,14 @@ def actor_layers(params: Mapping[str, Any]) -> list[tuple[np.ndarray, np.ndarray
     names = sorted(params, key=lambda k: (len(k), k))
     expected = [f"Dense_{i}" for i in range(len(names))]
     if names != expected or len(names) < 1:
-        raise ExportError(
-            f"actor parameters have layers {sorted(params)}; expected Dense_0..Dense_k (ddpg_jax.networks.Actor)"
-        )
+        raise ExportError(f"actor parameters have layers {sorted(params)}; expected Dense_0..Dense_k (ddpg_jax.networks.Actor)")
     layers = []
     width = task.OBS_SIZE
     for name in expected:
         kernel = np.array(params[name]["kernel"], dtype=np.float32)  # copies: jax arrays are read-only
         bias = np.array(params[name]["bias"], dtype=np.float32)
         if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != (kernel.shape[1],):
-            raise ExportError(
-                f"actor layer {name}: kernel {kernel.shape}, bias {bias.shape}; expected kernel ({width}, n) and bias (n,)"
-            )
+            raise ExportError(f"actor layer {name}: kernel {kernel.shape}, bias {bias.shape}; expected kernel ({width}, n) and bias (n,)")
         if not (np.all(np.isfinite(kernel)) and np.all(np.isfinite(bias))):
             raise ExportError(f"actor layer {name} has non-finite weights: the checkpoint holds a diverged policy")
         layers.append((kernel, bias))
@@ -268,16 +264,7 @@ def observation_layout() -> list[dict]:
     """:data:`task.OBS_LAYOUT` with each part's slice: name, size, scale, description, start, stop."""
     rows, start = [], 0
     for name, size, scale, description in task.OBS_LAYOUT:
-        rows.append(
-            {
-                "name": name,
-                "size": size,
-                "scale": scale,
-                "description": description,
-                "start": start,
-                "stop": start + size,
-            }
-        )
+        rows.append({"name": name, "size": size, "scale": scale, "description": description, "start": start, "stop": start + size})
         start += size
     return rows
 
@@ -437,11 +424,7 @@ def build_metadata(
         # eval.json is the run's final evaluation; an earlier --step is not the checkpoint it measured
         meta["run"]["evaluation_is_of_this_checkpoint"] = evaluation["transitions"] == transitions
     if files is not None:
-        meta["files"] = {
-            "torchscript": files.torchscript.name,
-            "torch_export": files.program.name,
-            "sidecar": files.sidecar.name,
-        }
+        meta["files"] = {"torchscript": files.torchscript.name, "torch_export": files.program.name, "sidecar": files.sidecar.name}
     if check is not None:
         meta["export_check"] = dict(check)
     return utils.json_safe(meta)
@@ -502,9 +485,7 @@ def check_output(out: str | os.PathLike) -> ExportPaths:
     paths = ExportPaths.from_out(out)
     folder = out.parent
     if not folder.exists():
-        raise ExportError(
-            f"--out {out}: folder {folder} does not exist; create it (mkdir -p {folder}) or choose another --out"
-        )
+        raise ExportError(f"--out {out}: folder {folder} does not exist; create it (mkdir -p {folder}) or choose another --out")
     if not folder.is_dir():
         raise ExportError(f"--out {out}: {folder} is not a folder; choose another --out")
     for p in paths.as_list():
@@ -515,9 +496,7 @@ def check_output(out: str | os.PathLike) -> ExportPaths:
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise ExportError(
-            f"--out {out}: cannot write in {folder} ({err.strerror or err}); choose a writable --out"
-        ) from err
+        raise ExportError(f"--out {out}: cannot write in {folder} ({err.strerror or err}); choose a writable --out") from err
     return paths
 
 
@@ -612,9 +591,7 @@ def outside_bound(out: np.ndarray, reference: np.ndarray, bound: np.ndarray) -> 
     return float(ratio[i]), float(err[i]), float(bound[i])
 
 
-def _weights_mismatch(
-    module: nn.Module, layers: Sequence[tuple[np.ndarray, np.ndarray]], max_action: float
-) -> str | None:
+def _weights_mismatch(module: nn.Module, layers: Sequence[tuple[np.ndarray, np.ndarray]], max_action: float) -> str | None:
     """Which tensor of ``module`` (eager or read back) is not bit for bit the Flax one, else None."""
     state = {k: v.detach().cpu().numpy() for k, v in module.state_dict().items()}
     expected = {"max_action": np.float32(max_action)}
@@ -691,10 +668,7 @@ def export_params(
     check = {
         "inputs": int(obs.shape[0]),
         "max_abs_diff_vs_jax": float(np.max(np.abs(eager - jax_actions))),
-        "max_abs_err_vs_float64": {
-            "jax": float(np.max(np.abs(jax_actions - exact))),
-            "torch": float(np.max(np.abs(eager - exact))),
-        },
+        "max_abs_err_vs_float64": {"jax": float(np.max(np.abs(jax_actions - exact))), "torch": float(np.max(np.abs(eager - exact)))},
         "float32_bound": {"max": float(np.max(bound)), "median": float(np.median(bound))},
         "criterion": "every action within float32_bound of the float64 actions; every tensor bit-exact",
         "evaluations_outside_bound": dict(retried),  # the JAX policy's and eager module's; the archives,
@@ -710,9 +684,7 @@ def export_params(
             p.write_bytes(data)
             loaded, loaded_meta = loader(p)
             if loaded_meta != meta:
-                raise ExportError(
-                    f"the metadata read back from the {p.suffix} archive differs from what was written (a torch bug?)"
-                )
+                raise ExportError(f"the metadata read back from the {p.suffix} archive differs from what was written (a torch bug?)")
             weights_checked(f"{name} read back", loaded)
             outputs[f"{name} read back"] = checked(f"{name} read back", lambda m=loaded: _torch_actions(m, obs))
     if retried:
@@ -750,19 +722,13 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
             "resume it (scripts/train.py --resume) until it saves, or export another run"
         )
     if step is not None:
-        saved = sorted(
-            int(p.name) for p in (run_dir / checkpoint.CHECKPOINT_DIR).iterdir() if p.is_dir() and p.name.isdigit()
-        )
+        saved = sorted(int(p.name) for p in (run_dir / checkpoint.CHECKPOINT_DIR).iterdir() if p.is_dir() and p.name.isdigit())
         if step not in saved:
-            raise checkpoint.CheckpointError(
-                f"{run_dir} has no checkpoint {step}; saved steps: {saved} (omit --step for the latest)"
-            )
+            raise checkpoint.CheckpointError(f"{run_dir} has no checkpoint {step}; saved steps: {saved} (omit --step for the latest)")
     try:
         params, _, step = load_actor_params(run_dir, step)
     except checkpoint.CheckpointError as err:
-        raise checkpoint.CheckpointError(
-            f"{err}; re-train or resume the run, or export another checkpoint (--step)"
-        ) from err
+        raise checkpoint.CheckpointError(f"{err}; re-train or resume the run, or export another checkpoint (--step)") from err
     except (KeyError, TypeError, ValueError) as err:
         raise RunDirError(f"{run_dir}/config.json cannot be used ({type(err).__name__}: {err})") from err
     eval_path = run_dir / EVAL_FILE
@@ -771,9 +737,7 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
         try:
             evaluation = json.loads(eval_path.read_text())
         except (OSError, json.JSONDecodeError) as err:
-            raise RunDirError(
-                f"{eval_path} is not readable JSON ({err}); delete or repair it, then export again"
-            ) from err
+            raise RunDirError(f"{eval_path} is not readable JSON ({err}); delete or repair it, then export again") from err
     return export_params(params, out, run_config=run_config, step=int(step), evaluation=evaluation)
 
 

@@ -23,12 +23,7 @@ def dh_transform(theta, d, a, alpha):
     ct, st = jnp.cos(theta), jnp.sin(theta)
     ca, sa = jnp.cos(alpha), jnp.sin(alpha)
     zero, one = jnp.zeros_like(theta), jnp.ones_like(theta)
-    rows = [
-        [ct, -st * ca, st * sa, a * ct],
-        [st, ct * ca, -ct * sa, a * st],
-        [zero, sa, ca, d],
-        [zero, zero, zero, one],
-    ]
+    rows = [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [zero, sa, ca, d], [zero, zero, zero, one]]
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
@@ -209,18 +204,7 @@ def solve_ik(
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
-def solve_ik_restarts(
-    key,
-    dh: DHParams,
-    q_min,
-    q_max,
-    target_pos,
-    target_rot=None,
-    q0=None,
-    *,
-    num_restarts: int = 8,
-    **kwargs,
-):
+def solve_ik_restarts(key, dh: DHParams, q_min, q_max, target_pos, target_rot=None, q0=None, *, num_restarts: int = 8, **kwargs):
     """:func:`solve_ik` from ``q0`` and ``num_restarts - 1`` uniform random starts; keeps the best.
 
     Targets are (..., 3); returns an :class:`IKResult` with the targets' batch shape.
@@ -236,6 +220,5 @@ def solve_ik_restarts(
     cost = results.pos_err + results.rot_err * kwargs.get("rot_weight", 0.5)
     best = jnp.argmin(cost, axis=0)
     return jax.tree.map(
-        lambda x: jnp.take_along_axis(x, best.reshape((1,) + best.shape + (1,) * (x.ndim - 1 - best.ndim)), axis=0)[0],
-        results,
+        lambda x: jnp.take_along_axis(x, best.reshape((1,) + best.shape + (1,) * (x.ndim - 1 - best.ndim)), axis=0)[0], results
     )

@@ -86,11 +86,7 @@ class LearnerConfig:
             bad("smoothness_penalty", "a number >= 0 (0 = off)")
         if self.critic_atoms != 0 and not (isinstance(self.critic_atoms, int) and self.critic_atoms >= 2):
             bad("critic_atoms", "0 (a scalar critic) or an integer >= 2")
-        if not (
-            math.isfinite(self.critic_v_min)
-            and math.isfinite(self.critic_v_max)
-            and self.critic_v_min < self.critic_v_max
-        ):
+        if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
             bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")
         return self
 
@@ -106,15 +102,7 @@ class LearnerState:
     updates: jax.Array  # () int32 critic updates done
 
 
-RUN_PARAMS = (
-    "gamma",
-    "tau",
-    "target_noise",
-    "target_noise_clip",
-    "preactivation_penalty",
-    "smoothness_penalty",
-    "input_scale",
-)
+RUN_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty", "input_scale")
 """The values an update may take per call (``hp``) instead of from the config: the runs of one
 vmapped program may differ in them. The learning rates live in the optimiser states instead."""
 
@@ -230,8 +218,7 @@ class Learner:
             next_q = jnp.min(self.q_values(state.target_critic, batch["next_obs"], next_action, hp), axis=0)
             return batch["reward"] + discount * next_q
         probs = jax.nn.softmax(
-            self.critic.apply({"params": state.target_critic}, self._scaled(batch["next_obs"], hp), next_action),
-            axis=-1,
+            self.critic.apply({"params": state.target_critic}, self._scaled(batch["next_obs"], hp), next_action), axis=-1
         )
         pick = jnp.argmin(probs @ self.support, axis=0)  # (batch,) the critic with the smaller mean
         next_probs = jnp.take_along_axis(probs, pick[None, :, None], axis=0)[0]
@@ -292,13 +279,7 @@ class Learner:
             a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
             actor = optax.apply_updates(state.actor, a_updates)
             tau = self._hp(hp, "tau")
-            return (
-                actor,
-                actor_opt,
-                a_loss,
-                soft_update(state.target_actor, actor, tau),
-                soft_update(state.target_critic, critic, tau),
-            )
+            return (actor, actor_opt, a_loss, soft_update(state.target_actor, actor, tau), soft_update(state.target_critic, critic, tau))
 
         def skip(_):
             return state.actor, state.actor_opt, jnp.nan, state.target_actor, state.target_critic
@@ -306,9 +287,7 @@ class Learner:
         if cfg.policy_delay == 1:
             actor, actor_opt, a_loss, t_actor, t_critic = actor_step(None)
         else:
-            actor, actor_opt, a_loss, t_actor, t_critic = jax.lax.cond(
-                updates % cfg.policy_delay == 0, actor_step, skip, None
-            )
+            actor, actor_opt, a_loss, t_actor, t_critic = jax.lax.cond(updates % cfg.policy_delay == 0, actor_step, skip, None)
         new = LearnerState(actor, critic, t_actor, t_critic, actor_opt, critic_opt, updates)
         target_q = target if self.support is None else target @ self.support
         metrics = {
@@ -331,9 +310,7 @@ def project_distribution(probs, reward, discount, support):
     delta = (v_max - v_min) / (support.shape[0] - 1)
     moved = jnp.clip(reward[:, None] + discount[:, None] * support[None], v_min, v_max)  # (batch, N)
     position = (moved - v_min) / delta  # fractional atom index of each moved return
-    weight = jax.nn.relu(
-        1.0 - jnp.abs(position[:, None, :] - jnp.arange(support.shape[0])[None, :, None])
-    )  # (batch, N_to, N_from)
+    weight = jax.nn.relu(1.0 - jnp.abs(position[:, None, :] - jnp.arange(support.shape[0])[None, :, None]))  # (batch, N_to, N_from)
     return jnp.sum(weight * probs[:, None, :], axis=-1)
 
 

@@ -128,9 +128,7 @@ def generate_mjcf(
                 f'{indent}<geom name="link{i + 1}" type="capsule" fromto="0 0 0 {_vec(end)}" size="{_fmt(radius)}" mass="{_fmt(robot.mass[i])}"/>'
             )
         else:
-            lines.append(
-                f'{indent}<geom name="link{i + 1}" type="sphere" size="{_fmt(radius)}" mass="{_fmt(robot.mass[i])}"/>'
-            )
+            lines.append(f'{indent}<geom name="link{i + 1}" type="sphere" size="{_fmt(radius)}" mass="{_fmt(robot.mass[i])}"/>')
     tcp_quat = _quat_rx_rz(dh.alpha[n - 1], 0.0)
     tcp_pos = (dh.a[n - 1], 0.0, dh.d[n - 1])
     lines.append(f'{indent}<site name="{TCP_SITE}" pos="{_vec(tcp_pos)}" quat="{_vec(tcp_quat)}" size="0.01"/>')
@@ -152,9 +150,7 @@ def generate_mjcf(
                 f'ctrlrange="{_fmt(robot.q_min[i])} {_fmt(robot.q_max[i])}" forcerange="{_fmt(-robot.effort_max[i])} {_fmt(robot.effort_max[i])}"/>'
             )
         else:
-            lines.append(
-                f'    <motor name="{name}" joint="{name}" ctrlrange="{_fmt(-robot.effort_max[i])} {_fmt(robot.effort_max[i])}"/>'
-            )
+            lines.append(f'    <motor name="{name}" joint="{name}" ctrlrange="{_fmt(-robot.effort_max[i])} {_fmt(robot.effort_max[i])}"/>')
     lines.append("  </actuator>")
     lines.append("</mujoco>")
     return "\n".join(lines) + "\n"

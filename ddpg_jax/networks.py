@@ -93,12 +93,7 @@ class Critic(nn.Module):
             features = [jnp.sin(q), jnp.cos(q)]
         obs = jnp.concatenate([obs, *features], axis=-1)
         q_net = nn.vmap(
-            _QNetwork,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=self.num_critics,
+            _QNetwork, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=0, axis_size=self.num_critics
         )
         return q_net(hidden=tuple(self.hidden), layer_norm=self.layer_norm, num_atoms=self.num_atoms)(obs, action)
 

@@ -122,10 +122,7 @@ def actor_layers_numpy(params) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
     (weight (out, in) C-contiguous float32, bias float32), input to output."""
     names = sorted(params, key=lambda k: int(k.split("_")[-1]))
     return tuple(
-        (
-            np.ascontiguousarray(np.asarray(params[n]["kernel"], np.float32).T),
-            np.array(params[n]["bias"], np.float32, copy=True),
-        )
+        (np.ascontiguousarray(np.asarray(params[n]["kernel"], np.float32).T), np.array(params[n]["bias"], np.float32, copy=True))
         for n in names
     )
 
@@ -240,19 +237,11 @@ class HostReplay:
         i = self.cursor
         prev = (i - 1) % self.capacity
         self.continues[i] = self.size > 0 and not self.terminated[prev] and np.array_equal(self.next_obs[prev], obs)
-        self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.terminated[i] = (
-            obs,
-            action,
-            reward,
-            next_obs,
-            terminated,
-        )
+        self.obs[i], self.action[i], self.reward[i], self.next_obs[i], self.terminated[i] = (obs, action, reward, next_obs, terminated)
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(
-        self, rng: np.random.Generator, calls: int, batch: int, n: int = 1, gamma: float = 0.99
-    ) -> dict[str, np.ndarray]:
+    def sample(self, rng: np.random.Generator, calls: int, batch: int, n: int = 1, gamma: float = 0.99) -> dict[str, np.ndarray]:
         """(calls, batch, ...) n-step transitions, starts uniform with replacement; ``discount`` =
         gamma^m (1 - terminated) of the m rewards summed (the learner's TD target uses it)."""
         oldest = (self.cursor - self.size) % self.capacity
@@ -300,13 +289,9 @@ def check_learn_out(out: str | os.PathLike) -> Path:
     out = Path(out)
     if out.exists():
         if not out.is_dir():
-            raise OnlineError(
-                f"--learn-out {out} exists and is not a folder; choose a new folder for the fine-tuned run"
-            )
+            raise OnlineError(f"--learn-out {out} exists and is not a folder; choose a new folder for the fine-tuned run")
         if any(out.iterdir()):
-            raise OnlineError(
-                f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)"
-            )
+            raise OnlineError(f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)")
     elif not out.parent.is_dir():
         raise OnlineError(f"--learn-out {out}: its parent folder {out.parent} does not exist")
     if not os.access(out if out.exists() else out.parent, os.W_OK):
@@ -336,9 +321,7 @@ class OnlineLearner:
         self.config = config.validate()
         self.run_dir = Path(run_dir)
         if not self.run_dir.is_dir():
-            raise OnlineError(
-                f"--learn {self.run_dir}: not a folder; pass a training run directory (the --out of scripts/train.py)"
-            )
+            raise OnlineError(f"--learn {self.run_dir}: not a folder; pass a training run directory (the --out of scripts/train.py)")
         try:
             self.run_config = read_run_config(self.run_dir)
             self.train_config = train_config(self.run_config).resolved().validate()
@@ -346,19 +329,13 @@ class OnlineLearner:
         except RunDirError as err:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
         except (KeyError, TypeError, ValueError) as err:
-            raise OnlineError(
-                f"--learn {self.run_dir}/{CONFIG_FILE} cannot be used ({type(err).__name__}: {err})"
-            ) from err
+            raise OnlineError(f"--learn {self.run_dir}/{CONFIG_FILE} cannot be used ({type(err).__name__}: {err})") from err
         latest = checkpoint.latest_step(self.run_dir)
         if latest is None:
-            raise OnlineError(
-                f"--learn {self.run_dir} has no checkpoint: resume the run (scripts/train.py --resume) until it saves one"
-            )
+            raise OnlineError(f"--learn {self.run_dir} has no checkpoint: resume the run (scripts/train.py --resume) until it saves one")
         self.step = latest if step is None else int(step)
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        self.out_dir = check_learn_out(
-            out_dir if out_dir is not None else self.run_dir.parent / f"{self.run_dir.name}-online-{stamp}"
-        )
+        self.out_dir = check_learn_out(out_dir if out_dir is not None else self.run_dir.parent / f"{self.run_dir.name}-online-{stamp}")
         self.noise_std = float(self.train_config.noise_end if config.noise_std is None else config.noise_std)
         self.published: PublishedWeights | None = None
         """The latest actor weights; replaced (never mutated) by the learner thread."""
@@ -405,11 +382,7 @@ class OnlineLearner:
         self.start_updates = int(jax.device_get(self.state.updates))
         robot = robot_from_table(dict(self.run_config["robot"]))
         self.labeler = TransitionLabeler(
-            self.env_config,
-            robot.q_min,
-            robot.q_max,
-            float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum()),
-            self.train_config.reward_scale,
+            self.env_config, robot.q_min, robot.q_max, float(abs(robot.dh.a).sum() + abs(robot.dh.d).sum()), self.train_config.reward_scale
         )
         self.replay = HostReplay(self.config.buffer_size)
         self._rng = np.random.default_rng(self.config.seed)
@@ -478,11 +451,7 @@ class OnlineLearner:
     def live(self) -> dict:
         """A few figures for a live status line (cheap, lock-free reads)."""
         pub = self.published
-        return {
-            "learn_transitions": self.stored,
-            "learn_updates": self.updates,
-            "learn_version": pub.version if pub else None,
-        }
+        return {"learn_transitions": self.stored, "learn_updates": self.updates, "learn_version": pub.version if pub else None}
 
     # ---------------------------------------------------------------- the thread
     def start(self) -> None:
@@ -534,11 +503,7 @@ class OnlineLearner:
                     continue
                 t0 = time.perf_counter()
                 batches = self.replay.sample(
-                    self._rng,
-                    cfg.updates_per_call,
-                    cfg.batch_size,
-                    self.train_config.n_step,
-                    self.train_config.learner.gamma,
+                    self._rng, cfg.updates_per_call, cfg.batch_size, self.train_config.n_step, self.train_config.learner.gamma
                 )
                 self.state, metrics = self._update(self.state, batches, np.int32(self.calls))
                 self.updates += cfg.updates_per_call
@@ -551,9 +516,7 @@ class OnlineLearner:
                     import jax
 
                     row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                    row.update(
-                        updates=self.updates, transitions=self.stored, wall_s=time.perf_counter() - self._t_start
-                    )
+                    row.update(updates=self.updates, transitions=self.stored, wall_s=time.perf_counter() - self._t_start)
                     self.metrics_history.append(row)
         except BaseException as err:  # noqa: BLE001 - reported by stats() and the runner; the control loop goes on
             self.error = err
@@ -622,9 +585,7 @@ class OnlineLearner:
             },
         )
         (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
-        (out / ONLINE_FILE).write_text(
-            json.dumps(utils.json_safe({**stats, "metrics": self.metrics_history}), indent=2)
-        )
+        (out / ONLINE_FILE).write_text(json.dumps(utils.json_safe({**stats, "metrics": self.metrics_history}), indent=2))
         return out
 
 

@@ -121,9 +121,7 @@ def state_specs(abstract_state: Any, num_envs: int) -> Any:
     specs = {}
     for field in dataclasses.fields(abstract_state):
         if field.name not in rules:
-            raise NotImplementedError(
-                f"ddpg_jax.parallel.state_specs: TrainingState.{field.name} has no sharding rule; add one"
-            )
+            raise NotImplementedError(f"ddpg_jax.parallel.state_specs: TrainingState.{field.name} has no sharding rule; add one")
         specs[field.name] = jax.tree_util.tree_map_with_path(rules[field.name], getattr(abstract_state, field.name))
     return abstract_state.replace(**specs)
 
@@ -142,11 +140,7 @@ def device_keys(keys, axis_name: str | None):
     return tuple(jax.random.fold_in(k, index) for k in keys)
 
 
-REDUCTIONS = {
-    "sum": lambda x, axis: jax.lax.psum(x, axis),
-    "mean": lambda x, axis: jax.lax.pmean(x, axis),
-    "same": lambda x, axis: x,
-}
+REDUCTIONS = {"sum": lambda x, axis: jax.lax.psum(x, axis), "mean": lambda x, axis: jax.lax.pmean(x, axis), "same": lambda x, axis: x}
 
 
 def reduce_over_devices(metrics: dict, reductions: dict[str, str], axis_name: str) -> dict:
@@ -197,9 +191,7 @@ def abstract_state(trainer) -> Any:
     abstract = jax.eval_shape(trainer._init, jax.random.PRNGKey(0))
     if trainer.mesh is None:
         return abstract
-    return jax.tree.map(
-        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, trainer.state_shardings
-    )
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, trainer.state_shardings)
 
 
 def place(trainer, state):
@@ -234,9 +226,7 @@ def sync(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-def initialize_distributed(
-    coordinator_address: str | None = None, num_processes: int | None = None, process_id: int | None = None
-) -> None:
+def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None, process_id: int | None = None) -> None:
     """``jax.distributed.initialize``: call it in every process before JAX starts a backend.
 
     Without arguments JAX detects SLURM, Open MPI and Kubernetes jobs; otherwise give all three
@@ -244,14 +234,10 @@ def initialize_distributed(
     """
     given = [v is not None for v in (num_processes, process_id)]
     if any(given) and not all(given):
-        raise ValueError(
-            f"--num-processes={num_processes!r} and --process-id={process_id!r}: give both (or neither, on SLURM / Open MPI)"
-        )
+        raise ValueError(f"--num-processes={num_processes!r} and --process-id={process_id!r}: give both (or neither, on SLURM / Open MPI)")
     if num_processes is not None and (num_processes < 1 or not 0 <= process_id < num_processes):
         raise ValueError(f"--process-id={process_id!r} is not allowed: in [0, --num-processes ({num_processes}))")
-    jax.distributed.initialize(
-        coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
-    )
+    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id)
 
 
 def per_device(total: int, count: int) -> int:

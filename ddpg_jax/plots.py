@@ -125,9 +125,7 @@ def plot_actions(actions, path, flagged_idx=None, *, threshold: float | None = N
     return _save(fig, path)
 
 
-def plot_manipulability(
-    m, path, *, cond=None, threshold: float | None = None, flagged_idx=None, title: str = "Manipulability"
-) -> Path:
+def plot_manipulability(m, path, *, cond=None, threshold: float | None = None, flagged_idx=None, title: str = "Manipulability") -> Path:
     """Manipulability per step on a log axis (and the condition number on a second axis if given)."""
     m = np.asarray(m, dtype=float)
     steps = np.arange(len(m))
@@ -146,9 +144,7 @@ def plot_manipulability(
     if cond is not None:
         c = np.asarray(cond, dtype=float)
         ax2 = ax.twinx()
-        ax2.semilogy(
-            steps, np.where(np.isfinite(c), c, np.nan), color="tab:gray", lw=1.0, ls=":", label="condition number"
-        )
+        ax2.semilogy(steps, np.where(np.isfinite(c), c, np.nan), color="tab:gray", lw=1.0, ls=":", label="condition number")
         ax2.set_ylabel("condition number")
         h2, l2 = ax2.get_legend_handles_labels()
         handles, labels = handles + h2, labels + l2

@@ -50,9 +50,7 @@ def compile_key(config: Any) -> str:
     device = jax.devices()[0]
     values = config.flat() if hasattr(config, "flat") else vars(config)
     key = {name: values[name] for name in SHAPE_FIELDS if name in values}
-    key.update(
-        device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", "")
-    )
+    key.update(device=f"{device.platform}:{device.device_kind}", jax=jax.__version__, xla_flags=os.environ.get("XLA_FLAGS", ""))
     return json.dumps(key, sort_keys=True, default=str)
 
 
@@ -162,9 +160,7 @@ class Progress:
         self.chunk_steps = config.chunk_steps
         self.config = config
         self.console = console
-        self._times_dir = (
-            times_dir  # None: JAX's compilation-cache folder (where the cache is off, nothing is remembered)
-        )
+        self._times_dir = times_dir  # None: JAX's compilation-cache folder (where the cache is off, nothing is remembered)
         self.live = None
         self.lines = False  # one printed line per chunk instead of the live bar
         self.row: dict | None = None

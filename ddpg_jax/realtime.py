@@ -144,11 +144,7 @@ class RealtimeConfig:
                 _finite(self.switch_interval_s) and 0 <= self.switch_interval_s <= 0.1,
                 "in [0, 0.1] s (0 = leave Python's)",
             ),
-            (
-                "timer_slack_ns",
-                _int(self.timer_slack_ns) and self.timer_slack_ns >= 0,
-                "an integer >= 0 (0 = leave it)",
-            ),
+            ("timer_slack_ns", _int(self.timer_slack_ns) and self.timer_slack_ns >= 0, "an integer >= 0 (0 = leave it)"),
             ("rt_priority", _int(self.rt_priority) and 0 <= self.rt_priority <= 99, "an integer in [0, 99] (0 = off)"),
             ("learn_nice", _int(self.learn_nice) and 0 <= self.learn_nice <= 19, "an integer in [0, 19]"),
             ("torch_threads", _int(self.torch_threads) and self.torch_threads >= 1, "an integer >= 1"),
@@ -237,9 +233,7 @@ def _raise_first(checks, obj):
     for name, ok, allowed in checks:
         if not ok:
             value = getattr(obj, name)
-            raise RealtimeError(
-                f"{type(obj).__name__}.{name}={value!r} is not allowed: {allowed}", name, value, allowed
-            )
+            raise RealtimeError(f"{type(obj).__name__}.{name}={value!r} is not allowed: {allowed}", name, value, allowed)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -295,9 +289,7 @@ def check_metadata(meta: Any, source: str = "the actor") -> dict:
         node = meta
         for k in keys:
             if not isinstance(node, dict) or k not in node:
-                raise RealtimeError(
-                    f"{source}'s metadata has no {'.'.join(keys)!r}: re-export the run with scripts/export.py"
-                )
+                raise RealtimeError(f"{source}'s metadata has no {'.'.join(keys)!r}: re-export the run with scripts/export.py")
             node = node[k]
     return meta
 
@@ -312,9 +304,7 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     if path.suffix not in (".pt", ".pt2"):
         raise RealtimeError(f"{path}: expected the actor.pt (TorchScript) or actor.pt2 written by scripts/export.py")
     if not path.is_file():
-        raise RealtimeError(
-            f"{path}: no such file; export a run first: python scripts/export.py RUN_DIR --out {path.with_suffix('.pt')}"
-        )
+        raise RealtimeError(f"{path}: no such file; export a run first: python scripts/export.py RUN_DIR --out {path.with_suffix('.pt')}")
     try:
         from ddpg_jax import export as export_lib  # imports torch
     except ImportError as err:
@@ -323,16 +313,10 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     try:
         module, meta = loader(path)
     except Exception as err:  # torch raises many types for unreadable archives
-        raise RealtimeError(
-            f"{path} could not be loaded ({type(err).__name__}: {err}); re-export it with scripts/export.py"
-        ) from err
+        raise RealtimeError(f"{path} could not be loaded ({type(err).__name__}: {err}); re-export it with scripts/export.py") from err
     check_metadata(meta, str(path))
     params = dict(module.named_parameters())
-    layers = sorted(
-        int(k.split(".")[1])
-        for k in params
-        if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit()
-    )
+    layers = sorted(int(k.split(".")[1]) for k in params if k.startswith("net.") and k.endswith(".weight") and k.split(".")[1].isdigit())
     linears = [(params[f"net.{i}.weight"], params[f"net.{i}.bias"]) for i in layers if f"net.{i}.bias" in params]
     if not linears or len(linears) != len(layers):
         raise RealtimeError(f"{path}: the module has no net.<i>.weight parameters (not a ddpg_jax.export actor)")
@@ -412,9 +396,7 @@ class RealtimeArm:
         try:
             env_config = task.ReachConfig(**meta["env_config"]).validate()
         except (TypeError, ValueError) as err:
-            raise RealtimeError(
-                f"the actor's env_config is not a task config of this version ({err}); re-export the run"
-            ) from err
+            raise RealtimeError(f"the actor's env_config is not a task config of this version ({err}); re-export the run") from err
         if abs(meta["physics_dt"] - env_config.physics_dt) > 1e-15 or meta["decimation"] != env_config.decimation:
             raise RealtimeError(
                 "the actor's physics_dt / decimation disagree with its env_config: the metadata is corrupt; re-export the run"
@@ -429,9 +411,7 @@ class RealtimeArm:
         self.env_config = env_config
         # The runner sets goals itself and carries no payload; the physics is the trained one.
         self.env = CpuReachEnv(
-            robot,
-            dataclasses.replace(env_config, goal_mode="fixed", payload_mass_max=0.0, terminate_on_success=False),
-            seed=seed,
+            robot, dataclasses.replace(env_config, goal_mode="fixed", payload_mass_max=0.0, terminate_on_success=False), seed=seed
         )
         self.model, self.data = self.env.model, self.env.data
         self.site = self.model.site(meta["tcp_site"]).id
@@ -445,9 +425,7 @@ class RealtimeArm:
         self.q_max = self._joint_vector(meta["joint_limits"]["q_max"], "joint_limits.q_max")
         self.effort_max = self._joint_vector(meta["joint_limits"]["effort_max"], "joint_limits.effort_max")
         if not np.allclose(self.max_step, task.max_step(self.env.vel_max, env_config), rtol=1e-9, atol=0):
-            raise RealtimeError(
-                "the actor's max_step disagrees with its robot's speed limits x control period: re-export the run"
-            )
+            raise RealtimeError("the actor's max_step disagrees with its robot's speed limits x control period: re-export the run")
         if meta["orientation_error_convention"] != task.ORIENTATION_ERROR_CONVENTION:
             raise RealtimeError(
                 f"the actor's orientation error is {meta['orientation_error_convention']!r}; this runner builds "
@@ -479,19 +457,13 @@ class RealtimeArm:
         for row in observation["layout"]:
             name, size, scale = row.get("name"), row.get("size"), row.get("scale")
             if name not in OBS_PARTS:
-                raise RealtimeError(
-                    f"the actor's observation has a part {name!r} this runner cannot build; known: {sorted(OBS_PARTS)}"
-                )
+                raise RealtimeError(f"the actor's observation has a part {name!r} this runner cannot build; known: {sorted(OBS_PARTS)}")
             if size != OBS_PARTS[name] or not _finite(scale) or row.get("start") != stop:
-                raise RealtimeError(
-                    f"the actor's observation part {row!r} is inconsistent (size {OBS_PARTS[name]} expected, contiguous)"
-                )
+                raise RealtimeError(f"the actor's observation part {row!r} is inconsistent (size {OBS_PARTS[name]} expected, contiguous)")
             rows.append((name, slice(stop, stop + size), float(scale)))
             stop += size
         if stop != observation["size"]:
-            raise RealtimeError(
-                f"the actor's observation layout covers {stop} values; its size is {observation['size']}"
-            )
+            raise RealtimeError(f"the actor's observation layout covers {stop} values; its size is {observation['size']}")
         return rows
 
     # ---------------------------------------------------------------- state
@@ -631,9 +603,7 @@ class GoalPlan:
         if config.start is not None:
             q0 = np.asarray(config.start, np.float64)
             if np.any(q0 < arm.q_min) or np.any(q0 > arm.q_max):
-                raise RealtimeError(
-                    f"--start {q0.tolist()} is outside the joint limits {arm.q_min.tolist()} .. {arm.q_max.tolist()}"
-                )
+                raise RealtimeError(f"--start {q0.tolist()} is outside the joint limits {arm.q_min.tolist()} .. {arm.q_max.tolist()}")
         else:
             q0 = None
         self.details: dict[str, Any] = {"mode": self.mode}
@@ -764,8 +734,7 @@ class GoalPlan:
             qs, rots, why = self._solve_path(center, q_center)
             if qs is None:
                 raise RealtimeError(
-                    f"the {cfg.mode} of radius {cfg.radius} m around {list(cfg.center)} in the {cfg.plane} plane "
-                    f"cannot be followed: {why}"
+                    f"the {cfg.mode} of radius {cfg.radius} m around {list(cfg.center)} in the {cfg.plane} plane cannot be followed: {why}"
                 )
         else:
             why = ""
@@ -796,9 +765,7 @@ class GoalPlan:
             speed=cfg.speed,
             plane=cfg.plane,
             lap_s=lap_s,
-            max_joint_speed_fraction=float(
-                np.max(np.abs(np.diff(qs, axis=0)) / (lap_s / PATH_SAMPLES) / arm.env.vel_max)
-            ),
+            max_joint_speed_fraction=float(np.max(np.abs(np.diff(qs, axis=0)) / (lap_s / PATH_SAMPLES) / arm.env.vel_max)),
         )
         self._horizon_steps = arm.env_config.horizon
         self._new_event(0.0)
@@ -843,11 +810,7 @@ class GoalPlan:
             out.update(laps=t_end / self.lap_s, goals_reached=None, goals_total=None)
             return out
         # A goal chosen by the very last cycle was never driven to: it is not part of the run.
-        events = [
-            dict(e, min_dist_m=float(e["min_dist_m"]))
-            for e in self.events
-            if e["t_start"] < t_end or e is self.events[0]
-        ]
+        events = [dict(e, min_dist_m=float(e["min_dist_m"])) for e in self.events if e["t_start"] < t_end or e is self.events[0]]
         out.update(goals_reached=sum(e["reached"] for e in events), goals_total=len(events), per_goal=events)
         return out
 
@@ -1023,14 +986,7 @@ def _percentiles(x: np.ndarray, scale: float = 1e3) -> dict[str, float | None]:
         return {k: None for k in ("p50", "p90", "p99", "p99_9", "max", "mean")}
     v = np.asarray(x, np.float64) * scale
     p50, p90, p99, p999 = np.percentile(v, [50, 90, 99, 99.9])
-    return {
-        "p50": float(p50),
-        "p90": float(p90),
-        "p99": float(p99),
-        "p99_9": float(p999),
-        "max": float(v.max()),
-        "mean": float(v.mean()),
-    }
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "p99_9": float(p999), "max": float(v.max()), "mean": float(v.mean())}
 
 
 def missed_deadlines(scheduled: np.ndarray, end: np.ndarray, period: float) -> np.ndarray:
@@ -1122,11 +1078,7 @@ def run(
         learner.start()
     try:
         keep = (learner.thread_id,) if learner is not None and learner.thread_id else ()
-        with (
-            utils.StopFlag() as stop,
-            loop_settings(config, learner is not None, notes, keep) as applied,
-            torch.inference_mode(),
-        ):
+        with utils.StopFlag() as stop, loop_settings(config, learner is not None, notes, keep) as applied, torch.inference_mode():
             t0 = clock() + 0.002
             base = t0  # deadlines: base + (k - k_base) * period
             k_base = 0
@@ -1214,21 +1166,7 @@ def run(
         trace[key] = trace[key][:k]
     garbage = gc.collect() if config.gc_mode != "normal" else None
     report = _report(
-        actor,
-        arm,
-        plan,
-        config,
-        applied,
-        trace,
-        period,
-        notes,
-        gc_times,
-        garbage,
-        swaps,
-        reanchors,
-        skipped,
-        stopped_early,
-        learner,
+        actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped, stopped_early, learner
     )
     report["task"] = {"trained": trained_task(actor.metadata), "goal_mode": plan.mode, "warning": mismatch}
     return RealtimeResult(trace, report, arm, plan)
@@ -1275,21 +1213,7 @@ def tracking_figures(dist: np.ndarray) -> dict[str, float | None]:
 
 
 def _report(
-    actor,
-    arm,
-    plan,
-    config,
-    applied,
-    trace,
-    period,
-    notes,
-    gc_times,
-    garbage,
-    swaps,
-    reanchors,
-    skipped,
-    stopped_early,
-    learner,
+    actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped, stopped_early, learner
 ) -> dict:
     meta = actor.metadata
     cycles = trace["end"] - trace["start"]
@@ -1404,15 +1328,7 @@ def plot_report(result: RealtimeResult, path: str | os.PathLike) -> Path:
         ax.axhline(period_ms, color="black", lw=0.8, ls="--", label=f"period {period_ms:.2f} ms")
     swaps = tr["swap"] > 0
     if swaps.any():
-        ax.scatter(
-            t[swaps],
-            cyc[swaps],
-            color="tab:purple",
-            s=8,
-            marker="^",
-            zorder=3,
-            label=f"weight swaps ({int(swaps.sum())})",
-        )
+        ax.scatter(t[swaps], cyc[swaps], color="tab:purple", s=8, marker="^", zorder=3, label=f"weight swaps ({int(swaps.sum())})")
     ax.set_yscale("log")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("ms")
@@ -1442,14 +1358,7 @@ def plot_report(result: RealtimeResult, path: str | os.PathLike) -> Path:
             ax.axvline(t_sim[i - 1], color="grey", lw=0.6, alpha=0.6)
         reached = [e["t_reached"] for e in result.goals.events if e["reached"]]
         if reached:
-            ax.scatter(
-                reached,
-                [radius] * len(reached),
-                marker="v",
-                color="tab:green",
-                zorder=3,
-                label=f"reached ({len(reached)})",
-            )
+            ax.scatter(reached, [radius] * len(reached), marker="v", color="tab:green", zorder=3, label=f"reached ({len(reached)})")
     ax.set_yscale("log")
     ax.set_xlabel("sim time [s]")
     ax.set_ylabel("m")

@@ -83,12 +83,7 @@ def _working_backend() -> tuple[str | None, tuple[str, ...]]:
     for backend in candidates:
         try:
             proc = subprocess.run(
-                [sys.executable, "-c", _PROBE],
-                env=_child_env(backend),
-                capture_output=True,
-                text=True,
-                timeout=60,
-                close_fds=False,
+                [sys.executable, "-c", _PROBE], env=_child_env(backend), capture_output=True, text=True, timeout=60, close_fds=False
             )
         except subprocess.TimeoutExpired:
             tried.append(f"MUJOCO_GL={backend}: timed out")
@@ -170,9 +165,7 @@ def render_video(
     from ddpg_jax.robot import Robot
 
     if not isinstance(robot, Robot):
-        raise ValueError(
-            f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}"
-        )
+        raise ValueError(f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}")
     qpos = _array("qpos", qpos, robot.num_joints)
     goal_pos = _array("goal_pos", goal_pos, 3)
     if qpos.shape[0] != goal_pos.shape[0]:
@@ -291,9 +284,7 @@ def _render_job(job: dict) -> None:
     if out.lower().endswith(".mp4"):
         import imageio_ffmpeg
 
-        writer = imageio_ffmpeg.write_frames(
-            out, (width, height), fps=fps, macro_block_size=2, output_params=["-f", "mp4"]
-        )
+        writer = imageio_ffmpeg.write_frames(out, (width, height), fps=fps, macro_block_size=2, output_params=["-f", "mp4"])
         writer.send(None)
     try:
         for q, g in zip(qpos, goal_pos):
@@ -322,9 +313,7 @@ def _render_job(job: dict) -> None:
         from PIL import Image
 
         images = [Image.fromarray(f) for f in gif_frames]
-        images[0].save(
-            out, format="GIF", save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0
-        )
+        images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0)
 
 
 def main(argv: list[str] | None = None) -> int:

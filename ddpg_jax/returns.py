@@ -23,9 +23,7 @@ def n_step_return(rewards, terminated, cut, gamma: float, xp) -> tuple[Any, Any,
     """
     lead = rewards.shape[:-1]
     # Step i counts while no earlier step of the window cut it off.
-    alive = xp.cumprod(
-        xp.concatenate([xp.ones(lead + (1,), xp.float32), 1.0 - cut.astype(xp.float32)], axis=-1), axis=-1
-    )
+    alive = xp.cumprod(xp.concatenate([xp.ones(lead + (1,), xp.float32), 1.0 - cut.astype(xp.float32)], axis=-1), axis=-1)
     powers = gamma ** xp.arange(rewards.shape[-1], dtype=xp.float32)
     m = xp.sum(alive, axis=-1).astype(xp.int32)  # rewards summed, in [1, n]
     last = (m - 1)[..., None]

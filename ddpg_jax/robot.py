@@ -155,10 +155,7 @@ def robot_table_path(name: str) -> Path:
     """Path of a shipped arm's table; raises with the known names if there is none."""
     path = robots_dir() / name / f"{name}.toml"
     if not path.is_file():
-        raise RobotTableError(
-            f"unknown robot {name!r}: shipped robots are {list_robots()}; "
-            "or pass the path of your own D-H table (.toml)"
-        )
+        raise RobotTableError(f"unknown robot {name!r}: shipped robots are {list_robots()}; or pass the path of your own D-H table (.toml)")
     return path
 
 
@@ -223,10 +220,7 @@ def robot_from_table(table: dict, path: Path | None = None) -> Robot:
                 raise fail(f"joint row {i}: field '{field}' is {value}; it must be >= 0")
             values[field].append(float(value))
         if values["q_min_deg"][-1] >= values["q_max_deg"][-1]:
-            raise fail(
-                f"joint row {i}: q_min_deg ({values['q_min_deg'][-1]}) must be below "
-                f"q_max_deg ({values['q_max_deg'][-1]})"
-            )
+            raise fail(f"joint row {i}: q_min_deg ({values['q_min_deg'][-1]}) must be below q_max_deg ({values['q_max_deg'][-1]})")
     if len(set(names)) != len(names):
         raise fail(f"joint names must be unique, got {names}")
 

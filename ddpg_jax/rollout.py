@@ -128,14 +128,12 @@ class RolloutConfig:
             ("episodes", count(self.episodes, False, 1), "an integer >= 1"),
             (
                 "seed",
-                self.seed is None
-                or (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0),
+                self.seed is None or (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0),
                 "None or an integer >= 0",
             ),
             (
                 "step",
-                self.step is None
-                or (isinstance(self.step, int) and not isinstance(self.step, bool) and self.step >= 0),
+                self.step is None or (isinstance(self.step, int) and not isinstance(self.step, bool) and self.step >= 0),
                 "None or a saved checkpoint step",
             ),
             (
@@ -210,9 +208,7 @@ def _env_config(values: Any, where: str) -> task.ReachConfig:
     known = {f.name for f in dataclasses.fields(task.ReachConfig)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise RolloutError(
-            f"{where}: unknown task config fields {unknown}; roll it out with the ddpg_jax version that trained it"
-        )
+        raise RolloutError(f"{where}: unknown task config fields {unknown}; roll it out with the ddpg_jax version that trained it")
     try:
         return task.ReachConfig(**values).validate()
     except (TypeError, ValueError) as err:
@@ -242,9 +238,7 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
     try:
         saved = read_run_config(run_dir)
     except RunDirError as err:
-        raise RolloutError(
-            f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt"
-        ) from err
+        raise RolloutError(f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt") from err
     except (OSError, json.JSONDecodeError) as err:
         raise RolloutError(f"{run_dir / CONFIG_FILE} is not readable JSON ({err})") from err
     where = str(run_dir / CONFIG_FILE)
@@ -288,30 +282,20 @@ def read_actor_metadata(path: Path) -> dict:
         with zipfile.ZipFile(path) as archive:
             names = [n for n in archive.namelist() if n.endswith("/extra/metadata.json")]
             if not names:
-                raise RolloutError(
-                    f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it"
-                )
+                raise RolloutError(f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it")
             return json.loads(archive.read(names[0]).decode())
     except zipfile.BadZipFile as err:
-        raise RolloutError(
-            f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py"
-        ) from err
+        raise RolloutError(f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py") from err
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise RolloutError(
-            f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor"
-        ) from err
+        raise RolloutError(f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor") from err
 
 
 def _actor_spec(path: Path, step: int | None) -> SourceSpec:
     if step is not None:
-        raise RolloutError(
-            f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)"
-        )
+        raise RolloutError(f"step={step}: an exported actor holds one checkpoint; --step is for run directories (drop it)")
     meta = read_actor_metadata(path)
     if meta.get("format") != ACTOR_FORMAT:
-        raise RolloutError(
-            f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py"
-        )
+        raise RolloutError(f"{path}: metadata format {meta.get('format')!r}, expected {ACTOR_FORMAT!r}; re-export with scripts/export.py")
     layout = [(r.get("name"), r.get("size"), r.get("scale")) for r in (meta.get("observation") or {}).get("layout", [])]
     expected = [(name, size, scale) for name, size, scale, _ in task.OBS_LAYOUT]
     if len(layout) != len(expected) or any(
@@ -403,9 +387,7 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
         try:
             return PolicySource(spec, _torch_policy(spec.path))
         except ImportError as err:
-            raise RolloutError(
-                f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'"
-            ) from err
+            raise RolloutError(f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'") from err
     if params is None:
         from ddpg_jax.checkpoint import CheckpointError
         from ddpg_jax.rundir import load_actor_params
@@ -430,9 +412,7 @@ def rollout_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
     return dataclasses.replace(env_config, terminate_on_success=False)
 
 
-def start_goal_pairs(
-    robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
+def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluation.eval_set`'s pairs.
 
     Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (run.final_evaluation).
@@ -509,16 +489,8 @@ def rollout(
             rec["q"][i, t], rec["qdot"][i, t] = env.q, env.qdot
             rec["tcp_pos"][i, t], rec["tcp_rot"][i, t] = env.tcp_pos, env.tcp_rot
             rec["goal_pos"][i, t], rec["goal_rot"][i, t] = env.goal_pos, env.goal_rot
-            rec["dist"][i, t], rec["rot_err"][i, t], rec["tcp_speed"][i, t] = (
-                info["dist"],
-                info["rot_err"],
-                info["tcp_speed"],
-            )
-            rec["reward"][i, t], rec["is_success"][i, t], rec["nonfinite"][i, t] = (
-                reward,
-                info["is_success"],
-                info["nonfinite"],
-            )
+            rec["dist"][i, t], rec["rot_err"][i, t], rec["tcp_speed"][i, t] = (info["dist"], info["rot_err"], info["tcp_speed"])
+            rec["reward"][i, t], rec["is_success"][i, t], rec["nonfinite"][i, t] = (reward, info["is_success"], info["nonfinite"])
         if on_step is not None:
             on_step(t + 1, horizon)
     quality = diagnostics.kinematic_quality(robot.dh, rec["q"].reshape(-1, 6))
@@ -578,12 +550,7 @@ def worst_first(episodes: Sequence[dict]) -> list[int]:
     larger final_err first within each."""
     return sorted(
         range(len(episodes)),
-        key=lambda i: (
-            -_SEVERITY[episodes[i]["verdict"]],
-            -len(episodes[i]["failures"]),
-            -episodes[i]["metrics"]["final_err"],
-            i,
-        ),
+        key=lambda i: (-_SEVERITY[episodes[i]["verdict"]], -len(episodes[i]["failures"]), -episodes[i]["metrics"]["final_err"], i),
     )
 
 
@@ -646,9 +613,7 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
     if out.exists() and not out.is_dir():
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
-        raise RolloutError(
-            f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out"
-        )
+        raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
     if not config.overwrite:
         existing = [p for p in (out / REPORT_MD, out / REPORT_JSON, out / NPZ_FILE) if p.exists()]
         if existing:
@@ -661,9 +626,7 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
         if video.is_dir():
             raise RolloutError(f"--video {video} is a folder; pass a file name ending in .mp4")
         if not video.parent.is_dir():
-            raise RolloutError(
-                f"--video {video}: folder {video.parent} does not exist; create it or choose another path"
-            )
+            raise RolloutError(f"--video {video}: folder {video.parent} does not exist; create it or choose another path")
         if video.exists() and not config.overwrite:
             raise RolloutError(f"--video {video} exists: pass --overwrite to replace it, or choose another path")
 
@@ -691,9 +654,7 @@ def render_rollout(robot: Robot, record: dict, episodes: Sequence[int], path: Pa
     try:
         return Path(render.render_video(robot, qpos, goal, path, fps))
     except Exception as err:  # the renderer's failures (GL, encoder, disk) become one clear message
-        raise RolloutError(
-            f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written"
-        ) from err
+        raise RolloutError(f"--video {path}: rendering failed ({type(err).__name__}: {err}); nothing else was written") from err
 
 
 def _clear_old_plots(folder: Path) -> None:
@@ -783,9 +744,7 @@ def rollout_and_report(
     if config.overwrite:
         _clear_old_plots(plots_dir)
     meta_json = json.dumps(
-        diagnostics.to_plain(
-            {**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(rollout_env_config(source_.env_config))}
-        )
+        diagnostics.to_plain({**meta, "keys": NPZ_KEYS, "env_config": dataclasses.asdict(rollout_env_config(source_.env_config))})
     )
     np.savez_compressed(out / NPZ_FILE, **record, meta=np.array(meta_json))
     plotted = _pick(episodes, config.plot_episodes)
@@ -799,9 +758,7 @@ def rollout_and_report(
     if curve_rows and config.plot_curves:
         from ddpg_jax import plots
 
-        top_plots.append(
-            plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})")
-        )
+        top_plots.append(plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})"))
     elif curve_rows and (spec.path / PLOTS_DIR / CURVES_PNG).is_file():
         top_plots.append(spec.path / PLOTS_DIR / CURVES_PNG)
     from ddpg_jax import evaluation
@@ -820,9 +777,7 @@ def rollout_and_report(
     paths = diagnostics.write_report(result, out)
     report = json.loads(paths["json"].read_text())
     return RolloutOutcome(
-        out_dir=out,
-        report=report,
-        paths={**paths, "npz": out / NPZ_FILE, "plots": all_plots + top_plots, "video": video},
+        out_dir=out, report=report, paths={**paths, "npz": out / NPZ_FILE, "plots": all_plots + top_plots, "video": video}
     )
 
 

@@ -106,9 +106,7 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
     has_run = (run_dir / CONFIG_FILE).is_file()
     if resume:
         if not has_run:
-            raise RunDirError(
-                f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one"
-            )
+            raise RunDirError(f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one")
         saved = train_config(read_run_config(run_dir))
         if checkpoint.latest_step(run_dir) is None:
             raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")

@@ -133,12 +133,7 @@ class Evaluators:
 
 
 def final_evaluation(
-    trainer: Trainer,
-    actor_params,
-    num_episodes: int,
-    seed: int,
-    backend: str | None = None,
-    evaluators: Evaluators | None = None,
+    trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None, evaluators: Evaluators | None = None
 ) -> dict:
     """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
     ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin
@@ -152,11 +147,7 @@ def final_evaluation(
         _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
         policy = jax.jit(trainer.learner.plain_policy)
         per_episode = evaluation.evaluate_cpu(
-            trainer.env.robot,
-            env_cfg,
-            lambda o: np.asarray(policy(actor_params, o)),
-            np.asarray(q0),
-            np.asarray(goal_q),
+            trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q)
         )
     else:
         evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
@@ -230,19 +221,12 @@ def train(
     meta["train"] = config_json(config)
     meta["format_version"] = FORMAT_VERSION
     if multi:
-        meta["runs"] = [
-            {"seed": r.seed, "dir": d.name, "run_id": f"{meta['run_id']}-s{r.seed}"} for r, d in zip(runs, dirs)
-        ]
+        meta["runs"] = [{"seed": r.seed, "dir": d.name, "run_id": f"{meta['run_id']}-s{r.seed}"} for r, d in zip(runs, dirs)]
     if main:
         (out / CONFIG_FILE).write_text(json.dumps(utils.json_safe(meta), indent=2))
         for r, d, sub in zip(runs, dirs, meta.get("runs", [])):
             d.mkdir(exist_ok=True)
-            own = {
-                **meta,
-                "run_id": sub["run_id"],
-                "train": config_json(r),
-                "group": {"run_id": meta["run_id"], "dir": ".."},
-            }
+            own = {**meta, "run_id": sub["run_id"], "train": config_json(r), "group": {"run_id": meta["run_id"], "dir": ".."}}
             own.pop("runs")
             (d / CONFIG_FILE).write_text(json.dumps(utils.json_safe(own), indent=2))
     loggers = [Logger(d, resuming, chunk, write=main) for d in dirs]
@@ -279,11 +263,7 @@ def train(
                 row.update(common, utd=update_to_data_ratio(int(row["updates"]), config.batch_size, transitions))
                 if evaluate_now:
                     ev = final_evaluation(
-                        trainer,
-                        _host(actors[i]),
-                        min(config.eval_episodes, 256),
-                        config.eval_seed,
-                        evaluators=evaluators,
+                        trainer, _host(actors[i]), min(config.eval_episodes, 256), config.eval_seed, evaluators=evaluators
                     )
                     row.update({f"eval/{k}": v for k, v in ev.items() if isinstance(v, float)})
                 loggers[i].log(row)
@@ -313,13 +293,7 @@ def train(
     for logger in loggers:
         logger.close()
 
-    result: dict[str, Any] = {
-        "config": config,
-        "state": state,
-        "rows": loggers[0].rows,
-        "stopped": stopped,
-        "run_dir": out,
-    }
+    result: dict[str, Any] = {"config": config, "state": state, "rows": loggers[0].rows, "stopped": stopped, "run_dir": out}
     per_run = [{"seed": r.seed, "run_dir": d, "rows": lg.rows} for r, d, lg in zip(runs, dirs, loggers)]
     if main:
         for d, lg in zip(dirs, loggers):

@@ -176,9 +176,7 @@ class Trainer:
         hp = hparams_of(self.config) if hp is None else hp
         k = (env_steps - self.config.warmup_env_steps).astype(jnp.float32)
         # policy_ema 0 (a run of a program whose other runs average): the actor itself, weight 1.
-        return jnp.where(
-            (k >= 1) & (hp["policy_ema"] > 0), jnp.maximum(hp["policy_ema"], 1.0 / jnp.maximum(k, 1.0)), 1.0
-        )
+        return jnp.where((k >= 1) & (hp["policy_ema"] > 0), jnp.maximum(hp["policy_ema"], 1.0 / jnp.maximum(k, 1.0)), 1.0)
 
     def policy_actor(self, ts: TrainingState):
         """The actor params (learner layout) of the policy that leaves training: the average with
@@ -234,11 +232,7 @@ class Trainer:
         # the schedule, so this is one branch for all of them, not a select of both.
         cfg = self.config
         env_steps = self._shared(ts.env_steps)
-        learn = (
-            (env_steps > cfg.warmup_env_steps)
-            & (env_steps % cfg.update_every == 0)
-            & (self._shared(ts.buffer.filled) >= cfg.n_step)
-        )
+        learn = (env_steps > cfg.warmup_env_steps) & (env_steps % cfg.update_every == 0) & (self._shared(ts.buffer.filled) >= cfg.n_step)
         updates = functools.partial(self._updates, axis_name=axis_name, batch_size=batch_size)
         learner, lmetrics = jax.lax.cond(
             learn, self._per_run(updates), self._per_run(self._no_updates), ts.learner, ts.buffer, k_update, ts.hparams
@@ -248,11 +242,7 @@ class Trainer:
             average = lambda policy, actor, steps, hp: soft_update(policy, actor, self.policy_weight(steps, hp))  # noqa: E731
             ts = ts.replace(policy=self._per_run(average)(ts.policy, learner.actor, ts.env_steps, ts.hparams))
         learned = learn.astype(jnp.float32)
-        step_metrics = {
-            **step_metrics,
-            "learned": learned if self.runs is None else jnp.full((self.num_runs,), learned),
-            **lmetrics,
-        }
+        step_metrics = {**step_metrics, "learned": learned if self.runs is None else jnp.full((self.num_runs,), learned), **lmetrics}
         if axis_name is not None:  # per-device sums and means -> those of all envs
             step_metrics = parallel.reduce_over_devices(step_metrics, STEP_REDUCTIONS, axis_name)
         return ts, step_metrics
@@ -291,9 +281,7 @@ class Trainer:
         )
         noise = jnp.where(done[:, None], 0.0, noise)
         noise_scale = jnp.where(done, self._draw_scales(k_scale, hp, ts.noise_scale.shape[0]), ts.noise_scale)
-        ts = ts.replace(
-            env=env_state, buffer=buf, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1
-        )
+        ts = ts.replace(env=env_state, buffer=buf, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
 
         m = env_state.metrics
         step_metrics = {
@@ -312,9 +300,7 @@ class Trainer:
 
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            return self.learner.update(
-                carry, self.sample(buf, k_batch, hp, batch_size), k_target, axis_name=axis_name, hp=lhp
-            )
+            return self.learner.update(carry, self.sample(buf, k_batch, hp, batch_size), k_target, axis_name=axis_name, hp=lhp)
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
         return learner, {
@@ -332,13 +318,7 @@ class Trainer:
             q_slice, q_scale = task.obs_slice("q")
             low, high = task.sample_range(self.env.q_min, self.env.q_max, self.env_config)
             return buffer.shift_turns(
-                self._sample(buf, key, hp, batch_size),
-                k_turns,
-                self.config.turn_augmentation,
-                q_slice,
-                q_scale,
-                low,
-                high,
+                self._sample(buf, key, hp, batch_size), k_turns, self.config.turn_augmentation, q_slice, q_scale, low, high
             )
         return self._sample(buf, key, hp, batch_size)
 
@@ -399,9 +379,7 @@ def chunk_metrics(per_step: dict, updates) -> dict:
     learned = per_step["learned"] > 0
 
     def masked_mean(x):
-        return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(
-            jnp.sum(learned & jnp.isfinite(x)), 1
-        )
+        return jnp.sum(jnp.where(learned & jnp.isfinite(x), x, 0.0)) / jnp.maximum(jnp.sum(learned & jnp.isfinite(x)), 1)
 
     return {
         "reward": jnp.mean(per_step["reward"]),

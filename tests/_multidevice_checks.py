@@ -50,8 +50,7 @@ def trees_equal(a, b) -> bool:
     la, ta = jax.tree.flatten(a)
     lb, tb = jax.tree.flatten(b)
     return ta == tb and all(
-        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-        for x, y in zip(la, lb)
+        np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True) for x, y in zip(la, lb)
     )
 
 
@@ -100,9 +99,7 @@ def update_equivalence() -> dict:
         k_init, k_noise = jax.random.split(key)
         init = learner.init(k_init)
         leaves, treedef = jax.tree.flatten((init.actor, init.critic))
-        noisy = [
-            x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(k_noise, len(leaves)))
-        ]
+        noisy = [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, jax.random.split(k_noise, len(leaves)))]
         actor, critic = jax.tree.unflatten(treedef, noisy)
         return init.replace(
             actor=actor,
@@ -194,19 +191,12 @@ def runs(out: Path) -> dict:
     _lap("4 devices, 2 chunks")
     state2 = first["state"]
     saved = to_numpy(state2)
-    plain = Trainer(config(1)).learner.plain_actor_params(
-        saved.policy
-    )  # what the checkpoint holds as "actor" (the averaged policy)
+    plain = Trainer(config(1)).learner.plain_actor_params(saved.policy)  # what the checkpoint holds as "actor" (the averaged policy)
     np.savez(out / "four_actor.npz", *jax.tree.leaves(plain))
     res["four"] = {
-        "rows": [
-            {k: r[k] for k in ("chunk", "updates", "critic_loss", "actor_loss", "episodes", "reward")}
-            for r in first["rows"]
-        ],
+        "rows": [{k: r[k] for k in ("chunk", "updates", "critic_loss", "actor_loss", "episodes", "reward")} for r in first["rows"]],
         "learner_replicas_identical": replicas_identical(state2.learner),
-        "key_and_counters_replicated": replicas_identical(
-            (state2.key, state2.env_steps, state2.buffer.cursor, state2.buffer.filled)
-        ),
+        "key_and_counters_replicated": replicas_identical((state2.key, state2.env_steps, state2.buffer.cursor, state2.buffer.filled)),
         "buffer_shard_shape": list(state2.buffer.obs.addressable_shards[0].data.shape),
         "env_obs_shard_shape": list(state2.env.obs.addressable_shards[0].data.shape),
         "buffer_devices": len(state2.buffer.obs.sharding.device_set),
@@ -231,18 +221,14 @@ def runs(out: Path) -> dict:
 
     # A zero-size leaf (MJX's Data.act when a model has no activations; orbax skips them) comes
     # back with the mesh's sharding, like the rest.
-    mesh_sharding = jax.sharding.NamedSharding(
-        Mesh(np.asarray(jax.devices()[:DEVICES]), (parallel.AXIS,)), P(parallel.AXIS)
-    )
+    mesh_sharding = jax.sharding.NamedSharding(Mesh(np.asarray(jax.devices()[:DEVICES]), (parallel.AXIS,)), P(parallel.AXIS))
     tree = {
         "obs": jax.device_put(np.arange(8.0, dtype=np.float32), mesh_sharding),
         "act": jax.device_put(np.zeros((8, 0), np.float32), mesh_sharding),
     }
     checkpoint.save(out / "zero_size", 1, tree, {"w": np.ones(3, np.float32)})
     back, _ = checkpoint.restore(
-        out / "zero_size",
-        "state",
-        jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree),
+        out / "zero_size", "state", jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
     )
     res["zero_size_leaf"] = {
         "shape": list(back["act"].shape),

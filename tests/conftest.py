@@ -13,9 +13,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # persistent cache keys on XLA_FLAGS, so these programs never mix with a user's.
 from ddpg_jax import utils  # noqa: E402  (imports no JAX)
 
-os.environ["XLA_FLAGS"] = utils.with_xla_flag(
-    os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=1", replace=False
-)
+os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=1", replace=False)
 
 import pytest  # noqa: E402
 

@@ -29,15 +29,7 @@ from benchmarks import compare, run_all  # noqa: E402
 
 N_PAIRS = 4  # every IK solve here has this batch shape (compiled once)
 RESTARTS = 4
-TINY_BASELINE = dict(
-    total_steps=300,
-    batch_size=64,
-    warmup_steps=100,
-    eval_every=150,
-    eval_episodes=N_PAIRS,
-    device="cpu",
-    torch_threads=1,
-)
+TINY_BASELINE = dict(total_steps=300, batch_size=64, warmup_steps=100, eval_every=150, eval_episodes=N_PAIRS, device="cpu", torch_threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -72,14 +64,7 @@ def test_defaults_are_the_documents_table_and_preset():
     from ddpg_jax.config import preset_config
 
     c, doc = bd.BaselineConfig(), preset_config("document")
-    assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (
-        1e-4,
-        1e-3,
-        0.99,
-        0.005,
-        256,
-        1_000_000,
-    )
+    assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (1e-4, 1e-3, 0.99, 0.005, 256, 1_000_000)
     for f in (
         "actor_lr",
         "critic_lr",
@@ -116,11 +101,7 @@ def test_networks_are_the_documents():
         ("Linear", 256, 6),
         ("Tanh", None, None),
     ]
-    assert [(m.in_features, m.out_features) for m in (critic.fc1, critic.fc2, critic.fc3)] == [
-        (30, 256),
-        (256, 256),
-        (256, 1),
-    ]
+    assert [(m.in_features, m.out_features) for m in (critic.fc1, critic.fc2, critic.fc3)] == [(30, 256), (256, 256), (256, 1)]
     import torch
 
     with torch.no_grad():
@@ -133,9 +114,7 @@ def test_replay_is_a_deque_sampled_without_replacement():
     rb = bd.ReplayBuffer(capacity=5, seed=0)
     assert isinstance(rb.buffer, collections.deque) and rb.buffer.maxlen == 5
     for i in range(8):
-        rb.push(
-            np.full(24, i, np.float32), np.full(6, -i, np.float64), float(i), np.full(24, i + 1, np.float32), i % 2 == 1
-        )
+        rb.push(np.full(24, i, np.float32), np.full(6, -i, np.float64), float(i), np.full(24, i + 1, np.float32), i % 2 == 1)
     assert len(rb) == 5
     assert [int(x[0][0]) for x in rb.buffer] == [3, 4, 5, 6, 7]  # the oldest three went first
     assert [x[4] for x in rb.buffer] == [1.0, 0.0, 1.0, 0.0, 1.0] and all(type(x[4]) is float for x in rb.buffer)
@@ -162,17 +141,9 @@ def test_soft_update_with_the_actor_update():
     old_t = [p.detach().clone() for p in agent.target_actor.parameters()]
     old_tc = [p.detach().clone() for p in agent.target_critic.parameters()]
     old_critic = [p.detach().clone() for p in agent.critic.parameters()]
-    batch = (
-        torch.randn(16, 24),
-        torch.rand(16, 6) * 2 - 1,
-        torch.randn(16, 1),
-        torch.randn(16, 24),
-        torch.zeros(16, 1),
-    )
+    batch = (torch.randn(16, 24), torch.rand(16, 6) * 2 - 1, torch.randn(16, 1), torch.randn(16, 24), torch.zeros(16, 1))
     agent.update_critic(batch)
-    assert [torch.equal(a, b) for a, b in zip(old_t, agent.target_actor.parameters())] == [True] * len(
-        old_t
-    )  # critic only: targets stay
+    assert [torch.equal(a, b) for a, b in zip(old_t, agent.target_actor.parameters())] == [True] * len(old_t)  # critic only: targets stay
     assert not all(torch.equal(a, b) for a, b in zip(old_critic, agent.critic.parameters()))
     agent.update_actor(batch)
     tau = agent.tau
@@ -197,12 +168,8 @@ def test_trains_with_the_documents_schedule(baseline_run, out_dir):
     assert r["episodes"] == 2 and r["config"]["total_steps"] == 300  # 150-step time-outs (terminal with -50)
     assert r["final_eval"]["episodes"] == N_PAIRS and all(p["eval_s"] > 0 for p in r["curve"])
     saved = json.loads(Path(r["path"]).read_text())
-    assert (
-        saved["device"]["torch_device"] == "cpu" and saved["device"]["torch_threads"] == 1 and saved["note"] == "test"
-    )
-    assert Path(r["path"]).name.startswith("baseline_document_long-cpu-") and saved["curve"] == json.loads(
-        json.dumps(r["curve"])
-    )
+    assert saved["device"]["torch_device"] == "cpu" and saved["device"]["torch_threads"] == 1 and saved["note"] == "test"
+    assert Path(r["path"]).name.startswith("baseline_document_long-cpu-") and saved["curve"] == json.loads(json.dumps(r["curve"]))
 
 
 def test_bad_input_exits_2_naming_the_value(capsys):
@@ -247,9 +214,7 @@ def test_evaluation_matches_ddpg_jax_cpu_evaluator(robot):
         for lin, name in zip(linears, ("Dense_0", "Dense_1", "Dense_2")):
             lin.weight.copy_(torch.from_numpy(np.asarray(params[name]["kernel"]).T.copy()))
             lin.bias.copy_(torch.from_numpy(np.array(params[name]["bias"])))
-    ours = bd.evaluate_policy(
-        robot, cfg.env_config(), agent.act_batch, *bik.eval_pairs(robot, cfg.env_config(), N_PAIRS, cfg.eval_seed)
-    )
+    ours = bd.evaluate_policy(robot, cfg.env_config(), agent.act_batch, *bik.eval_pairs(robot, cfg.env_config(), N_PAIRS, cfg.eval_seed))
     ref = final_evaluation(trainer, params, N_PAIRS, cfg.eval_seed, backend="cpu")
     assert ours["episodes"] == ref["episodes"] == N_PAIRS
     assert ours["jitter"] > 0.05  # the policy moves: the comparison is not between two idle arms
@@ -333,9 +298,7 @@ def test_ik_moving_goals_resolve_every_step(robot):
     q0, goal_q = bik.eval_pairs(robot, cfg, N_PAIRS, 12345)
     paths = bik.eval_paths(robot, cfg, N_PAIRS, 12345)
     r = bik.run(robot, cfg, q0, goal_q, bik.IKConfig(restarts=RESTARTS), paths=paths)
-    assert (
-        r["goal_mode"] == "moving" and r["goal_speed"] == 0.1 and r["horizon"] == evaluation.TRACK_EVAL_HORIZON == 300
-    )
+    assert r["goal_mode"] == "moving" and r["goal_speed"] == 0.1 and r["horizon"] == evaluation.TRACK_EVAL_HORIZON == 300
     batched, single = r["solve_per_step_batched"], r["solve_per_step_single_arm"]
     assert batched["calls"] == single["calls"] == r["horizon"] - 1  # every control step after the planning one
     assert 0 < single["median_ms"] <= single["p99_ms"] <= single["max_ms"]
@@ -363,9 +326,7 @@ def test_ik_pose_figures_need_both_tolerances(robot):
 # ------------------------------------------------------------------------------------ compare.py
 @pytest.fixture(scope="module")
 def compared(out_dir, baseline_run):
-    overrides = {
-        k: (list(v) if isinstance(v, tuple) else v) for k, v in SMALL.items() if k not in ("num_envs", "backend")
-    }
+    overrides = {k: (list(v) if isinstance(v, tuple) else v) for k, v in SMALL.items() if k not in ("num_envs", "backend")}
     args = [
         "--num-envs",
         "8",
@@ -386,12 +347,7 @@ def compared(out_dir, baseline_run):
         "--baseline-eval-episodes",
         str(N_PAIRS),
         "--baseline-overrides",
-        json.dumps(
-            {
-                **{k: v for k, v in TINY_BASELINE.items() if k not in ("eval_every", "eval_episodes", "device")},
-                "total_steps": 200,
-            }
-        ),
+        json.dumps({**{k: v for k, v in TINY_BASELINE.items() if k not in ("eval_every", "eval_episodes", "device")}, "total_steps": 200}),
         "--baseline-device",
         "cpu",
         "--baseline-curve",
@@ -430,9 +386,7 @@ def test_compare_reports_not_reached_honestly(compared, baseline_run):
     t = compared["summary"]["to_target"]
     assert t["ddpg_jax"]["reached"] is False and t["wall_clock_ratio"] is None and "did not reach" in t["note"]
     long = t["baseline_long_run"]
-    assert (
-        long["reached"] is False and long["transitions"] == 300 and "not reached within 300 transitions" in long["note"]
-    )
+    assert long["reached"] is False and long["transitions"] == 300 and "not reached within 300 transitions" in long["note"]
     rate_here = compared["summary"]["transitions_per_s"]["baseline"]
     assert math.isclose(long["derived_train_s"], 300 / rate_here) and "derived" in long["source"]
     assert long["train_s"] == baseline_run["train_s"]
@@ -440,20 +394,14 @@ def test_compare_reports_not_reached_honestly(compared, baseline_run):
 
 def test_to_target_reads_a_reached_curve():
     curve = [
-        {"transitions": n, "train_s": n / 100, "success_rate": s, "final_err": 0.1}
-        for n, s in ((1000, 0.2), (2000, 0.96), (3000, 0.99))
+        {"transitions": n, "train_s": n / 100, "success_rate": s, "final_err": 0.1} for n, s in ((1000, 0.2), (2000, 0.96), (3000, 0.99))
     ]
     out = compare.to_target({"curve": curve, "transitions": 3000, "train_s": 30.0}, 0.95, rate_here=400.0, source="x")
     assert out["reached"] and out["transitions"] == 2000 and out["train_s"] == 20.0 and out["derived_train_s"] == 5.0
-    ddpg = {
-        "curve": [{"transitions": 10_000, "train_s": 0.05, "success_rate": 0.97, "final_err": 0.01}],
-        "transitions_per_s": 2e5,
-    }
+    ddpg = {"curve": [{"transitions": 10_000, "train_s": 0.05, "success_rate": 0.97, "final_err": 0.01}], "transitions_per_s": 2e5}
     base = {"curve": curve, "transitions": 3000, "train_s": 30.0, "transitions_per_s": 100.0}
     s = compare.summarize_comparison(ddpg, base, None, {}, None, 0.95)
-    assert s["to_target"]["wall_clock_ratio"] == pytest.approx(20.0 / 0.05) and s["to_target"][
-        "transitions_ratio"
-    ] == pytest.approx(0.2)
+    assert s["to_target"]["wall_clock_ratio"] == pytest.approx(20.0 / 0.05) and s["to_target"]["transitions_ratio"] == pytest.approx(0.2)
     assert s["transitions_per_s"]["ratio"] == pytest.approx(2000.0)
 
 
@@ -472,24 +420,12 @@ def test_compare_bad_input_exits_2(capsys):
 # ------------------------------------------------------------------------------------ run_all.py
 def test_run_all_plan_and_commands(tmp_path):
     args = run_all.parse_args(
-        [
-            "--tiny",
-            "--skip",
-            "env_throughput",
-            "--extra",
-            "compare=--budget-s 5 --target 0.5",
-            "--out-dir",
-            str(tmp_path),
-        ]
+        ["--tiny", "--skip", "env_throughput", "--extra", "compare=--budget-s 5 --target 0.5", "--out-dir", str(tmp_path)]
     )
     names = [s.name for s in run_all.plan(args)]
     assert names == ["train_throughput", "inference_latency", "compare", "realtime_loop", "multidevice"]
     cmd = run_all.command(next(s for s in run_all.STEPS if s.name == "compare"), args)
-    assert (
-        cmd[1].endswith("benchmarks/compare.py")
-        and "--backend" in cmd
-        and cmd[-4:] == ["--budget-s", "5", "--target", "0.5"]
-    )
+    assert cmd[1].endswith("benchmarks/compare.py") and "--backend" in cmd and cmd[-4:] == ["--budget-s", "5", "--target", "0.5"]
     assert cmd[cmd.index("--out-dir") + 1] == str(tmp_path.resolve())
     for bad in (["--only", "nosuch"], ["--extra", "compare"], ["--time-limit-s", "0"]):
         with pytest.raises(SystemExit) as e:
@@ -520,7 +456,5 @@ def test_run_all_collects_a_table(compared, out_dir):
     targets = {t["what"]: t for t in record["summary"]["targets"]}
     tps = targets["training transitions/s at 1024 envs vs the document's baseline (compare)"]
     assert tps["value"] == pytest.approx(s["ratio"]) and tps["met"] == (s["ratio"] >= 2000)
-    assert (
-        targets["training transitions/s at 4096 envs vs the baseline (train_throughput)"]["met"] is None
-    )  # no such result here
+    assert targets["training transitions/s at 4096 envs vs the baseline (train_throughput)"]["met"] is None  # no such result here
     assert "| compare | collected |" in md and "IK + interpolation" in md

@@ -177,9 +177,7 @@ def _goal_terms_jnp(dist, speed):
 def test_hindsight_goals_come_from_the_same_episode_and_relabel_obs_reward_and_termination():
     gamma, n, horizon = 0.9, 3, 4
     buf = _hindsight_ring()
-    sample = jax.jit(
-        lambda b, key: buffer.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp)
-    )
+    sample = jax.jit(lambda b, key: buffer.sample_hindsight(b, key, 3000, n, gamma, 1.0, horizon, slice(0, 3), _goal_terms_jnp))
     batch = jax.device_get(sample(buf, jax.random.PRNGKey(0)))
     achieved = np.asarray(buf.achieved[:, 0])
     seen_terminal = seen_truncated_cut = 0
@@ -245,9 +243,7 @@ def test_hindsight_leaves_a_non_finite_reset_terminal_with_its_zero_reward():
             achieved=jnp.asarray([after], jnp.float32),
             tcp_speed=jnp.ones(1),
         )
-    batch = jax.device_get(
-        buffer.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp)
-    )
+    batch = jax.device_get(buffer.sample_hindsight(buf, jax.random.PRNGKey(0), 256, 2, 0.9, 1.0, 2, slice(0, 3), _goal_terms_jnp))
     starts = batch["obs"][:, 3].astype(int)
     assert set(starts.tolist()) == {0, 1}
     for k in range(256):
@@ -292,9 +288,7 @@ def test_turn_shift_moves_joint_angles_a_whole_turn_inside_the_range():
     assert abs(turned[:, :5].mean() - 0.5) < 0.02  # each joint with a second copy turns with probability 0.5
     # The same turn in both observations: the window's motion and everything else are kept.
     for name in ("next_obs", "next_obs1"):
-        np.testing.assert_allclose(
-            np.asarray(out[name] - out["obs"]), np.asarray(batch[name] - batch["obs"]), atol=2e-6
-        )
+        np.testing.assert_allclose(np.asarray(out[name] - out["obs"]), np.asarray(batch[name] - batch["obs"]), atol=2e-6)
     np.testing.assert_array_equal(np.asarray(out["obs"][:, 6:]), np.asarray(batch["obs"][:, 6:]))
     for name in ("action", "reward"):
         np.testing.assert_array_equal(np.asarray(out[name]), np.asarray(batch[name]))
@@ -313,14 +307,8 @@ def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
     q = np.asarray(batch["obs"][:, :5]) * np.pi
     assert np.all(np.sign(delta[:, :5]) == -np.sign(q))
     # Starts and goals from the central quarter (--sample-fraction 0.25, +-90 deg): no copy lies inside.
-    central = {
-        **batch,
-        "obs": batch["obs"].at[:, :6].multiply(0.25),
-        "next_obs": batch["next_obs"].at[:, :6].multiply(0.25),
-    }
-    quarter = buffer.shift_turns(
-        central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max
-    )
+    central = {**batch, "obs": batch["obs"].at[:, :6].multiply(0.25), "next_obs": batch["next_obs"].at[:, :6].multiply(0.25)}
+    quarter = buffer.shift_turns(central, jax.random.PRNGKey(0), 1.0, slice(0, 6), 1 / np.pi, 0.25 * q_min, 0.25 * q_max)
     np.testing.assert_array_equal(np.asarray(quarter["obs"]), np.asarray(central["obs"]))
 
 
@@ -334,8 +322,7 @@ def test_n_step_return_is_the_same_in_numpy_and_jax():
     gamma = 0.5
     for xp in (np, jnp):
         reward, last, last_term, discount = (
-            np.asarray(v)
-            for v in n_step_return(xp.asarray(rewards), xp.asarray(terminated), xp.asarray(cut), gamma, xp)
+            np.asarray(v) for v in n_step_return(xp.asarray(rewards), xp.asarray(terminated), xp.asarray(cut), gamma, xp)
         )
         np.testing.assert_array_equal(reward, [1 + 1 + 1, 1 + 1, 1])
         np.testing.assert_array_equal(last[:, 0], [2, 1, 0])

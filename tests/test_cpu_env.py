@@ -131,9 +131,7 @@ def test_reward_terms_with_known_values(ur5e):
 def test_optional_and_normalised_terms(ur5e):
     half = 0.5 * (ur5e.q_max - ur5e.q_min)
     q_edge = ur5e.q_max - 0.05 * half  # 0.95 of the half range: excess (0.95 - 0.9) / 0.1 = 0.5
-    env = cpu_env(
-        ur5e, w_orientation=2.0, w_joint_range=1.0, normalize_terms=True, w_precision=1.5, precision_scale=0.02
-    )
+    env = cpu_env(ur5e, w_orientation=2.0, w_joint_range=1.0, normalize_terms=True, w_precision=1.5, precision_scale=0.02)
     assert env.metric_names()[:7] == [
         "reward/distance",
         "reward/action_change",
@@ -192,9 +190,7 @@ def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
         env.reset_to(ZERO, goal)
         env.set_state(ZERO, speed, prev_action=[0.5, 0, 0, 0, 0, 0])
         _, reward, _, _, info = env.step(ZERO)
-        terms, success = task.goal_terms(
-            np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np
-        )
+        terms, success = task.goal_terms(np.asarray(info["dist"]), np.asarray(info["tcp_speed"]), env.reach, env.config, np)
         assert not success and info["metrics"]["reward/precision"] < -0.1
         assert reward - terms == pytest.approx(info["metrics"]["reward/action_change"], abs=1e-5)
     assert info["metrics"]["reward/settle"] < -0.1  # the moving step's settle term is in goal_terms
@@ -209,11 +205,7 @@ def test_goal_terms_are_the_goal_dependent_part_of_the_reward(ur5e):
 def test_metric_names_match_the_jax_env(ur5e):
     from ddpg_jax.envs.reach import ReachEnv
 
-    for overrides in (
-        {},
-        {"w_orientation": 1.0},
-        {"w_joint_range": 0.5, "w_orientation": 1.0, "w_precision": 1.0, "w_settle": 1.0},
-    ):
+    for overrides in ({}, {"w_orientation": 1.0}, {"w_joint_range": 0.5, "w_orientation": 1.0, "w_precision": 1.0, "w_settle": 1.0}):
         cfg = dataclasses.replace(ReachConfig(), **overrides)
         env = CpuReachEnv(ur5e, cfg)
         env.reset_to(ZERO, QUARTER_TURN)
@@ -376,18 +368,14 @@ def test_moving_goal_laps_its_loop_in_arc_length_over_speed(ur5e):
 
     env, path, goals, _, angles = _loop_run(ur5e, 1.0, 300)
     fine, _ = goal_loop(*path, np.linspace(0.0, 2.0 * math.pi, 20001), np)
-    length = np.sum(
-        np.linalg.norm(np.diff(np.asarray(kinematics.tcp_pose(ur5e.dh, fine)[0], np.float64), axis=0), axis=1)
-    )
+    length = np.sum(np.linalg.norm(np.diff(np.asarray(kinematics.tcp_pose(ur5e.dh, fine)[0], np.float64), axis=0), axis=1))
     assert length == pytest.approx(4.675, abs=1e-3)
     lap = length / (1.0 * env.config.control_dt)  # 280.5 steps
     wraps = np.nonzero(np.diff(angles) < 0)[0] + 1
     assert len(wraps) == 1 and abs(wraps[0] - lap) < 2  # measured: step 282
     np.testing.assert_allclose(goals[wraps[0]], goals[0], atol=1.0 * env.config.control_dt)  # back where it started
     speed = np.linalg.norm(np.diff(goals, axis=0), axis=1) / env.config.control_dt
-    assert (
-        np.mean(speed) == pytest.approx(1.0, rel=0.01) and speed.max() < 1.0 + 1e-4
-    )  # chords of 1.7 cm: measured mean 0.997
+    assert np.mean(speed) == pytest.approx(1.0, rel=0.01) and speed.max() < 1.0 + 1e-4  # chords of 1.7 cm: measured mean 0.997
 
 
 def test_fixed_goal_rejects_a_path(ur5e):
@@ -557,14 +545,7 @@ def test_gymnasium_make_and_check_env():
     obs2, _ = env.reset(seed=5)
     np.testing.assert_array_equal(obs, obs2)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-    assert isinstance(reward, float) and set(info) >= {
-        "metrics",
-        "dist",
-        "rot_err",
-        "tcp_pos",
-        "goal_pos",
-        "is_success",
-    }
+    assert isinstance(reward, float) and set(info) >= {"metrics", "dist", "rot_err", "tcp_pos", "goal_pos", "is_success"}
     env.close()
 
 

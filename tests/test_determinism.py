@@ -28,10 +28,7 @@ def test_with_xla_flag_replaces_a_setting_of_the_same_name_only():
         "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=1"
     )
     # a name that merely starts like another is another flag
-    assert (
-        utils.with_xla_flag("--xla_gpu_autotune_level=0", "--xla_gpu_autotune=1")
-        == "--xla_gpu_autotune_level=0 --xla_gpu_autotune=1"
-    )
+    assert utils.with_xla_flag("--xla_gpu_autotune_level=0", "--xla_gpu_autotune=1") == "--xla_gpu_autotune_level=0 --xla_gpu_autotune=1"
 
 
 def test_request_after_the_backends_started_is_refused(monkeypatch):
@@ -39,9 +36,7 @@ def test_request_after_the_backends_started_is_refused(monkeypatch):
 
     jax.devices()  # this process's backends are up
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=1")
-    with pytest.raises(
-        RuntimeError, match="after JAX started its backends.*XLA_FLAGS=--xla_gpu_deterministic_ops=true"
-    ):
+    with pytest.raises(RuntimeError, match="after JAX started its backends.*XLA_FLAGS=--xla_gpu_deterministic_ops=true"):
         utils.request_deterministic_ops()
     assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=1"  # left as it was
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=true")  # already asked for: nothing to do
@@ -72,14 +67,7 @@ def test_train_script_asks_for_the_flag_before_anything_else(monkeypatch, capsys
 
 
 def test_two_processes_train_the_same_state(tmp_path):
-    overrides = {
-        "batch_size": 64,
-        "updates_per_step": 8,
-        "warmup_steps": 16,
-        "hidden": [32, 32],
-        "buffer_size": 1024,
-        "eval_episodes": 8,
-    }
+    overrides = {"batch_size": 64, "updates_per_step": 8, "warmup_steps": 16, "hidden": [32, 32], "buffer_size": 1024, "eval_episodes": 8}
     cmd = [
         sys.executable,
         "benchmarks/determinism.py",
@@ -126,9 +114,7 @@ def test_first_difference_names_the_chunk_and_takes_nan_as_equal(monkeypatch, re
 
     nan = float("nan")
     a = [{"loss": 1.0, "success_rate": nan}, {"loss": 2.0, "success_rate": 0.5}]
-    assert (
-        first_difference(a, [{"loss": 1.0, "success_rate": float("nan")}, {"loss": 2.0, "success_rate": 0.5}]) is None
-    )
+    assert first_difference(a, [{"loss": 1.0, "success_rate": float("nan")}, {"loss": 2.0, "success_rate": 0.5}]) is None
     assert first_difference(a, [{"loss": 1.0, "success_rate": nan}, {"loss": 2.0000002, "success_rate": 0.5}]) == 1
     assert first_difference(a, [{"loss": 1.0, "success_rate": 0.0}, a[1]]) == 0
     assert first_difference(a, [{"loss": 1.0}, a[1]]) == 0  # a metric missing

@@ -548,16 +548,9 @@ def test_plots_write_pngs(tmp_path, reach):
     res = D.analyze_episode(**{**reach, "actions": a})
     dist = np.linalg.norm(reach["tcp_pos"] - reach["goal_pos"], axis=1)
     out = [
-        plots.plot_tcp_path_3d(
-            reach["tcp_pos"], reach["goal_pos"], res["checks"]["jitter"]["steps"], tmp_path / "p" / "tcp.png"
-        ),
+        plots.plot_tcp_path_3d(reach["tcp_pos"], reach["goal_pos"], res["checks"]["jitter"]["steps"], tmp_path / "p" / "tcp.png"),
         plots.plot_distance(dist, 0.02, tmp_path / "dist.png"),
-        plots.plot_actions(
-            a,
-            tmp_path / "actions.png",
-            res["checks"]["jitter"]["steps"],
-            threshold=res["checks"]["jitter"]["threshold"],
-        ),
+        plots.plot_actions(a, tmp_path / "actions.png", res["checks"]["jitter"]["steps"], threshold=res["checks"]["jitter"]["threshold"]),
         plots.plot_manipulability(reach["manipulability"], tmp_path / "manip.png", cond=reach["cond"], threshold=2e-3),
         plots.plot_training_curves(healthy_curves() + [{"transitions": 7e6}], tmp_path / "curves.png"),
         plots.plot_training_curves([], tmp_path / "empty.png"),
@@ -601,10 +594,7 @@ def test_every_remedy_names_flags_of_the_train_script():
         flags["--" + name.replace("_", "-")] = name
         if isinstance(value, bool):
             flags["--no-" + name.replace("_", "-")] = name
-    texts = {
-        **{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()},
-        **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()},
-    }
+    texts = {**{f"REMEDIES[{k}]": v for k, v in D.REMEDIES.items()}, **{f"CURVE_HINTS[{k}]": v for k, v in D.CURVE_HINTS.items()}}
     texts["REMEDY_FLAGS_NOTE"] = D.REMEDY_FLAGS_NOTE
     used = set()
     for where, text in texts.items():

@@ -159,9 +159,7 @@ def test_reset_observations_agree(rollouts):
     for lane in range(N):
         cpu_obs0 = rollouts["cpu"][lane][0]
         for backend in ("mjx", "kinematic"):
-            np.testing.assert_allclose(
-                cpu_obs0, _lane(rollouts[backend], lane)[0], atol=OBS_TOL, err_msg=f"{backend} lane {lane}"
-            )
+            np.testing.assert_allclose(cpu_obs0, _lane(rollouts[backend], lane)[0], atol=OBS_TOL, err_msg=f"{backend} lane {lane}")
 
 
 def test_same_physics_state_gives_the_same_observation(rollouts):
@@ -191,9 +189,7 @@ def test_reward_flags_and_metrics_agree_across_all_backends(rollouts, name):
         np.testing.assert_array_equal(cpu_out["truncated"], out["truncated"] > 0, err_msg=backend)
         assert set(cpu_out["metrics"]) == set(out["metrics"])
         for metric, values in out["metrics"].items():
-            np.testing.assert_allclose(
-                cpu_out["metrics"][metric], values, atol=REWARD_TOL, err_msg=f"{backend} {metric}"
-            )
+            np.testing.assert_allclose(cpu_out["metrics"][metric], values, atol=REWARD_TOL, err_msg=f"{backend} {metric}")
     m = cpu_out["metrics"]
     if name == "at_goal":  # +100 on step 1 only; the episode is over from then on
         np.testing.assert_array_equal(m["reward/success"], [100.0] + [0.0] * (T - 1))

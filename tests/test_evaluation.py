@@ -29,20 +29,14 @@ def test_track_metrics_score_the_last_100_steps():
     m = evaluation.track_metrics(_track_dist(), np)
     rms1 = math.sqrt((95 * 0.01**2 + 5 * 0.5**2) / 100)  # 0.1122 m
     np.testing.assert_allclose(m["track_rms"], [0.01, rms1], rtol=1e-12)
-    np.testing.assert_allclose(
-        m["track_p95"], [0.01, 0.01 + 0.05 * 0.49], rtol=1e-12
-    )  # linear interpolation at rank 94.05
+    np.testing.assert_allclose(m["track_p95"], [0.01, 0.01 + 0.05 * 0.49], rtol=1e-12)  # linear interpolation at rank 94.05
     np.testing.assert_array_equal(m["track_success"], [1.0, 0.0])
     # The same figures in jnp (the JAX evaluator), and over a shorter window / episode.
     mj = evaluation.track_metrics(jnp.asarray(_track_dist(), jnp.float32), jnp)
     for k in m:
         np.testing.assert_allclose(np.asarray(mj[k]), m[k], atol=1e-5)  # float32
-    np.testing.assert_allclose(
-        evaluation.track_metrics(_track_dist(), np, last=150)["track_rms"][0], math.sqrt((50 + 100 * 1e-4) / 150)
-    )
-    np.testing.assert_allclose(
-        evaluation.track_metrics(_track_dist()[:, 250:], np)["track_rms"][0], 0.01
-    )  # 50 steps: all scored
+    np.testing.assert_allclose(evaluation.track_metrics(_track_dist(), np, last=150)["track_rms"][0], math.sqrt((50 + 100 * 1e-4) / 150))
+    np.testing.assert_allclose(evaluation.track_metrics(_track_dist()[:, 250:], np)["track_rms"][0], 0.01)  # 50 steps: all scored
     with pytest.raises(ValueError, match=r"last=0; allowed: an integer >= 1"):
         evaluation.track_metrics(_track_dist(), np, last=0)
 
@@ -56,12 +50,8 @@ def test_summaries_add_the_task_figures_and_keep_the_reach_ones():
     assert not any(k.startswith(("track", "pose")) for k in plain)
     s = evaluation.summarize(evaluation.task_metrics(dist, rot, track, np))
     assert {k: s[k] for k in plain} == plain
-    assert s["track_success_rate"] == 0.5 and s["track_rms"] == pytest.approx(
-        (0.01 + math.sqrt(0.012595)) / 2, rel=1e-9
-    )
-    assert s["track_rms_median"] == pytest.approx(s["track_rms"]) and s["track_p95"] == pytest.approx(
-        (0.01 + 0.0345) / 2
-    )
+    assert s["track_success_rate"] == 0.5 and s["track_rms"] == pytest.approx((0.01 + math.sqrt(0.012595)) / 2, rel=1e-9)
+    assert s["track_rms_median"] == pytest.approx(s["track_rms"]) and s["track_p95"] == pytest.approx((0.01 + 0.0345) / 2)
     assert evaluation.summary_keys(reach) == evaluation.SUMMARY_KEYS
     assert evaluation.summary_keys(track) == evaluation.SUMMARY_KEYS + evaluation.TRACK_SUMMARY_KEYS
     assert evaluation.summary_keys(pose) == evaluation.SUMMARY_KEYS + ("pose_success_rate", "final_rot_err_median_deg")
@@ -79,9 +69,7 @@ def test_pose_metrics_need_both_tolerances():
     np.testing.assert_array_equal(m["pose_success"], [1, 0, 0, 1, 0])
     np.testing.assert_allclose(m["final_rot_err_deg"], [a for _, a in final])
     s = evaluation.summarize(evaluation.task_metrics(dist, rot, make_config("pose"), np))
-    assert s["pose_success_rate"] == pytest.approx(0.4) and s["success_rate"] == pytest.approx(
-        0.6
-    )  # position alone: 3 of 5
+    assert s["pose_success_rate"] == pytest.approx(0.4) and s["success_rate"] == pytest.approx(0.6)  # position alone: 3 of 5
     assert s["final_err_median"] == pytest.approx(0.0199) and s["final_rot_err_median_deg"] == pytest.approx(9.9)
 
 

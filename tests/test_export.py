@@ -160,17 +160,13 @@ def test_metadata(paths, run_dir, flax_actor):
     assert table["convention"] == "standard"
     for got, want in zip(table["joints"], robot.to_table()["joints"]):
         assert got["name"] == want["name"]
-        np.testing.assert_allclose(
-            [got[k] for k in want if k != "name"], [want[k] for k in want if k != "name"], rtol=0, atol=1e-9
-        )
+        np.testing.assert_allclose([got[k] for k in want if k != "name"], [want[k] for k in want if k != "name"], rtol=0, atol=1e-9)
     assert meta["mjcf"] == mjcf.generate_mjcf(robot, timestep=env_config.physics_dt, actuator=env_config.action_mode)
     layout = meta["observation"]["layout"]
     assert [(r["name"], r["size"], r["scale"], r["description"]) for r in layout] == list(task.OBS_LAYOUT)
     assert layout[-1]["stop"] == task.OBS_SIZE == meta["observation"]["size"] == 24
     np.testing.assert_allclose(meta["action"]["max_step"], task.max_step(robot.vel_max, env_config), rtol=1e-12)
-    np.testing.assert_allclose(
-        meta["action"]["max_step"], np.radians(180.0) / 60.0, rtol=1e-12
-    )  # UR5e: 180 deg/s at 60 Hz
+    np.testing.assert_allclose(meta["action"]["max_step"], np.radians(180.0) / 60.0, rtol=1e-12)  # UR5e: 180 deg/s at 60 Hz
     assert "clip(q + clip(a, -1, 1) * max_step, q_min, q_max)" in meta["action"]["formula"] and meta["action"]["rule"]
     np.testing.assert_allclose(meta["joint_limits"]["q_min"], robot.q_min, atol=1e-12)
     np.testing.assert_allclose(meta["joint_limits"]["q_max"], robot.q_max, atol=1e-12)
@@ -218,15 +214,7 @@ def test_archives_hold_no_pickled_objects(paths):
         names = z.namelist()
         (weights_cfg,) = [n for n in names if n.endswith("model_weights_config.json")]
         weights = json.loads(z.read(weights_cfg))["config"]
-        assert set(weights) == {
-            "net.0.weight",
-            "net.0.bias",
-            "net.2.weight",
-            "net.2.bias",
-            "net.4.weight",
-            "net.4.bias",
-            "max_action",
-        }
+        assert set(weights) == {"net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias", "net.4.weight", "net.4.bias", "max_action"}
         assert not any(w["use_pickle"] for w in weights.values())
         (constants_cfg,) = [n for n in names if n.endswith("model_constants_config.json")]
         assert json.loads(z.read(constants_cfg))["config"] == {}
@@ -525,9 +513,7 @@ def test_consumer_drives_the_arm_like_cpu_env(consumer, flax_actor):
         np.testing.assert_allclose(out["rollout_q"][e], np.asarray(qs), rtol=0, atol=1e-9)
         moved = max(moved, float(np.max(np.abs(np.asarray(qs[-1]) - qs[0]))))
         states = out["rollout_obs"][e][:-1]
-        _assert_float32_actions(
-            params, states, ("jax", np.clip(policy(states), -1, 1)), ("torch", out["rollout_actions"][e]), clip=True
-        )
+        _assert_float32_actions(params, states, ("jax", np.clip(policy(states), -1, 1)), ("torch", out["rollout_actions"][e]), clip=True)
     assert moved > 0.05  # the arm really moved
 
 
@@ -616,10 +602,7 @@ def test_float32_bound_refuses_bfloat16_weights(flax_actor):
     layers = export_lib.actor_layers(params)
     obs = export_lib.check_inputs()
     exact, bound = export_lib.float32_bound(layers, obs)
-    rounded = {
-        f"Dense_{i}": {"kernel": k.astype(ml_dtypes.bfloat16).astype(np.float32), "bias": b}
-        for i, (k, b) in enumerate(layers)
-    }
+    rounded = {f"Dense_{i}": {"kernel": k.astype(ml_dtypes.bfloat16).astype(np.float32), "bias": b} for i, (k, b) in enumerate(layers)}
     bf16, _ = export_lib.float32_bound(export_lib.actor_layers(rounded), obs)  # exact actions of the rounded weights
     outside = np.abs(bf16 - exact) > bound
     assert outside.mean() > 0.1, outside.mean()
@@ -738,12 +721,7 @@ def test_no_checkpoint_exits_2_and_leaves_files(run_dir, tmp_path):
     assert "error:" in proc.stderr and "no checkpoint" in proc.stderr and "resume" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert {p: p.read_bytes() for p in files} == files
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "actor.json",
-        "actor.pt",
-        "actor.pt2",
-        "bad",
-    ]  # no temporaries left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["actor.json", "actor.pt", "actor.pt2", "bad"]  # no temporaries left
 
 
 def test_corrupt_checkpoint_exits_2_and_leaves_files(script, run_dir, tmp_path, capsys):
@@ -824,9 +802,7 @@ def test_export_refuses_to_overwrite_without_the_flag(earlier, tmp_path):
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(
-        f"error: --out {tmp_path / 'actor.pt'}: an earlier export is there"
-    ), proc.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"error: --out {tmp_path / 'actor.pt'}: an earlier export is there"), proc.stderr
     assert f"({', '.join(earlier)})" in lines[0] and "--overwrite" in lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(earlier)
     assert all((tmp_path / name).read_bytes() == b"old " + name.encode() for name in earlier)
@@ -904,15 +880,7 @@ def test_latency_benchmark_runs(tmp_path, monkeypatch):
         assert r["calls"] == 200 and 0 < r["p50_us"] <= r["p99_us"] <= r["max_us"]
     assert record["config"]["batch"] == 1 and record["config"]["torch_threads"] == 1
     config = record["config"]
-    assert set(config["max_error_over_float32_bound"]) == {
-        "torchscript",
-        "torch.export",
-        "torch.export graph",
-        "eager",
-        "jax",
-    }
-    assert (
-        max(config["max_error_over_float32_bound"].values()) <= 1.0
-    )  # export.float32_bound: rounding, not a wrong module
+    assert set(config["max_error_over_float32_bound"]) == {"torchscript", "torch.export", "torch.export graph", "eager", "jax"}
+    assert max(config["max_error_over_float32_bound"].values()) <= 1.0  # export.float32_bound: rounding, not a wrong module
     assert max(config["max_abs_diff_vs_jax"].values()) <= 2 * config["float32_bound_max"] < 1e-2
     assert record["device"]["cpu_count"] >= 1

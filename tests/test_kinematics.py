@@ -58,9 +58,7 @@ def test_mjcf_qpos_is_dh_angle_minus_offset(aubo_i5):
     with jax.enable_x64(True):
         pose = np.eye(4)
         for i in range(6):
-            pose = pose @ np.asarray(
-                kinematics.dh_transform(theta[i], aubo_i5.dh.d[i], aubo_i5.dh.a[i], aubo_i5.dh.alpha[i])
-            )
+            pose = pose @ np.asarray(kinematics.dh_transform(theta[i], aubo_i5.dh.d[i], aubo_i5.dh.a[i], aubo_i5.dh.alpha[i]))
     np.testing.assert_allclose(pose[:3, 3], ref_pos[0], atol=1e-12)
 
 
@@ -172,9 +170,9 @@ def test_ik_reaches_reachable_poses_and_is_honest(ur5e, ik_problem):
 
 def test_ik_restarts_solve_nearly_all(ur5e, ik_problem):
     _, pos, rot = ik_problem
-    res = jax.jit(
-        lambda k, p, r: kinematics.solve_ik_restarts(k, ur5e.dh, ur5e.q_min, ur5e.q_max, p, r, num_restarts=8)
-    )(jax.random.key(0), pos, rot)
+    res = jax.jit(lambda k, p, r: kinematics.solve_ik_restarts(k, ur5e.dh, ur5e.q_min, ur5e.q_max, p, r, num_restarts=8))(
+        jax.random.key(0), pos, rot
+    )
     assert np.asarray(res.converged).mean() >= 0.95
 
 

@@ -25,14 +25,11 @@ def _batch(key, n=64, terminated=None):
 
 @pytest.mark.parametrize("algo", ["ddpg", "td3"])
 def test_td_target_and_losses_exact(algo):
-    learner = Learner(
-        LearnerConfig(algo=algo, gamma=0.9, target_noise=0.2, target_noise_clip=0.3), OBS, ACT, hidden=(16, 16)
-    )
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.9, target_noise=0.2, target_noise_clip=0.3), OBS, ACT, hidden=(16, 16))
     state = learner.init(jax.random.PRNGKey(0))
     # Targets differ from the online nets, so the test sees which one is used.
     state = state.replace(
-        target_actor=jax.tree.map(lambda x: x * 0.5, state.actor),
-        target_critic=jax.tree.map(lambda x: x * 1.5, state.critic),
+        target_actor=jax.tree.map(lambda x: x * 0.5, state.actor), target_critic=jax.tree.map(lambda x: x * 1.5, state.critic)
     )
     batch = _batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
@@ -56,9 +53,7 @@ def test_td_target_and_losses_exact(algo):
     np.testing.assert_allclose(loss, np.mean(np.sum((np.asarray(q) - np.asarray(y)[None]) ** 2, axis=0)), rtol=1e-5)
     a_loss = learner.actor_loss(state.actor, state.critic, batch["obs"])
     pi = learner.actor.apply({"params": state.actor}, batch["obs"])
-    np.testing.assert_allclose(
-        a_loss, -np.mean(np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], pi))[0]), rtol=1e-5
-    )
+    np.testing.assert_allclose(a_loss, -np.mean(np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], pi))[0]), rtol=1e-5)
 
 
 def test_smoothness_term_is_the_mean_squared_action_change_and_moves_the_actor():
@@ -77,9 +72,7 @@ def test_smoothness_term_is_the_mean_squared_action_change_and_moves_the_actor()
     # The update reads the batch's next_obs1 and the term changes the actor's step; the critic's is the same.
     after_base, _ = jax.jit(base.update)(state, batch, jax.random.PRNGKey(4))
     after_smooth, _ = jax.jit(smooth.update)(state, {**batch, "next_obs1": next_obs1}, jax.random.PRNGKey(4))
-    assert not np.allclose(
-        np.asarray(after_base.actor["Dense_0"]["kernel"]), np.asarray(after_smooth.actor["Dense_0"]["kernel"])
-    )
+    assert not np.allclose(np.asarray(after_base.actor["Dense_0"]["kernel"]), np.asarray(after_smooth.actor["Dense_0"]["kernel"]))
     np.testing.assert_array_equal(
         np.asarray(after_base.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"]),
         np.asarray(after_smooth.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"]),
@@ -143,9 +136,7 @@ def test_distributional_target_and_loss_exact(algo):
     state = learner.init(jax.random.PRNGKey(0))
     state = state.replace(  # targets unlike the online nets, and logits far from uniform
         target_actor=jax.tree.map(lambda x: x * 0.5, state.actor),
-        target_critic=jax.tree.map(
-            lambda x: x * 300.0 if x.ndim > 1 and x.shape[-1] == atoms else x * 1.5, state.critic
-        ),
+        target_critic=jax.tree.map(lambda x: x * 300.0 if x.ndim > 1 and x.shape[-1] == atoms else x * 1.5, state.critic),
     )
     batch = _batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
@@ -168,9 +159,7 @@ def test_distributional_target_and_loss_exact(algo):
     discount = 0.9 * (1 - np.asarray(batch["terminated"]))
     np.testing.assert_allclose(target, _scatter_projection(picked, batch["reward"], discount, support), atol=2e-6)
     # The reported Q is the distribution's mean, for each critic.
-    np.testing.assert_allclose(
-        learner.q_values(state.target_critic, batch["next_obs"], next_a), means, rtol=1e-5, atol=1e-5
-    )
+    np.testing.assert_allclose(learner.q_values(state.target_critic, batch["next_obs"], next_a), means, rtol=1e-5, atol=1e-5)
 
     loss, q = learner.critic_loss(state.critic, target, batch)
     out = np.asarray(learner.critic.apply({"params": state.critic}, batch["obs"], batch["action"]), np.float64)
@@ -215,14 +204,7 @@ def test_probe_two_step_chain_value(algo, atoms):
     (``atoms``: a distributional critic on [-2, 2], whose mean must come out the same)."""
     gamma = 0.8
     config = LearnerConfig(
-        algo=algo,
-        gamma=gamma,
-        tau=0.05,
-        critic_lr=3e-3,
-        actor_lr=1e-3,
-        critic_atoms=atoms,
-        critic_v_min=-2.0,
-        critic_v_max=2.0,
+        algo=algo, gamma=gamma, tau=0.05, critic_lr=3e-3, actor_lr=1e-3, critic_atoms=atoms, critic_v_min=-2.0, critic_v_max=2.0
     )
     learner = Learner(config, OBS, ACT, hidden=(32, 32))
     s0, s1 = jnp.eye(OBS)[0], jnp.eye(OBS)[1]
@@ -250,20 +232,12 @@ def test_probe_two_step_chain_value(algo, atoms):
 def test_probe_bandit_policy_and_q(algo):
     """One-step bandit r = -|a - a*|^2: Q(s, a) equals the reward and the actor converges to a*."""
     best = jnp.array([0.5, -0.3])
-    learner = Learner(
-        LearnerConfig(algo=algo, gamma=0.99, tau=0.05, critic_lr=3e-3, actor_lr=1e-3), OBS, ACT, hidden=(32, 32)
-    )
+    learner = Learner(LearnerConfig(algo=algo, gamma=0.99, tau=0.05, critic_lr=3e-3, actor_lr=1e-3), OBS, ACT, hidden=(32, 32))
 
     def batch_fn(key):
         obs = jnp.ones((128, OBS))
         a = jax.random.uniform(key, (128, ACT), minval=-1, maxval=1)
-        return {
-            "obs": obs,
-            "action": a,
-            "reward": -jnp.sum((a - best) ** 2, -1),
-            "next_obs": obs,
-            "terminated": jnp.ones(128),
-        }
+        return {"obs": obs, "action": a, "reward": -jnp.sum((a - best) ** 2, -1), "next_obs": obs, "terminated": jnp.ones(128)}
 
     state, losses = _train(learner, batch_fn, 10000)
     assert float(losses[-100:].mean()) < float(losses[:100].mean()) / 10
@@ -314,9 +288,7 @@ def test_input_scale_scales_both_networks_and_folds_exactly_into_the_plain_actor
     raw_actor = Actor(action_size=ACT, hidden=(16, 16))
     np.testing.assert_array_equal(learner.policy(state.actor, obs), raw_actor.apply({"params": state.actor}, scaled))
     raw_critic = Critic(hidden=(16, 16), layer_norm=True)
-    np.testing.assert_array_equal(
-        learner.q_values(state.critic, obs, act), raw_critic.apply({"params": state.critic}, scaled, act)
-    )
+    np.testing.assert_array_equal(learner.q_values(state.critic, obs, act), raw_critic.apply({"params": state.critic}, scaled, act))
 
     plain = learner.plain_actor_params(state.actor)
     assert jax.tree.map(jnp.shape, plain) == jax.tree.map(jnp.shape, state.actor)  # the document's layout

@@ -47,15 +47,11 @@ def test_short_run_beats_zero_action_policy(trained):
     learner = trainer.learner
     zero_actor = jax.tree.map(jnp.zeros_like, learner.plain_actor_params(learner.init(jax.random.PRNGKey(0)).actor))
     obs = trained["state"].env.obs
-    np.testing.assert_array_equal(
-        np.asarray(learner.plain_policy(zero_actor, obs)), 0.0
-    )  # it is the zero-action policy
+    np.testing.assert_array_equal(np.asarray(learner.plain_policy(zero_actor, obs)), 0.0)  # it is the zero-action policy
     zero = final_evaluation(trainer, zero_actor, cfg.eval_episodes, cfg.eval_seed, backend="kinematic")
     learned = trained["eval"]
     assert learned["episodes"] == zero["episodes"] == 64 and learned["seed"] == zero["seed"]
-    assert learned["final_err"] <= 0.7 * zero["final_err"], (
-        f"final_err {learned['final_err']:.3f} vs zero-action {zero['final_err']:.3f}"
-    )
+    assert learned["final_err"] <= 0.7 * zero["final_err"], f"final_err {learned['final_err']:.3f} vs zero-action {zero['final_err']:.3f}"
     assert learned["avg_err"] < zero["avg_err"]
 
 

@@ -40,11 +40,7 @@ def checks(tmp_path_factory):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     proc = subprocess.run(
-        [sys.executable, str(REPO / "tests" / "_multidevice_checks.py"), str(out)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=900,
+        [sys.executable, str(REPO / "tests" / "_multidevice_checks.py"), str(out)], env=env, capture_output=True, text=True, timeout=900
     )
     assert proc.returncode == 0, f"the 4-device checks failed:\n{proc.stderr[-6000:]}"
     report = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -148,10 +144,7 @@ def test_policy_and_export_of_a_four_device_run_on_one_device(checks, tmp_path):
     obs = np.random.default_rng(0).normal(size=(5, 24)).astype(np.float32)
     trainer = Trainer(TrainConfig.from_fields(**SMALL))
     np.testing.assert_allclose(
-        np.asarray(load_policy(out / "four")(obs)),
-        np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)),
-        rtol=1e-6,
-        atol=1e-7,
+        np.asarray(load_policy(out / "four")(obs)), np.asarray(jax.jit(trainer.learner.plain_policy)(params, obs)), rtol=1e-6, atol=1e-7
     )
 
     pytest.importorskip("torch")

@@ -129,9 +129,7 @@ def test_committed_notebooks_have_no_outputs_and_no_logic():
             assert cell.outputs == [], f"{name}: code cell {i} has outputs (clear them before committing)"
             assert cell.execution_count is None, f"{name}: code cell {i} has an execution count"
             # No logic in a notebook: it calls the package, it defines nothing.
-            assert not re.search(r"^\s*(def|class)\s|\blambda\b", cell.source, re.M), (
-                f"{name}: code cell {i} defines a function"
-            )
+            assert not re.search(r"^\s*(def|class)\s|\blambda\b", cell.source, re.M), f"{name}: code cell {i} defines a function"
         assert f"{name}.ipynb" in index, f"notebooks/README.md does not list {name}.ipynb"
 
 
@@ -148,9 +146,7 @@ def test_quickstart_trains_the_small_config(executed):
     saved = json.loads((run_dir / "config.json").read_text())["train"]
     expected = json.loads(json.dumps(dataclasses.asdict(TrainConfig.from_fields(**SMALL))))
     differ = {k: (saved.get(k), v) for k, v in expected.items() if saved.get(k) != v}
-    assert differ == {}, (
-        f"the quickstart's config drifted from tests/_small_run.py SMALL (its compiled chunk is shared): {differ}"
-    )
+    assert differ == {}, f"the quickstart's config drifted from tests/_small_run.py SMALL (its compiled chunk is shared): {differ}"
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["chunk"] for r in rows] == [1, 2, 3, 4]
     assert rows[-1]["transitions"] == SMALL["total_steps"]

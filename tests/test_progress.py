@@ -65,18 +65,13 @@ def test_progress_shows_one_run_success_and_dashes_for_missing_values(clock, tmp
     bar = P.Progress(CONFIG, enabled=True, start=0, console=_terminal(), times_dir=tmp_path)
     with bar:
         bar.update(_row(1, success=float("nan"), episode_return=None))
-        assert (
-            _text(bar.renderable(80))[1]
-            == "env steps 50/550 | 51 trans/s | success - | return - | critic 0.41 | actor -3.2"
-        )
+        assert _text(bar.renderable(80))[1] == "env steps 50/550 | 51 trans/s | success - | return - | critic 0.41 | actor -3.2"
         bar.update(_row(2, success=0.5))
         assert "| success 50% |" in _text(bar.renderable(80))[1]
         bar.update(_row(3, success=[0.25]))  # one run in a list: no min
         assert "| success 25% |" in _text(bar.renderable(80))[1]
         bar.update(_row(4, success=float("nan"), episode_return=float("nan")))  # no episode ended in this chunk
-        assert (
-            _text(bar.renderable(80))[1] == "env steps 200/550 | 51 trans/s | success 25% | return -85.3 | critic 0.41"
-        )
+        assert _text(bar.renderable(80))[1] == "env steps 200/550 | 51 trans/s | success 25% | return -85.3 | critic 0.41"
 
 
 def test_progress_compiling_phase_counts_seconds_and_remembers_the_first_chunk(clock, tmp_path):
@@ -140,12 +135,8 @@ def test_progress_prints_lines_where_no_live_bar_can_be_drawn(clock, tmp_path, m
     lines = log.file.getvalue().splitlines()
     assert lines[0] == "train 0/11 chunks | compiling 0 s (first run of this config shape on this device)"
     assert "train | compiling 30 s (first run of this config shape on this device)" in lines
-    first, second = (
-        i for i, line in enumerate(lines) if line.startswith("train 1/11") or line.startswith("train 2/11")
-    )
-    assert not any(
-        line.startswith("train | compiling") for line in lines[first:]
-    )  # the timer stopped with the first chunk
+    first, second = (i for i, line in enumerate(lines) if line.startswith("train 1/11") or line.startswith("train 2/11"))
+    assert not any(line.startswith("train | compiling") for line in lines[first:])  # the timer stopped with the first chunk
     assert lines[first] == ("train 1/11 chunks | env steps 50/550 | 51 trans/s | success 50% | return -85.3 | critic 0.41 | "
                             "actor -3.2 | elapsed 1:10 | ETA - | first chunk 70 s (compiling included)")  # fmt: skip
     assert lines[second].startswith("train 2/11 chunks | env steps 100/550") and "first chunk" not in lines[second]
@@ -156,9 +147,7 @@ def test_progress_in_jupyter_prints_lines_without_ipywidgets(clock, tmp_path, mo
 
     find_spec = importlib.util.find_spec
     jupyter = Console(file=io.StringIO(), force_jupyter=True)
-    monkeypatch.setattr(
-        importlib.util, "find_spec", lambda name, *a: None if name == "ipywidgets" else find_spec(name, *a)
-    )
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ipywidgets" else find_spec(name, *a))
     with P.Progress(CONFIG, enabled=True, start=4, console=jupyter, times_dir=tmp_path) as bar:
         assert bar.lines and bar.live is None
         bar.update(_row(5))

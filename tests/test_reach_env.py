@@ -73,9 +73,7 @@ def test_autoreset_keeps_the_final_observation_and_truncation_path():
     state = step(state, action)
     assert float(state.truncated) == 1 and float(state.terminated) == 0
     # The final observation is the one the time-out step produced (the arm moved), the new obs a fresh start.
-    expected_q = np.clip(
-        np.asarray(before.obs[:6]) * np.pi + 0.5 * np.asarray(env.vel_max) / 60.0, env.robot.q_min, env.robot.q_max
-    )
+    expected_q = np.clip(np.asarray(before.obs[:6]) * np.pi + 0.5 * np.asarray(env.vel_max) / 60.0, env.robot.q_min, env.robot.q_max)
     np.testing.assert_allclose(np.asarray(state.info["final_obs"][:6]) * np.pi, expected_q, atol=1e-5)
     assert not np.allclose(state.info["final_obs"], state.obs)
     np.testing.assert_array_equal(np.asarray(state.obs[18:]), 0.0)  # new episode: previous action zero
@@ -101,9 +99,7 @@ def test_success_terminates_with_bonus_once():
     state = env.reset(jax.random.PRNGKey(4))
     # Put the goal at the current TCP: the first (zero) action succeeds (at rest, in radius).
     state = state.replace(
-        task=state.task.replace(
-            goal_pos=state.info["final_obs"][12:15] * 0 + _tcp(env, state), goal_rot=_rot(env, state)
-        )
+        task=state.task.replace(goal_pos=state.info["final_obs"][12:15] * 0 + _tcp(env, state), goal_rot=_rot(env, state))
     )
     state = env.step(state, jnp.zeros(6))
     assert float(state.terminated) == 1 and float(state.metrics["reward/success"]) == 100.0
@@ -124,9 +120,7 @@ def test_hold_bonus_is_paid_on_every_settled_step_and_the_success_bonus_once():
         assert float(state.terminated) == 0
         paid.append((float(state.metrics["reward/success"]), float(state.metrics["reward/hold"])))
         np.testing.assert_allclose(
-            float(state.reward),
-            sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")),
-            rtol=1e-6,
+            float(state.reward), sum(float(state.metrics[k]) for k in state.metrics if k.startswith("reward/")), rtol=1e-6
         )
     assert paid == [(100.0, 3.0), (0.0, 3.0), (0.0, 3.0), (0.0, 0.0)]  # a full step away: neither
     assert "reward/hold" not in make_env("ur5e-reach", backend="kinematic").metric_names()  # off by default

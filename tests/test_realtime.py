@@ -44,9 +44,7 @@ def run_dir(tmp_path_factory):
     from ddpg_jax.train import train
 
     out = tmp_path_factory.mktemp("realtime_run") / "run"
-    train(
-        TrainConfig.from_fields(**SMALL), out=out, progress=False, max_chunks=1
-    )  # one chunk: learnt weights, a checkpoint
+    train(TrainConfig.from_fields(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
     return out
 
 
@@ -64,9 +62,7 @@ def paced(actor_path, tmp_path_factory):
     """A 2-second paced run over a sequence of random goals, and its saved report."""
     switch, gc_enabled = sys.getswitchinterval(), gc.isenabled()
     actor = rt.load_actor(actor_path)
-    result = rt.run(
-        actor, rt.RealtimeConfig(duration_s=PACED_S), rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.4, seed=3)
-    )
+    result = rt.run(actor, rt.RealtimeConfig(duration_s=PACED_S), rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.4, seed=3))
     out = tmp_path_factory.mktemp("realtime_report")
     paths = rt.save_report(result, out)
     assert sys.getswitchinterval() == switch and gc.isenabled() == gc_enabled  # process settings restored
@@ -90,9 +86,7 @@ def test_paced_run_report(paced):
         s = report[key]
         assert 0 < s["p50"] <= s["p99"] <= s["max"], (key, s)
     cycle = trace["end"] - trace["start"]
-    np.testing.assert_allclose(
-        [report["cycle_ms"][k] for k in ("p50", "p99")], np.percentile(cycle, [50, 99]) * 1e3, rtol=1e-9
-    )
+    np.testing.assert_allclose([report["cycle_ms"][k] for k in ("p50", "p99")], np.percentile(cycle, [50, 99]) * 1e3, rtol=1e-9)
     assert report["cycle_ms"]["max"] == pytest.approx(cycle.max() * 1e3, rel=1e-9)
     assert np.all(trace["infer"] < cycle)
     # Paced: deadlines one period apart, no cycle starts early, and the run took wall-clock time.
@@ -106,8 +100,7 @@ def test_paced_run_report(paced):
     assert report["missed_fraction"] == pytest.approx(report["missed_deadlines"] / n)
     # The report in memory is the one on disk.
     assert (
-        report["cycle_ms"] == pytest.approx(result.report["cycle_ms"])
-        and report["missed_deadlines"] == result.report["missed_deadlines"]
+        report["cycle_ms"] == pytest.approx(result.report["cycle_ms"]) and report["missed_deadlines"] == result.report["missed_deadlines"]
     )
     assert paths["plot"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and paths["plot"].stat().st_size > 20_000
 
@@ -126,9 +119,7 @@ def test_tracking_error_matches_forward_kinematics(paced):
     np.testing.assert_allclose(trace["dist"], dist, rtol=0, atol=2e-5)  # float32 FK against MuJoCo's site
     te = report["tracking_error_m"]
     assert te["mean"] == pytest.approx(dist.mean(), abs=2e-5) and te["max"] == pytest.approx(dist.max(), abs=2e-5)
-    assert te["p50"] == pytest.approx(np.percentile(dist, 50), abs=2e-5) and te["final"] == pytest.approx(
-        dist[-1], abs=2e-5
-    )
+    assert te["p50"] == pytest.approx(np.percentile(dist, 50), abs=2e-5) and te["final"] == pytest.approx(dist[-1], abs=2e-5)
     assert te["within_success_radius"] == pytest.approx(np.mean(dist < 0.02), abs=1.5 / dist.size)
     # Goals: a new one at least every 0.4 s (time-out); reached ones recomputed from distance and speed.
     goals = report["goals"]
@@ -136,9 +127,7 @@ def test_tracking_error_matches_forward_kinematics(paced):
     cfg = result.arm.env_config
     for ev in goals["per_goal"]:
         in_seg = trace["segment"] == ev["segment"]
-        reached = bool(
-            np.any((trace["dist"][in_seg] < cfg.success_radius) & (trace["tcp_speed"][in_seg] < cfg.settle_speed))
-        )
+        reached = bool(np.any((trace["dist"][in_seg] < cfg.success_radius) & (trace["tcp_speed"][in_seg] < cfg.settle_speed)))
         assert ev["reached"] == reached, ev
         assert ev["min_dist_m"] == pytest.approx(trace["dist"][in_seg].min())
         np.testing.assert_allclose(trace["goal_pos"][in_seg], np.tile(ev["goal"], (int(in_seg.sum()), 1)))
@@ -205,12 +194,7 @@ def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path)
     config = online.OnlineConfig(batch_size=32, updates_per_call=2, updates_per_transition=1.0)
     learner = online.OnlineLearner(run_dir, config, out_dir=tmp_path / "finetuned").prepare()
     np.testing.assert_array_equal(learner.published.layers[0][0], initial[0])  # version 0 = the checkpoint = the export
-    result = rt.run(
-        actor,
-        rt.RealtimeConfig(duration_s=LEARN_S),
-        rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.5),
-        learner=learner,
-    )
+    result = rt.run(actor, rt.RealtimeConfig(duration_s=LEARN_S), rt.GoalConfig(mode="random", hold_s=0.1, timeout_s=0.5), learner=learner)
     report = result.report
     st = report["learning"]
     n = report["cycles"]
@@ -221,9 +205,7 @@ def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path)
     assert st["error"] is None, st["error"]  # the learning thread's own failure, if any, named
     assert st["updates"] >= 4 * config.updates_per_call and st["updates"] <= n * config.updates_per_transition
     assert st["weight_swaps"] >= 1 and int(result.trace["swap"].sum()) == st["weight_swaps"] and st["error"] is None
-    assert any(
-        not np.array_equal(w.detach().numpy(), w0) for (w, _), w0 in zip(actor.linears, initial)
-    )  # new weights in use
+    assert any(not np.array_equal(w.detach().numpy(), w0) for (w, _), w0 in zip(actor.linears, initial))  # new weights in use
     # The control loop does not wait for the learner: nine cycles in ten fit one control period.
     assert report["cycle_ms"]["p90"] < MAX_CYCLE_WITH_LEARNING_S * 1e3, report["cycle_ms"]
     assert report["applied"].get("reniced_threads", 0) >= 1
@@ -233,15 +215,11 @@ def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path)
     assert meta["run_id"] != read_run_config(run_dir)["run_id"] and meta["finetune"]["online_updates"] == st["updates"]
     obs = np.random.default_rng(1).standard_normal((64, 24)).astype(np.float32)
     layers = learner.published.layers
-    exact, bound = float32_bound(
-        [(w.T, b) for w, b in layers], obs
-    )  # the published weights' actions, to float32 rounding
+    exact, bound = float32_bound([(w.T, b) for w, b in layers], obs)  # the published weights' actions, to float32 rounding
     assert outside_bound(np.asarray(load_policy(saved)(obs)), exact, bound)[0] <= 1.0
     exported = export_run(saved, tmp_path / "finetuned.pt")
     assert exported.metadata["run"]["run_id"] == meta["run_id"]
-    np.testing.assert_array_equal(
-        rt.load_actor(exported.paths.torchscript).linears[0][0].detach().numpy(), layers[0][0]
-    )
+    np.testing.assert_array_equal(rt.load_actor(exported.paths.torchscript).linears[0][0].detach().numpy(), layers[0][0])
 
 
 def test_transition_labels_follow_the_task_rules():
@@ -291,9 +269,7 @@ def test_render_video_draws_the_goal(paced, tmp_path):
     dh = result.arm.robot.dh
     reach = float(np.abs(dh.a).sum() + np.abs(dh.d).sum())
     goal = np.tile([0.78 * reach, -0.78 * reach, 0.3 * reach], (len(q), 1))
-    out = render.render_video(
-        result.arm.robot, q, goal, tmp_path / "clip.mp4", fps=10, width=160, height=120, goal_radius=0.08
-    )
+    out = render.render_video(result.arm.robot, q, goal, tmp_path / "clip.mp4", fps=10, width=160, height=120, goal_radius=0.08)
     # Decode with the same ffmpeg (close_fds=False: posix_spawn, not a fork of this multithreaded process).
     raw = subprocess.run(
         [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(out), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
@@ -319,10 +295,7 @@ def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
     text = captured.out
     assert rc == 0 and "missed deadlines" in text and "laps" in text and "tracking error: RMS" in text
     # A reach actor on a moving goal: warned once on stderr, and the report says so.
-    assert (
-        captured.err.count("warning: the actor was trained for the reach task (fixed goals) and runs mode 'circle'")
-        == 1
-    )
+    assert captured.err.count("warning: the actor was trained for the reach task (fixed goals) and runs mode 'circle'") == 1
     report = json.loads((out / "realtime.json").read_text())
     assert report["goals"]["mode"] == "circle" and report["cycles"] == 30
     assert report["task"]["trained"]["name"] == "reach" and "trained for the reach task" in report["task"]["warning"]
@@ -356,13 +329,8 @@ def test_task_warnings_follow_the_trained_task(actor_path):
 
     reach = rt.load_actor(actor_path).metadata
     assert reach["task"] == task_metadata(make_config("reach"), "reach") and rt.trained_task(reach)["name"] == "reach"
-    assert (
-        rt.task_warning(reach, rt.GoalConfig(mode="random")) is None
-        and rt.task_warning(reach, rt.GoalConfig(mode="fixed")) is None
-    )
-    assert "trained for the reach task (fixed goals) and runs mode 'figure8'" in rt.task_warning(
-        reach, rt.GoalConfig(mode="figure8")
-    )
+    assert rt.task_warning(reach, rt.GoalConfig(mode="random")) is None and rt.task_warning(reach, rt.GoalConfig(mode="fixed")) is None
+    assert "trained for the reach task (fixed goals) and runs mode 'figure8'" in rt.task_warning(reach, rt.GoalConfig(mode="figure8"))
     track = dict(reach, task=task_metadata(make_config("track"), "track"))
     assert rt.trained_task(track)["goal_speed_m_s"] == 0.1
     assert "trained for the track task (goals moving at 0.1 m/s) and runs mode 'random'" in rt.task_warning(
@@ -370,22 +338,15 @@ def test_task_warnings_follow_the_trained_task(actor_path):
     )
     for mode in ("circle", "figure8"):
         assert rt.task_warning(track, rt.GoalConfig(mode=mode, speed=0.15)) is None
-    assert "runs a circle at 0.5 m/s, outside 0.5 to 2 times" in rt.task_warning(
-        track, rt.GoalConfig(mode="circle", speed=0.5)
-    )
+    assert "runs a circle at 0.5 m/s, outside 0.5 to 2 times" in rt.task_warning(track, rt.GoalConfig(mode="circle", speed=0.5))
     # Exports without the task field: derived from env_config.
     old = {k: v for k, v in track.items() if k != "task"}
     old["env_config"] = dict(reach["env_config"], goal_mode="moving", goal_speed=0.2)
-    assert (
-        rt.trained_task(old)["name"] == "track"
-        and rt.task_warning(old, rt.GoalConfig(mode="circle", speed=0.2)) is None
-    )
+    assert rt.trained_task(old)["name"] == "track" and rt.task_warning(old, rt.GoalConfig(mode="circle", speed=0.2)) is None
     assert rt.trained_task({k: v for k, v in reach.items() if k != "task"})["name"] == "reach"
     with pytest.warns(rt.TaskMismatchWarning, match="runs mode 'circle'"):
         result = rt.run(
-            rt.load_actor(actor_path),
-            rt.RealtimeConfig(duration_s=0.1, paced=False),
-            rt.GoalConfig(mode="circle", radius=0.05),
+            rt.load_actor(actor_path), rt.RealtimeConfig(duration_s=0.1, paced=False), rt.GoalConfig(mode="circle", radius=0.05)
         )
     assert any(n.startswith("task: the actor was trained for the reach task") for n in result.report["notes"])
 
@@ -414,9 +375,7 @@ def test_online_replay_sums_n_steps_along_one_chain_only():
     batch = rep.sample(np.random.default_rng(0), 4, 256, n=3, gamma=gamma)
     # Expected per start k: rewards k+1, ... along the chain, cut at the terminal step or the chain's end.
     chain_end = {0: 2, 1: 2, 2: 2, 3: 4, 4: 4, 5: 5}
-    for k_obs, k_act, r, d, nxt in zip(
-        *(batch[f].reshape(-1) for f in ("obs", "action", "reward", "discount", "next_obs"))
-    ):
+    for k_obs, k_act, r, d, nxt in zip(*(batch[f].reshape(-1) for f in ("obs", "action", "reward", "discount", "next_obs"))):
         k = int(k_act)
         last = min(k + 2, chain_end[k])
         m = last - k + 1

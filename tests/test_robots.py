@@ -8,13 +8,7 @@ import numpy as np
 import pytest
 
 from ddpg_jax import kinematics
-from ddpg_jax.robot import (
-    RobotTableError,
-    list_robots,
-    load_robot,
-    robot_from_table,
-    robot_table_path,
-)
+from ddpg_jax.robot import RobotTableError, list_robots, load_robot, robot_from_table, robot_table_path
 
 
 def test_shipped_robots_are_listed():
@@ -45,12 +39,8 @@ def _modified_chain(rows, theta):
     pose = np.eye(4)
     for row, th in zip(rows, theta):
         al, a, d = math.radians(row["alpha_deg"]), row["a"], row["d"]
-        rx = np.array(
-            [[1, 0, 0, a], [0, math.cos(al), -math.sin(al), 0], [0, math.sin(al), math.cos(al), 0], [0, 0, 0, 1]]
-        )
-        rz = np.array(
-            [[math.cos(th), -math.sin(th), 0, 0], [math.sin(th), math.cos(th), 0, 0], [0, 0, 1, d], [0, 0, 0, 1]]
-        )
+        rx = np.array([[1, 0, 0, a], [0, math.cos(al), -math.sin(al), 0], [0, math.sin(al), math.cos(al), 0], [0, 0, 0, 1]])
+        rz = np.array([[math.cos(th), -math.sin(th), 0, 0], [math.sin(th), math.cos(th), 0, 0], [0, 0, 1, d], [0, 0, 0, 1]])
         pose = pose @ rx @ rz
     return pose
 
@@ -107,10 +97,7 @@ def _ur5e_table():
         (lambda t: t["joints"].pop(), r"has 5 \[\[joints\]\] rows; a six-axis arm needs exactly 6"),
         (lambda t: t["joints"][2].pop("mass"), r"joint row 3: missing field 'mass'"),
         (lambda t: t["joints"][1].__setitem__("d", float("nan")), r"joint row 2: field 'd' is nan; it must be finite"),
-        (
-            lambda t: t["joints"][0].__setitem__("q_min_deg", 400.0),
-            r"joint row 1: q_min_deg \(400.0\) must be below q_max_deg",
-        ),
+        (lambda t: t["joints"][0].__setitem__("q_min_deg", 400.0), r"joint row 1: q_min_deg \(400.0\) must be below q_max_deg"),
         (lambda t: t["joints"][4].__setitem__("mass", 0.0), r"joint row 5: field 'mass' is 0.0; it must be > 0"),
         (lambda t: t["joints"][5].__setitem__("kp", -1.0), r"joint row 6: field 'kp' is -1.0; it must be > 0"),
         (lambda t: t["joints"][3].__setitem__("kd", 0), r"joint row 4: field 'kd' is 0; it must be > 0"),

@@ -53,21 +53,12 @@ def rollouts(trained, tmp_path_factory):
     run_dir, actor = trained
     base = tmp_path_factory.mktemp("rollouts")
     outs = {"run": base / "run", "actor": base / "actor"}
-    assert (
-        rollout_main(run_dir, "--out", outs["run"], "--episodes", EPISODES, "--plot-episodes", 1, "--no-progress") == 0
-    )
-    assert (
-        rollout_main(actor, "--out", outs["actor"], "--episodes", EPISODES, "--plot-episodes", 0, "--no-progress") == 0
-    )
+    assert rollout_main(run_dir, "--out", outs["run"], "--episodes", EPISODES, "--plot-episodes", 1, "--no-progress") == 0
+    assert rollout_main(actor, "--out", outs["actor"], "--episodes", EPISODES, "--plot-episodes", 0, "--no-progress") == 0
     loaded = {}
     for kind, out in outs.items():
         arrays, meta = fr.load_npz(out / fr.NPZ_FILE)
-        loaded[kind] = {
-            "out": out,
-            "arrays": arrays,
-            "meta": meta,
-            "report": json.loads((out / fr.REPORT_JSON).read_text()),
-        }
+        loaded[kind] = {"out": out, "arrays": arrays, "meta": meta, "report": json.loads((out / fr.REPORT_JSON).read_text())}
     return loaded
 
 
@@ -81,15 +72,7 @@ def test_run_dir_and_exported_actor_roll_out_the_same(rollouts):
     for key in ("start_q", "goal_q", "start_tcp_pos", "goal_pos", "goal_rot"):  # the same pairs, exactly
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     # torch and JAX actions differ by ~1e-7; the closed loop keeps that over 150 steps.
-    for key, atol in (
-        ("action", 1e-5),
-        ("obs", 1e-5),
-        ("q", 1e-5),
-        ("qdot", 1e-4),
-        ("tcp_pos", 1e-5),
-        ("tcp_rot", 1e-5),
-        ("dist", 1e-5),
-    ):
+    for key, atol in (("action", 1e-5), ("obs", 1e-5), ("q", 1e-5), ("qdot", 1e-4), ("tcp_pos", 1e-5), ("tcp_rot", 1e-5), ("dist", 1e-5)):
         np.testing.assert_allclose(a[key], b[key], atol=atol, rtol=0, err_msg=key)
     ra, rb = rollouts["run"]["report"], rollouts["actor"]["report"]
     assert _verdicts(ra) == _verdicts(rb)
@@ -109,9 +92,7 @@ def test_npz_holds_what_it_says(rollouts, ur5e):
         "cond": (e, t), "start_q": (e, 6), "goal_q": (e, 6), "start_tcp_pos": (e, 3),
     }  # fmt: skip
     assert {k: v.shape for k, v in a.items()} == shapes
-    assert (
-        meta["keys"] == fr.NPZ_KEYS and meta["robot"] == "ur5e" and meta["env_config"]["terminate_on_success"] is False
-    )
+    assert meta["keys"] == fr.NPZ_KEYS and meta["robot"] == "ur5e" and meta["env_config"]["terminate_on_success"] is False
     np.testing.assert_allclose(a["dist"], np.linalg.norm(a["tcp_pos"] - a["goal_pos"], axis=-1), rtol=0, atol=1e-12)
     with jax.enable_x64(True):  # one jitted FK call for q, goal_q and start_q
         q_all = np.concatenate([a["q"].reshape(-1, 6), a["goal_q"], a["start_q"]])
@@ -145,9 +126,7 @@ def test_report_matches_the_npz_and_the_evaluation(rollouts, trained, ur5e):
         assert ep["metrics"]["min_err"] == pytest.approx(dist[i].min(), abs=1e-12)
         assert ep["evaluation"]["final_rot_err"] == pytest.approx(a["rot_err"][i, -1], abs=1e-12)
         assert ep["metrics"]["success"] == bool(dist[i, -1] < 0.02)
-        assert ep["checks"]["jitter"]["max_change"] == pytest.approx(
-            np.abs(np.diff(a["action"][i], axis=0)).sum(1).max()
-        )
+        assert ep["checks"]["jitter"]["max_change"] == pytest.approx(np.abs(np.diff(a["action"][i], axis=0)).sum(1).max())
         assert ep["checks"]["singularity"]["min_manipulability"] == pytest.approx(a["manipulability"][i].min())
     assert report["evaluation"]["final_err"] == pytest.approx(dist[:, -1].mean(), abs=1e-12)
     assert report["evaluation"]["episodes"] == EPISODES
@@ -202,9 +181,7 @@ def test_end_of_training_call_rolls_out_the_run_into_its_folder(rollouts, traine
     assert _verdicts(outcome.report) == _verdicts(rollouts["run"]["report"])
     assert outcome.report["rollout"]["checkpoint_step"] == "in memory"
     # The run's own training-curve plot is linked, not drawn again.
-    assert (
-        outcome.report["plots"] == [str(run_dir / "plots" / fr.CURVES_PNG)] and not (outcome.out_dir / "plots").exists()
-    )
+    assert outcome.report["plots"] == [str(run_dir / "plots" / fr.CURVES_PNG)] and not (outcome.out_dir / "plots").exists()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -253,10 +230,7 @@ def with_spikes(policy, spikes):
 def test_injected_jitter_is_flagged_at_its_steps_and_the_smooth_policy_is_not(ur5e, tmp_path):
     config = task.ReachConfig()
     results = {}
-    for name, policy in (
-        ("smooth", tracking_policy(ur5e, config)),
-        ("jittery", with_spikes(tracking_policy(ur5e, config), SPIKES)),
-    ):
+    for name, policy in (("smooth", tracking_policy(ur5e, config)), ("jittery", with_spikes(tracking_policy(ur5e, config), SPIKES))):
         record = fr.rollout(ur5e, config, policy, START_Q, GOAL_Q)
         results[name] = (record, fr.analyze_rollout(record, ur5e, D.DiagnosticsConfig()))
     for ep in results["smooth"][1]:
@@ -274,10 +248,7 @@ def test_injected_jitter_is_flagged_at_its_steps_and_the_smooth_policy_is_not(ur
     record = results["jittery"][0]
     np.testing.assert_allclose(np.diff(record["action"][:, 39:42, 2], axis=1), [[0.4, -0.4]] * 2, atol=0.03)
     paths = D.write_report({"episodes": results["jittery"][1]}, tmp_path)
-    assert (
-        "jitter at steps 40 (joints [2], spike), 41 (joints [2], spike), 100 (joints [0], spike)"
-        in paths["markdown"].read_text()
-    )
+    assert "jitter at steps 40 (joints [2], spike), 41 (joints [2], spike), 100 (joints [0], spike)" in paths["markdown"].read_text()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -315,9 +286,7 @@ def test_bad_input_exits_2_before_any_work_and_keeps_the_report(rollouts, traine
     assert {p: p.read_bytes() for p in before} == before
 
 
-def test_video_is_refused_without_gl_and_renders_the_rollout_through_render(
-    rollouts, trained, tmp_path, monkeypatch, capsys
-):
+def test_video_is_refused_without_gl_and_renders_the_rollout_through_render(rollouts, trained, tmp_path, monkeypatch, capsys):
     """--video calls ddpg_jax.render exactly as documented. A real software-GL render of one episode
     took ~37 s on this machine, so render_video itself is stood in for here (render.py has its own
     tests); gl_status's answer decides, before any work, whether the rollout runs."""

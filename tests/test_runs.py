@@ -102,9 +102,7 @@ def test_runs_are_their_seeds_alone_bit_for_bit_until_learning_starts(seeds3):
         rows = slice(0, WARMUP_ENV_STEPS)
         for field in ("obs", "action", "reward", "next_obs", "terminated", "achieved"):
             np.testing.assert_array_equal(
-                getattr(mine[1].buffer, field)[rows],
-                getattr(alone[i][1].buffer, field)[rows],
-                err_msg=f"seed {i}'s warm-up {field}",
+                getattr(mine[1].buffer, field)[rows], getattr(alone[i][1].buffer, field)[rows], err_msg=f"seed {i}'s warm-up {field}"
             )
         np.testing.assert_array_equal(mine[-1].env_steps, alone[i][-1].env_steps)
         np.testing.assert_array_equal(mine[-1].learner.updates, alone[i][-1].learner.updates)
@@ -134,18 +132,12 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     alone_a, alone_b = train_chunks(Trainer(a)), train_chunks(Trainer(b))
     mine_a, mine_b = run_of(together, 0), run_of(together, 1)
     for mine, alone, name in ((mine_a, alone_a, "the first config"), (mine_b, alone_b, "the varied config")):
-        assert_trees_equal(
-            common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state"
-        )
+        assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
         assert max_relative_difference(mine[-1], alone[-1]) < 1e-3, f"{name} in the program drifted from {name} alone"
-        np.testing.assert_array_equal(
-            mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS]
-        )
+        np.testing.assert_array_equal(mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS])
         # Per-run weights are batched values in the program, scalars alone: XLA may fuse their
         # products and sums otherwise, so the warm-up's rewards agree to float32 rounding.
-        np.testing.assert_allclose(
-            mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6
-        )
+        np.testing.assert_allclose(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6)
     assert max_relative_difference(mine_b[-1], alone_a[-1]) > 0.1
     # The first run has no averaged policy: in the program (where the other run averages) its "average" is its actor.
     assert alone_a[-1].policy is None
@@ -159,8 +151,7 @@ def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes()
     for name, off in SWITCHES.items():
         assert name in RUN_PARAMS and isinstance(off, float)
     with pytest.raises(
-        ValueError,
-        match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds",
+        ValueError, match=r"runs 0 and 1 differ in batch_size \(64 / 128\): runs of one program may differ only in seed, seeds"
     ):
         group_config([a, dataclasses.replace(CONFIG, batch_size=128)])
 
@@ -212,9 +203,7 @@ def test_resume_of_several_seeds_is_bit_exact(seed_runs):
     whole, resumed = seed_runs
     assert_trees_equal(to_numpy(resumed["state"]), to_numpy(whole["state"]), "resumed state")
     for a, b in zip(resumed["runs"], whole["runs"]):
-        assert (
-            a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
-        )
+        assert a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
         rows_a = [json.loads(x) for x in (a["run_dir"] / "metrics.jsonl").read_text().splitlines()]
         rows_b = [json.loads(x) for x in (b["run_dir"] / "metrics.jsonl").read_text().splitlines()]
         volatile = {"wall_s", "env_steps_per_s", "transitions_per_s"}
@@ -226,15 +215,7 @@ def test_resume_of_several_seeds_is_bit_exact(seed_runs):
 def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
     whole, _ = seed_runs
     out = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "scripts" / "evaluate.py"),
-            str(whole["run_dir"]),
-            "--episodes",
-            "4",
-            "--backend",
-            "kinematic",
-        ],
+        [sys.executable, str(REPO / "scripts" / "evaluate.py"), str(whole["run_dir"]), "--episodes", "4", "--backend", "kinematic"],
         capture_output=True,
         text=True,
         cwd=REPO,
@@ -250,9 +231,7 @@ def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
 def test_export_script_exports_every_seed_into_its_own_folder(seed_runs):
     whole, _ = seed_runs
     script = [sys.executable, str(REPO / "scripts" / "export.py"), str(whole["run_dir"])]
-    refused = subprocess.run(
-        [*script, "--out", str(whole["run_dir"] / "a.pt")], capture_output=True, text=True, cwd=REPO, timeout=300
-    )
+    refused = subprocess.run([*script, "--out", str(whole["run_dir"] / "a.pt")], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert refused.returncode == 2 and "holds 3 seeds, each exported into its own folder" in refused.stderr
     out = subprocess.run(script, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert out.returncode == 0, out.stderr

@@ -56,11 +56,7 @@ def _cpu_goals(robot, goal_speed: float):
 
 @pytest.fixture(scope="module")
 def goal_runs(ur5e):
-    return {
-        "kinematic": _jax_goals(ur5e, "kinematic"),
-        "mjx": _jax_goals(ur5e, "mjx"),
-        "cpu": _cpu_goals(ur5e, 0.1),
-    }
+    return {"kinematic": _jax_goals(ur5e, "kinematic"), "mjx": _jax_goals(ur5e, "mjx"), "cpu": _cpu_goals(ur5e, 0.1)}
 
 
 def _speeds(goals, control_dt):
@@ -76,9 +72,7 @@ def test_goal_moves_at_goal_speed_on_every_backend(goal_runs, backend):
     for steps in (150, 300):  # one training episode, one evaluation episode
         mean = speed[:, :steps].mean(axis=1)
         np.testing.assert_allclose(mean, v, rtol=SPEED_TOL)
-        np.testing.assert_allclose(
-            mean, v, rtol=0.02
-        )  # measured: within 1.2% (chords shorter than the arc at sharp turns)
+        np.testing.assert_allclose(mean, v, rtol=0.02)  # measured: within 1.2% (chords shorter than the arc at sharp turns)
     assert speed.max() <= v * (1 + MAX_SPEED_TOL) and speed.max() < v * 1.01  # measured: 0.1000
     # Chords per step shorter than the arc only where the path turns sharply (a near-cusp of the TCP path).
     assert np.mean(speed < 0.9 * v) < 0.01
@@ -123,21 +117,15 @@ def test_cpu_and_kinematic_evaluators_score_the_same_track_episodes(ur5e):
     jax_m = jax.device_get(evaluation.make_jax_evaluator(env, zero, N, 12345)(jnp.float32(1.0)))
     keys, q0, goal_q = evaluation.eval_set(env, N, 12345)
     paths = jax.device_get(evaluation.eval_goal_paths(env, keys, goal_q))
-    cpu_m = evaluation.evaluate_cpu(
-        ur5e, env_cfg, lambda obs: np.zeros((len(obs), 6)), np.asarray(q0), np.asarray(goal_q), paths=paths
-    )
+    cpu_m = evaluation.evaluate_cpu(ur5e, env_cfg, lambda obs: np.zeros((len(obs), 6)), np.asarray(q0), np.asarray(goal_q), paths=paths)
     assert jax_m["track_rms"].shape == cpu_m["track_rms"].shape == (N,)
-    np.testing.assert_allclose(
-        cpu_m["track_rms"], jax_m["track_rms"], atol=1e-3
-    )  # the held arm sags < 1 mm under gravity
+    np.testing.assert_allclose(cpu_m["track_rms"], jax_m["track_rms"], atol=1e-3)  # the held arm sags < 1 mm under gravity
     np.testing.assert_allclose(cpu_m["track_p95"], jax_m["track_p95"], atol=1e-3)
     assert np.all(jax_m["track_rms"] > 0.1)  # far: zero actions do not track
     # evaluate_policy (scripts/evaluate.py's track speeds) is these two evaluations, summarised.
     for backend, per_episode in (("kinematic", jax_m), ("cpu", cpu_m)):
         s = evaluation.evaluate_policy(ur5e, env_cfg, zero, jnp.float32(1.0), N, 12345, backend)
-        assert s["backend"] == backend and s["track_rms"] == pytest.approx(
-            evaluation.summarize(per_episode)["track_rms"], abs=1e-6
-        )
+        assert s["backend"] == backend and s["track_rms"] == pytest.approx(evaluation.summarize(per_episode)["track_rms"], abs=1e-6)
 
 
 # The AUBO i5 (joints +-175 deg) in the central quarter of its joint ranges: a CPU-sized run
@@ -178,7 +166,5 @@ def test_short_kinematic_track_run_beats_zero_action():
     learned, still = (evaluation.summarize(jax.device_get(evaluate(p))) for p in (params, zero))
     assert learned["episodes"] == still["episodes"] == 16 and int(state.env_steps) * 8 == TRAIN["total_steps"]
     assert still["track_rms"] == pytest.approx(0.469, abs=0.01)  # the arm stays at its start
-    assert learned["track_rms"] <= 0.7 * still["track_rms"], (
-        f"track_rms {learned['track_rms']:.3f} vs zero-action {still['track_rms']:.3f}"
-    )
+    assert learned["track_rms"] <= 0.7 * still["track_rms"], f"track_rms {learned['track_rms']:.3f} vs zero-action {still['track_rms']:.3f}"
     assert learned["track_p95"] < still["track_p95"]

@@ -95,9 +95,7 @@ def test_stop_after_two_chunks_has_updates_and_resets(runs):
     assert [r["chunk"] for r in rows] == [1, 2]
     assert sum(r["episodes"] for r in rows) > 0, "the stop must come after episode auto-resets"
     assert rows[-1]["updates"] == updates_after(160) > 0
-    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, (
-        "buffer wrapped"
-    )
+    assert int(runs.stopped_state.buffer.filled) == 128 and int(runs.stopped_state.buffer.cursor) == 32, "buffer wrapped"
     assert runs.stopped_latest_step == 2, "a max_chunks stop saves a checkpoint"
     assert not runs.stopped_dir_had_eval, "a stopped run is not evaluated"
 
@@ -224,9 +222,7 @@ def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
     evaluators.precompile("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
     evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
     assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
-    ev = final_evaluation(
-        trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators
-    )
+    ev = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators)
     train_ev = json.loads((runs.straight / "eval.json").read_text())
     for k in EVAL_KEYS:
         assert ev[k] == train_ev[k], k
@@ -377,9 +373,7 @@ def test_resume_after_a_crash_is_bit_exact(crashed, runs):
 def test_resume_after_a_crash_drops_rows_past_the_checkpoint(crashed, runs):
     d, _, resumed = crashed
     assert [r["chunk"] for r in read_rows(d)] == [1, 2, 3, 4]
-    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [
-        without(r, TIMING_FIELDS) for r in read_rows(runs.straight)
-    ]
+    assert [without(r, TIMING_FIELDS) for r in read_rows(d)] == [without(r, TIMING_FIELDS) for r in read_rows(runs.straight)]
 
 
 # ---------------------------------------------------------------------------------------- the CLI on resume
@@ -409,9 +403,7 @@ def trainer_config_of_cli(monkeypatch, capsys):
 
 def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli):
     before = snapshot(runs.straight)
-    config = trainer_config_of_cli(
-        ["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)]
-    )
+    config = trainer_config_of_cli(["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)])
     assert config == dataclasses.replace(CONFIG, total_steps=8 * TRANSITIONS_PER_CHUNK)
     assert snapshot(runs.straight) == before
 
@@ -443,11 +435,7 @@ def test_cli_default_total_steps_is_resolved(tmp_path, trainer_config_of_cli):
 # depends on total_steps (decay over noise_decay_fraction * env_steps = 160 env steps in both), so
 # 512x the steps with 1/512 the fraction (exact in binary) is the same program: the subprocess
 # loads it from the persistent compilation cache instead of compiling for ~20 s.
-CTRL_C = {
-    **SMALL,
-    "total_steps": SMALL["total_steps"] * 512,
-    "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512,
-}
+CTRL_C = {**SMALL, "total_steps": SMALL["total_steps"] * 512, "noise_decay_fraction": SMALL["noise_decay_fraction"] / 512}
 
 
 def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` first: the compiled program is cached
@@ -545,16 +533,12 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert train_config(old).learner.smoothness_penalty == 0.0  # ... and without the actor's smoothness term
     assert train_config(flat_meta(CONFIG, drop=added, smoothness_penalty=1.0)).learner.smoothness_penalty == 1.0
     assert train_config(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
-    assert (
-        train_config(old).policy_ema == 0.0
-    )  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
+    assert train_config(old).policy_ema == 0.0  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
     assert jax.eval_shape(Trainer(train_config(old))._init, jax.random.PRNGKey(0)).policy is None
     assert train_config(flat_meta(CONFIG, drop=added, w_settle=2.0)).env_config().w_settle == 2.0
     assert train_config(flat_meta(CONFIG, drop=added, policy_ema=0.01)).policy_ema == 0.01
     assert train_config(old).learner.critic_atoms == 0  # ... and its scalar critic
-    new = train_config(
-        flat_meta(CONFIG, drop=added, pos_error_gain=4.0, w_precision=1.0, w_action_change=0.5, turn_augmentation=0.5)
-    )
+    new = train_config(flat_meta(CONFIG, drop=added, pos_error_gain=4.0, w_precision=1.0, w_action_change=0.5, turn_augmentation=0.5))
     assert new.pos_error_gain == 4.0 and new.env_config().w_precision == 1.0
     assert new.env_config().w_action_change == 0.5 and new.turn_augmentation == 0.5
 
@@ -577,11 +561,7 @@ def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
     refused from its metadata with the counts and the differing arrays, and stays on disk."""
     import jax.numpy as jnp
 
-    saved = {
-        "buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))},
-        "critic": jnp.ones((30, 4)),
-        "empty": jnp.zeros((0,)),
-    }
+    saved = {"buffer": {"achieved": jnp.zeros((8, 3)), "obs": jnp.zeros((8, 24))}, "critic": jnp.ones((30, 4)), "empty": jnp.zeros((0,))}
     checkpoint.save(tmp_path, 3, saved, {"w": jnp.ones(2)})
     back, step = checkpoint.restore(tmp_path, "state", jax.eval_shape(lambda: saved))
     assert step == 3 and float(back["critic"].sum()) == 120.0
@@ -596,8 +576,7 @@ def test_restore_refuses_another_layout_naming_the_arrays(tmp_path):
     )
     assert "evaluation, export and rollout read only the actor" in msg
     with pytest.raises(
-        checkpoint.CheckpointError,
-        match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)",
+        checkpoint.CheckpointError, match=r"actor laid out otherwise .*array 0 \(\['w'\] here\): saved \(2,\), expected \(3,\)"
     ):
         checkpoint.restore(tmp_path, "actor", jax.eval_shape(lambda: {"w": jnp.ones(3)}))
     assert checkpoint.latest_step(tmp_path) == 3  # nothing removed

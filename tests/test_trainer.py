@@ -55,10 +55,7 @@ BAD_CONFIGS = [
     *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
     *[({"policy_ema": v}, "policy_ema", "a number in [0, 1]") for v in (-0.1, 1.5)],
     *[({"gamma": v}, "gamma", "a number in (0, 1)") for v in (0.0, 1.0, -0.5, 1.2)],
-    *[
-        ({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k")
-        for v in (1.5, 0.3, -1.0, 2.0001)
-    ],
+    *[({"updates_per_step": v}, "updates_per_step", "an integer >= 1 or a fraction 1/k") for v in (1.5, 0.3, -1.0, 2.0001)],
     ({"warmup_steps": -1}, "warmup_steps", "an integer >= 0"),
     ({"policy_delay": 0}, "policy_delay", "a positive integer"),
     ({"n_step": 0}, "n_step", "a positive integer"),
@@ -85,18 +82,10 @@ BAD_CONFIGS = [
     *[({"hindsight_fraction": v}, "hindsight_fraction", "in [0, 1]") for v in (-0.1, 1.5)],
     ({"hindsight_window": 0}, "hindsight_window", "a positive integer"),
     *[({"turn_augmentation": v}, "turn_augmentation", "a probability in [0, 1]") for v in (-0.1, 1.5)],
-    (
-        {"hindsight_fraction": 0.5, "task": "track"},
-        "hindsight_fraction",
-        "0 for this task: hindsight goals do not support moving goals",
-    ),
+    ({"hindsight_fraction": 0.5, "task": "track"}, "hindsight_fraction", "0 for this task: hindsight goals do not support moving goals"),
     ({"hindsight_fraction": 0.5, "task": "pose"}, "hindsight_fraction", "do not support orientation goals"),
     ({"hindsight_fraction": 0.5, "timeout_penalty": 50.0}, "hindsight_fraction", "a terminal time-out penalty"),
-    (
-        {"hindsight_fraction": 0.5, "terminate_on_success": False},
-        "hindsight_fraction",
-        "episodes that do not end on success",
-    ),
+    ({"hindsight_fraction": 0.5, "terminate_on_success": False}, "hindsight_fraction", "episodes that do not end on success"),
 ]
 
 
@@ -163,9 +152,7 @@ def test_settle_term_reaches_the_training_and_evaluation_task():
 def test_bonuses_reach_the_training_task():
     assert (small().env_config().success_bonus, small().env_config().hold_bonus) == (100.0, 0.0)  # the document's
     config = small(hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
-    assert config.env_config() == dataclasses.replace(
-        small().env_config(), hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False
-    )
+    assert config.env_config() == dataclasses.replace(small().env_config(), hold_bonus=3.0, success_bonus=0.0, terminate_on_success=False)
 
 
 def test_terminate_on_success_reaches_the_training_task_only():
@@ -208,12 +195,7 @@ def test_unknown_preset_refused():
     with pytest.raises(ValueError, match=r"--preset='paper' is not allowed: one of \['default', 'document', 'cpu'\]"):
         preset_config("paper")
     doc = preset_config("document", backend="kinematic", total_steps=40_000)
-    assert (doc.preset, doc.updates_per_step, doc.learner.tau, doc.env.timeout_penalty) == (
-        "document",
-        0.5,
-        0.005,
-        50.0,
-    )
+    assert (doc.preset, doc.updates_per_step, doc.learner.tau, doc.env.timeout_penalty) == ("document", 0.5, 0.005, 50.0)
     assert doc.turn_augmentation == 0.0 and preset_config("default").turn_augmentation == 0.5
     assert doc.learner.smoothness_penalty == 0.0 and preset_config("default").learner.smoothness_penalty == 0.0
     assert doc.env.w_settle == 0.0 and doc.env_config().w_settle == 0.0  # the document's reward
@@ -292,9 +274,7 @@ def test_noise_schedule_values(trainer):
 
 def test_noise_schedule_follows_total_steps_and_fraction():
     # The document preset over 40,000 transitions of 8 envs: 5,000 env steps, decay over 70 %.
-    t = Trainer(
-        preset_config("document", backend="kinematic", num_envs=8, total_steps=40_000, noise_decay_fraction=0.7)
-    )
+    t = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=40_000, noise_decay_fraction=0.7))
     std = lambda s: float(t.noise_std(jnp.asarray(s, jnp.int32)))  # noqa: E731
     assert std(0) == pytest.approx(0.3)
     assert std(1750) == pytest.approx(0.17, abs=1e-6)
@@ -399,9 +379,7 @@ def test_ou_noise_runs(ou_run, seed0):
     assert np.all(np.isfinite(ou)) and np.any(ou != 0)
     assert np.std(ou) > 1.4 * np.std(white), (np.std(ou), np.std(white))
     # The exploration differs from the Gaussian run with the same seed.
-    assert not np.array_equal(
-        jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(seed0[0][2].learner.actor)[0]
-    )
+    assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(seed0[0][2].learner.actor)[0])
 
 
 # ---------------------------------------------------------------------------------------- the averaged policy
@@ -434,9 +412,7 @@ def test_policy_is_the_running_mean_of_the_actors(trainer, seed0):
     expected = jax.tree.map(lambda p, a1, a2, a3: (70.0 * p.astype(np.float64) + a1 + a2 + a3) / 73.0, p0, *actors)
     for got, want in zip(jax.tree.leaves(to_numpy(ts.policy)), jax.tree.leaves(expected)):
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
-    assert not np.allclose(
-        jax.tree.leaves(to_numpy(ts.policy))[0], jax.tree.leaves(actors[-1])[0], atol=1e-4
-    )  # not the last actor
+    assert not np.allclose(jax.tree.leaves(to_numpy(ts.policy))[0], jax.tree.leaves(actors[-1])[0], atol=1e-4)  # not the last actor
 
 
 # ---------------------------------------------------------------------------------------- learning
@@ -456,9 +432,7 @@ def test_chunks_learn_and_reset(seed0):
     assert not np.array_equal(jax.tree.leaves(states[2].learner.actor)[0], jax.tree.leaves(states[0].learner.actor)[0])
     # The targets start equal to the online nets and then trail them.
     assert_trees_equal(states[0].learner.target_actor, states[0].learner.actor, "init target_actor")
-    assert not np.array_equal(
-        jax.tree.leaves(states[2].learner.target_critic)[0], jax.tree.leaves(states[2].learner.critic)[0]
-    )
+    assert not np.array_equal(jax.tree.leaves(states[2].learner.target_critic)[0], jax.tree.leaves(states[2].learner.critic)[0])
 
 
 def test_buffer_stores_the_tcp_position_and_speed_of_next_obs(trainer, seed0):
@@ -543,10 +517,7 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
     assert TrainConfig(batch_size=512, updates_per_step=2.0).resolved().updates_per_step == 2.0
     given = TrainConfig(total_steps=800, batch_size=64, updates_per_step=0.5)
     assert given.resolved() is given and given.auto_choices() is None
-    assert (
-        TrainConfig(num_envs=64).auto_choices()
-        == "auto (CPU, 64 envs): batch size 256, updates per step 4, total steps 4096"
-    )
+    assert TrainConfig(num_envs=64).auto_choices() == "auto (CPU, 64 envs): batch size 256, updates per step 4, total steps 4096"
     assert default_preset() == "cpu"
     cpu = preset_config("cpu").resolved()
     assert (cpu.backend, cpu.num_envs, cpu.hidden, cpu.env.sample_fraction) == ("kinematic", 64, (128, 128), 0.25)
@@ -554,22 +525,11 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert default_preset() == "default"
     gpu = TrainConfig(num_envs=1024).resolved()
-    assert (gpu.total_steps, gpu.batch_size, gpu.updates_per_step, gpu.env_steps) == (
-        8_000_512,
-        8192,
-        8.0,
-        AUTO_ENV_STEPS_GPU,
-    )
+    assert (gpu.total_steps, gpu.batch_size, gpu.updates_per_step, gpu.env_steps) == (8_000_512, 8192, 8.0, AUTO_ENV_STEPS_GPU)
     assert gpu.num_chunks == 157
     assert TrainConfig(num_envs=4096).resolved().total_steps == 4 * gpu.total_steps
     assert TrainConfig(num_envs=8).resolved().total_steps == 8 * 7_813
-    assert [TrainConfig(num_envs=n).resolved().batch_size for n in (8, 64, 100, 512, 4096)] == [
-        256,
-        512,
-        1024,
-        4096,
-        8192,
-    ]
+    assert [TrainConfig(num_envs=n).resolved().batch_size for n in (8, 64, 100, 512, 4096)] == [256, 512, 1024, 4096, 8192]
 
 
 def test_compile_concurrently_builds_each_program_from_its_shapes():
@@ -580,12 +540,7 @@ def test_compile_concurrently_builds_each_program_from_its_shapes():
     double = jax.jit(lambda x: 2.0 * x)
     matmul = jax.jit(lambda a, b: a @ b)
     x = jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3)
-    compiled = utils.compile_concurrently(
-        {
-            "double": (double, (jax.ShapeDtypeStruct((2, 3), jnp.float32),)),
-            "matmul": (matmul, (x, x.T)),
-        }
-    )
+    compiled = utils.compile_concurrently({"double": (double, (jax.ShapeDtypeStruct((2, 3), jnp.float32),)), "matmul": (matmul, (x, x.T))})
     assert set(compiled) == {"double", "matmul"}
     np.testing.assert_array_equal(np.asarray(compiled["double"](x)), 2.0 * np.asarray(x))
     np.testing.assert_array_equal(np.asarray(compiled["matmul"](x, x.T)), np.asarray(x) @ np.asarray(x).T)

@@ -56,13 +56,8 @@ def main(args: Args) -> int:
     if args.backend not in (None, "mjx", "kinematic", "cpu"):
         print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
         return 2
-    if args.goal_speeds is not None and not (
-        args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)
-    ):
-        print(
-            f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]",
-            file=sys.stderr,
-        )
+    if args.goal_speeds is not None and not (args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)):
+        print(f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]", file=sys.stderr)
         return 2
     try:
         dirs = seed_dirs(args.run_dir) if (Path(args.run_dir) / "config.json").is_file() else []

@@ -62,9 +62,7 @@ def main(args: Args) -> int:
             file=sys.stderr,
         )
         return 2
-    jobs = [(d, d / "actor.pt") for d in seeds] or [
-        (args.run_dir, args.out if args.out is not None else args.run_dir / "actor.pt")
-    ]
+    jobs = [(d, d / "actor.pt") for d in seeds] or [(args.run_dir, args.out if args.out is not None else args.run_dir / "actor.pt")]
     for _, out in jobs:
         existing = existing_outputs(out)
         if existing and not args.overwrite:  # before torch, JAX or the checkpoint are loaded

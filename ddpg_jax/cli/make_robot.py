@@ -43,9 +43,7 @@ def main(args: Args) -> int:
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(text)
     tmp.replace(out)
-    print(
-        f"wrote {out} ({robot.title}: {robot.num_joints} joints, D-H convention of the source: {robot.published_convention})"
-    )
+    print(f"wrote {out} ({robot.title}: {robot.num_joints} joints, D-H convention of the source: {robot.published_convention})")
     if args.check:
         import jax
         import mujoco

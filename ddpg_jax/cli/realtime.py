@@ -114,11 +114,7 @@ class _Status:
             return
         self.last = s["t"]
         goals = f" | goals {s['goals_reached']}/{s['segment'] + 1}" if s.get("goals_reached") is not None else ""
-        learn = (
-            f" | learn {s['learn_transitions']} tr {s['learn_updates']} upd v{s['learn_version']}"
-            if "learn_updates" in s
-            else ""
-        )
+        learn = f" | learn {s['learn_transitions']} tr {s['learn_updates']} upd v{s['learn_version']}" if "learn_updates" in s else ""
         line = (
             f"t {s['t']:6.1f} s | cycle p50 {s['cycle_p50_ms']:.3f} p99 {s['cycle_p99_ms']:.3f} max {s['cycle_max_ms']:.3f} ms "
             f"| missed {s['missed']} | infer {s['infer_p50_ms']:.3f} ms | dist {s['dist_m']:.3f} m{goals}{learn}"
@@ -226,10 +222,7 @@ def main(args: Args) -> int:
                 seed=args.seed,
             )
             learner = online.OnlineLearner(args.learn, oc, out_dir=args.learn_out)
-            print(
-                f"learning: restoring {args.learn} (checkpoint {learner.step}) and compiling the update ...",
-                file=sys.stderr,
-            )
+            print(f"learning: restoring {args.learn} (checkpoint {learner.step}) and compiling the update ...", file=sys.stderr)
             learner.prepare()
             learner.check_compatible(actor, arm)
         viewer = rt.PassiveViewer(arm) if args.viewer else None
@@ -310,11 +303,7 @@ def print_summary(report: dict, paths: dict) -> None:
     table.add_column("p50", justify="right")
     table.add_column("p99", justify="right")
     table.add_column("max", justify="right")
-    for name, key in (
-        ("cycle work (ms)", "cycle_ms"),
-        ("wake-up latency (ms)", "wakeup_latency_ms"),
-        ("inference (ms)", "inference_ms"),
-    ):
+    for name, key in (("cycle work (ms)", "cycle_ms"), ("wake-up latency (ms)", "wakeup_latency_ms"), ("inference (ms)", "inference_ms")):
         d = report[key]
         table.add_row(name, ms(d, "p50"), ms(d, "p99"), ms(d, "max"))
     te = report["tracking_error_m"]

@@ -92,10 +92,7 @@ def _summary(outcome, console) -> None:
 
     step = meta.get("checkpoint_step")
     title = f"{meta['source']} ({meta['source_kind']}{f', checkpoint {step}' if step is not None else ''}; {meta['episodes']} pairs, seed {meta['seed']})"
-    table = Table(
-        title=escape(title),
-        caption="final, avg: final_err and avg_err in m; reach: first step within the success radius",
-    )
+    table = Table(title=escape(title), caption="final, avg: final_err and avg_err in m; reach: first step within the success radius")
     for col, justify, width in (("ep", "right", None), ("verdict", "left", None), ("final", "right", None),
                                 ("avg", "right", None), ("reach", "right", None), ("failures", "left", 16),
                                 ("warnings", "left", 13)):  # fmt: skip
@@ -164,9 +161,7 @@ def main(args: Args) -> int:
                 unit = f"{done / dt:.2f} episodes/s"
             progress.update(tasks[phase], completed=done, rate=unit)
 
-        outcome = fr.rollout_and_report(
-            args.source, args.out, config, _diagnostics_config(args.thresholds), on_progress=on_progress
-        )
+        outcome = fr.rollout_and_report(args.source, args.out, config, _diagnostics_config(args.thresholds), on_progress=on_progress)
     except fr.RolloutError as err:
         if progress is not None:
             progress.stop()

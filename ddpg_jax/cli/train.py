@@ -35,9 +35,7 @@ def _preset_from_argv(argv: list[str]) -> str:
             return argv[i + 1]
         if arg.startswith("--preset="):
             return arg.split("=", 1)[1]
-    if any(
-        a.split("=")[0] in ("--distributed", "--coordinator-address", "--num-processes", "--process-id") for a in argv
-    ):
+    if any(a.split("=")[0] in ("--distributed", "--coordinator-address", "--num-processes", "--process-id") for a in argv):
         return "default"
     from ddpg_jax.config import default_preset
 
@@ -85,20 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
-    args = tyro.cli(
-        TrainArgs,
-        args=argv,
-        default=TrainArgs(**{name: getattr(defaults, name) for name in fields}),
-        description=__doc__,
-    )
+    args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**{name: getattr(defaults, name) for name in fields}), description=__doc__)
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
     if args.deterministic:
         utils.request_deterministic_ops()
-    out = (
-        args.out
-        or Path("runs")
-        / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    )
+    out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         if args.distributed or args.coordinator_address is not None or args.num_processes is not None:
             from ddpg_jax import parallel
@@ -107,9 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.out is None:
                 raise ValueError("--out is required with --distributed: one run folder that every host sees")
         config.validate()
-        resolved = (
-            config.resolved().validate()
-        )  # refuse what the machine's auto values make invalid, before anything runs
+        resolved = config.resolved().validate()  # refuse what the machine's auto values make invalid, before anything runs
         if jax_process_index() == 0 and not args.resume:
             print(describe(resolved), flush=True)
             choices = config.auto_choices()
@@ -140,10 +127,7 @@ def describe(config) -> str:
         f"{f', {config.seeds} seeds at once' if config.seeds > 1 else ''}"
     )
     if config.preset == "cpu":
-        what += (
-            " (the kinematic twin on a quarter of the joint ranges, sized for a CPU; the product is "
-            "--num-envs 1024 on a GPU)"
-        )
+        what += " (the kinematic twin on a quarter of the joint ranges, sized for a CPU; the product is --num-envs 1024 on a GPU)"
     return what
 
 
@@ -168,10 +152,7 @@ def print_summary(result: dict) -> None:
     row("robot / task / algo", *[f"{Path(cfg.robot).stem} / {cfg.task} / {cfg.learner.algo}" for _ in runs])
     row("preset / backend", *[f"{cfg.preset} / {cfg.backend}" for _ in runs])
     row("transitions", *[f"{last.get('transitions', 0):,}" for _ in runs])
-    row(
-        "updates [critic] (update-to-data ratio)",
-        *[f"{int(last.get('updates', 0)):,} ({last.get('utd', 0):.2f})" for _ in runs],
-    )
+    row("updates [critic] (update-to-data ratio)", *[f"{int(last.get('updates', 0)):,} ({last.get('utd', 0):.2f})" for _ in runs])
     walls = [(r.get("eval") or {}).get("train_wall_s", last.get("wall_s", 0)) for r in runs]  # eval.json's train_wall_s
     row("training loop wall clock [s] (compile included)", *[f"{w:.1f}" for w in walls])
     tps = last.get("transitions_per_s", 0) * len(runs)
@@ -185,10 +166,7 @@ def print_summary(result: dict) -> None:
             *[f"{ev['final_err_median'] * 1e3:.1f} / {ev['final_err_p90'] * 1e3:.1f}" for ev in evals],
         )
         row("eval final / mean error [m]", *[f"{ev['final_err']:.4f} / {ev['avg_err']:.4f}" for ev in evals])
-        row(
-            "eval hold fraction [-] / jitter [action units/step]",
-            *[f"{ev['hold_fraction']:.2f} / {ev['jitter']:.3f}" for ev in evals],
-        )
+        row("eval hold fraction [-] / jitter [action units/step]", *[f"{ev['hold_fraction']:.2f} / {ev['jitter']:.3f}" for ev in evals])
     elif result["stopped"]:
         row("status", *["stopped early: checkpoint saved, continue with --resume" for _ in runs])
     console = Console()

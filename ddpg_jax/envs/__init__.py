@@ -17,11 +17,7 @@ from pathlib import Path
 from ddpg_jax.envs.task import OBS_LAYOUT, OBS_SIZE, ReachConfig  # noqa: F401  (re-exported)
 from ddpg_jax.robot import list_robots, load_robot
 
-TASKS: dict[str, dict] = {
-    "reach": {},
-    "track": {"goal_mode": "moving"},
-    "pose": {"pose_task": True, "w_orientation": 1.0},
-}
+TASKS: dict[str, dict] = {"reach": {}, "track": {"goal_mode": "moving"}, "pose": {"pose_task": True, "w_orientation": 1.0}}
 TASK_DESCRIPTIONS = {
     "reach": "reach a fixed goal position and stay there",
     "track": "follow a goal moving at goal_speed along a reachable path",
@@ -62,9 +58,7 @@ def make_config(task_name: str = "reach", **overrides) -> ReachConfig:
     return dataclasses.replace(ReachConfig(**TASKS[task_name]), **overrides).validate()
 
 
-def make_env(
-    name: str | Path, backend: str = "mjx", task: str | None = None, config: ReachConfig | None = None, **kwargs
-):
+def make_env(name: str | Path, backend: str = "mjx", task: str | None = None, config: ReachConfig | None = None, **kwargs):
     """Build an environment by registered name, or from a D-H table path with ``task=``."""
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r}; allowed: {list(BACKENDS)}")

@@ -34,11 +34,7 @@ from ddpg_jax.robot import Robot
 
 # C MuJoCo resets an unstable state itself (to qpos0) and counts one of these warnings; the JAX
 # backends see NaN instead. Either way the step is reported as non-finite.
-_BAD_STATE_WARNINGS = (
-    int(mujoco.mjtWarning.mjWARN_BADQPOS),
-    int(mujoco.mjtWarning.mjWARN_BADQVEL),
-    int(mujoco.mjtWarning.mjWARN_BADQACC),
-)
+_BAD_STATE_WARNINGS = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL), int(mujoco.mjtWarning.mjWARN_BADQACC))
 
 
 _ROT_SLICE, _ROT_SCALE = task.obs_slice("tcp_rot_error")
@@ -71,9 +67,7 @@ class CpuReachEnv:
     def metric_names(self) -> list[str]:
         return task.metric_names(self.config)
 
-    def __init__(
-        self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None
-    ):
+    def __init__(self, robot: Robot, config: ReachConfig = ReachConfig(), *, seed: int | np.random.Generator | None = None):
         self.robot = robot
         self.config = config.validate()
         self.model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
@@ -206,9 +200,7 @@ class CpuReachEnv:
 
     def observation(self) -> np.ndarray:
         """The (24,) float32 observation of the current state, in :data:`task.OBS_LAYOUT` order."""
-        return task.observe(
-            self.q, self.qdot, self._tcp_pos, self._tcp_rot, self._goal_pos, self._goal_rot, self._prev_action, np
-        )
+        return task.observe(self.q, self.qdot, self._tcp_pos, self._tcp_rot, self._goal_pos, self._goal_rot, self._prev_action, np)
 
     # ---------------------------------------------------------------- sampling
     def sample_start_goal(self, rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -361,9 +353,7 @@ class CpuReachEnv:
         mass = self._payload_mass
         for _ in range(cfg.decimation):
             if mass > 0:
-                task.payload_wrench(
-                    self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np
-                )
+                task.payload_wrench(self._xfrc, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, np.float64(mass), np)
             mujoco.mj_step(m, d)
         finite = not any(w.number for w in self._warnings)
         finite = finite and bool(np.all(np.isfinite(self._qpos)) and np.all(np.isfinite(self._qvel)))
@@ -377,40 +367,15 @@ class CpuReachEnv:
         t = self._t + 1
         if self._goal_moves:
             self._path_angle, self._goal_pos, self._goal_rot, self._path_rate = task.advance_goal(
-                self._path_angle,
-                self._path_rate,
-                self._path_start,
-                self._path_end,
-                self._path_side,
-                self._pose_rate,
-                cfg,
-                np,
+                self._path_angle, self._path_rate, self._path_start, self._path_end, self._path_side, self._pose_rate, cfg, np
             )
             self._path_angle = float(self._path_angle)
         goal_pos, goal_rot = self._goal_pos, self._goal_rot
 
         self._update_kinematics()
         tcp_pos, tcp_rot, tcp_speed = self._tcp_pos, self._tcp_rot, self._tcp_speed
-        out = task.transition(
-            q1,
-            qd1,
-            finite,
-            tcp_pos,
-            tcp_rot,
-            tcp_speed,
-            goal_pos,
-            goal_rot,
-            action,
-            self._prev_action,
-            t,
-            self._reached,
-            self._episode_return,
-            self.q_min,
-            self.q_max,
-            self.reach,
-            cfg,
-            np,
-        )
+        tcp, goal = (tcp_pos, tcp_rot, tcp_speed), (goal_pos, goal_rot)
+        out = task.transition(q1, qd1, finite, tcp, goal, action, self._prev_action, t, self._reached, self._episode_return, self, cfg, np)
         self._prev_action = action
         self._t = t
         self._reached = out["reached"]

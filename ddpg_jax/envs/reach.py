@@ -119,12 +119,7 @@ class MJXPhysics:
             if self.with_payload:
                 d = d.replace(
                     xfrc_applied=payload_wrench(
-                        d.xfrc_applied,
-                        d.site_xpos[self.tcp_site],
-                        d.xipos[self.tcp_body],
-                        self.tcp_body,
-                        payload_mass,
-                        jnp,
+                        d.xfrc_applied, d.site_xpos[self.tcp_site], d.xipos[self.tcp_body], self.tcp_body, payload_mass, jnp
                     )
                 )
             return self._mjx.step(self.model, d), None
@@ -200,9 +195,7 @@ class ReachEnv:
         lo, hi = task.sample_range(self.q_min, self.q_max, self.config)
         goal_q = jnp.asarray(goal_q, jnp.float32)
         path_end = jax.random.uniform(k_end, (6,), jnp.float32, lo, hi)
-        side = jax.random.uniform(k_side, (6,), jnp.float32, -1.0, 1.0) * task.goal_side_limit(
-            goal_q, path_end, lo, hi, jnp
-        )
+        side = jax.random.uniform(k_side, (6,), jnp.float32, -1.0, 1.0) * task.goal_side_limit(goal_q, path_end, lo, hi, jnp)
         return path_end, side
 
     def _pose_rate(self, q, dq):
@@ -285,33 +278,10 @@ class ReachEnv:
 
         tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q1)
         tcp_speed = jnp.linalg.norm(kinematics.geometric_jacobian(self.dh, q1)[:3] @ qd1)
-        out = task.transition(
-            q1,
-            qd1,
-            finite,
-            tcp_pos,
-            tcp_rot,
-            tcp_speed,
-            goal_pos,
-            goal_rot,
-            action,
-            ts.prev_action,
-            t,
-            ts.reached,
-            ts.episode_return,
-            self.q_min,
-            self.q_max,
-            self.reach,
-            cfg,
-            jnp,
-        )
+        tcp, goal = (tcp_pos, tcp_rot, tcp_speed), (goal_pos, goal_rot)
+        out = task.transition(q1, qd1, finite, tcp, goal, action, ts.prev_action, t, ts.reached, ts.episode_return, self, cfg, jnp)
         ts = ts.replace(
-            goal_pos=goal_pos,
-            goal_rot=goal_rot,
-            prev_action=action,
-            t=t,
-            reached=out["reached"],
-            episode_return=out["episode_return"],
+            goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=out["reached"], episode_return=out["episode_return"]
         )
         obs, done = out["obs"], out["done"]
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
@@ -332,7 +302,5 @@ class ReachEnv:
         new = new.replace(task=new.task.replace(key=key))
         pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         return new.replace(
-            physics=jax.tree.map(pick, fresh.physics, new.physics),
-            task=jax.tree.map(pick, fresh.task, new.task),
-            obs=pick(fresh.obs, obs),
+            physics=jax.tree.map(pick, fresh.physics, new.physics), task=jax.tree.map(pick, fresh.task, new.task), obs=pick(fresh.obs, obs)
         )

@@ -211,21 +211,7 @@ def joint_range_penalty(q, q_min, q_max, margin, xp):
     return xp.sum(excess**2, axis=-1)
 
 
-def reward_terms(
-    dist,
-    rot_err,
-    action,
-    prev_action,
-    q,
-    q_min,
-    q_max,
-    reach,
-    success,
-    timeout_fail,
-    tcp_speed,
-    config: ReachConfig,
-    xp,
-):
+def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, success, timeout_fail, tcp_speed, config: ReachConfig, xp):
     """Named, weighted reward terms (each already multiplied by its weight); their sum is the reward."""
     change = xp.linalg.norm(action - prev_action, axis=-1)
     c, o = change, rot_err
@@ -243,9 +229,7 @@ def reward_terms(
     if enabled(config.w_orientation):
         terms["orientation"] = -config.w_orientation * o
     if enabled(config.w_joint_range):
-        terms["joint_range"] = -config.w_joint_range * joint_range_penalty(
-            q, q_min, q_max, config.joint_range_margin, xp
-        )
+        terms["joint_range"] = -config.w_joint_range * joint_range_penalty(q, q_min, q_max, config.joint_range_margin, xp)
     return terms
 
 
@@ -336,29 +320,11 @@ def _norm(v, xp):
     return xp.linalg.norm(v)
 
 
-def transition(
-    q1,
-    qd1,
-    finite,
-    tcp_pos,
-    tcp_rot,
-    tcp_speed,
-    goal_pos,
-    goal_rot,
-    action,
-    prev_action,
-    t,
-    reached,
-    episode_return,
-    q_min,
-    q_max,
-    reach,
-    config: ReachConfig,
-    xp,
-) -> dict[str, Any]:
+def transition(q1, qd1, finite, tcp, goal, action, prev_action, t, reached, episode_return, arm, config: ReachConfig, xp) -> dict[str, Any]:
     """The task's part of a control step, once for every backend: from the state its physics reached
     (joints ``q1``, ``qd1``, ``finite`` False if it went non-finite and was reset to the last finite
-    joints; the TCP's pose and speed; the goal) to the observation, reward, flags and metrics.
+    joints; ``tcp`` = (position, rotation, speed) of the TCP; ``goal`` = (position, rotation)) to the
+    observation, reward, flags and metrics. ``arm``: the env (its ``q_min``, ``q_max`` and ``reach``).
 
     ``t``: the control step's number in its episode (1-based); ``reached``: success so far in the
     episode; ``episode_return``: the reward summed before this step. A non-finite step ends the
@@ -368,6 +334,7 @@ def transition(
     Python floats and bools over ``numpy``.
     """
     numpy = xp.__name__ == "numpy"
+    (tcp_pos, tcp_rot, tcp_speed), (goal_pos, goal_rot) = tcp, goal
     obs = observe(q1, qd1, tcp_pos, tcp_rot, goal_pos, goal_rot, action, xp)
     rot_slice, rot_scale = obs_slice("tcp_rot_error")
     dist = _norm(tcp_pos - goal_pos, xp)
@@ -384,9 +351,9 @@ def transition(
         action,
         prev_action,
         q1,
-        q_min,
-        q_max,
-        reach,
+        arm.q_min,
+        arm.q_max,
+        arm.reach,
         cast(first_success),
         cast(timeout_fail),
         tcp_speed,
@@ -536,13 +503,7 @@ def payload_wrench(xfrc, flange_pos, link_com, body, mass, xp):
     """
     force = xp.stack([xp.zeros_like(mass), xp.zeros_like(mass), -GRAVITY * mass])
     arm = flange_pos - link_com
-    torque = xp.stack(
-        [
-            arm[1] * force[2] - arm[2] * force[1],
-            arm[2] * force[0] - arm[0] * force[2],
-            arm[0] * force[1] - arm[1] * force[0],
-        ]
-    )
+    torque = xp.stack([arm[1] * force[2] - arm[2] * force[1], arm[2] * force[0] - arm[0] * force[2], arm[0] * force[1] - arm[1] * force[0]])
     wrench = xp.concatenate([force, torque])
     if hasattr(xfrc, "at"):
         return xfrc.at[body].set(wrench.astype(xfrc.dtype))
