@@ -129,7 +129,7 @@ class BaselineConfig:
     fixed_mmap_threshold: bool = True
     """On a CPU device, pin glibc's mmap threshold (see :func:`fix_malloc_mmap_threshold`): without
     it the process grew ~100 KB per transition (out of memory long before 1e6 transitions); with it
-    each large torch temporary is its own mapping, which costs some update time (~10-20% here)."""
+    each large torch temporary is its own mapping, which costs some update time."""
 
     def validate(self) -> "BaselineConfig":
         """Raise ``ValueError`` naming the bad field and what is allowed; return self."""

@@ -1,4 +1,4 @@
-"""The real-time loop on this machine (issue 6): cycle cost unpaced, deadline misses paced at 60 Hz
+"""The real-time loop on this machine: cycle cost unpaced, deadline misses paced at 60 Hz
 and 240 Hz, with and without online learning, under normal scheduling and SCHED_FIFO.
 
 Cases (each a ``ddpg_jax.realtime.run`` in this process, random reachable goals):

@@ -5,7 +5,7 @@
     python benchmarks/time_to_success.py --num-envs 1024 --seeds 3             # 3 seeds in one program
 
 Trains with the default preset (or the overrides given) and evaluates the deterministic policy
-on the fixed 1000-pair evaluation set (the env issue's semantics) every ``--eval-every`` chunks;
+on the fixed 1000-pair evaluation set (exploration off, fixed horizon) every ``--eval-every`` chunks;
 the clock starts at process start, so compilation is included (pass --cold to use an empty
 compilation cache). Stops at ``--target`` success or after ``--budget-s``. Saves the success-vs-
 wall-clock curve as JSON and PNG, with the start-up's phases (seconds from the clock's start to:
@@ -198,7 +198,7 @@ def main(argv=None) -> int:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="compile the init, training-chunk and evaluation programs at once (utils.compile_concurrently; "
-        "it saved about 13 s of a cold start on an H100, see the README); "
+        "docs/benchmarks.md has what it saves); "
         "--no-overlap compiles each at its first call",
     )
     p.add_argument(

@@ -33,11 +33,9 @@ output folder and moved into place with ``os.replace`` only once everything succ
 failed export leaves existing files untouched. Everything is checked (output folder, run
 directory, checkpoint) before any work is done.
 
-Latency at batch 1 on one CPU thread (``benchmarks/inference_latency.py``; 2-core AMD EPYC, shared):
-the TorchScript module takes ~60 us (p50); ``torch.export.load(...).module()`` ~250 us, because
-the unlifted module flattens its input pytree and checks shape guards in Python on every call.
-Calling the program's ``graph_module`` with its lifted parameters (see the benchmark) runs the
-same aten ops in ~80 us.
+Latency at batch 1 on one CPU thread: ``benchmarks/inference_latency.py`` (figures in docs/deploy.md);
+``torch.export.load(...).module()`` is the slower form, because the unlifted module flattens its
+input pytree and checks shape guards in Python on every call.
 
 This module is the only one of the package that imports torch.
 """
@@ -74,16 +72,12 @@ CHECK_INPUTS = 512
 UNIT_ROUNDOFF = 2.0**-24
 """float32's unit roundoff u: a correctly rounded operation errs by at most u relative."""
 CHECK_ATTEMPTS = 3
-"""Evaluations of a form on the check inputs before an export is refused. A correct module (tensors
-bit-exact) that computed actions outside float32 rounding once and inside it on the next call is a
-fault of that call's CPU kernel, not of the files: on this project's 2-core Intel Xeon (AMX) with
-torch 2.13, the first eager call in 2 of 97 fresh ``scripts/export.py`` processes put rows 0-255
-of 512 (one thread's share) 5.4e-5 off, 44 times beyond the bound (one CI run's: 8.6e-5), while the
-archives' calls that followed in the same process were within it."""
+"""Evaluations of a form on the check inputs before an export is refused: a correct module (tensors
+bit-exact) that computed actions outside float32 rounding once and inside it on the next call hit a
+faulty CPU kernel call, not a faulty file (seen on one CI machine; docs/deploy.md#export)."""
 TANH_ABS_ERR = 1e-6
 """Allowance for a float32 ``tanh`` implementation's own error, absolute (outputs lie in [-1, 1]):
-XLA's CPU ``tanh`` differed from float64 by up to 2.7e-7 over a dense grid of [-10, 10], torch's by
-3.2e-8."""
+above what XLA's and torch's CPU ``tanh`` were seen to differ from float64 by (docs/deploy.md#export)."""
 
 _TORCHSCRIPT_DEPRECATION = r"`torch\.jit\.\w+` is deprecated"
 

@@ -305,7 +305,7 @@ def project_distribution(probs, reward, discount, support):
     linear interpolation between the two nearest atoms. (batch, N) -> (batch, N); each row keeps
     its sum and, inside the support, its mean. Written as the interpolation's hat function (no
     scatter), so it is deterministic on every device; it costs N^2 per row (cheap for ~100 atoms on
-    a GPU; on a 2-core CPU 201 atoms took 276 s to the proxy's first 64 k transitions, 101 took 106 s)."""
+    a GPU, slow for many atoms on a CPU)."""
     v_min, v_max = support[0], support[-1]
     delta = (v_max - v_min) / (support.shape[0] - 1)
     moved = jnp.clip(reward[:, None] + discount[:, None] * support[None], v_min, v_max)  # (batch, N)

@@ -1,6 +1,6 @@
 """Generate a MuJoCo MJCF model from a D-H table.
 
-Layout (chosen for MJX speed, see the README): one body per link, each carrying a hinge about
+Layout (chosen for MJX speed, docs/robots.md): one body per link, each carrying a hinge about
 its own z axis, each child body placed by its parent row's D-H transform; no joint-less
 intermediate bodies. Body i sits at frame i-1 of the chain rotated by the row's theta offset,
 so MuJoCo's ``qpos[i]`` is the D-H angle minus the offset (:mod:`ddpg_jax.robot`). The flange
@@ -75,9 +75,8 @@ def generate_mjcf(
       contacts: enable contacts between links (off by default).
       ls_iterations: the constraint solver's line-search limit (MuJoCo's default is 50). Under
         ``vmap`` MJX runs every line-search iteration of every env as a select, so the limit is
-        paid in full: 8 made the bare MJX step 2.8x faster on an H100 (4,096 envs) with the same
-        trajectories to the bit there and on the CPU, joint limits active included (the Newton
-        solver converges in a few iterations on the few joint-limit rows; benchmarks/env_throughput.py).
+        paid in full; 8 keeps the trajectories to the bit (the Newton solver converges in a few
+        iterations on the few joint-limit rows) and runs much faster (docs/benchmarks.md).
     """
     if actuator not in ACTUATOR_MODES:
         raise ValueError(f"actuator={actuator!r}; allowed: {list(ACTUATOR_MODES)}")

@@ -1,4 +1,4 @@
-"""Online fine-tuning beside the real-time loop: a learner thread fed through a queue (issue 6).
+"""Online fine-tuning beside the real-time loop: a learner thread fed through a queue.
 
 The document's design (its section 4): learning must not stall the control loop, so it runs in
 another thread fed through a thread-safe queue. Here

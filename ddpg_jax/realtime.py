@@ -1,4 +1,4 @@
-"""An exported actor drives the C MuJoCo arm in real time, paced to the wall clock (issue 6).
+"""An exported actor drives the C MuJoCo arm in real time, paced to the wall clock.
 
     from ddpg_jax import realtime
     actor = realtime.load_actor("actor.pt")                       # TorchScript + its metadata

@@ -1,6 +1,6 @@
 """Six-axis arms described by D-H tables.
 
-A robot is one TOML file (format in the README, "D-H tables"): a row per joint with its D-H
+A robot is one TOML file (format in docs/robots.md): a row per joint with its D-H
 parameters, limits, link mass and servo gains. :func:`load_robot` reads and validates it and
 returns a :class:`Robot` whose arrays are in SI units (metres, radians, rad/s, N m, kg).
 

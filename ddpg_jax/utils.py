@@ -52,8 +52,7 @@ reductions), whose float sums may land in any order."""
 def request_deterministic_ops() -> str:
     """Ask XLA for deterministic GPU kernels in this process (the CPU's are already).
 
-    Measured on an H100 (README): 19% slower; two processes running the same compiled programs
-    repeated bit for bit with and without it, two separate compilations parted without it.
+    Slower on a GPU; what it buys is measured in docs/benchmarks.md#determinism.
     Appends :data:`DETERMINISTIC_FLAG` to ``XLA_FLAGS``; XLA reads it when the first backend
     starts, so call this before anything asks JAX for a device. Returns the resulting
     ``XLA_FLAGS``. The persistent compilation cache keys on the flags, so such programs never mix

@@ -63,9 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         progress: bool = True
         """Show the progress bar."""
         deterministic: bool = False
-        """GPU: XLA's deterministic kernels (--xla_gpu_deterministic_ops; 19% slower on an H100). A rerun that
-        loads the first run's programs from the compilation cache (on by default) repeats bit for bit without
-        it, and a CPU run always does (README)."""
+        """GPU: XLA's deterministic kernels (--xla_gpu_deterministic_ops, slower); see docs/benchmarks.md#determinism."""
         distributed: bool = False
         """Multi-host: call jax.distributed.initialize first (every host runs this script; SLURM, Open
         MPI and Kubernetes jobs are detected, elsewhere give the three flags below)."""

@@ -66,8 +66,8 @@ class ReachConfig:
     """Goals are at least this far from the start TCP position [m]."""
     sample_fraction: float = 1.0
     """Starts and goals are drawn from this fraction of each joint's range, centred on its middle
-    (1 = the whole range). The UR5e's +-360 deg joints repeat every pose 2^6 times over; 0.25
-    (+-90 deg) learns several times faster (see the README's training notes)."""
+    (1 = the whole range). The UR5e's +-360 deg joints repeat every pose 2^6 times over, so a narrower
+    range learns faster (docs/training-notes.md)."""
     goal_candidates: int = 16
     """Random configurations tried per reset to meet ``min_goal_distance`` (the farthest is used if
     none does; with the shipped arms practically all resets meet it)."""
@@ -102,8 +102,7 @@ class ReachConfig:
     zero: time-out is a truncation that bootstraps from the kept final observation."""
     w_precision: float = 0.0
     """Weight of the precision term, reward -= w_precision * log(1 + dist / precision_scale): steep
-    in the last centimetres, where -w_distance * dist barely changes, bounded far away (0 = off; the
-    trainer's default preset uses 2, see the README's training notes)."""
+    in the last centimetres, where -w_distance * dist barely changes, bounded far away (0 = off)."""
     precision_scale: float = 0.01
     """Distance [m] where the precision term turns from linear (closer) to logarithmic (farther)."""
     w_settle: float = 0.0
