@@ -182,7 +182,7 @@ def print_summary(result: dict) -> None:
         for line in (
             f"python scripts/evaluate.py {result['run_dir']}",
             f'pip install ".[export]" && python scripts/export.py {one}',
-            f"python scripts/rollout.py {one}",
+            f"python scripts/rollout.py {one / 'actor.pt'}",
             f"python scripts/realtime.py {one / 'actor.pt'}",
         ):
             console.print(f"  {escape(line)}", highlight=False)
