@@ -140,22 +140,10 @@ def final_evaluation(
     (:func:`evaluation_backend`). ``evaluators`` keeps the jitted evaluators of repeated calls."""
     backend = evaluation_backend(trainer, backend)
     env_cfg = eval_env_config(trainer.env_config)
-    if backend == "cpu":
-        from ddpg_jax.envs.reach import ReachEnv
-
-        probe = ReachEnv(trainer.env.robot, env_cfg, backend="kinematic", autoreset=False)
-        _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
-        policy = jax.jit(trainer.learner.plain_policy)
-        per_episode = evaluation.evaluate_cpu(
-            trainer.env.robot, env_cfg, lambda o: np.asarray(policy(actor_params, o)), np.asarray(q0), np.asarray(goal_q)
-        )
-    else:
-        evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
-        per_episode = jax.device_get(evaluate(actor_params))
-    summary = evaluation.summarize(per_episode)
-    summary["backend"] = backend
-    summary["seed"] = seed
-    return summary
+    if backend == "cpu":  # the JAX evaluator's episodes (a track task's goal loops too), on C MuJoCo
+        return evaluation.evaluate_policy(trainer.env.robot, env_cfg, trainer.learner.plain_policy, actor_params, num_episodes, seed, "cpu")
+    evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
+    return {**evaluation.summarize(jax.device_get(evaluate(actor_params))), "backend": backend, "seed": seed}
 
 
 def train(

@@ -687,14 +687,8 @@ def test_torch_is_imported_only_by_the_export_module():
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("export_script", REPO / "scripts" / "export.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the class is made
-    try:
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.modules.pop(spec.name, None)
+    """The export command's module (what scripts/export.py and ddpg-jax-export run)."""
+    return importlib.import_module("ddpg_jax.cli.export")
 
 
 def _existing_outputs(folder: Path) -> dict[Path, bytes]:

@@ -546,3 +546,18 @@ def test_compile_concurrently_builds_each_program_from_its_shapes():
     np.testing.assert_array_equal(np.asarray(compiled["matmul"](x, x.T)), np.asarray(x) @ np.asarray(x).T)
     with pytest.raises((TypeError, ValueError)):
         compiled["double"](jnp.ones((3, 3), jnp.float32))
+
+
+def test_the_main_job_on_a_cpu_trains_what_the_readme_says():
+    """``python scripts/train.py`` with no flags on a CPU-only machine: the cpu preset, which the
+    README's set-up section describes (the kinematic twin on the central quarter of each joint's
+    range) and whose auto sizes fit a CPU."""
+    readme = (REPO / "README.md").read_text()
+    assert "pip install . && python scripts/train.py\n" in readme
+    assert "the `cpu` preset: the kinematic twin on the\ncentral quarter of each joint's range" in readme
+    script = load_script("train")
+    assert script._preset_from_argv([]) == "cpu" and script._preset_from_argv(["--preset", "document"]) == "document"
+    config = preset_config(script._preset_from_argv([])).resolved()
+    assert (config.backend, config.env.sample_fraction, config.hidden) == ("kinematic", 0.25, (128, 128))
+    assert (config.batch_size, config.updates_per_step, config.total_steps) == (256, 4.0, 640_000)
+    assert config.validate() is config
