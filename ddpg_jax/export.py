@@ -698,7 +698,7 @@ def export_params(
 def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | None = None) -> ExportResult:
     """Export the actor of a run directory's latest (or given) checkpoint to ``out`` (``*.pt``).
 
-    Raises :class:`ExportError` (bad output path, unusable run), ``ddpg_jax.run.RunDirError``
+    Raises :class:`ExportError` (bad output path, unusable run), ``ddpg_jax.rundir.RunDirError``
     (not a run directory) or ``ddpg_jax.checkpoint.CheckpointError`` (no checkpoint, or it
     cannot be read), each before anything is written; existing files are left untouched.
     """

@@ -17,7 +17,7 @@ another thread fed through a thread-safe queue. Here
   thread sees either the old or the new weights, never a mix.
 * :meth:`OnlineLearner.save` writes the fine-tuned run as a new run directory (``config.json`` with
   a new run id and where it came from, a checkpoint of the whole ``TrainingState`` with the
-  fine-tuned learner state, ``online.json``), which ``ddpg_jax.run.load_policy``,
+  fine-tuned learner state, ``online.json``), which ``ddpg_jax.rundir.load_policy``,
   ``ddpg_jax.export.export_run`` and ``scripts/train.py --resume`` read like any run.
 
 The learner starts from the run directory's checkpoint (actor, critic, targets, optimiser states:

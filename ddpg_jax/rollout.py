@@ -114,7 +114,7 @@ class RolloutConfig:
     """Video frame rate; None: the control rate (real time)."""
     plot_curves: bool = True
     """Plot a run directory's training curves into OUT/plots; False links the run's own
-    plots/training_curves.png instead (when it exists; ddpg_jax.run writes it at the end)."""
+    plots/training_curves.png instead (when it exists; ddpg_jax.train writes it at the end)."""
     overwrite: bool = False
     """Replace an existing report / npz / video in the output folder."""
 
@@ -791,7 +791,7 @@ def diagnose_run(
 ) -> RolloutOutcome:
     """End-of-training rollout of a run into ``RUN_DIR/rollout/`` (replacing an older rollout there).
 
-    For ``ddpg_jax.run.run`` after the final evaluation: ``params`` (the in-memory plain actor,
+    For ``ddpg_jax.train.train`` after the final evaluation: ``params`` (the in-memory plain actor,
     ``trainer.learner.plain_actor_params(trainer.policy_actor(state))``) skips reading the checkpoint back; the pairs are the run's
     ``eval_seed``'s. The report links the run's own ``plots/training_curves.png`` instead of
     drawing it again. Raises :class:`RolloutError` on a run directory that cannot be rolled out.

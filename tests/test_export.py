@@ -742,12 +742,12 @@ def test_not_a_run_directory_exits_2(script, tmp_path, capsys):
 
 @pytest.mark.parametrize("case", ["parent_is_file", "missing_folder", "wrong_suffix", "sidecar_is_folder", "read_only"])
 def test_unwritable_output_exits_2_before_any_work(case, script, run_dir, tmp_path, capsys, monkeypatch):
-    import ddpg_jax.run
+    import ddpg_jax.rundir
 
     def must_not_run(*a, **k):
         raise AssertionError("the checkpoint was read before the output path was checked")
 
-    monkeypatch.setattr(ddpg_jax.run, "load_actor_params", must_not_run)
+    monkeypatch.setattr(ddpg_jax.rundir, "load_actor_params", must_not_run)
     expect = {"parent_is_file": "is not a folder", "missing_folder": "does not exist", "wrong_suffix": "must end in .pt",
               "sidecar_is_folder": "is a folder", "read_only": "cannot write"}[case]  # fmt: skip
     if case == "parent_is_file":
