@@ -45,9 +45,9 @@ def shipped_robot(request):
 # two xdist workers (``--dist loadfile``: whole files, handed out in collection order) do not end
 # with one of them alone on a long file. The rest keep their order after these.
 SLOW_FILES = (
-    "test_learning.py", "test_train.py", "test_trainer.py", "test_benchmarks_env.py", "test_export.py",
-    "test_reach_env.py", "test_track.py", "test_multidevice.py", "test_learner.py", "test_notebooks.py", "test_rollout.py",
-    "test_runs.py",
+    "test_runs.py", "test_learning.py", "test_train.py", "test_trainer.py", "test_benchmarks_env.py", "test_export.py",
+    "test_multidevice.py", "test_notebooks.py", "test_reach_env.py", "test_track.py", "test_env_parity.py", "test_learner.py",
+    "test_rollout.py", "test_determinism.py",
 )  # fmt: skip
 
 

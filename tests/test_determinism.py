@@ -56,7 +56,7 @@ def test_request_before_the_backends_start_sets_the_flag():
 
 
 def test_train_script_asks_for_the_flag_before_anything_else(monkeypatch, capsys):
-    from tests._small_run import load_script
+    from _small_run import load_script
 
     calls = []
     monkeypatch.setattr(utils, "request_deterministic_ops", lambda: calls.append("asked"))

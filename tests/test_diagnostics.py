@@ -562,8 +562,7 @@ def test_plots_write_pngs(tmp_path, reach):
 def _train_cli():
     """(the dataclass scripts/train.py hands to tyro.cli, its default): the trainer's real CLI."""
     import tyro
-
-    from tests._small_run import load_script
+    from _small_run import load_script
 
     seen = {}
 

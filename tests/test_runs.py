@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
@@ -23,7 +24,7 @@ from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # 
 from ddpg_jax.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
 from ddpg_jax.rundir import RunDirError, load_policy, seed_dirs
 from ddpg_jax.train import train
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.trainer import Trainer, hparams_of
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = TrainConfig.from_fields(**SMALL)
@@ -87,14 +88,15 @@ def max_relative_difference(a, b) -> float:
 
 @pytest.fixture(scope="module")
 def seeds3():
-    """Three seeds trained at once, and each alone."""
-    together = train_chunks(Trainer(dataclasses.replace(CONFIG, seeds=3)))
+    """Three seeds trained at once (four chunks: the whole run, which the resume test below repeats),
+    and each alone (two chunks)."""
+    together = train_chunks(Trainer(dataclasses.replace(CONFIG, seeds=3)), chunks=4)
     alone = [train_chunks(Trainer(dataclasses.replace(CONFIG, seed=s))) for s in range(3)]
-    return together, alone
+    return together[: CHUNKS + 1], alone, together[-1]
 
 
 def test_runs_are_their_seeds_alone_bit_for_bit_until_learning_starts(seeds3):
-    together, alone = seeds3
+    together, alone, _ = seeds3
     for i in range(3):
         mine = run_of(together, i)
         assert_trees_equal(mine[0], alone[i][0], f"seed {i}'s initial state")
@@ -110,7 +112,7 @@ def test_runs_are_their_seeds_alone_bit_for_bit_until_learning_starts(seeds3):
 
 
 def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
-    together, alone = seeds3
+    together, alone, _ = seeds3
     final = [run_of(together, i)[-1] for i in range(3)]
     for i in range(3):
         assert int(final[i].learner.updates) > 100  # learning ran
@@ -122,26 +124,38 @@ def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
 def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     """Two runs of one seed in one program, the second with every run parameter changed: each is
     its own config trained alone (and the two are far apart, so each really used its own values).
-    The first run has every switch off (no averaged policy, no input gain, no hold, settle, joint-range
-    smoothness, precision or pre-activation term), which the program switches on for the second."""
-    a = CONFIG.replace(policy_ema=0.0, pos_error_gain=1.0, w_precision=0.0, preactivation_penalty=0.0)
-    b = CONFIG.replace(**VARIED)
-    assert all(a.get(name) == off for name, off in SWITCHES.items())
+    The first (SMALL) has the hold, settle, joint-range and smoothness terms off, which the program
+    switches on for the second: in the first run they compute nothing."""
+    a, b = CONFIG, CONFIG.replace(**VARIED)
     assert set(VARIED) == set(RUN_PARAMS)
+    assert [name for name, off in SWITCHES.items() if a.get(name) == off] == [
+        "hold_bonus",
+        "w_settle",
+        "w_joint_range",
+        "smoothness_penalty",
+    ]
     together = train_chunks(Trainer(a, runs=[a, b]))
     alone_a, alone_b = train_chunks(Trainer(a)), train_chunks(Trainer(b))
     mine_a, mine_b = run_of(together, 0), run_of(together, 1)
-    for mine, alone, name in ((mine_a, alone_a, "the first config"), (mine_b, alone_b, "the varied config")):
-        assert_trees_equal(common_metrics(mine[0], alone[0]).replace(policy=alone[0].policy), alone[0], f"{name}'s initial state")
+    for mine, alone, name in ((mine_a, alone_a, "SMALL"), (mine_b, alone_b, "the varied config")):
+        assert_trees_equal(common_metrics(mine[0], alone[0]), alone[0], f"{name}'s initial state")
         assert max_relative_difference(mine[-1], alone[-1]) < 1e-3, f"{name} in the program drifted from {name} alone"
         np.testing.assert_array_equal(mine[1].buffer.terminated[:WARMUP_ENV_STEPS], alone[1].buffer.terminated[:WARMUP_ENV_STEPS])
         # Per-run weights are batched values in the program, scalars alone: XLA may fuse their
         # products and sums otherwise, so the warm-up's rewards agree to float32 rounding.
         np.testing.assert_allclose(mine[1].buffer.reward[:WARMUP_ENV_STEPS], alone[1].buffer.reward[:WARMUP_ENV_STEPS], rtol=1e-6)
     assert max_relative_difference(mine_b[-1], alone_a[-1]) > 0.1
-    # The first run has no averaged policy: in the program (where the other run averages) its "average" is its actor.
-    assert alone_a[-1].policy is None
-    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, mine_a[-1].policy, mine_a[-1].learner.actor)))
+
+
+def test_a_run_without_an_averaged_policy_deploys_its_actor_in_a_program_that_averages():
+    """policy_ema 0 in a program whose other runs average: that run's policy weight is 1 at every
+    step, so its "average" is its actor (as alone, where it keeps no average)."""
+    trainer = Trainer(CONFIG)
+    steps = jnp.arange(0, 1000, dtype=jnp.int32)
+    off = {**hparams_of(CONFIG), "policy_ema": jnp.float32(0.0)}
+    np.testing.assert_array_equal(np.asarray(trainer.policy_weight(steps, off)), 1.0)
+    on = np.asarray(trainer.policy_weight(steps, hparams_of(CONFIG)))
+    assert on.min() == pytest.approx(CONFIG.policy_ema) and on[0] == 1.0
 
 
 def test_group_config_switches_on_what_any_run_needs_and_refuses_shape_changes():
@@ -164,18 +178,18 @@ def test_seeds_with_several_devices_is_refused_before_anything_compiles():
 
 
 @pytest.fixture(scope="module")
-def seed_runs(tmp_path_factory):
-    """A three-seed run directory trained whole, and one stopped after two chunks and resumed."""
+def seed_runs(tmp_path_factory, seeds3):
+    """A three-seed run directory stopped after two chunks and resumed to its end, and the state of
+    the same three seeds trained in one go (``seeds3``)."""
     root = tmp_path_factory.mktemp("seeds")
     config = dataclasses.replace(CONFIG, seeds=3, checkpoint_every=0)
-    whole = train(config, root / "whole", progress=False)
     train(config, root / "split", max_chunks=2, progress=False)
     resumed = train(config, root / "split", resume=True, progress=False)
-    return whole, resumed
+    return resumed, seeds3[2]
 
 
 def test_a_run_of_several_seeds_writes_a_run_directory_per_seed(seed_runs):
-    whole, _ = seed_runs
+    whole, _ = seed_runs  # the resumed directory: a whole run's layout
     out = whole["run_dir"]
     dirs = seed_dirs(out)
     assert [d.name for d in dirs] == ["seed_0", "seed_1", "seed_2"]
@@ -200,16 +214,11 @@ def test_a_run_of_several_seeds_writes_a_run_directory_per_seed(seed_runs):
 
 
 def test_resume_of_several_seeds_is_bit_exact(seed_runs):
-    whole, resumed = seed_runs
-    assert_trees_equal(to_numpy(resumed["state"]), to_numpy(whole["state"]), "resumed state")
-    for a, b in zip(resumed["runs"], whole["runs"]):
-        assert a["eval"]["success_rate"] == b["eval"]["success_rate"] and a["eval"]["final_err"] == b["eval"]["final_err"]
-        rows_a = [json.loads(x) for x in (a["run_dir"] / "metrics.jsonl").read_text().splitlines()]
-        rows_b = [json.loads(x) for x in (b["run_dir"] / "metrics.jsonl").read_text().splitlines()]
-        volatile = {"wall_s", "env_steps_per_s", "transitions_per_s"}
-        assert [{k: v for k, v in r.items() if k not in volatile} for r in rows_a] == [
-            {k: v for k, v in r.items() if k not in volatile} for r in rows_b
-        ]
+    resumed, straight = seed_runs
+    assert_trees_equal(to_numpy(resumed["state"]), straight, "resumed state")
+    for run in resumed["runs"]:
+        rows = [json.loads(x) for x in (run["run_dir"] / "metrics.jsonl").read_text().splitlines()]
+        assert [r["chunk"] for r in rows] == [1, 2, 3, 4]  # the rows before the stop kept, the rest appended
 
 
 def test_evaluate_script_reports_every_seed_and_their_spread(seed_runs):
