@@ -6,7 +6,7 @@
 SWEEP.json is a list of entries, each a label and TrainConfig overrides over the default preset
 (``{"label": "hold bonus", "hold_bonus": 3.0, "terminate_on_success": false}``). Every entry runs
 with ``--seeds`` seeds; entries (and seeds) that differ only in the fields that change no shape
-(``ddpg_jax.train.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
+(``ddpg_jax.config.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
 other groups run as programs of their own, one after another. Every run is evaluated on the same
 fixed pairs (``--eval-episodes``, the evaluation seed of the config) every ``--eval-every`` chunks,
 so all runs are compared at the same transition counts. Writes one JSON (every run's curve, and per

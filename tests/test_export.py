@@ -1,4 +1,4 @@
-"""Export of the actor to TorchScript (.pt), torch.export (.pt2) and a JSON sidecar (issue 5).
+"""Export of the actor to TorchScript (.pt), torch.export (.pt2) and a JSON sidecar.
 
 One tiny kinematic training run (module fixture, compiled once) is exported by the real script in
 a subprocess. A second subprocess, which cannot import ddpg_jax or jax, loads both model files
@@ -670,9 +670,9 @@ def test_torch_is_imported_only_by_the_export_module():
         if path.name == "export.py" and path.parent.name == "ddpg_jax":
             continue
         if path.name == "rollout.py" and path.parent.name == "ddpg_jax":
-            continue  # rolls out an exported actor.pt: imports torch lazily, on that path only (issue 7)
+            continue  # rolls out an exported actor.pt: imports torch lazily, on that path only
         if path.name == "realtime.py" and path.parent.name == "ddpg_jax":
-            continue  # runs an exported actor.pt in the real-time loop: imports torch lazily, inside its functions (issue 6)
+            continue  # runs an exported actor.pt in the real-time loop: imports torch lazily, inside its functions
         for node in ast.walk(ast.parse(path.read_text())):
             names = (
                 [a.name for a in node.names]

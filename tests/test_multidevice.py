@@ -1,4 +1,4 @@
-"""Data-parallel training over several devices (issue 10), on 4 virtual CPU devices.
+"""Data-parallel training over several devices, on 4 virtual CPU devices.
 
 JAX fixes its device count when it starts, and this pytest process has one CPU device. So the
 multi-device checks run in one subprocess (tests/_multidevice_checks.py, started with

@@ -1,10 +1,10 @@
-"""The notebooks (issue 9) run top to bottom on the CPU and are committed without outputs.
+"""The notebooks run top to bottom on the CPU and are committed without outputs.
 
 Both notebooks are executed once (module fixture) with nbclient, each in its own kernel of this
 interpreter, concurrently (XLA compiles on one core: two kernels use both of a 2-core machine), in a
 temporary working directory, with ``JAX_PLATFORMS=cpu`` and the suite's persistent compilation
 cache (``DDPG_JAX_CACHE_DIR``). The quickstart trains ``tests/_small_run.py``'s SMALL config and
-rolls out 3 episodes of it, as test_rollout.py does (which runs first), so those compiled
+rolls out 3 episodes of it, as test_rollout.py does, so those compiled
 programs come from the cache. The bring-your-own-arm
 notebook compiles a new arm's programs (its D-H constants are baked into them); its kernel runs
 with XLA's backend optimisation off, which halves those compiles on a CPU from a cold cache (the

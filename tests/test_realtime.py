@@ -1,4 +1,4 @@
-"""The real-time loop (issue 6): an exported actor drives the C MuJoCo arm paced to the wall clock,
+"""The real-time loop: an exported actor drives the C MuJoCo arm paced to the wall clock,
 optionally fine-tuned online by a learner thread; offscreen rendering of the recorded run.
 
 One small kinematic training run (tests/_small_run.py's SMALL, one chunk, compiled programs shared

@@ -1,4 +1,4 @@
-"""Frozen-policy rollout (issue 7): scripts/rollout.py on a trained run directory and its actor.pt.
+"""Frozen-policy rollout: scripts/rollout.py on a trained run directory and its actor.pt.
 
 One SMALL kinematic run (tests/_small_run.py, the compiled chunk is shared with test_train.py) is
 trained by scripts/train.py and exported by scripts/export.py in a module fixture; scripts/rollout.py

@@ -18,7 +18,7 @@ from ddpg_jax.envs.reach import ReachEnv
 
 N, T = 8, 300
 SPEED_TOL, MAX_SPEED_TOL = 0.2, 0.5
-"""The issue's tolerances: every episode's mean goal speed within 20% of goal_speed, its fastest step within 50%."""
+"""The tolerances the track task promises: every episode's mean goal speed within 20% of goal_speed, its fastest step within 50%."""
 
 
 def _jax_goals(robot, backend: str, seed: int = 0):
