@@ -91,10 +91,10 @@ def run_program(
     evaluate_all = jax.jit(jax.vmap(evaluate)) if k > 1 else evaluate
     plain_actor = jax.jit(trainer.plain_actor)
     keys = trainer.run_keys()
-    shapes = jax.eval_shape(trainer._init_jit, keys)
+    shapes = jax.eval_shape(trainer.init_program, keys)
     compiled = utils.compile_concurrently(
         {
-            "init": (trainer._init_jit, (keys,)),
+            "init": (trainer.init_program, (keys,)),
             "chunk": (trainer.train_chunk, (shapes,)),
             "eval": (evaluate_all, (jax.eval_shape(trainer.plain_actor, shapes),)),
         }

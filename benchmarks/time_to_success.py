@@ -88,9 +88,9 @@ def run_to_target(
     phases["built_s"] = clock()
     if overlap:  # the three programs compile at once, from their input shapes
         key = jax.random.PRNGKey(cfg.seed)
-        shapes = jax.eval_shape(trainer._init_jit, key)
+        shapes = jax.eval_shape(trainer.init_program, key)
         compiled = utils.compile_concurrently(
-            {"init": (trainer._init_jit, (key,)), "chunk": (trainer.train_chunk, (shapes,)), "eval": (evaluate, (shapes.learner.actor,))}
+            {"init": (trainer.init_program, (key,)), "chunk": (trainer.train_chunk, (shapes,)), "eval": (evaluate, (shapes.learner.actor,))}
         )
         phases["compiled_s"] = clock()
         state = compiled["init"](key)

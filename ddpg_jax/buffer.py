@@ -21,7 +21,6 @@ from ddpg_jax.returns import n_step_return
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 OBS_KEYS = ("obs", "next_obs", "next_obs1")
 """A batch's observations: a shift of the state (a relabelled goal, a turned joint) moves all of them."""
-STORED = FIELDS + ("truncated", "achieved", "tcp_speed")
 
 
 @struct.dataclass

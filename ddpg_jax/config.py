@@ -90,7 +90,7 @@ class TrainConfig:
     num_envs: int = 8
     """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
     total_steps: int = 0
-    """Training length in transitions (it also sets the noise schedule); 0 = auto: 7,813 env steps on a GPU, a smoke run on a CPU."""
+    """Training length in transitions (it also sets the noise schedule); 0 = auto: 7,813 env steps on a GPU, 640,000 transitions with --preset cpu, else a smoke run on a CPU."""
     batch_size: int = 0
     """Minibatch size of each update; 0 = auto: 8,192 on a GPU (fewer below 1,024 envs), 256 on a CPU."""
     updates_per_step: float = 0.0

@@ -345,8 +345,8 @@ def kinematic_quality(dh, q) -> KinematicQuality:
     Uses :func:`ddpg_jax.kinematics.geometric_jacobian`, :func:`~ddpg_jax.kinematics.manipulability`
     and :func:`~ddpg_jax.kinematics.condition_number`, in float64 so values near a singularity
     keep their digits. Jitted, with the rows padded to a power of two (at least 256) so that
-    trajectories of different lengths share a few compiled programs (one compile ~0.5 s on a
-    2-core CPU; the same maths op by op took ~1.3 s per new length).
+    trajectories of different lengths share a few compiled programs (cheaper than running the
+    same maths op by op for every new length).
     """
     import jax
     import jax.numpy as jnp

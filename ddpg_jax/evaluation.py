@@ -225,8 +225,8 @@ def evaluate_policy(
     from ddpg_jax.envs.reach import ReachEnv
 
     cfg = dataclasses.replace(env_config, terminate_on_success=False)
-    if backend == "cpu":
-        probe = ReachEnv(robot, cfg, backend="kinematic", autoreset=False)
+    if backend == "cpu":  # the kinematic twin draws the pairs; it takes position actions only, which sampling ignores
+        probe = ReachEnv(robot, dataclasses.replace(cfg, action_mode="position"), backend="kinematic", autoreset=False)
         keys, q0, goal_q = eval_set(probe, num_episodes, seed)
         paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
         act = jax.jit(policy)

@@ -29,7 +29,8 @@ ALGOS = ("ddpg", "td3")
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """The update's hyper-parameters; the defaults are the source document's (``--preset document``)."""
+    """The update's hyper-parameters; the defaults are the source document's table (``--preset document``
+    also updates the actor every second critic update, as its section 3.3 does)."""
 
     algo: str = "ddpg"
     """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""

@@ -65,7 +65,7 @@ class OnlineConfig:
     """Online fine-tuning settings (the networks, optimisers, gamma and tau are the run's)."""
 
     batch_size: int = 256
-    """Minibatch of each update (the run's default 2048 costs ~8x more per update on a CPU)."""
+    """Minibatch of each update (smaller than a GPU run's: an update's cost on a CPU grows with the batch)."""
     updates_per_call: int = 4
     """Updates per jitted call (one ``lax.scan``); weights are published after each call."""
     updates_per_transition: float = 1.0
@@ -218,7 +218,7 @@ class HostReplay:
     A stored transition *continues* the one before it when its observation is that one's next
     observation and that one was not terminal (goal changes and episode ends break the chain);
     :meth:`sample` sums rewards over up to ``n`` consecutive transitions of one chain, as the
-    training run's replay does (``ddpg_jax.returns.n_step_return``, shared with ``ddpg_jax.replay.sample_n_step``), and
+    training run's replay does (``ddpg_jax.returns.n_step_return``, shared with ``ddpg_jax.buffer.sample_n_step``), and
     never crosses the cursor.
     """
 
@@ -330,6 +330,11 @@ class OnlineLearner:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
         except (KeyError, TypeError, ValueError) as err:
             raise OnlineError(f"--learn {self.run_dir}/{CONFIG_FILE} cannot be used ({type(err).__name__}: {err})") from err
+        if self.train_config.seeds > 1 or "group" in self.run_config:
+            raise OnlineError(
+                f"--learn {self.run_dir}: a run trained with --seeds keeps one stacked learner state, not one per seed; "
+                "fine-tuning needs a run of one seed (scripts/train.py without --seeds)"
+            )
         latest = checkpoint.latest_step(self.run_dir)
         if latest is None:
             raise OnlineError(f"--learn {self.run_dir} has no checkpoint: resume the run (scripts/train.py --resume) until it saves one")

@@ -156,7 +156,7 @@ def reduce_over_devices(metrics: dict, reductions: dict[str, str], axis_name: st
 
 def state_shardings(trainer) -> Any:
     """The ``NamedSharding`` of every leaf of ``trainer``'s state on ``trainer.mesh``."""
-    abstract = jax.eval_shape(trainer._init, jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(trainer.init_one, jax.random.PRNGKey(0))
     return named_shardings(trainer.mesh, state_specs(abstract, trainer.config.num_envs))
 
 
@@ -172,7 +172,7 @@ def sharded_chunk(trainer):
 
 def sharded_init(trainer, init_one_device):
     """``init(key)`` on several devices: the one-device init program (``init_one_device``, the
-    jitted ``Trainer._init``), then its state split over the mesh. The initial state is thus the
+    jitted ``Trainer.init_one``), then its state split over the mesh. The initial state is thus the
     one-device run's, bit for bit, whatever the device count, and no partitioned init program is
     compiled. It is built whole on one device, then copied through the host (each process builds
     the same one): the state of one run (buffer included) must fit one device once, at the start."""
@@ -187,8 +187,8 @@ def abstract_state(trainer) -> Any:
     """Shapes and dtypes of ``trainer``'s state and, on several devices, their shardings (the
     restore target of a checkpoint)."""
     if trainer.runs is not None:  # several runs in one program (one device): a leading run axis
-        return jax.eval_shape(trainer._init_runs, trainer.run_keys())
-    abstract = jax.eval_shape(trainer._init, jax.random.PRNGKey(0))
+        return jax.eval_shape(trainer.init_runs, trainer.run_keys())
+    abstract = jax.eval_shape(trainer.init_one, jax.random.PRNGKey(0))
     if trainer.mesh is None:
         return abstract
     return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, trainer.state_shardings)

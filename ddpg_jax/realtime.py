@@ -20,11 +20,11 @@ The arm is :class:`ddpg_jax.envs.cpu.CpuReachEnv`'s model and data; each cycle
 4. moves the goal (fixed, a sequence of random reachable goals, a circle or a figure-eight).
 
 ``CpuReachEnv.step`` itself is not called: its reward bookkeeping (a numpy rotation-vector in
-float64, ~0.2 ms) is not needed to control the arm; the observation here takes the rotation error
+float64) is not needed to control the arm; the observation here takes the rotation error
 through MuJoCo's ``mju_mat2Quat`` and equals the env's to float32 precision (tested).
 
 Pacing: cycle k is due at ``t0 + k * period``. The loop sleeps until ``spin_s`` before the
-deadline and spins the rest (``time.sleep`` overshoots by ~0.1 ms with Linux's default 50 us
+deadline and spins the rest (``time.sleep`` overshoots with Linux's default 50 us
 timer slack, which the loop sets to 1 ns). A cycle misses its deadline when its work ends after
 the next cycle is due; when the loop falls more than ``max_lag_cycles`` periods behind it re-anchors
 the schedule instead of running a burst of catch-up cycles (the report counts the skipped periods).
@@ -308,7 +308,9 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     try:
         from ddpg_jax import export as export_lib  # imports torch
     except ImportError as err:
-        raise RealtimeError(f"running an exported actor needs PyTorch ({err}): pip install 'ddpg_jax[export]'") from err
+        raise RealtimeError(
+            f'running an exported actor needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
+        ) from err
     loader = export_lib.load_torchscript if path.suffix == ".pt" else export_lib.load_program
     try:
         module, meta = loader(path)

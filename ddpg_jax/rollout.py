@@ -233,7 +233,7 @@ def _saved_steps(run_dir: Path) -> list[int]:
 
 def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
     from ddpg_jax import checkpoint
-    from ddpg_jax.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config
+    from ddpg_jax.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config, several_runs_error
 
     try:
         saved = read_run_config(run_dir)
@@ -248,6 +248,8 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
         raise RolloutError(
             f"{where}: its training config cannot be read ({err}); roll it out with the ddpg_jax version that trained it"
         ) from err
+    if saved.get("runs"):
+        raise RolloutError(str(several_runs_error(run_dir, "roll out")))
     steps = _saved_steps(run_dir)
     latest = checkpoint.latest_step(run_dir) if steps else None
     if latest is None:
@@ -367,8 +369,8 @@ def _torch_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     module, _ = export.load_torchscript(path)
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        # One intra-op thread per call, restored after: on the 2-core CI machine a (3, 24) batch took
-        # 24 ms per call with torch's default 2 threads (pool wake-ups) and 0.1 ms with one.
+        # One intra-op thread per call, restored after: for a batch this small torch's thread-pool
+        # wake-ups cost far more than the arithmetic.
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
@@ -387,7 +389,9 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
         try:
             return PolicySource(spec, _torch_policy(spec.path))
         except ImportError as err:
-            raise RolloutError(f"rolling out {spec.path} needs PyTorch ({err}); install it with: pip install 'ddpg_jax[export]'") from err
+            raise RolloutError(
+                f'rolling out {spec.path} needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
+            ) from err
     if params is None:
         from ddpg_jax.checkpoint import CheckpointError
         from ddpg_jax.rundir import load_actor_params
@@ -415,7 +419,7 @@ def rollout_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
 def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluation.eval_set`'s pairs.
 
-    Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (run.final_evaluation).
+    Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (``ddpg_jax.train.final_evaluation``).
     """
     from ddpg_jax import evaluation
     from ddpg_jax.envs.reach import ReachEnv
@@ -792,7 +796,7 @@ def diagnose_run(
     """End-of-training rollout of a run into ``RUN_DIR/rollout/`` (replacing an older rollout there).
 
     For ``ddpg_jax.train.train`` after the final evaluation: ``params`` (the in-memory plain actor,
-    ``trainer.learner.plain_actor_params(trainer.policy_actor(state))``) skips reading the checkpoint back; the pairs are the run's
+    ``trainer.plain_actor(state)``, one run's) skips reading the checkpoint back; the pairs are the run's
     ``eval_seed``'s. The report links the run's own ``plots/training_curves.png`` instead of
     drawing it again. Raises :class:`RolloutError` on a run directory that cannot be rolled out.
     """

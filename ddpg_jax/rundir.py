@@ -156,7 +156,8 @@ def seed_dirs(run_dir: Path) -> list[Path]:
     return [Path(run_dir) / r["dir"] for r in runs]
 
 
-def _plural(run_dir: Path, what: str) -> RunDirError:
+def several_runs_error(run_dir: Path, what: str) -> RunDirError:
+    """The error for a command given a directory of several runs: it names their directories."""
     dirs = seed_dirs(run_dir)
     return RunDirError(
         f"{run_dir} holds {len(dirs)} runs trained at once; {what} one of them: "
@@ -177,7 +178,7 @@ def load_actor_params(run_dir: Path, step: int | None = None):
 
     config = load_trainer_config(run_dir)
     if config.seeds > 1:
-        raise _plural(run_dir, "load")
+        raise several_runs_error(run_dir, "load")
     learner = Learner(LearnerConfig(algo=config.learner.algo), OBS_SIZE, ACTION_SIZE, config.hidden)
     abstract = jax.eval_shape(lambda k: learner.init(k).actor, jax.random.PRNGKey(0))
     params, step = checkpoint.restore(Path(run_dir), "actor", abstract, step)

@@ -1,5 +1,6 @@
 """Training a run: the Python loop around the jitted trainer that logs, evaluates and checkpoints.
 
+    from ddpg_jax.config import preset_config
     from ddpg_jax.train import train
     result = train(preset_config("default", num_envs=1024), "runs/ur5e")
 
@@ -174,15 +175,17 @@ def train(
     runs = trainer.runs or [config]
     dirs = [seed_dir(out, r.seed) for r in runs] if multi else [out]
 
-    def actors_of(state) -> list:
-        """Each run's actor that leaves training: the plain document-layout params (input scale folded)."""
-        plain = trainer.plain_actor(state)
+    def split(plain) -> list:
         return [jax.tree.map(lambda x: x[i], plain) for i in range(len(runs))] if multi else [plain]
 
+    def actors_of(state) -> list:
+        """Each run's actor that leaves training: the plain document-layout params (input scale folded)."""
+        return split(trainer.plain_actor(state))
+
     def save(state, step):
-        actors = actors_of(state)
-        checkpoint.save(out, step, state, trainer.plain_actor(state))
-        for d, actor in zip(dirs if multi else [], actors):  # each seed's actor, for evaluate / export / load_policy
+        plain = trainer.plain_actor(state)
+        checkpoint.save(out, step, state, plain)
+        for d, actor in zip(dirs if multi else [], split(plain)):  # each seed's actor, for evaluate / export / load_policy
             checkpoint.save(d, step, None, actor)
 
     out.mkdir(parents=True, exist_ok=True)

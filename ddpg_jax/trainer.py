@@ -92,7 +92,8 @@ class Trainer:
             input_scale=network_input_scale(config.pos_error_gain),
         )
         self.train_chunk = jax.jit(self.chunk_fn(), donate_argnums=0)
-        self._init_jit = jax.jit(self._init_runs if self.runs is not None else self._init)
+        self.init_program = jax.jit(self.init_runs if self.runs is not None else self.init_one)
+        """The jitted initial state from :meth:`run_keys` (sharded over the mesh with several devices)."""
         # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/parallel.py).
         self.devices = parallel.resolve_devices(config.devices)
         self.mesh = parallel.make_mesh(self.devices)
@@ -100,7 +101,7 @@ class Trainer:
         if self.mesh is not None:
             self.state_shardings = parallel.state_shardings(self)
             self.train_chunk = parallel.sharded_chunk(self)
-            self._init_jit = parallel.sharded_init(self, self._init_jit)
+            self.init_program = parallel.sharded_init(self, self.init_program)
 
     # ------------------------------------------------------------------ runs
     def _per_run(self, fn, in_axes=0):
@@ -120,13 +121,15 @@ class Trainer:
     # ------------------------------------------------------------------ init
     def init(self, seed: int | None = None) -> TrainingState:
         """The initial state (one jitted program, so the persistent compilation cache serves it)."""
-        return self._init_jit(self.run_keys(seed))
+        return self.init_program(self.run_keys(seed))
 
-    def _init_runs(self, keys) -> TrainingState:
+    def init_runs(self, keys) -> TrainingState:
+        """The stacked initial state of the runs: :meth:`init_one` vmapped over their keys and parameters."""
         hparams = jax.tree.map(lambda *x: jnp.stack(x), *[hparams_of(r) for r in self.runs])
-        return jax.vmap(self._init)(keys, hparams)
+        return jax.vmap(self.init_one)(keys, hparams)
 
-    def _init(self, key, hparams=None) -> TrainingState:
+    def init_one(self, key, hparams=None) -> TrainingState:
+        """One run's initial state (pure): reset envs, fresh learner, empty replay buffer."""
         cfg = self.config
         hp = hparams_of(cfg) if hparams is None else hparams
         key, k_learner, k_env, k_scale = jax.random.split(key, 4)

@@ -55,15 +55,19 @@ def test_request_before_the_backends_start_sets_the_flag():
     assert flags == "--xla_backend_optimization_level=1 --xla_gpu_deterministic_ops=true"
 
 
-def test_train_script_asks_for_the_flag_before_anything_else(monkeypatch, capsys):
-    from _small_run import load_script
-
-    calls = []
-    monkeypatch.setattr(utils, "request_deterministic_ops", lambda: calls.append("asked"))
-    train = load_script("train")
-    assert train.main(["--deterministic", "--num-envs", "0"]) == 2  # refused by validation, after the request
-    assert calls == ["asked"] and "--num-envs=0 is not allowed" in capsys.readouterr().err
-    assert train.main(["--num-envs", "0"]) == 2 and calls == ["asked"]  # not asked without the flag
+def test_train_script_asks_for_the_flag_before_anything_starts_jax():
+    """In a fresh process, as a user runs it: no preset named, so choosing one asks JAX for its backend."""
+    code = (
+        "import os, sys\n"
+        "from ddpg_jax.cli import train\n"
+        "rc = train.main(['--deterministic', '--num-envs', '0'])\n"
+        "print(rc, os.environ.get('XLA_FLAGS', ''), file=sys.stderr)\n"
+    )
+    env = {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert "--num-envs=0 is not allowed" in out.stderr  # refused by validation, after the request
+    assert out.stderr.strip().splitlines()[-1] == "2 --xla_gpu_deterministic_ops=true"
 
 
 def test_two_processes_train_the_same_state(tmp_path):

@@ -88,3 +88,13 @@ def test_cpu_evaluator_counts_a_pose_success_only_within_both_tolerances(ur5e):
     np.testing.assert_array_equal(m["pose_success"], [1, 0, 0])
     with pytest.raises(ValueError, match=r"horizon=0; allowed: an integer >= 1"):
         evaluation.evaluate_cpu(ur5e, cfg, lambda obs: np.zeros((len(obs), 6)), q0[None], q0[None], horizon=0)
+
+
+def test_the_cpu_evaluation_of_a_torque_run_draws_its_pairs_and_runs(ur5e):
+    """The kinematic twin that draws the pairs takes position actions only; the C MuJoCo arm runs torques."""
+    zero = lambda params, obs: jnp.zeros(obs.shape[:-1] + (6,))  # noqa: E731
+    torque = evaluation.evaluate_policy(ur5e, make_config("reach", horizon=3, action_mode="torque"), zero, None, 2, 0, "cpu")
+    position = evaluation.evaluate_policy(ur5e, make_config("reach", horizon=3), zero, None, 2, 0, "cpu")
+    assert torque["episodes"] == position["episodes"] == 2
+    # the same pairs: three control steps from the same starts leave both arms about as far from the same goals
+    assert abs(torque["final_err"] - position["final_err"]) < 0.05 and position["final_err"] > 0.05

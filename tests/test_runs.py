@@ -249,3 +249,14 @@ def test_export_script_exports_every_seed_into_its_own_folder(seed_runs):
         assert meta["run"]["run_id"] == json.loads((d / "config.json").read_text())["run_id"]
     again = subprocess.run(script, capture_output=True, text=True, cwd=REPO, timeout=300)
     assert again.returncode == 2 and "pass --overwrite" in again.stderr
+
+
+def test_rollout_and_fine_tuning_name_the_seed_directories_of_several_runs(seed_runs):
+    from ddpg_jax import online, rollout
+
+    whole, _ = seed_runs
+    with pytest.raises(rollout.RolloutError, match="holds 3 runs trained at once; roll out one of them: .*seed_0"):
+        rollout.inspect_source(whole["run_dir"])
+    for run_dir in (whole["run_dir"], seed_dirs(whole["run_dir"])[0]):
+        with pytest.raises(online.OnlineError, match="a run trained with --seeds keeps one stacked learner state"):
+            online.OnlineLearner(run_dir, online.OnlineConfig(), out_dir=run_dir.parent / "finetuned")

@@ -534,7 +534,7 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
     assert train_config(flat_meta(CONFIG, drop=added, smoothness_penalty=1.0)).learner.smoothness_penalty == 1.0
     assert train_config(old).env_config().w_settle == 0.0  # ... and the reward without the settle term
     assert train_config(old).policy_ema == 0.0  # ... and its actor as the policy: no averaged copy, the state's layout unchanged
-    assert jax.eval_shape(Trainer(train_config(old))._init, jax.random.PRNGKey(0)).policy is None
+    assert jax.eval_shape(Trainer(train_config(old)).init_one, jax.random.PRNGKey(0)).policy is None
     assert train_config(flat_meta(CONFIG, drop=added, w_settle=2.0)).env_config().w_settle == 2.0
     assert train_config(flat_meta(CONFIG, drop=added, policy_ema=0.01)).policy_ema == 0.01
     assert train_config(old).learner.critic_atoms == 0  # ... and its scalar critic

@@ -391,7 +391,7 @@ def test_policy_weight_is_one_in_the_warm_up_then_a_running_mean_then_policy_ema
     assert w(first + 1) == 1.0 and w(first + 2) == 0.5 and w(first + 4) == 0.25  # 1/k at the k-th env step of learning
     assert w(first + 100) == pytest.approx(0.01) and w(first + 200) == pytest.approx(0.005)
     assert w(first + 201) == pytest.approx(0.005) and w(first + 10_000) == pytest.approx(0.005)
-    assert jax.eval_shape(Trainer(small(policy_ema=0.0))._init, jax.random.PRNGKey(0)).policy is None  # no copy kept
+    assert jax.eval_shape(Trainer(small(policy_ema=0.0)).init_one, jax.random.PRNGKey(0)).policy is None  # no copy kept
     assert preset_config("document").policy_ema == 0.0
 
 

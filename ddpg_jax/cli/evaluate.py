@@ -47,7 +47,7 @@ def main(args: Args) -> int:
     from ddpg_jax import evaluation
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.rundir import RunDirError, load_actor_params, seed_dirs
-    from ddpg_jax.train import final_evaluation
+    from ddpg_jax.train import Evaluators, final_evaluation
     from ddpg_jax.trainer import Trainer
 
     if args.episodes <= 0:
@@ -75,8 +75,9 @@ def main(args: Args) -> int:
     env_cfg = trainer.env_config
     keys = evaluation.summary_keys(env_cfg)
     evals = []
+    evaluators = Evaluators(trainer)  # one jitted evaluator for every seed
     for run_dir, params, _, step in loaded:
-        ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend)
+        ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend, evaluators=evaluators)
         ev["checkpoint_step"] = step
         if env_cfg.goal_mode == "moving":
             ev["by_goal_speed"] = {

@@ -156,7 +156,7 @@ def main(args: Args) -> int:
             if phase == "rollout":
                 unit = f"{done * args.episodes / dt:,.0f} env steps/s"
             elif phase == "video":
-                unit = "rendering offscreen (software GL: ~4 frames/s)" if done == 0 else f"{done / dt:.1f} frames/s"
+                unit = "rendering offscreen (software GL is slow)" if done == 0 else f"{done / dt:.1f} frames/s"
             else:
                 unit = f"{done / dt:.2f} episodes/s"
             progress.update(tasks[phase], completed=done, rate=unit)

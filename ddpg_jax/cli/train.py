@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     from ddpg_jax import utils
 
+    if "--deterministic" in argv:  # before anything starts JAX's backends (choosing the preset may)
+        utils.request_deterministic_ops()
     utils.enable_compilation_cache()
     from ddpg_jax.checkpoint import CheckpointError
     from ddpg_jax.config import TrainConfig, preset_config
@@ -83,11 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
     args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**{name: getattr(defaults, name) for name in fields}), description=__doc__)
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
-    if args.deterministic:
-        utils.request_deterministic_ops()
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
-        if args.distributed or args.coordinator_address is not None or args.num_processes is not None:
+        if args.distributed or any(a is not None for a in (args.coordinator_address, args.num_processes, args.process_id)):
             from ddpg_jax import parallel
 
             parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
@@ -117,10 +117,8 @@ def jax_process_index() -> int:
 
 def describe(config) -> str:
     """One line: what this command trains, and on a CPU preset what the real thing is."""
-    from pathlib import Path as _Path
-
     what = (
-        f"training {_Path(config.robot).stem} {config.task}, {config.learner.algo}, {config.preset} preset: "
+        f"training {Path(config.robot).stem} {config.task}, {config.learner.algo}, {config.preset} preset: "
         f"{config.backend} backend, {config.num_envs} envs, {config.total_steps:,} transitions"
         f"{f', {config.seeds} seeds at once' if config.seeds > 1 else ''}"
     )
@@ -158,7 +156,10 @@ def print_summary(result: dict) -> None:
     evals = [r.get("eval") for r in runs]
     if all(evals):
         ev0 = evals[0]
-        row(f"eval success at 2 cm [%] ({ev0['episodes']} pairs)", *[f"{ev['success_rate']:.1%}" for ev in evals])
+        row(
+            f"eval success at {cfg.env.success_radius * 100:g} cm [%] ({ev0['episodes']} pairs)",
+            *[f"{ev['success_rate']:.1%}" for ev in evals],
+        )
         row(
             "eval final error, median / p90 [mm]",
             *[f"{ev['final_err_median'] * 1e3:.1f} / {ev['final_err_p90'] * 1e3:.1f}" for ev in evals],

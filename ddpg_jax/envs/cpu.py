@@ -37,9 +37,6 @@ from ddpg_jax.robot import Robot
 _BAD_STATE_WARNINGS = (int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL), int(mujoco.mjtWarning.mjWARN_BADQACC))
 
 
-_ROT_SLICE, _ROT_SCALE = task.obs_slice("tcp_rot_error")
-
-
 def _vector(name: str, value, size: int) -> np.ndarray:
     """``value`` as a finite float64 vector of ``size`` values; raises ``ValueError`` naming it."""
     try:
