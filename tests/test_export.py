@@ -878,3 +878,37 @@ def test_latency_benchmark_runs(tmp_path, monkeypatch):
     assert max(config["max_error_over_float32_bound"].values()) <= 1.0  # export.float32_bound: rounding, not a wrong module
     assert max(config["max_abs_diff_vs_jax"].values()) <= 2 * config["float32_bound_max"] < 1e-2
     assert record["device"]["cpu_count"] >= 1
+
+
+def test_export_parity_benchmark_on_cpu(run_dir, paths, tmp_path, monkeypatch, capsys):
+    """``benchmarks/export_parity.py --backend cpu``: the exported actor.pt on ``realtime.RealtimeArm``
+    (built from its metadata alone) and the JAX evaluation on the C MuJoCo twin run the same physics
+    from the same pairs, so they agree on every episode's success, and their final errors differ only
+    by float32 actions (the export's bound) fed back through 150 steps: 1e-4 m (a trained run's figure:
+    docs/benchmarks.md#export-parity). A missing actor.pt is refused before the checkpoint is read."""
+    import ddpg_jax.rundir
+
+    monkeypatch.syspath_prepend(str(REPO))
+    from benchmarks import export_parity
+
+    missing = tmp_path / "none" / "actor.pt"
+    with monkeypatch.context() as m:
+        m.setattr(ddpg_jax.rundir, "load_actor_params", lambda *a, **k: pytest.fail("the checkpoint was read before the actor was checked"))
+        with pytest.raises(SystemExit) as refused:
+            export_parity.main([str(run_dir), "--actor", str(missing), "--episodes", "8", "--out-dir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"error: {missing}: no such file") and f"python scripts/export.py {run_dir}" in err
+
+    args = [str(run_dir), "--actor", str(paths.torchscript), "--episodes", "8", "--backend", "cpu", "--out-dir", str(tmp_path)]
+    result = export_parity.main(args)
+    assert result["config"]["jax_backend"] == "cpu" and result["config"]["episodes"] == 8
+    per = result["per_episode"]
+    assert per["jax_final_err"].shape == per["consumer_final_err"].shape == (8,)
+    assert result["jax_success_rate"] == result["consumer_success_rate"] and result["success_diff_points"] == 0.0
+    np.testing.assert_array_equal(per["jax_success"], per["consumer_success"])
+    np.testing.assert_allclose(per["consumer_final_err"], per["jax_final_err"], rtol=0, atol=1e-4)
+    assert result["success_agreement"] == 1.0 and result["within_tolerance"]
+    record = json.loads(Path(result["path"]).read_text())
+    assert record["benchmark"] == "export_parity_cpu" and record["final_err_abs_diff_max"] <= 1e-4
+    assert "| actor.pt on RealtimeArm" in capsys.readouterr().out
