@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     p.add_argument("--eval-episodes", type=int, default=1000)
     p.add_argument("--target", type=float, default=None, help="stop a program once every run reaches this success")
     p.add_argument("--cold", action="store_true", help="an empty compilation cache (honest compile times)")
-    p.add_argument("--name", default=None, help="the results' name (default: the sweep file's stem)")
+    p.add_argument("--name", default=None, help="the results' name (default: the sweep file's stem without its sweep- prefix)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
             flush=True,
         )
         records.append(record)
-        name = args.name or args.sweep.stem
+        name = args.name or args.sweep.stem.removeprefix("sweep-")  # results never match sweep-*.json, the sweep files' pattern
         summary = summarize_configs(records, args.target if args.target is not None else 0.95)
         payload = {
             "sweep": entries,

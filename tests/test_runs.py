@@ -260,3 +260,43 @@ def test_rollout_and_fine_tuning_name_the_seed_directories_of_several_runs(seed_
     for run_dir in (whole["run_dir"], seed_dirs(whole["run_dir"])[0]):
         with pytest.raises(online.OnlineError, match="a run trained with --seeds keeps one stacked learner state"):
             online.OnlineLearner(run_dir, online.OnlineConfig(), out_dir=run_dir.parent / "finetuned")
+
+
+def test_a_sweep_groups_its_runs_into_programs_by_the_fields_that_change_shapes():
+    from benchmarks.sweep import expand, programs
+
+    small = {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL.items() if k != "seed"}
+    entries = [
+        {"label": "base", **small},
+        {"label": "hold", **small, "hold_bonus": 2.0, "gamma": 0.9},
+        {"label": "wide", **small, "hidden": [48, 48]},
+    ]
+    runs = expand(entries, 2, {})
+    assert [(label, c.seed) for label, c in runs] == [("base", 0), ("base", 1), ("hold", 0), ("hold", 1), ("wide", 0), ("wide", 1)]
+    groups = programs(runs)
+    assert [[label for label, _ in g] for g in groups] == [["base", "base", "hold", "hold"], ["wide", "wide"]]
+    assert runs[2][1].env.hold_bonus == 2.0 and runs[2][1].learner.gamma == 0.9 and runs[4][1].hidden == (48, 48)
+    with pytest.raises(ValueError, match="'no_such_field'"):
+        expand([{"no_such_field": 1}], 1, {})
+
+
+def test_the_sweep_script_trains_every_seed_in_one_program_and_saves_their_spread(tmp_path):
+    from benchmarks import sweep
+
+    small = {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL.items() if k != "seed"}
+    path = tmp_path / "sweep-small.json"
+    path.write_text(json.dumps([{"label": "small", **small}]))
+    assert sweep.main([str(path), "--seeds", "3", "--eval-every", "2", "--eval-episodes", "8", "--out-dir", str(tmp_path / "out")]) == 0
+    (result,) = (tmp_path / "out").glob("small-sweep-*.json")  # the sweep file's stem without its prefix
+    assert result.with_suffix(".png").is_file()
+    record = json.loads(result.read_text())
+    (program,) = record["programs"]
+    assert program["num_runs"] == 3 and program["transitions_per_run"] == CONFIG.total_steps and not program["stopped_by_budget"]
+    assert [len(run["curve"]) for run in program["runs"]] == [2, 2, 2] and [run["seed"] for run in program["runs"]] == [0, 1, 2]
+    (row,) = record["summary"]
+    for key in ("success_rate", "final_err_median", "final_err_p90", "jitter"):
+        spread = row[key]
+        assert len(spread["per_seed"]) == 3 and spread["min"] <= spread["mean"] <= spread["max"]
+        assert spread["mean"] == pytest.approx(np.mean(spread["per_seed"]))
+        assert spread["per_seed"] == [run["curve"][-1][key] for run in program["runs"]]
+    assert len({run["curve"][-1]["final_err"] for run in program["runs"]}) == 3  # three seeds, three policies
