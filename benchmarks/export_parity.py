@@ -110,28 +110,17 @@ def _check_inputs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def jax_side(trainer, params, backend: str, episodes: int, seed: int):
-    """(per-episode metrics, q0, goal_q) of the JAX evaluation: the evaluator and the pairs of
-    ``final_evaluation`` for ``backend`` (its ``Evaluators._build`` for mjx / kinematic,
-    ``evaluate_policy``'s C MuJoCo branch for cpu)."""
-    import jax
+    """(per-episode metrics, q0, goal_q) of the JAX evaluation on ``backend``
+    (``evaluation.evaluate_episodes``) and the pairs it ran (``rollout.start_goal_pairs``)."""
     import numpy as np
 
     from ddpg_jax import evaluation
-    from ddpg_jax.config import eval_env_config
-    from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.rollout import start_goal_pairs
 
-    robot, env_cfg = trainer.env.robot, eval_env_config(trainer.env_config)
-    if backend == "cpu":
-        q0, goal_q = start_goal_pairs(robot, env_cfg, episodes, seed)
-        act = jax.jit(trainer.learner.plain_policy)
-        per_episode = evaluation.evaluate_cpu(robot, env_cfg, lambda obs: np.asarray(act(params, obs)), q0, goal_q)
-    else:
-        env = ReachEnv(robot, env_cfg, backend=backend, autoreset=False)
-        _, q0, goal_q = evaluation.eval_set(env, episodes, seed)
-        per_episode = jax.device_get(evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, episodes, seed)(params))
-    per_episode = {k: np.asarray(v) for k, v in per_episode.items()}
-    return per_episode, np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
+    robot = trainer.env.robot
+    per_episode = evaluation.evaluate_episodes(robot, trainer.env_config, trainer.learner.plain_policy, params, episodes, seed, backend)
+    q0, goal_q = start_goal_pairs(robot, trainer.env_config, episodes, seed)
+    return {k: np.asarray(v) for k, v in per_episode.items()}, q0, goal_q
 
 
 def consumer_side(actor, arm, q0, goal_q) -> dict[str, Any]:

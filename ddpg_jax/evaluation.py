@@ -216,17 +216,26 @@ def evaluate_cpu(
     return metrics
 
 
-def evaluate_policy(
+def pair_probe(robot, env_config):
+    """The kinematic twin that draws :func:`eval_set`'s pairs (and moving goals' loops) for any
+    backend's evaluation: position actions, which it alone accepts and sampling ignores."""
+    from ddpg_jax.envs.reach import ReachEnv
+
+    cfg = dataclasses.replace(env_config, terminate_on_success=False, action_mode="position")
+    return ReachEnv(robot, cfg, backend="kinematic", autoreset=False)
+
+
+def evaluate_episodes(
     robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str, horizon: int | None = None
 ) -> dict:
-    """:func:`summarize` of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs for
-    ``seed``: jitted on ``backend`` mjx / kinematic, or on the C MuJoCo twin ("cpu") with the JAX
+    """Per-episode metrics of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs
+    for ``seed``: jitted on ``backend`` mjx / kinematic, or on the C MuJoCo twin ("cpu") with the JAX
     evaluator's episodes, moving goals' loops included (:func:`eval_goal_paths`)."""
     from ddpg_jax.envs.reach import ReachEnv
 
     cfg = dataclasses.replace(env_config, terminate_on_success=False)
-    if backend == "cpu":  # the kinematic twin draws the pairs; it takes position actions only, which sampling ignores
-        probe = ReachEnv(robot, dataclasses.replace(cfg, action_mode="position"), backend="kinematic", autoreset=False)
+    if backend == "cpu":
+        probe = pair_probe(robot, cfg)
         keys, q0, goal_q = eval_set(probe, num_episodes, seed)
         paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
         act = jax.jit(policy)
@@ -238,4 +247,12 @@ def evaluate_policy(
         per_episode = jax.device_get(make_jax_evaluator(env, policy, num_episodes, seed, horizon)(params))
     else:
         raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, cpu")
+    return per_episode
+
+
+def evaluate_policy(
+    robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str, horizon: int | None = None
+) -> dict:
+    """:func:`summarize` of :func:`evaluate_episodes`, with the backend and seed."""
+    per_episode = evaluate_episodes(robot, env_config, policy, params, num_episodes, seed, backend, horizon)
     return {**summarize(per_episode), "backend": backend, "seed": seed}

@@ -422,12 +422,8 @@ def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, 
     Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (``ddpg_jax.train.final_evaluation``).
     """
     from ddpg_jax import evaluation
-    from ddpg_jax.envs.reach import ReachEnv
 
-    # The kinematic twin accepts position actions only; sampling does not depend on the action mode.
-    probe_cfg = dataclasses.replace(rollout_env_config(env_config), action_mode="position")
-    probe = ReachEnv(robot, probe_cfg, backend="kinematic", autoreset=False)
-    _, q0, goal_q = evaluation.eval_set(probe, episodes, seed)
+    _, q0, goal_q = evaluation.eval_set(evaluation.pair_probe(robot, env_config), episodes, seed)
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
 
 
