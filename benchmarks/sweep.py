@@ -30,9 +30,9 @@ _REPO = Path(__file__).resolve().parent.parent
 
 from benchmarks._common import config_fields  # noqa: E402
 
-POINT_KEYS = ("success_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
+POINT_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
 """The evaluation figures (``ddpg_jax.evaluation.summarize``) kept at every point of a run's curve."""
-SPREAD_KEYS = ("success_rate", "final_err_median", "final_err_p90", "jitter")
+SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "jitter")
 """The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 
 
@@ -67,11 +67,18 @@ def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
 
 
 def run_program(
-    runs: list[tuple[str, object]], budget_s: float, eval_every: int, eval_episodes: int, target: float | None = None, log=print
+    runs: list[tuple[str, object]],
+    budget_s: float,
+    eval_every: int,
+    eval_episodes: int,
+    target: float | None = None,
+    log=print,
+    keep_params: bool = False,
 ) -> dict:
     """Train one program of runs (vmapped when there are several) until its schedule ends, ``budget_s``
     seconds pass (compiles included) or, with ``target``, every run's success reaches it; evaluate
-    every run each ``eval_every`` chunks and at the end. Returns the program's record."""
+    every run each ``eval_every`` chunks and at the end. Returns the program's record; with
+    ``keep_params`` its ``"params"`` holds each run's final networks (:func:`run_params`)."""
     import jax
     import numpy as np
 
@@ -88,15 +95,19 @@ def run_program(
     k = len(configs)
     eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
     evaluate = make_jax_evaluator(eval_env, trainer.learner.plain_policy, eval_episodes, cfg.eval_seed)
-    evaluate_all = jax.jit(jax.vmap(evaluate)) if k > 1 else evaluate
-    plain_actor = jax.jit(trainer.plain_actor)
+    if k > 1 and trainer.env_config.action_exponent != 1.0:  # each run moves by its own action rule
+        evaluate_all = jax.jit(jax.vmap(lambda params, p: evaluate(params, {"action_exponent": p})))
+        eval_inputs = jax.jit(lambda s: (trainer.plain_actor(s), s.hparams["action_exponent"]))
+    else:
+        evaluate_all = jax.jit(jax.vmap(evaluate)) if k > 1 else evaluate
+        eval_inputs = jax.jit(lambda s: (trainer.plain_actor(s),))
     keys = trainer.run_keys()
     shapes = jax.eval_shape(trainer.init_program, keys)
     compiled = utils.compile_concurrently(
         {
             "init": (trainer.init_program, (keys,)),
             "chunk": (trainer.train_chunk, (shapes,)),
-            "eval": (evaluate_all, (jax.eval_shape(trainer.plain_actor, shapes),)),
+            "eval": (evaluate_all, jax.eval_shape(eval_inputs, shapes)),
         }
     )
     compile_s = time.perf_counter() - t0
@@ -114,7 +125,7 @@ def run_program(
         over = time.perf_counter() - t0 >= budget_s
         if chunk % eval_every and chunk != cfg.num_chunks and not over:
             continue
-        per_episode = jax.device_get(evaluate_all(plain_actor(state)))
+        per_episode = jax.device_get(evaluate_all(*eval_inputs(state)))
         for i in range(k):
             ev = summarize(jax.tree.map(lambda x: x[i], per_episode) if k > 1 else per_episode)
             curves[i].append(
@@ -134,7 +145,9 @@ def run_program(
         )
         if over or (target is not None and min(success) >= target):
             break
+    extra = {"params": run_params(trainer, state)} if keep_params else {}
     return {
+        **extra,
         "runs": [
             {"label": label, "seed": c.seed, "curve": curve, "train_config": utils.json_safe(c.flat())}
             for (label, c), curve in zip(runs, curves)
@@ -149,6 +162,38 @@ def run_program(
         "num_envs": cfg.num_envs,
         "stopped_by_budget": chunk < cfg.num_chunks,
     }
+
+
+def run_params(trainer, state) -> list[dict]:
+    """Each run's final networks as numpy: ``policy`` (the actor that leaves training, learner layout),
+    ``critic`` and ``hparams`` (what :mod:`benchmarks.precision_probe` needs)."""
+    import jax
+    import numpy as np
+
+    parts = jax.device_get({"policy": trainer.policy_actor(state), "critic": state.learner.critic, "hparams": state.hparams})
+    if trainer.num_runs is None:
+        return [jax.tree.map(np.asarray, parts)]
+    return [jax.tree.map(lambda x: np.asarray(x[i]), parts) for i in range(trainer.num_runs)]
+
+
+def save_params(path: Path, records: list[dict]) -> Path:
+    """One ``.npz`` of every run's :func:`run_params`, keyed ``<run>/<part>/<leaf path>``, with
+    ``runs.json``: each run's label, seed, robot and train config (the run index is its position)."""
+    import jax
+    import numpy as np
+
+    arrays, runs = {}, []
+    for record in records:
+        for run, params in zip(record["runs"], record.get("params", [])):
+            i = len(runs)
+            runs.append({"label": run["label"], "seed": run["seed"], "robot": record["robot"], "train_config": run["train_config"]})
+            for part, tree in params.items():
+                for key_path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+                    arrays[f"{i}/{part}/{jax.tree_util.keystr(key_path)}"] = leaf
+    arrays["runs.json"] = np.frombuffer(json.dumps(runs).encode(), np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
+    return path
 
 
 def summarize_configs(records: list[dict], target: float = 0.95) -> list[dict]:
@@ -232,6 +277,9 @@ def main(argv=None) -> int:
     p.add_argument("--cold", action="store_true", help="an empty compilation cache (honest compile times)")
     p.add_argument("--name", default=None, help="the results' name (default: the sweep file's stem without its sweep- prefix)")
     p.add_argument("--out-dir", default="benchmarks/results")
+    p.add_argument(
+        "--save-params", type=Path, default=None, help="also save every run's final networks to this .npz (for the precision probe)"
+    )
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error(f"--seeds={args.seeds} is not allowed: a positive integer")
@@ -258,12 +306,16 @@ def main(argv=None) -> int:
     for i, group in enumerate(groups):
         labels = sorted({label for label, _ in group})
         print(f"program {i + 1}/{len(groups)}: {group[0][1].robot}, {len(group)} runs ({'; '.join(labels)[:120]})", flush=True)
-        record = run_program(group, args.budget_s, args.eval_every, args.eval_episodes, args.target)
+        record = run_program(
+            group, args.budget_s, args.eval_every, args.eval_episodes, args.target, keep_params=args.save_params is not None
+        )
         print(
             f"  compile {record['compile_s']:.1f} s, {record['transitions_per_s']:,.0f} transitions/s over its {record['num_runs']} runs",
             flush=True,
         )
         records.append(record)
+        if args.save_params is not None:
+            print(f"  networks saved to {save_params(args.save_params, records)}", flush=True)
         name = args.name or args.sweep.stem.removeprefix("sweep-")  # results never match sweep-*.json, the sweep files' pattern
         summary = summarize_configs(records, args.target if args.target is not None else 0.95)
         payload = {
@@ -271,7 +323,7 @@ def main(argv=None) -> int:
             "seeds": args.seeds,
             "robots": robots,
             "summary": summary,
-            "programs": records,
+            "programs": [{k: v for k, v in r.items() if k != "params"} for r in records],
             "cold_cache": args.cold,
             "complete": i == len(groups) - 1,
         }
@@ -281,7 +333,8 @@ def main(argv=None) -> int:
         s = row["success_rate"]
         print(
             f"{row['robot']:>8} | {row['label'][:48]:<48} | success {s['mean']:.1%} (min {s['min']:.1%}, max {s['max']:.1%}) | "
-            f"median err {row['final_err_median']['mean'] * 1000:.1f} mm | jitter {row['jitter']['mean']:.2f} | "
+            f"at 1 cm {row['success_1cm_rate']['mean']:.1%} | median err {row['final_err_median']['mean'] * 1000:.1f} mm | "
+            f"jitter {row['jitter']['mean']:.2f} | "
             f"{row['transitions']:,} transitions"
         )
     print(f"saved {path}")

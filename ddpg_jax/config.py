@@ -37,8 +37,10 @@ AUTO_BATCH_CPU = 256
 AUTO_UPDATES_GPU = 8
 AUTO_UPDATES_CPU_MAX = 4
 
-TRAINING_TASK = ReachConfig(timeout_penalty=0.0, w_precision=2.0)
-"""The default preset's task: the document's, with a time-out that bootstraps and the precision term."""
+TRAINING_TASK = ReachConfig(timeout_penalty=0.0, w_precision=2.0, w_kernel=2.0, terminate_on_success=False, success_bonus=0.0)
+"""The default preset's task: the document's, with a time-out that bootstraps, the precision and kernel
+terms, and episodes that run their whole horizon (no success bonus): the arm is paid for every step
+near the goal, as the evaluation scores it (docs/training-notes.md)."""
 TRAINING_LEARNER = LearnerConfig(gamma=0.97, tau=0.01, actor_lr=3e-4, max_grad_norm=10.0, preactivation_penalty=1.0, critic_v_min=-300.0)
 """The default preset's update: the document's, retuned for thousands of envs (docs/training-notes.md)."""
 
@@ -390,11 +392,14 @@ TASK_PARAMS = (
     "w_distance",
     "w_precision",
     "w_action_change",
+    "w_action",
     "w_settle",
+    "w_kernel",
     "w_joint_range",
     "success_bonus",
     "hold_bonus",
     "terminate_on_success",
+    "action_exponent",
 )
 LEARNER_PARAMS = (
     "gamma",
@@ -415,6 +420,9 @@ SWITCHES = {
     "hold_bonus": 0.0,
     "w_precision": 0.0,
     "w_settle": 0.0,
+    "w_kernel": 0.0,
+    "w_action": 0.0,
+    "action_exponent": 1.0,
     "w_joint_range": 0.0,
     "preactivation_penalty": 0.0,
     "smoothness_penalty": 0.0,

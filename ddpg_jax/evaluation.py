@@ -32,6 +32,7 @@ SUMMARY_KEYS = (
     "near_miss_rate",
     "final_err_median",
     "final_err_p90",
+    "success_1cm_rate",
 )
 """The figures of :func:`summarize` that tables print (``scripts/evaluate.py``, the quickstart notebook)."""
 TRACK_SUMMARY_KEYS = ("track_rms", "track_p95", "track_success_rate", "track_rms_median")
@@ -115,6 +116,8 @@ def eval_goal_paths(env, keys, goal_q):
     return jax.jit(jax.vmap(env.goal_path))(keys, goal_q)
 
 
+FINE_RADIUS = 0.01
+"""``success_1cm_rate`` in :func:`summarize`: the fraction of episodes that end within this distance [m]."""
 NEAR_MISS_RADIUS = 0.05
 """A miss that ends within this distance of the goal [m] counts as a near miss in :func:`summarize`."""
 
@@ -141,6 +144,7 @@ def summarize(per_episode: dict) -> dict:
         out["near_miss_rate"] = float(np.mean(~success & (final < NEAR_MISS_RADIUS)))
         out["final_err_median"] = float(np.median(final))
         out["final_err_p90"] = float(np.percentile(final, 90))
+        out["success_1cm_rate"] = float(np.mean(final < FINE_RADIUS))
     if "track_rms" in per_episode:
         out["track_rms_median"] = float(np.median(np.asarray(per_episode["track_rms"], np.float64)))
     if "final_rot_err_deg" in per_episode:
@@ -154,7 +158,9 @@ def _jitter(actions, xp):
 
 
 def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int, horizon: int | None = None):
-    """A jitted ``evaluate(params) -> per-episode metrics`` (:func:`task_metrics`) on a JAX env (MJX or kinematic).
+    """A jitted ``evaluate(params, weights=None) -> per-episode metrics`` (:func:`task_metrics`) on a
+    JAX env (MJX or kinematic); ``weights``: task fields as ``ReachEnv.step`` takes them (a vmapped
+    run's own ``action_exponent``).
 
     ``env`` must use the evaluation semantics (``terminate_on_success=False``, no auto-reset);
     ``policy(params, obs) -> action`` is the deterministic actor; ``horizon``: control steps per
@@ -166,12 +172,12 @@ def make_jax_evaluator(env, policy: Callable, num_episodes: int, seed: int, hori
     horizon = _horizon(horizon, env.config)
 
     @jax.jit
-    def evaluate(params):
+    def evaluate(params, weights=None):
         state = jax.vmap(env.reset_to)(keys, q0, goal_q)
 
         def body(s, _):
             action = jnp.clip(policy(params, s.obs), -1.0, 1.0)
-            s = jax.vmap(env.step)(s, action)
+            s = jax.vmap(lambda si, ai: env.step(si, ai, weights))(s, action)
             return s, (s.metrics["dist"], s.metrics["rot_err"], action)
 
         _, (dist, rot_err, actions) = jax.lax.scan(body, state, None, length=horizon)

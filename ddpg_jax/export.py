@@ -270,13 +270,28 @@ def action_rule(env_config: task.ReachConfig) -> dict[str, str]:
             "rule": "The joint torques are the clipped action times the effort limits, held for `decimation` physics steps.",
             "formula": "ctrl = clip(a, -1, 1) * effort_max",
         }
+    p = float(env_config.action_exponent)
+    if p == 1.0:
+        return {
+            "rule": (
+                "The position-servo target (MuJoCo ctrl) is the current joint angles plus the clipped action times "
+                "max_step, clipped to the joint limits; it is held for `decimation` physics steps (mj_step). The next "
+                "observation's prev_action is clip(a, -1, 1)."
+            ),
+            "formula": "ctrl = clip(q + clip(a, -1, 1) * max_step, q_min, q_max); max_step = vel_max * physics_dt * decimation",
+            "exponent": 1.0,
+        }
     return {
         "rule": (
-            "The position-servo target (MuJoCo ctrl) is the current joint angles plus the clipped action times "
-            "max_step, clipped to the joint limits; it is held for `decimation` physics steps (mj_step). The next "
-            "observation's prev_action is clip(a, -1, 1)."
+            "The position-servo target (MuJoCo ctrl) is the current joint angles plus sign(a) |a|^exponent of the "
+            "clipped action times max_step, clipped to the joint limits; it is held for `decimation` physics steps "
+            "(mj_step). The next observation's prev_action is clip(a, -1, 1)."
         ),
-        "formula": "ctrl = clip(q + clip(a, -1, 1) * max_step, q_min, q_max); max_step = vel_max * physics_dt * decimation",
+        "formula": (
+            "a = clip(a, -1, 1); ctrl = clip(q + sign(a) * |a|**exponent * max_step, q_min, q_max); "
+            "max_step = vel_max * physics_dt * decimation"
+        ),
+        "exponent": p,
     }
 
 

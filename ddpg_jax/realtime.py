@@ -423,6 +423,12 @@ class RealtimeArm:
         if self.mode not in task.ACTION_MODES:
             raise RealtimeError(f"the actor's action mode {self.mode!r} is unknown; allowed: {list(task.ACTION_MODES)}")
         self.max_step = self._joint_vector(meta["action"]["max_step"], "action.max_step")
+        self.exponent = float(meta["action"].get("exponent", 1.0))  # exports before the exponent: the linear rule
+        if self.exponent != env_config.action_exponent:
+            raise RealtimeError(
+                f"the actor's action exponent {self.exponent!r} disagrees with its env_config's "
+                f"{env_config.action_exponent!r}: the metadata is corrupt; re-export the run"
+            )
         self.q_min = self._joint_vector(meta["joint_limits"]["q_min"], "joint_limits.q_min")
         self.q_max = self._joint_vector(meta["joint_limits"]["q_max"], "joint_limits.q_max")
         self.effort_max = self._joint_vector(meta["joint_limits"]["effort_max"], "joint_limits.effort_max")
@@ -537,6 +543,8 @@ class RealtimeArm:
         m, d = self.model, self.data
         a = np.clip(action, -1.0, 1.0)
         if self.mode == "position":
+            if self.exponent != 1.0:
+                a = np.sign(a) * np.abs(a) ** self.exponent
             np.multiply(a, self.max_step, out=self._ctrl)
             self._ctrl += d.qpos
             np.clip(self._ctrl, self.q_min, self.q_max, out=self._ctrl)

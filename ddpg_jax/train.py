@@ -320,7 +320,7 @@ def train(
     return result
 
 
-SUMMARY_KEYS = ("success_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "hold_fraction")
+SUMMARY_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "hold_fraction")
 """The evaluation figures :func:`summarize_runs` spreads over the runs of one directory."""
 
 

@@ -80,17 +80,7 @@ class Trainer:
         self.num_runs = None if self.runs is None else len(self.runs)
         self.env_config = config.env_config()
         self.env = make_env_for(config, self.env_config)
-        q_slice, q_scale = task.obs_slice("q")
-        self.learner = Learner(
-            config.learner,
-            self.env.observation_size,
-            self.env.action_size,
-            config.hidden,
-            config.critic_layer_norm,
-            critic_hidden=config.critic_hidden or None,
-            critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
-            input_scale=network_input_scale(config.pos_error_gain),
-        )
+        self.learner = make_learner(config)
         self.train_chunk = jax.jit(self.chunk_fn(), donate_argnums=0)
         self.init_program = jax.jit(self.init_runs if self.runs is not None else self.init_one)
         """The jitted initial state from :meth:`run_keys` (sharded over the mesh with several devices)."""
@@ -198,15 +188,12 @@ class Trainer:
         return {
             name: (hp[name] > 0 if name == "terminate_on_success" else hp[name])
             for name in TASK_PARAMS
-            if name not in SWITCHES or task.enabled(getattr(self.env_config, name))
+            if name not in SWITCHES or getattr(self.env_config, name) != SWITCHES[name]
         }
 
     def _learner_hp(self, hp):
         """The update's values of a run's hparams (``Learner.update``'s ``hp``)."""
-        out = {name: hp[name] for name in LEARNER_PARAMS if name in UPDATE_PARAMS}
-        if self.learner.input_scale is not None:
-            out["input_scale"] = input_scale_array(hp["pos_error_gain"])
-        return out
+        return learner_hparams(self.learner, hp)
 
     # ------------------------------------------------------------------ the chunk program
     def chunk_fn(self, axis_name: str | None = None, batch_size: int | None = None):
@@ -399,6 +386,29 @@ def chunk_metrics(per_step: dict, updates) -> dict:
     }
 
 
+def make_learner(config: TrainConfig) -> Learner:
+    """The learner (networks, optimisers, update) of a config."""
+    q_slice, q_scale = task.obs_slice("q")
+    return Learner(
+        config.learner,
+        task.OBS_SIZE,
+        task.ACTION_SIZE,
+        config.hidden,
+        config.critic_layer_norm,
+        critic_hidden=config.critic_hidden or None,
+        critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
+        input_scale=network_input_scale(config.pos_error_gain),
+    )
+
+
+def learner_hparams(learner: Learner, hp: dict) -> dict:
+    """The update's values (``Learner.update``'s ``hp``) of a run's ``TrainingState.hparams``."""
+    out = {name: hp[name] for name in LEARNER_PARAMS if name in UPDATE_PARAMS}
+    if learner.input_scale is not None:
+        out["input_scale"] = input_scale_array(hp["pos_error_gain"])
+    return out
+
+
 def make_env_for(config: TrainConfig, env_config=None):
     """The training env of a config (auto-reset on)."""
     from pathlib import Path
@@ -427,4 +437,4 @@ def input_scale_array(pos_error_gain):
     return jnp.where(mask, jnp.asarray(pos_error_gain, jnp.float32), jnp.float32(1.0))
 
 
-__all__ = ["TrainingState", "Trainer", "hparams_of", "make_env_for", "network_input_scale"]
+__all__ = ["TrainingState", "Trainer", "hparams_of", "make_env_for", "make_learner", "learner_hparams", "network_input_scale"]

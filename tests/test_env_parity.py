@@ -30,9 +30,11 @@ from ddpg_jax.envs.reach import ReachEnv
 from ddpg_jax.envs.task import ReachConfig
 
 N, T = 8, 20
-# Payload path compiled in (mass set per lane); the precision, settle and hold terms on, so that
-# every backend's terms are compared.
-CONFIG = ReachConfig(payload_mass_max=2.0, w_precision=2.0, w_settle=1.0, hold_bonus=3.0)
+# Payload path compiled in (mass set per lane); the precision, settle, hold and action terms on, so
+# that every backend's terms are compared. The kernel term is left out: its 0.2 mm kernel turns the
+# backends' 1e-5 m trajectory differences into reward differences above REWARD_TOL near the goal (its
+# formula is one function of the distance for every backend, tested in test_reach_env.py).
+CONFIG = ReachConfig(payload_mass_max=2.0, w_precision=2.0, w_settle=1.0, hold_bonus=3.0, w_action=0.05)
 LANES = {
     "smooth": 0,  # slow sinusoidal actions from rest: no servo saturates
     "smooth_payload": 1,  # the same kind with 1 kg at the flange

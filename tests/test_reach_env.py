@@ -1,6 +1,7 @@
 """The JAX reach env (MJX and kinematic backends): batching, auto-reset, flags, registry, NaN reset."""
 
 import dataclasses
+import math
 
 import chex
 import jax
@@ -198,3 +199,59 @@ def test_mjx_nonfinite_state_resets_only_that_env_and_is_counted():
     assert not np.allclose(np.asarray(state.obs[3]), np.asarray(before[3]))  # a fresh episode
     # The held arms (zero action) barely move under the servo with gravity compensation.
     np.testing.assert_allclose(np.asarray(state.obs[0, :6]), np.asarray(before[0, :6]), atol=1e-4)
+
+
+def test_kernel_term_values_and_its_stable_form():
+    """w_kernel * sum_k 1 / (exp(a_k d) + b + exp(-a_k d)): hand values at the goal, 1 mm, 2 cm and
+    far away, the same over numpy and jnp, finite where exp(a d) itself overflows float32."""
+    from ddpg_jax.envs import task
+
+    cfg = dataclasses.replace(make_config("reach"), w_kernel=2.0)
+
+    def direct(d):
+        return 2.0 * sum(1.0 / (math.exp(a * d) + task.KERNEL_OFFSET + math.exp(-a * d)) for a in task.KERNEL_SCALES)
+
+    for d in (0.0, 1e-4, 1e-3, 0.02):
+        assert task.kernel_term(np.float64(d), cfg, np) == pytest.approx(direct(d), rel=1e-12)
+        assert float(task.kernel_term(jnp.float32(d), cfg, jnp)) == pytest.approx(direct(d), rel=1e-5)
+    assert task.kernel_term(0.0, cfg, np) == pytest.approx(3.0 * 2.0 / (2.0 + 1e-4))
+    far = float(task.kernel_term(jnp.float32(1.0), cfg, jnp))  # exp(5000) overflows: the stable form does not
+    assert math.isfinite(far) and 0.0 < far < 1e-20
+    assert "reward/kernel" in make_env("ur5e-reach", backend="kinematic", config=cfg).metric_names()
+    with pytest.raises(ValueError, match="--w-kernel=-1.0 is not allowed"):
+        dataclasses.replace(cfg, w_kernel=-1.0).validate()
+
+
+def test_action_exponent_moves_each_joint_by_max_step_times_signed_power():
+    """The ideal servo lands on clip(q + sign(a) |a|^p max_step); the C MuJoCo twin's servo target
+    is the same; p = 1 is the document's rule, and p outside [1, 5] is refused by name."""
+    from ddpg_jax.envs import task
+    from ddpg_jax.envs.cpu import CpuReachEnv
+    from ddpg_jax.robot import load_robot
+
+    cfg = dataclasses.replace(make_config("reach", horizon=10), terminate_on_success=False, action_exponent=3.0)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg, autoreset=False)
+    state = env.reset(jax.random.PRNGKey(1))
+    action = jnp.asarray([-1.0, -0.5, 0.0, 0.2, 0.7, 1.0])
+    q0 = np.asarray(state.physics.q)
+    after = env.step(state, action)
+    step = np.asarray(task.max_step(env.vel_max, cfg))
+    np.testing.assert_allclose(np.asarray(after.physics.q) - q0, np.sign(action) * np.abs(action) ** 3 * step, atol=1e-6)
+    cpu = CpuReachEnv(load_robot("ur5e"), cfg, seed=0)
+    cpu.reset_to(q0, q0)
+    cpu.step(np.asarray(action))
+    np.testing.assert_allclose(cpu.data.ctrl, np.clip(q0 + np.sign(action) * np.abs(action) ** 3 * step, cpu.q_min, cpu.q_max), atol=1e-6)
+    linear = dataclasses.replace(cfg, action_exponent=1.0)
+    np.testing.assert_array_equal(task.shaped_action(np.asarray(action), linear, np), np.asarray(action))
+    with pytest.raises(ValueError, match=r"--action-exponent=0.5 is not allowed: a number in \[1, 5\]"):
+        dataclasses.replace(cfg, action_exponent=0.5).validate()
+
+
+def test_action_magnitude_term_charges_the_squared_action():
+    cfg = dataclasses.replace(make_config("reach", horizon=10), terminate_on_success=False, w_action=0.5)
+    env = make_env("ur5e-reach", backend="kinematic", config=cfg, autoreset=False)
+    state = env.step(env.reset(jax.random.PRNGKey(2)), jnp.asarray([0.2, -0.4, 0.0, 0.0, 1.0, 0.0]))
+    assert float(state.metrics["reward/action"]) == pytest.approx(-0.5 * (0.04 + 0.16 + 1.0), rel=1e-6)
+    assert "reward/action" not in make_env("ur5e-reach", backend="kinematic").metric_names()  # off by default
+    with pytest.raises(ValueError, match="--w-action=-0.1 is not allowed"):
+        dataclasses.replace(cfg, w_action=-0.1).validate()

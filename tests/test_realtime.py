@@ -148,6 +148,42 @@ def test_loop_physics_is_cpu_env_step(paced):
     np.testing.assert_allclose(np.asarray(qs), result.trace["qpos"], rtol=0, atol=1e-9)
 
 
+def test_arm_applies_the_metadatas_action_exponent(actor_path):
+    """An actor exported with ``action_exponent`` 3: the metadata states the rule and its exponent,
+    and RealtimeArm.act lands where CpuReachEnv.step does (the cubic rule, not the linear one);
+    metadata whose exponent disagrees with its env_config is refused."""
+    import copy
+
+    from ddpg_jax.export import action_rule
+
+    meta = copy.deepcopy(rt.load_actor(actor_path).metadata)
+    assert meta["action"]["exponent"] == 1.0
+    meta["env_config"]["action_exponent"] = 3.0
+    meta["action"].update(action_rule(rt.task.ReachConfig(**meta["env_config"])))
+    assert meta["action"]["exponent"] == 3.0 and "|a|**exponent" in meta["action"]["formula"]
+    arm = rt.RealtimeArm(meta)
+    env = CpuReachEnv(arm.robot, arm.env.config)
+    assert env.config.action_exponent == 3.0
+    rng = np.random.default_rng(1)
+    q = rng.uniform(arm.q_min, arm.q_max) * 0.5
+    env.reset_to(q, q)
+    arm.set_state(q, np.zeros(6))
+    for _ in range(5):
+        action = rng.uniform(-1, 1, 6)
+        env.step(action)
+        arm.act(action)
+        np.testing.assert_allclose(arm.data.qpos, env.q, rtol=0, atol=1e-8)  # the same rule, rounded in another order
+    linear = rt.RealtimeArm(rt.load_actor(actor_path).metadata)
+    linear.set_state(q, np.zeros(6))
+    linear.act(np.full(6, 0.5))
+    arm.set_state(q, np.zeros(6))
+    arm.act(np.full(6, 0.5))
+    assert np.max(np.abs(linear.data.qpos - arm.data.qpos)) > 1e-3  # the two rules differ
+    meta["action"]["exponent"] = 2.0
+    with pytest.raises(rt.RealtimeError, match="action exponent 2.0 disagrees"):
+        rt.RealtimeArm(meta)
+
+
 def test_observation_equals_cpu_env(actor_path):
     """The observation built from the metadata equals CpuReachEnv's (task.observe) for the same state."""
     import mujoco

@@ -36,9 +36,12 @@ VARIED = dict(
     w_action_change=0.1,
     w_settle=0.5,
     w_joint_range=0.3,
+    w_kernel=1.0,
+    w_action=0.05,
     success_bonus=50.0,
     hold_bonus=2.0,
-    terminate_on_success=False,
+    terminate_on_success=True,
+    action_exponent=2.0,
     gamma=0.9,
     tau=0.02,
     target_noise=0.1,
@@ -124,13 +127,15 @@ def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
 def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     """Two runs of one seed in one program, the second with every run parameter changed: each is
     its own config trained alone (and the two are far apart, so each really used its own values).
-    The first (SMALL) has the hold, settle, joint-range and smoothness terms off, which the program
-    switches on for the second: in the first run they compute nothing."""
+    The first (SMALL) has the hold, settle, action, joint-range and smoothness terms and the action
+    exponent off, which the program switches on for the second: in the first run they compute nothing."""
     a, b = CONFIG, CONFIG.replace(**VARIED)
     assert set(VARIED) == set(RUN_PARAMS)
     assert [name for name, off in SWITCHES.items() if a.get(name) == off] == [
         "hold_bonus",
         "w_settle",
+        "w_action",
+        "action_exponent",
         "w_joint_range",
         "smoothness_penalty",
     ]
@@ -286,7 +291,9 @@ def test_the_sweep_script_trains_every_seed_in_one_program_and_saves_their_sprea
     small = {k: list(v) if isinstance(v, tuple) else v for k, v in SMALL.items() if k != "seed"}
     path = tmp_path / "sweep-small.json"
     path.write_text(json.dumps([{"label": "small", **small}]))
-    assert sweep.main([str(path), "--seeds", "3", "--eval-every", "2", "--eval-episodes", "8", "--out-dir", str(tmp_path / "out")]) == 0
+    params = tmp_path / "out" / "small-params.npz"
+    args = [str(path), "--seeds", "3", "--eval-every", "2", "--eval-episodes", "8", "--out-dir", str(tmp_path / "out")]
+    assert sweep.main([*args, "--save-params", str(params)]) == 0
     (result,) = (tmp_path / "out").glob("small-sweep-*.json")  # the sweep file's stem without its prefix
     assert result.with_suffix(".png").is_file()
     record = json.loads(result.read_text())
@@ -300,3 +307,19 @@ def test_the_sweep_script_trains_every_seed_in_one_program_and_saves_their_sprea
         assert spread["mean"] == pytest.approx(np.mean(spread["per_seed"]))
         assert spread["per_seed"] == [run["curve"][-1][key] for run in program["runs"]]
     assert len({run["curve"][-1]["final_err"] for run in program["runs"]}) == 3  # three seeds, three policies
+    # The saved networks: each run's own, read back into the learner's layout by the precision probe.
+    from benchmarks import precision_probe
+
+    saved = precision_probe.load_npz_runs(params)
+    assert [(r["label"], r["seed"], r["robot"]) for r in saved] == [("small", s, "ur5e") for s in range(3)]
+    assert saved[2]["train_config"]["seed"] == 2 and saved[0]["leaves"]["hparams/['gamma']"] == pytest.approx(CONFIG.get("gamma"))
+    trainer = Trainer(CONFIG)
+    abstract = jax.eval_shape(trainer.learner.init, jax.random.PRNGKey(0))
+    policies = [precision_probe._fill(abstract.actor, r["leaves"], "policy") for r in saved]
+    assert not np.allclose(policies[0]["Dense_0"]["kernel"], policies[1]["Dense_0"]["kernel"])
+    assert precision_probe.main([str(params), "--runs", "1", "--episodes", "4", "--out-dir", str(tmp_path / "probe")]) == 0
+    (probe,) = (tmp_path / "probe").glob("precision-small-params-*.json")
+    (run,) = json.loads(probe.read_text())["runs"]
+    assert run["label"].startswith("1: ur5e small seed 1") and run["end_modes"]["all"]["episodes"] == 4
+    assert set(run["counterfactuals"]) == {"actor", "scaled", "cubed", "ramped", "ik_inside"}
+    assert probe.with_name(probe.stem + "-0.png").is_file()

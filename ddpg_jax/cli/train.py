@@ -160,6 +160,8 @@ def print_summary(result: dict) -> None:
             f"eval success at {cfg.env.success_radius * 100:g} cm [%] ({ev0['episodes']} pairs)",
             *[f"{ev['success_rate']:.1%}" for ev in evals],
         )
+        if all("success_1cm_rate" in ev for ev in evals):
+            row("eval success at 1 cm [%]", *[f"{ev['success_1cm_rate']:.1%}" for ev in evals])
         row(
             "eval final error, median / p90 [mm]",
             *[f"{ev['final_err_median'] * 1e3:.1f} / {ev['final_err_p90'] * 1e3:.1f}" for ev in evals],

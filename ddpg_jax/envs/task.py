@@ -88,6 +88,9 @@ class ReachConfig:
     """Weight of the distance term, reward -= w_distance * dist."""
     w_action_change: float = 0.05
     """Weight of the action-change term, reward -= w_action_change * |a - a_prev|."""
+    w_action: float = 0.0
+    """Weight of the action-magnitude term, reward -= w_action * sum_j a_j^2: an arm that needs no
+    motion (a joint the goal does not depend on, an arm at its goal) is paid to stay still (0 = off)."""
     success_bonus: float = 100.0
     """Added once, on the step that succeeds."""
     hold_bonus: float = 0.0
@@ -111,6 +114,14 @@ class ReachConfig:
     into the goal instead of passing through it (0 = off)."""
     settle_scale: float = 0.05
     """Distance [m] over which the settle term fades: full weight at the goal, 1/e at this distance."""
+    w_kernel: float = 0.0
+    """Weight of the kernel term, reward += w_kernel * sum_k 1 / (exp(a_k dist) + b + exp(-a_k dist)) over
+    :data:`KERNEL_SCALES` a_k and b = :data:`KERNEL_OFFSET`: about 0.5 per kernel at the goal, each one
+    fading at its own scale (2 cm, 3 mm, 0.2 mm), so being closer pays down to the last tenth of a
+    millimetre (0 = off)."""
+    action_exponent: float = 1.0
+    """Position mode: the joint step is max_step * sign(a) |a|^action_exponent (1 = the document's
+    linear rule; 3 = full speed at |a| = 1 and fine steps near a = 0)."""
     w_orientation: float = 0.0
     """Weight of the orientation term, reward -= w_orientation * angle(R_goal R_tcp^T)."""
     w_joint_range: float = 0.0
@@ -149,6 +160,9 @@ class ReachConfig:
             ("w_precision", self.w_precision >= 0, "a number >= 0 (0 = the document's reward)"),
             ("precision_scale", self.precision_scale > 0, "> 0"),
             ("w_settle", self.w_settle >= 0, "a number >= 0 (0 = off)"),
+            ("w_kernel", self.w_kernel >= 0, "a number >= 0 (0 = off)"),
+            ("w_action", self.w_action >= 0, "a number >= 0 (0 = off)"),
+            ("action_exponent", 1 <= self.action_exponent <= 5, "a number in [1, 5] (1 = the document's linear rule)"),
             ("settle_scale", self.settle_scale > 0, "> 0"),
             ("w_orientation", self.w_orientation >= 0, "a number >= 0 (0 = off)"),
             ("w_joint_range", self.w_joint_range >= 0, "a number >= 0 (0 = off)"),
@@ -171,9 +185,18 @@ def max_step(vel_max, config: ReachConfig):
     return vel_max * config.control_dt
 
 
+def shaped_action(a, config: ReachConfig, xp):
+    """sign(a) |a|^action_exponent of a clipped action (``a`` itself for the linear rule)."""
+    p = config.action_exponent
+    if isinstance(p, (int, float)) and p == 1:
+        return a
+    return xp.sign(a) * xp.abs(a) ** p
+
+
 def servo_target(q, action, q_min, q_max, vel_max, config: ReachConfig, xp):
-    """The document's action rule: clip(q + clip(a, -1, 1) * max_step, joint limits)."""
-    a = xp.clip(action, -1.0, 1.0)
+    """The action rule: clip(q + sign(a) |a|^p * max_step, joint limits), a = clip(action, -1, 1),
+    p = ``action_exponent`` (the document's rule: p = 1)."""
+    a = shaped_action(xp.clip(action, -1.0, 1.0), config, xp)
     return xp.clip(q + a * max_step(vel_max, config), q_min, q_max)
 
 
@@ -222,6 +245,8 @@ def reward_terms(dist, rot_err, action, prev_action, q, q_min, q_max, reach, suc
         "success": config.success_bonus * success,
         "timeout": -config.timeout_penalty * timeout_fail,
     }
+    if enabled(config.w_action):
+        terms["action"] = -config.w_action * xp.sum(xp.clip(action, -1.0, 1.0) ** 2, axis=-1)
     if enabled(config.hold_bonus):
         terms["hold"] = xp.where(is_success(dist, rot_err, tcp_speed, config, xp), config.hold_bonus, 0.0)
     terms.update(shaping_terms(dist, tcp_speed, config, xp))
@@ -247,14 +272,32 @@ def settle_term(dist, tcp_speed, config: ReachConfig, xp):
     return -config.w_settle * tcp_speed * xp.exp(-dist / config.settle_scale)
 
 
+KERNEL_SCALES = (50.0, 300.0, 5000.0)
+"""Inverse length scales a_k of the kernel term [1/m] (Isaac Lab's UR10e reach)."""
+KERNEL_OFFSET = 1e-4
+"""The kernel term's b: each kernel is 1 / (2 + b) at the goal."""
+
+
+def kernel_term(dist, config: ReachConfig, xp):
+    """The weighted kernel term, w_kernel * sum_k 1 / (exp(a_k d) + b + exp(-a_k d)), written as
+    exp(-a d) / (1 + b exp(-a d) + exp(-2 a d)) so that no exponential overflows far from the goal."""
+    total = 0.0
+    for a in KERNEL_SCALES:
+        e = xp.exp(-a * dist)
+        total = total + e / (1.0 + KERNEL_OFFSET * e + e * e)
+    return config.w_kernel * total
+
+
 def shaping_terms(dist, tcp_speed, config: ReachConfig, xp) -> dict[str, Any]:
-    """The optional goal-dependent terms that are switched on (precision, settle), in reward order:
+    """The optional goal-dependent terms that are switched on (precision, settle, kernel), in reward order:
     one list for the reward (:func:`reward_terms`) and its relabelling (:func:`goal_terms`)."""
     terms = {}
     if enabled(config.w_precision):
         terms["precision"] = precision_term(dist, config, xp)
     if enabled(config.w_settle):
         terms["settle"] = settle_term(dist, tcp_speed, config, xp)
+    if enabled(config.w_kernel):
+        terms["kernel"] = kernel_term(dist, config, xp)
     return terms
 
 
@@ -475,6 +518,7 @@ def metric_names(config: ReachConfig) -> list[str]:
         "action_change",
         "success",
         "timeout",
+        *(["action"] if config.w_action else []),
         *(["hold"] if config.hold_bonus else []),
         *shaping_terms(0.0, 0.0, config, math),
     ]
