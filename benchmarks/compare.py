@@ -53,7 +53,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     g = p.add_argument_group("ddpg_jax")
     g.add_argument("--num-envs", type=int, default=1024, help="parallel envs (default exactly 1024)")
-    g.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    g.add_argument("--backend", default="mjx", choices=["mjx", "rigid", "kinematic"])
     g.add_argument("--robot", default="ur5e")
     g.add_argument("--budget-s", type=float, default=180.0, help="training wall-clock budget [s] (compile included, evaluation excluded)")
     g.add_argument("--eval-every", type=int, default=10, help="evaluate every this many chunks")

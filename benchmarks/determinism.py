@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=1024)
     p.add_argument("--chunks", type=int, default=6)
     p.add_argument("--chunk-steps", type=int, default=50)
-    p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    p.add_argument("--backend", default="mjx", choices=["mjx", "rigid", "kinematic"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=2, help="runs per mode (at least 2 to compare)")

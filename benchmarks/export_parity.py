@@ -16,8 +16,9 @@ metadata alone, against the JAX evaluation of the run's checkpoint, on the same 
 
 The default backend is the run's own (``ddpg_jax.train.evaluation_backend``: MJX on a CPU-only
 machine becomes cpu), so a kinematic or MJX run measures the sim-to-sim gap to C MuJoCo physics;
-``--backend cpu`` puts both sides on the same physics and measures the export alone. Reach and pose
-runs only (track runs are refused).
+``--backend cpu`` puts both sides on the same physics and measures the export alone. Track runs:
+the consumer's goal moves along the JAX evaluation's loops (``goal_sequences``), and the check is
+the median tracking RMS of both sides within 10% (``TRACK_TOLERANCE``).
 
     python scripts/export.py runs/ur5e                                     # writes runs/ur5e/actor.pt
     python benchmarks/export_parity.py runs/ur5e                           # 1000 pairs, the run's backend
@@ -37,9 +38,11 @@ from typing import Any
 
 from benchmarks import _common
 
-BACKENDS = ("mjx", "kinematic", "cpu")
+BACKENDS = ("mjx", "kinematic", "rigid", "cpu")
 TOLERANCE_POINTS = 1.0
 """The check: the two success rates differ by at most this many percentage points."""
+TRACK_TOLERANCE = 0.10
+"""The check of a track run: the two median tracking RMS distances differ by at most this fraction."""
 SCORED_FIELDS = (
     "horizon",
     "success_radius",
@@ -86,8 +89,6 @@ def _check_inputs(args: argparse.Namespace) -> dict[str, Any]:
             raise several_runs_error(args.run_dir, "compare")
     except RunDirError as err:
         raise Refused(str(err)) from None
-    if (run_config.get("env") or {}).get("goal_mode") == "moving":
-        raise Refused(f"{args.run_dir} is a track run (moving goals): this benchmark compares reach and pose runs only")
     actor = args.actor if args.actor is not None else args.run_dir / "actor.pt"
     if not actor.is_file():
         out = "" if args.actor is None else f" --out {actor}"
@@ -110,23 +111,54 @@ def _check_inputs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def jax_side(trainer, params, backend: str, episodes: int, seed: int):
-    """(per-episode metrics, q0, goal_q) of the JAX evaluation on ``backend``
-    (``evaluation.evaluate_episodes``) and the pairs it ran (``rollout.start_goal_pairs``)."""
+    """(per-episode metrics, q0, goal_q, paths) of the JAX evaluation on ``backend``
+    (``evaluation.evaluate_episodes``), the pairs it ran (``rollout.start_goal_pairs``) and, for
+    moving goals, their loops ((path_end, path_side), ``evaluation.eval_goal_paths``; else None)."""
+    import jax
     import numpy as np
 
     from ddpg_jax import evaluation
     from ddpg_jax.rollout import start_goal_pairs
 
-    robot = trainer.env.robot
-    per_episode = evaluation.evaluate_episodes(robot, trainer.env_config, trainer.learner.plain_policy, params, episodes, seed, backend)
-    q0, goal_q = start_goal_pairs(robot, trainer.env_config, episodes, seed)
-    return {k: np.asarray(v) for k, v in per_episode.items()}, q0, goal_q
+    robot, env_cfg = trainer.env.robot, trainer.env_config
+    per_episode = evaluation.evaluate_episodes(robot, env_cfg, trainer.learner.plain_policy, params, episodes, seed, backend)
+    q0, goal_q = start_goal_pairs(robot, env_cfg, episodes, seed)
+    paths = None
+    if env_cfg.goal_mode == "moving":
+        probe = evaluation.pair_probe(robot, env_cfg)
+        keys, _, probe_goal = evaluation.eval_set(probe, episodes, seed)
+        paths = tuple(np.asarray(x) for x in jax.device_get(evaluation.eval_goal_paths(probe, keys, probe_goal)))
+    return {k: np.asarray(v) for k, v in per_episode.items()}, q0, goal_q, paths
 
 
-def consumer_side(actor, arm, q0, goal_q) -> dict[str, Any]:
+def goal_sequences(robot, env_config, q0, goal_q, paths, horizon: int):
+    """Each episode's goal after every control step, (N, horizon + 1, 3) positions and (N, horizon + 1,
+    3, 3) rotations (index 0: the start), as the task moves it along its loop (``CpuReachEnv``: the
+    goal's motion depends on its loop alone, not on the arm)."""
+    import dataclasses
+
+    import numpy as np
+
+    from ddpg_jax.envs.cpu import CpuReachEnv
+
+    cfg = dataclasses.replace(env_config, terminate_on_success=False, horizon=horizon, payload_mass_max=0.0)
+    env = CpuReachEnv(robot, cfg, seed=0)
+    pos = np.zeros((len(q0), horizon + 1, 3))
+    rot = np.zeros((len(q0), horizon + 1, 3, 3))
+    for i in range(len(q0)):
+        env.reset_to(q0[i], goal_q[i], path_end=paths[0][i], path_side=paths[1][i])
+        pos[i, 0], rot[i, 0] = env.goal_pos, env.goal_rot
+        for t in range(horizon):
+            env.step(np.zeros(6))
+            pos[i, t + 1], rot[i, t + 1] = env.goal_pos, env.goal_rot
+    return pos, rot
+
+
+def consumer_side(actor, arm, q0, goal_q, goals=None) -> dict[str, Any]:
     """The exported actor on ``arm`` (a ``RealtimeArm`` of its metadata) from each (q0[i], goal_q[i]),
     unpaced, batch 1 on one torch thread: per-episode metrics (``evaluation.task_metrics``) of the
-    distances and orientation errors of the arm's own state after each control step."""
+    distances and orientation errors of the arm's own state after each control step. ``goals``:
+    moving goals' :func:`goal_sequences` (the goal the arm sees and is scored against at each step)."""
     import numpy as np
     import torch
 
@@ -145,7 +177,7 @@ def consumer_side(actor, arm, q0, goal_q) -> dict[str, Any]:
     try:
         with torch.inference_mode():
             for i in range(n):
-                goal_pos, goal_rot = arm.tcp_pose(goal_q[i])
+                goal_pos, goal_rot = arm.tcp_pose(goal_q[i]) if goals is None else (goals[0][i, 0], goals[1][i, 0])
                 arm.reset(q0[i])
                 prev = np.zeros(6, np.float32)
                 arm.observe(goal_pos, goal_rot, prev)
@@ -153,6 +185,8 @@ def consumer_side(actor, arm, q0, goal_q) -> dict[str, Any]:
                     action = np.clip(module(obs_t)[0].numpy(), -1.0, 1.0)
                     arm.act(action)
                     prev = action
+                    if goals is not None:  # the goal has moved on by this step
+                        goal_pos, goal_rot = goals[0][i, t + 1], goals[1][i, t + 1]
                     obs = arm.observe(goal_pos, goal_rot, prev)  # the next step's observation
                     d = arm.tcp_pos - goal_pos
                     r = obs[rot_slice].astype(np.float64) / rot_scale
@@ -165,8 +199,10 @@ def consumer_side(actor, arm, q0, goal_q) -> dict[str, Any]:
     return metrics
 
 
-def compare(jax_ep: dict, con_ep: dict, pose: bool) -> dict[str, Any]:
-    """Rates, differences and per-episode agreement of the two sides' per-episode metrics."""
+def compare(jax_ep: dict, con_ep: dict, pose: bool, track: bool = False) -> dict[str, Any]:
+    """Rates, differences and per-episode agreement of the two sides' per-episode metrics; for track
+    runs also the median tracking RMS of each side and their relative difference (the check: within
+    ``TRACK_TOLERANCE``)."""
     import numpy as np
 
     out: dict[str, Any] = {}
@@ -182,6 +218,14 @@ def compare(jax_ep: dict, con_ep: dict, pose: bool) -> dict[str, Any]:
     if pose:  # the final orientation error [deg] (pose_metrics)
         rot = np.abs(np.asarray(con_ep["final_rot_err_deg"], np.float64) - np.asarray(jax_ep["final_rot_err_deg"], np.float64))
         out["final_rot_err_deg_abs_diff_max"] = float(rot.max())
+    if track:
+        a, b = np.median(np.asarray(jax_ep["track_rms"], np.float64)), np.median(np.asarray(con_ep["track_rms"], np.float64))
+        out["jax_track_rms_median"], out["consumer_track_rms_median"] = float(a), float(b)
+        out["track_rms_relative_diff"] = float((b - a) / max(a, 1e-12))
+        out["jax_track_success_rate"] = float(np.mean(np.asarray(jax_ep["track_success"]) > 0))
+        out["consumer_track_success_rate"] = float(np.mean(np.asarray(con_ep["track_success"]) > 0))
+        out["within_tolerance"] = abs(out["track_rms_relative_diff"]) <= TRACK_TOLERANCE
+        return out
     out["within_tolerance"] = abs(out["success_diff_points"]) <= TOLERANCE_POINTS and (
         not pose or abs(out["pose_success_diff_points"]) <= TOLERANCE_POINTS
     )
@@ -225,19 +269,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     backend = evaluation_backend(trainer, args.backend)
     seed = config.eval_seed
     pose = bool(trainer.env_config.pose_task)
+    track = trainer.env_config.goal_mode == "moving"
     info = _common.device_info()
 
     t0 = time.perf_counter()
-    jax_ep, q0, goal_q = jax_side(trainer, params, backend, args.episodes, seed)
+    jax_ep, q0, goal_q, paths = jax_side(trainer, params, backend, args.episodes, seed)
     jax_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    con_ep = consumer_side(actor, arm, q0, goal_q)
-    consumer_s = time.perf_counter() - t0
     horizon = evaluation.eval_horizon(arm.env_config)
+    t0 = time.perf_counter()
+    goals = goal_sequences(trainer.env.robot, trainer.env_config, q0, goal_q, paths, horizon) if track else None
+    con_ep = consumer_side(actor, arm, q0, goal_q, goals)
+    consumer_s = time.perf_counter() - t0
 
     jax_sum, con_sum = evaluation.summarize(jax_ep), evaluation.summarize(con_ep)
-    result = compare(jax_ep, con_ep, pose)
+    result = compare(jax_ep, con_ep, pose, track)
     keys = ("success_rate", "final_err_median", "final_err_p90", *(("pose_success_rate", "final_rot_err_median_deg") if pose else ()))
+    keys += ("track_rms_median", "track_success_rate") if track else ()
     rows = [
         {"side": f"JAX ({backend})", **{k: jax_sum[k] for k in keys}, "wall_s": jax_s},
         {"side": "actor.pt on RealtimeArm (C MuJoCo)", **{k: con_sum[k] for k in keys}, "wall_s": consumer_s},
@@ -281,8 +328,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     path = _common.save_results(f"export_parity_{backend}", payload, args.out_dir, info)
     print(_common.markdown_table(rows, ["side", *keys, "wall_s"]))
     verdict = "within" if result["within_tolerance"] else "NOT within"
+    if track:
+        print(
+            f"\ntracking RMS, median: JAX {result['jax_track_rms_median'] * 1e3:.2f} mm, consumer "
+            f"{result['consumer_track_rms_median'] * 1e3:.2f} mm: {result['track_rms_relative_diff']:+.1%} "
+            f"({verdict} {TRACK_TOLERANCE:.0%})"
+        )
+    checked_success = "" if track else f" ({verdict} {TOLERANCE_POINTS:g})"
     print(
-        f"\nsuccess difference {result['success_diff_points']:+.2f} points ({verdict} {TOLERANCE_POINTS:g}); "
+        f"\nsuccess difference {result['success_diff_points']:+.2f} points{checked_success}; "
         f"episodes agreeing on success {result['success_agreement']:.4f} ({result['success_disagreeing_episodes']} differ); "
         f"max |final_err difference| {result['final_err_abs_diff_max']:.3g} m"
     )

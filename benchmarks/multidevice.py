@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--updates-per-step", type=float, default=None, help="default: the preset's")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="network widths (default: the preset's)")
-    p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    p.add_argument("--backend", default="mjx", choices=["mjx", "rigid", "kinematic"])
     p.add_argument(
         "--virtual-cpu-devices", type=int, default=0, help="run on the CPU split into this many virtual devices (set before JAX starts)"
     )

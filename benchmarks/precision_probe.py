@@ -94,7 +94,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", type=Path, help="a run directory, or a .npz of sweep.py --save-params")
     p.add_argument("--runs", type=int, nargs="*", default=None, help="which runs of a .npz (default: all)")
-    p.add_argument("--backend", default=None, choices=["mjx", "kinematic"], help="default: each run's own")
+    p.add_argument("--backend", default=None, choices=["mjx", "rigid", "kinematic"], help="default: each run's own")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--name", default=None, help="the results' name (default: precision-<source stem>)")
     p.add_argument("--out-dir", default="benchmarks/results")

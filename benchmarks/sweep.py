@@ -268,7 +268,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="seeds per entry (0, 1, ... from the entry's seed)")
     p.add_argument("--robots", nargs="+", default=None, help="cross every entry with each of these arms (default: each entry's own)")
     p.add_argument("--num-envs", type=int, default=1024)
-    p.add_argument("--backend", default=None, choices=["mjx", "kinematic"], help="default: the preset's (mjx)")
+    p.add_argument("--backend", default=None, choices=["mjx", "rigid", "kinematic"], help="default: the preset's (mjx)")
     p.add_argument("--total-steps", type=int, default=0, help="transitions per run (0 = the trainer's default length)")
     p.add_argument("--budget-s", type=float, default=600.0, help="wall-clock limit of each program, compiles included")
     p.add_argument("--eval-every", type=int, default=20, help="evaluate every run every this many chunks")

@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=3)
     p.add_argument("--seeds", type=int, nargs="+", default=[1], help="runs per program (vmapped): one row per count and size")
     p.add_argument("--chunk-steps", type=int, default=50)
-    p.add_argument("--backend", default="mjx", choices=["mjx", "kinematic"])
+    p.add_argument("--backend", default="mjx", choices=["mjx", "rigid", "kinematic"])
     p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields over the default preset")
     p.add_argument(
         "--deterministic",

@@ -11,24 +11,46 @@ process that holds it), and a restore into an abstract state that carries the tr
 shardings (``parallel.abstract_state(trainer)``) lays them out for the mesh of this run, so a
 run saved on N devices resumes on M (the env axis is re-sharded; ``num_envs`` stays the same).
 Without shardings everything lands on one local device: export and evaluation work anywhere.
+
+A checkpoint may leave the replay buffer out (``save(..., save_buffer=False)``, ``train.py
+--no-save-buffer``: the end of a finished run). Its actor evaluates and exports as ever and its state
+restores with an empty buffer where a caller asks for that (online fine-tuning); a resume refuses it
+(:class:`NoBufferError`), since training on from an empty buffer is not the run continued bit for bit.
+Before orbax reads an item, :func:`verify` reads and decodes every array of it, so a truncated or
+damaged data file is named in one line (orbax's own failure prints pages of asyncio tracebacks).
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import io
+import json
 import math
+import re
+import sys
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import jax
 
 CHECKPOINT_DIR = "checkpoints"
+KEEP = 3
+"""Checkpoints a run keeps by default (``train.py --keep-checkpoints``): older ones are deleted at each save."""
+BUFFER_METADATA = "replay_buffer"
+"""Key of orbax's custom step metadata that is False where the step's state was saved without its replay buffer."""
 
 
 class CheckpointError(RuntimeError):
     """No usable checkpoint; the message says where we looked and what was found."""
 
 
-def _manager(run_dir: Path, create: bool, max_to_keep: int = 3):
+class NoBufferError(CheckpointError):
+    """The checkpoint's state was saved without its replay buffer, and the caller needs the buffer (a resume)."""
+
+
+def _manager(run_dir: Path, create: bool, max_to_keep: int = KEEP):
     import orbax.checkpoint as ocp
 
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
@@ -38,14 +60,22 @@ def _manager(run_dir: Path, create: bool, max_to_keep: int = 3):
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "actor"))
 
 
-def _pack(tree: Any) -> dict:
+def _pack(tree: Any, drop: Iterable[int] = ()) -> dict:
     """Leaves of ``tree`` by flat index, zero-size ones left out (orbax cannot save them; MJX's
-    ``Data.act`` is one when a model has no activations). :func:`_unpack` restores the structure."""
+    ``Data.act`` is one when a model has no activations), and those in ``drop`` (the replay
+    buffer's, :func:`buffer_leaves`). :func:`_unpack` restores the structure."""
     leaves = jax.tree.leaves(tree)
-    return {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if math.prod(leaf.shape) > 0}
+    drop = set(drop)
+    return {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if math.prod(leaf.shape) > 0 and i not in drop}
 
 
-def _unpack(abstract: Any, packed: dict) -> Any:
+def buffer_leaves(tree: Any) -> set[int]:
+    """Flat indices of the leaves of ``tree``'s ``buffer`` field (a ``TrainingState``'s replay buffer; none elsewhere)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {i for i, (path, _) in enumerate(flat) if path and getattr(path[0], "name", None) == "buffer"}
+
+
+def _unpack(abstract: Any, packed: dict, drop: Iterable[int] = ()) -> Any:
     import jax.numpy as jnp
     import numpy as np
 
@@ -57,22 +87,143 @@ def _unpack(abstract: Any, packed: dict) -> Any:
             return jax.make_array_from_callback(leaf.shape, sharding, lambda index: np.zeros(leaf.shape, leaf.dtype)[index])
         return jnp.zeros(leaf.shape, leaf.dtype)
 
-    out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 else empty(leaf) for i, leaf in enumerate(leaves)]
+    drop = set(drop)
+    out = [packed[f"{i:05d}"] if math.prod(leaf.shape) > 0 and i not in drop else empty(leaf) for i, leaf in enumerate(leaves)]
     return jax.tree.unflatten(treedef, out)
 
 
-def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: int = 3) -> Path:
-    """Save ``state`` (None: the actor alone) and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder."""
+def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: int = KEEP, save_buffer: bool = True) -> Path:
+    """Save ``state`` (None: the actor alone) and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder.
+
+    ``max_to_keep``: older checkpoints beyond this many are deleted. ``save_buffer=False`` leaves the
+    state's replay buffer out (the step's metadata says so)."""
     import orbax.checkpoint as ocp
 
     mngr = _manager(run_dir, create=True, max_to_keep=max_to_keep)
     items = {"actor": ocp.args.StandardSave(_pack(actor_params))}
+    custom = None
     if state is not None:  # None: the actor alone (a seed of a run of several, whose state the parent folder holds)
-        items["state"] = ocp.args.StandardSave(_pack(state))
-    mngr.save(step, args=ocp.args.Composite(**items), force=True)
+        items["state"] = ocp.args.StandardSave(_pack(state, () if save_buffer else buffer_leaves(state)))
+        if not save_buffer:
+            custom = {BUFFER_METADATA: False}
+    mngr.save(step, args=ocp.args.Composite(**items), force=True, custom_metadata=custom)
     mngr.wait_until_finished()
     mngr.close()
     return Path(run_dir) / CHECKPOINT_DIR / str(step)
+
+
+def saved_steps(run_dir: Path) -> list[int]:
+    """The steps of a run's checkpoint folders, oldest first (read from the folder names)."""
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def has_buffer(run_dir: Path, step: int) -> bool:
+    """Whether checkpoint ``step`` holds its state's replay buffer (False only where it was saved without)."""
+    path = Path(run_dir) / CHECKPOINT_DIR / str(step) / "_CHECKPOINT_METADATA"
+    try:
+        custom = json.loads(path.read_text()).get("custom_metadata") or {}
+    except (OSError, ValueError, AttributeError):
+        return True  # unreadable metadata: the restore reports it
+    return custom.get(BUFFER_METADATA, True) is not False
+
+
+def no_buffer_message(run_dir: Path, step: int) -> str:
+    """The one line for a resume of a checkpoint saved without its replay buffer."""
+    return (
+        f"checkpoint {step} of {run_dir} was saved without its replay buffer (--no-save-buffer): it evaluates and exports, "
+        "but training cannot continue from it bit for bit; start a new run (drop --resume, add --overwrite or another --out)"
+    )
+
+
+def _damage(err: Exception, folder: Path, array: str | None = None) -> str:
+    """What a tensorstore error says is wrong, in a few words, naming the file (under ``folder``, as given) where it does."""
+    text = " ".join(str(err).split())
+    found = re.search(r'local file "([^"]+)"', text)
+    file = found.group(1) if found else None
+    if file is not None and file.startswith(str(folder.absolute())):
+        file = str(folder) + file[len(str(folder.absolute())) :]
+    if file is not None and "not valid for value of size" in text:
+        return f"{file} is truncated"
+    if "decompress" in text.lower() or "decod" in text.lower():
+        what = f"array {array.rstrip('/')} in {folder}" if array else f"the index of {folder}"
+        return f"{what} is damaged (its compressed data does not decode)"
+    if file is not None:
+        return f"{file} cannot be read ({text.split(':', 1)[0][:80]})"
+    return text[:200]
+
+
+def _damaged_hint(run_dir: Path, step: int) -> str:
+    """What to do about a damaged checkpoint: fall back on an earlier one, or train again."""
+    earlier = [s for s in saved_steps(run_dir) if s < step]
+    if earlier:
+        return f"delete {Path(run_dir) / CHECKPOINT_DIR / str(step)} to fall back on checkpoint {earlier[-1]}, or train the run again"
+    return "train the run again"
+
+
+def verify(run_dir: Path, step: int, item: str) -> None:
+    """Read and decode every array of item ``item`` of checkpoint ``step``; :class:`CheckpointError`
+    naming the damaged file (truncated, missing, not JSON, not decoding) and what to do.
+
+    Tensorstore reads synchronously here, so a damaged file is one error, not the asyncio
+    tracebacks of orbax's concurrent reads. A folder of another layout than OCDBT (an older orbax)
+    is left to the restore."""
+    step_dir = Path(run_dir) / CHECKPOINT_DIR / str(step)
+    folder = step_dir / item
+    hint = _damaged_hint(run_dir, step)
+    where = f"checkpoint {step} of {run_dir}"
+    if not folder.is_dir():
+        raise CheckpointError(f"{where} has no {item}/ folder ({folder}); {hint}")
+    for name in ("_CHECKPOINT_METADATA", f"{item}/_METADATA"):
+        path = step_dir / name
+        if path.exists():
+            try:
+                json.loads(path.read_bytes())
+            except (OSError, ValueError) as err:
+                raise CheckpointError(f"{where} could not be read: {path} is not valid JSON ({type(err).__name__}); {hint}") from err
+    if not (folder / "manifest.ocdbt").is_file():
+        return
+    files = sorted((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in folder.rglob("*") if f.is_file())
+    key = (str(folder.absolute()), tuple(files))
+    if key in _VERIFIED:  # read back already by this process, unchanged since (a resume checks, then restores)
+        return
+    import tensorstore as ts
+
+    base = {"driver": "ocdbt", "base": f"file://{folder.absolute()}/"}
+    array = None
+    try:
+        keys = [k.decode() for k in ts.KvStore.open(base).result().list().result()]
+        context = ts.Context()
+        for array in sorted({k[: -len(".zarray")] for k in keys if k.endswith("/.zarray")}):
+            ts.open({"driver": "zarr", "kvstore": {**base, "path": array}}, open=True, context=context).result().read().result()
+    except Exception as err:  # noqa: BLE001 (tensorstore raises ValueError and others for unreadable data)
+        raise CheckpointError(f"{where} could not be read: {_damage(err, folder, array)}; {hint}") from err
+    _VERIFIED.add(key)
+
+
+_VERIFIED: set = set()
+"""Items :func:`verify` read back whole in this process: each folder with its files' sizes and times."""
+
+
+@contextlib.contextmanager
+def _stderr_held():
+    """Hold back what orbax's reader threads print on sys.stderr (asyncio tracebacks of reads that
+    fail after the first failure closed their loop): shown where the read succeeds, dropped where
+    it fails (its error is reported in one line instead)."""
+    held, real = io.StringIO(), sys.stderr
+    sys.stderr = held
+    try:
+        yield
+    except BaseException:
+        time.sleep(0.2)  # the other reads' callbacks print as they finish
+        gc.collect()  # and their failed coroutines as they are collected
+        raise
+    else:
+        real.write(held.getvalue())
+    finally:
+        sys.stderr = real
 
 
 def latest_step(run_dir: Path) -> int | None:
@@ -119,11 +270,12 @@ def saved_shapes(run_dir: Path, step: int, item: str) -> dict[str, tuple[int, ..
         absl.setLevel(level)
 
 
-def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]]) -> str | None:
-    """None when ``saved`` (from :func:`saved_shapes`) has the packed layout of ``abstract``; else
-    a sentence with the array counts and the first differing arrays, named by their tree path."""
+def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]], drop: Iterable[int] = ()) -> str | None:
+    """None when ``saved`` (from :func:`saved_shapes`) has the packed layout of ``abstract`` (less
+    the leaves in ``drop``); else a sentence with the array counts and the first differing arrays,
+    named by their tree path."""
     flat, _ = jax.tree_util.tree_flatten_with_path(abstract)
-    expected = {key: tuple(leaf.shape) for key, leaf in _pack(abstract).items()}
+    expected = {key: tuple(leaf.shape) for key, leaf in _pack(abstract, drop).items()}
     if expected == saved:
         return None
 
@@ -139,13 +291,15 @@ def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]]) -> str |
     return f"{len(saved)} arrays saved, {len(expected)} expected; first differences: " + "; ".join(diffs[:3])
 
 
-def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) -> tuple[Any, int]:
+def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None, require_buffer: bool = True) -> tuple[Any, int]:
     """Restore ``item`` ("state" or "actor") into the structure of ``abstract`` (from ``jax.eval_shape``).
 
     Returns (restored tree, step). Raises :class:`CheckpointError` with a clear message when the
     run has no checkpoint, when the checkpoint's arrays are laid out otherwise than ``abstract``
     (another architecture, or a ``TrainingState`` of another ddpg_jax version: checked on the
-    metadata before anything is read), or when it cannot be read (corrupt).
+    metadata before anything is read), or when it cannot be read (damaged: :func:`verify`). A
+    state saved without its replay buffer raises :class:`NoBufferError`, or with
+    ``require_buffer=False`` restores with an empty buffer (zeros).
     """
     import orbax.checkpoint as ocp
 
@@ -154,8 +308,19 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
     if step is None:
         mngr.close()
         raise CheckpointError(f"{run_dir} has no checkpoint in {CHECKPOINT_DIR}/ (was the run stopped before its first save?)")
+    try:
+        verify(run_dir, step, item)
+    except CheckpointError:
+        mngr.close()
+        raise
+    drop: set[int] = set()
+    if item == "state" and not has_buffer(run_dir, step):
+        if require_buffer:
+            mngr.close()
+            raise NoBufferError(no_buffer_message(run_dir, step))
+        drop = buffer_leaves(abstract)
     saved = saved_shapes(run_dir, step, item)
-    difference = None if saved is None else layout_difference(abstract, saved)
+    difference = None if saved is None else layout_difference(abstract, saved, drop)
     if difference is not None:
         mngr.close()
         what = "training state (networks, optimisers, replay buffer, envs)" if item == "state" else "actor"
@@ -171,9 +336,11 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None) ->
         )
     try:
         placed = _on_local_devices(abstract)
-        restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed))}))
+        with _stderr_held():
+            restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed, drop))}))
     except Exception as err:  # orbax raises many types for unreadable data
-        raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({type(err).__name__}: {err})") from err
+        detail = " ".join(f"{type(err).__name__}: {err}".split()).split(" See full TensorStore details")[0][:300]
+        raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({detail}); {_damaged_hint(run_dir, step)}") from err
     finally:
         mngr.close()
-    return _unpack(placed, restored[item]), step
+    return _unpack(placed, restored[item], drop), step

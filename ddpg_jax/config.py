@@ -72,91 +72,91 @@ class TrainConfig:
 
     # --------------------------------------------------------------- what to train
     robot: str = "ur5e"
-    """Shipped robot name (see robots/) or the path of your own D-H table (.toml)."""
+    """ur5e, aubo_i5 or a D-H table (.toml)."""
     task: str = "reach"
-    """Task: reach (fixed goal), track (moving goal) or pose (position and orientation)."""
+    """reach, track (moving goal) or pose."""
     backend: str = "mjx"
-    """Physics: mjx (the product) or kinematic (ideal servo, fast on a CPU)."""
+    """mjx, rigid or kinematic physics."""
     preset: str = "default"
-    """default (tuned for thousands of envs), document (the source document's table) or cpu (learns on a CPU in minutes)."""
+    """default (GPU), document or cpu."""
     seed: int = 0
     """Seed of everything random in the run."""
     seeds: int = 1
-    """Independent runs, seeds --seed, --seed + 1, ..., trained at once in one program (RUN_DIR/seed_<seed>/ each)."""
+    """Runs trained at once, seeds --seed + i."""
     env: Annotated[ReachConfig, tyro.conf.OmitArgPrefixes] = TRAINING_TASK
-    """The task: reward terms, success test, sampling range, horizon."""
+    """The task: reward terms, success test, goals (docs/task.md)."""
     learner: Annotated[LearnerConfig, tyro.conf.OmitArgPrefixes] = TRAINING_LEARNER
-    """The update: algorithm, discount, target rate, learning rates, critic head."""
+    """The update: algorithm, discount, learning rates, critic."""
 
     # --------------------------------------------------------------- sizes and length
     num_envs: int = 8
-    """Parallel environments; one env step = num_envs transitions. Use 1024+ on a GPU."""
+    """Parallel environments (1024+ on a GPU)."""
     total_steps: int = 0
-    """Training length in transitions (it also sets the noise schedule); 0 = auto: 7,813 env steps on a GPU, 640,000 transitions with --preset cpu, else a smoke run on a CPU."""
+    """Transitions to train (0 = auto)."""
     batch_size: int = 0
-    """Minibatch size of each update; 0 = auto: 8,192 on a GPU (fewer below 1,024 envs), 256 on a CPU."""
+    """Minibatch size (0 = the machine's)."""
     updates_per_step: float = 0.0
-    """Critic updates per env step: an integer >= 1 or a fraction 1/k; 0 = auto: 8 on a GPU, 1 to 4 on a CPU."""
+    """Updates per env step (0 = auto)."""
     buffer_size: int = 1_000_000
-    """Replay buffer capacity in transitions (rounded down to whole env steps)."""
+    """Replay capacity in transitions."""
     warmup_steps: int = 2048
-    """Transitions of uniform random actions before learning starts."""
+    """Random-action transitions first."""
     chunk_steps: int = 50
-    """Env steps per jitted chunk (one progress/log row per chunk)."""
+    """Env steps per jitted chunk."""
 
     # --------------------------------------------------------------- data and networks
     n_step: int = 5
-    """Returns summed over this many env steps before bootstrapping (1 = one-step TD)."""
+    """Steps summed before bootstrapping."""
     reward_scale: float = 1.0
-    """Rewards are multiplied by this before they enter the replay buffer (logged returns stay in the task's units)."""
+    """Factor on the rewards replayed."""
     hidden: tuple[int, ...] = (256, 256)
-    """Hidden widths of actor and critic (the document's 256 x 2)."""
+    """Hidden widths of actor and critic."""
     critic_hidden: tuple[int, ...] = ()
-    """Hidden widths of the critic alone (empty = --hidden); the critic is never exported."""
+    """Critic widths (none = --hidden)."""
     critic_layer_norm: bool = True
-    """LayerNorm before each critic ReLU (the exported actor keeps the document's layout)."""
+    """LayerNorm before each critic ReLU."""
     critic_joint_features: bool = True
-    """The critic also sees sin and cos of the joint angles."""
+    """The critic sees sin, cos of joints."""
     pos_error_gain: float = 4.0
-    """Both networks see the TCP position error times this; the export folds it into the first layer."""
+    """Gain on the TCP position error seen."""
     hindsight_fraction: float = 0.0
-    """Fraction of each minibatch relabelled with a goal reached later in the episode (HER, reach task only; 0 = off)."""
+    """Share of a batch given later goals."""
     hindsight_window: int = 50
-    """Hindsight goals come from at most this many env steps after the sampled one."""
+    """Later goals from up to N steps on."""
     turn_augmentation: float = 0.5
-    """Probability of moving each sampled joint angle to its copy a whole turn away in the sampling range (0 = off)."""
+    """Chance a joint moves a whole turn."""
     policy_ema: float = 0.005
-    """Weight of the newest actor in the averaged policy that leaves training (0 = the actor itself)."""
+    """EMA rate of the deployed actor."""
 
     # --------------------------------------------------------------- exploration
     noise_type: str = "gaussian"
-    """Exploration noise: gaussian or ou (Ornstein-Uhlenbeck)."""
+    """Noise: gaussian or ou."""
     noise_start: float = 0.3
-    """Exploration noise std at the start (actions are in [-1, 1])."""
+    """Exploration noise std at the start."""
     noise_end: float = 0.04
-    """Exploration noise std at the end of the decay."""
+    """Exploration noise std at the end."""
     noise_decay_fraction: float = 0.7
-    """Fraction of total_steps over which the std decays linearly from start to end."""
+    """Share of the run the std decays over."""
     per_env_noise: bool = True
-    """Scale each env's noise by its own factor, uniform in [per_env_noise_min, 1], redrawn per episode."""
+    """A noise factor per env and episode."""
     per_env_noise_min: float = 0.1
     """Smallest per-env noise factor."""
     ou_theta: float = 0.15
-    """OU mean reversion per step (noise_type=ou); the std schedule sets its sigma."""
+    """OU noise mean reversion per step."""
 
     # --------------------------------------------------------------- evaluation and bookkeeping
     eval_episodes: int = 1000
-    """Start/goal pairs of the final evaluation (exploration off, fixed horizon)."""
+    """Pairs of the final evaluation."""
     eval_seed: int = 12345
-    """Seed of the evaluation set (the same pairs for every run)."""
+    """Seed of the evaluation pairs."""
     eval_every: int = 0
-    """Evaluate every this many chunks during training (0 = only at the end)."""
+    """Evaluate every N chunks (0 = end)."""
     rollout_episodes: int = 8
-    """Episodes of the frozen-policy rollout and diagnostics in RUN_DIR/rollout/ at the end (0 = none)."""
+    """Episodes of the last rollout (0 = none)."""
     checkpoint_every: int = 20
-    """Save a checkpoint every this many chunks (and at the end and on Ctrl-C)."""
+    """Save a checkpoint every N chunks."""
     devices: int | str = 1
-    """Devices to train on, data parallel: a count or "all" (not part of the run: a resume may use another)."""
+    """Devices, data parallel: a count or all."""
 
     # --------------------------------------------------------------- fields by name
     def flat(self) -> dict[str, Any]:
@@ -264,7 +264,7 @@ class TrainConfig:
         self.env_config().validate()
         self.learner.validate()
         if self.backend not in BACKENDS or self.backend == "cpu":
-            bad("backend", "mjx or kinematic (the C MuJoCo backend is for evaluation and real time)")
+            bad("backend", "mjx, rigid or kinematic (the C MuJoCo backend is for evaluation and real time)")
         if self.noise_type not in NOISE_TYPES:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
         if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
@@ -395,6 +395,7 @@ TASK_PARAMS = (
     "w_action",
     "w_settle",
     "w_kernel",
+    "w_orientation",
     "w_joint_range",
     "success_bonus",
     "hold_bonus",
@@ -423,6 +424,7 @@ SWITCHES = {
     "w_kernel": 0.0,
     "w_action": 0.0,
     "action_exponent": 1.0,
+    "w_orientation": 0.0,
     "w_joint_range": 0.0,
     "preactivation_penalty": 0.0,
     "smoothness_penalty": 0.0,

@@ -248,11 +248,11 @@ def evaluate_episodes(
         per_episode = evaluate_cpu(
             robot, cfg, lambda obs: np.asarray(act(params, obs)), np.asarray(q0), np.asarray(goal_q), horizon=horizon, paths=paths
         )
-    elif backend in ("mjx", "kinematic"):
+    elif backend in ("mjx", "kinematic", "rigid"):
         env = ReachEnv(robot, cfg, backend=backend, autoreset=False)
         per_episode = jax.device_get(make_jax_evaluator(env, policy, num_episodes, seed, horizon)(params))
     else:
-        raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, cpu")
+        raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, rigid, cpu")
     return per_episode
 
 

@@ -713,40 +713,47 @@ def export_params(
 def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | None = None) -> ExportResult:
     """Export the actor of a run directory's latest (or given) checkpoint to ``out`` (``*.pt``).
 
-    Raises :class:`ExportError` (bad output path, unusable run), ``ddpg_jax.rundir.RunDirError``
-    (not a run directory) or ``ddpg_jax.checkpoint.CheckpointError`` (no checkpoint, or it
-    cannot be read), each before anything is written; existing files are left untouched.
+    The input first (the folder, config.json, eval.json, the checkpoint: every byte of its actor
+    read back), then the output (:func:`check_output`). Raises ``ddpg_jax.rundir.RunDirError``
+    (not a run directory, config.json or eval.json unreadable), ``ddpg_jax.checkpoint.CheckpointError``
+    (no checkpoint, or it cannot be read) or :class:`ExportError` (bad output path, unusable run),
+    each before anything is written; existing files are left untouched.
     """
     from ddpg_jax import checkpoint
-    from ddpg_jax.rundir import EVAL_FILE, RunDirError, load_actor_params, read_run_config
+    from ddpg_jax.rundir import EVAL_FILE, RunDirError, load_actor_params, load_trainer_config, read_run_config
 
     run_dir = Path(run_dir)
-    check_output(out)
     if not run_dir.is_dir():
         raise RunDirError(f"{run_dir} is not a folder: pass a training run directory (the --out of scripts/train.py)")
     run_config = read_run_config(run_dir)
-    if checkpoint.latest_step(run_dir) is None:
+    load_trainer_config(run_dir)  # a config.json this version reads
+    latest = checkpoint.latest_step(run_dir)
+    if latest is None:
         raise checkpoint.CheckpointError(
             f"{run_dir} has no checkpoint in {checkpoint.CHECKPOINT_DIR}/: the run stopped before its first save; "
             "resume it (scripts/train.py --resume) until it saves, or export another run"
         )
     if step is not None:
-        saved = sorted(int(p.name) for p in (run_dir / checkpoint.CHECKPOINT_DIR).iterdir() if p.is_dir() and p.name.isdigit())
+        saved = checkpoint.saved_steps(run_dir)
         if step not in saved:
             raise checkpoint.CheckpointError(f"{run_dir} has no checkpoint {step}; saved steps: {saved} (omit --step for the latest)")
-    try:
-        params, _, step = load_actor_params(run_dir, step)
-    except checkpoint.CheckpointError as err:
-        raise checkpoint.CheckpointError(f"{err}; re-train or resume the run, or export another checkpoint (--step)") from err
-    except (KeyError, TypeError, ValueError) as err:
-        raise RunDirError(f"{run_dir}/config.json cannot be used ({type(err).__name__}: {err})") from err
+    checkpoint.verify(run_dir, latest if step is None else step, "actor")
     eval_path = run_dir / EVAL_FILE
     evaluation = None
     if eval_path.is_file():
+        from ddpg_jax.utils import read_json_object
+
         try:
-            evaluation = json.loads(eval_path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise RunDirError(f"{eval_path} is not readable JSON ({err}); delete or repair it, then export again") from err
+            evaluation = read_json_object(eval_path)
+        except ValueError as err:
+            raise RunDirError(f"{err}; delete or repair it, then export again") from err
+    check_output(out)
+    try:
+        params, _, step = load_actor_params(run_dir, step)
+    except checkpoint.CheckpointError as err:
+        raise checkpoint.CheckpointError(f"{err}; or export another checkpoint (--step)") from err
+    except (KeyError, TypeError, ValueError) as err:
+        raise RunDirError(f"{run_dir}/config.json cannot be used ({type(err).__name__}: {err})") from err
     return export_params(params, out, run_config=run_config, step=int(step), evaluation=evaluation)
 
 

@@ -33,7 +33,7 @@ class LearnerConfig:
     also updates the actor every second critic update, as its section 3.3 does)."""
 
     algo: str = "ddpg"
-    """ddpg, or td3 (clipped double critic, target policy smoothing, delayed actor)."""
+    """ddpg or td3."""
     gamma: float = 0.99
     """Discount factor, in (0, 1)."""
     tau: float = 0.005
@@ -45,19 +45,19 @@ class LearnerConfig:
     max_grad_norm: float = 0.0
     """Global gradient-norm clip (0 = off)."""
     policy_delay: int = 1
-    """Critic updates per actor (and target) update."""
+    """Critic updates per actor update."""
     target_noise: float = 0.2
-    """TD3 target policy smoothing noise std."""
+    """TD3 target smoothing noise std."""
     target_noise_clip: float = 0.5
-    """TD3 target policy smoothing noise clip."""
+    """TD3 target smoothing noise clip."""
     preactivation_penalty: float = 0.0
-    """Actor-loss weight of mean(relu(|pre-tanh| - 2)^2): keeps the policy out of saturated tanh (0 = off)."""
+    """Actor-loss weight on saturated tanh."""
     smoothness_penalty: float = 0.0
-    """Actor-loss weight of mean |mu(s) - mu(s')|^2 over consecutive states (CAPS; 0 = off)."""
+    """Actor-loss weight on smoothness."""
     critic_atoms: int = 0
-    """0: each critic outputs Q; N >= 2: a distributional critic (C51) over N atoms on [critic_v_min, critic_v_max]."""
+    """Atoms of a C51 critic (0 = a scalar Q)."""
     critic_v_min: float = -500.0
-    """Lowest atom of --critic-atoms, in replay-buffer reward units (returns beyond the atoms are clipped)."""
+    """Lowest atom of --critic-atoms."""
     critic_v_max: float = 100.0
     """Highest atom of --critic-atoms."""
 
@@ -266,21 +266,28 @@ class Learner:
         """
         cfg = self.config
         mean = (lambda x: x) if axis_name is None else (lambda x: jax.lax.pmean(x, axis_name))
-        target = jax.lax.stop_gradient(self.td_target(state, batch, key, hp))
-        (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch, hp)
-        c_grads = mean(c_grads)
-        c_updates, critic_opt = self.critic_tx.update(c_grads, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, c_updates)
+        with jax.named_scope("critic_target"):  # the profile's labels (benchmarks/profile_train.py)
+            target = jax.lax.stop_gradient(self.td_target(state, batch, key, hp))
+        with jax.named_scope("critic_grad"):
+            (c_loss, q), c_grads = jax.value_and_grad(self.critic_loss, has_aux=True)(state.critic, target, batch, hp)
+            c_grads = mean(c_grads)
+        with jax.named_scope("critic_opt"):
+            c_updates, critic_opt = self.critic_tx.update(c_grads, state.critic_opt, state.critic)
+            critic = optax.apply_updates(state.critic, c_updates)
         updates = state.updates + 1
 
         def actor_step(_):
             next_obs1 = batch["next_obs1"] if cfg.smoothness_penalty else None
-            a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1, hp)
-            a_loss, a_grads = mean((a_loss, a_grads))
-            a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
-            actor = optax.apply_updates(state.actor, a_updates)
+            with jax.named_scope("actor_grad"):
+                a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1, hp)
+                a_loss, a_grads = mean((a_loss, a_grads))
+            with jax.named_scope("actor_opt"):
+                a_updates, actor_opt = self.actor_tx.update(a_grads, state.actor_opt, state.actor)
+                actor = optax.apply_updates(state.actor, a_updates)
             tau = self._hp(hp, "tau")
-            return (actor, actor_opt, a_loss, soft_update(state.target_actor, actor, tau), soft_update(state.target_critic, critic, tau))
+            with jax.named_scope("targets"):
+                targets = soft_update(state.target_actor, actor, tau), soft_update(state.target_critic, critic, tau)
+            return (actor, actor_opt, a_loss, *targets)
 
         def skip(_):
             return state.actor, state.actor_opt, jnp.nan, state.target_actor, state.target_critic

@@ -294,8 +294,11 @@ def check_learn_out(out: str | os.PathLike) -> Path:
             raise OnlineError(f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)")
     elif not out.parent.is_dir():
         raise OnlineError(f"--learn-out {out}: its parent folder {out.parent} does not exist")
-    if not os.access(out if out.exists() else out.parent, os.W_OK):
-        raise OnlineError(f"--learn-out {out}: cannot write there; choose a writable folder")
+    from ddpg_jax.utils import folder_problem
+
+    problem = folder_problem(out)
+    if problem:
+        raise OnlineError(f"--learn-out {out}: {problem}; choose a writable folder")
     return out
 
 
@@ -377,7 +380,7 @@ class OnlineLearner:
         self.learner = trainer.learner
         abstract = jax.eval_shape(trainer.init)
         try:
-            state, step = checkpoint.restore(self.run_dir, "state", abstract, self.step)
+            state, step = checkpoint.restore(self.run_dir, "state", abstract, self.step, require_buffer=False)  # its own replay
         except checkpoint.CheckpointError as err:
             raise OnlineError(f"--learn {self.run_dir}: {err}") from err
         self._train_state, self.step = state, int(step)

@@ -3,7 +3,7 @@
     from ddpg_jax import realtime
     actor = realtime.load_actor("actor.pt")                       # TorchScript + its metadata
     result = realtime.run(actor, realtime.RealtimeConfig(duration_s=10), realtime.GoalConfig("circle"))
-    paths = realtime.save_report(result, "realtime_out")          # realtime.json, realtime.png, realtime_trace.npz
+    paths = realtime.save_report(result, "runs/x/realtime")       # realtime.json, realtime.png, realtime_trace.npz
 
 Everything the loop needs comes from the actor's metadata (``ddpg_jax.export.build_metadata``): the
 robot's D-H table and the MJCF generated from it (checked against this version's generator), the
@@ -1289,15 +1289,29 @@ def _report(
 # ------------------------------------------------------------------------------------------------
 
 
-def check_out_dir(out: str | os.PathLike) -> Path:
-    """The report folder: created if missing (its parent must exist); raises :class:`RealtimeError`."""
+def default_out_dir(actor_path: str | os.PathLike) -> Path:
+    """Where a run's report goes by default: ``realtime/`` beside the actor (``runs/x/realtime/`` for ``runs/x/actor.pt``)."""
+    return Path(actor_path).parent / "realtime"
+
+
+def check_out_dir(out: str | os.PathLike, overwrite: bool = True) -> Path:
+    """The report folder: created if missing (its parent must exist), writable, and, without
+    ``overwrite``, holding no earlier report; raises :class:`RealtimeError`."""
+    from ddpg_jax.utils import folder_problem
+
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RealtimeError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
         raise RealtimeError(f"--out {out}: its parent folder {out.parent} does not exist")
-    if out.exists() and not os.access(out, os.W_OK) or not out.exists() and not os.access(out.parent, os.W_OK):
-        raise RealtimeError(f"--out {out}: cannot write there; choose a writable --out")
+    problem = folder_problem(out)
+    if problem:
+        raise RealtimeError(f"--out {out}: {problem}; choose a writable --out")
+    earlier = [name for name in (REPORT_FILE, PLOT_FILE, TRACE_FILE) if (out / name).exists()]
+    if earlier and not overwrite:
+        raise RealtimeError(
+            f"--out {out} already holds a real-time report ({', '.join(earlier)}): pass --overwrite to replace it, or choose another --out"
+        )
     return out
 
 
@@ -1414,6 +1428,7 @@ __all__ = [
     "TaskMismatchWarning",
     "check_metadata",
     "check_out_dir",
+    "default_out_dir",
     "load_actor",
     "missed_deadlines",
     "plot_report",

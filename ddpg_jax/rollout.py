@@ -235,12 +235,15 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
     from ddpg_jax import checkpoint
     from ddpg_jax.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config, several_runs_error
 
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise RolloutError(
+            f"{run_dir} is not a training run directory: no {CONFIG_FILE}; "
+            "pass a training run directory (the --out of scripts/train.py) or an exported actor.pt"
+        )
     try:
         saved = read_run_config(run_dir)
     except RunDirError as err:
-        raise RolloutError(f"{err}: pass a training run directory (the --out of scripts/train.py) or an exported actor.pt") from err
-    except (OSError, json.JSONDecodeError) as err:
-        raise RolloutError(f"{run_dir / CONFIG_FILE} is not readable JSON ({err})") from err
+        raise RolloutError(str(err)) from err
     where = str(run_dir / CONFIG_FILE)
     try:
         train = flat_train(saved) if saved.get("train") else {}
@@ -259,6 +262,10 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
         )
     if step is not None and step not in steps:
         raise RolloutError(f"{run_dir} has no checkpoint {step}; saved steps: {steps} (omit --step for the latest)")
+    try:
+        checkpoint.verify(run_dir, latest if step is None else step, "actor")  # every byte read back, before any work
+    except checkpoint.CheckpointError as err:
+        raise RolloutError(str(err)) from err
     metrics = run_dir / METRICS_FILE
     return SourceSpec(
         kind="run",
@@ -391,6 +398,12 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
         except ImportError as err:
             raise RolloutError(
                 f'rolling out {spec.path} needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
+            ) from err
+        except Exception as err:  # noqa: BLE001 (torch raises many types for a damaged archive)
+            from ddpg_jax.utils import one_line
+
+            raise RolloutError(
+                f"{spec.path} could not be loaded ({one_line(f'{type(err).__name__}: {err}', 200)}); re-export it with scripts/export.py"
             ) from err
     if params is None:
         from ddpg_jax.checkpoint import CheckpointError
@@ -614,6 +627,11 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
         raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
+    from ddpg_jax.utils import folder_problem
+
+    problem = folder_problem(out)
+    if problem:
+        raise RolloutError(f"--out {out}: {problem}; choose a writable --out")
     if not config.overwrite:
         existing = [p for p in (out / REPORT_MD, out / REPORT_JSON, out / NPZ_FILE) if p.exists()]
         if existing:
@@ -627,6 +645,9 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
             raise RolloutError(f"--video {video} is a folder; pass a file name ending in .mp4")
         if not video.parent.is_dir():
             raise RolloutError(f"--video {video}: folder {video.parent} does not exist; create it or choose another path")
+        problem = folder_problem(video.parent)
+        if problem:
+            raise RolloutError(f"--video {video}: {problem}; choose a writable path")
         if video.exists() and not config.overwrite:
             raise RolloutError(f"--video {video} exists: pass --overwrite to replace it, or choose another path")
 

@@ -16,12 +16,14 @@ the whole run (every state leaf with a leading run axis), RUN_DIR/summary.json e
 figures with their mean / min / max, and each seed has a run directory of its own,
 RUN_DIR/seed_<seed>/ (config.json, metrics.jsonl, tb/, plots/, eval.json and checkpoints/ with its
 actor), which evaluation, export, rollout and :func:`load_policy` read like any run directory.
+
+A run that ``scripts/train.py`` names itself (no ``--out``) also points ``runs/latest`` at its
+folder (:func:`link_latest`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Callable
 
@@ -93,35 +95,70 @@ def config_json(config: TrainConfig) -> dict:
 
 
 def read_run_config(run_dir: Path) -> dict:
-    """A run directory's config.json; RunDirError if there is none."""
+    """A run directory's config.json; RunDirError naming the folder or the file where there is none
+    or it cannot be read (truncated, not JSON)."""
+    from ddpg_jax.utils import read_json_object
+
     path = Path(run_dir) / CONFIG_FILE
+    if not Path(run_dir).exists():
+        raise RunDirError(f"{run_dir} does not exist: pass a training run directory (the --out of scripts/train.py)")
     if not path.is_file():
         raise RunDirError(f"{run_dir} is not a training run directory: no {CONFIG_FILE}")
-    return json.loads(path.read_text())
+    try:
+        return read_json_object(path)
+    except ValueError as err:
+        raise RunDirError(f"{err}; restore it from a copy, or train the run again") from err
 
 
-def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool) -> tuple[TrainConfig, bool]:
-    """Check the run directory before anything is compiled; returns (config to use, resuming)."""
+def check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """The checks of :func:`prepare_run_dir` that change nothing: the run to resume (its config.json
+    and latest checkpoint readable, the replay buffer in it), or the folder to start one in (no run
+    there without ``overwrite``; a folder that can be made and written). RunDirError otherwise."""
+    from ddpg_jax.utils import folder_problem
+
     run_dir = Path(run_dir)
     has_run = (run_dir / CONFIG_FILE).is_file()
     if resume:
         if not has_run:
             raise RunDirError(f"--resume: {run_dir} holds no run to resume (no {CONFIG_FILE}); drop --resume to start one")
-        saved = train_config(read_run_config(run_dir))
-        if checkpoint.latest_step(run_dir) is None:
+        try:
+            load_trainer_config(run_dir)
+        except RunDirError as err:
+            raise RunDirError(f"--resume: {err}") from err
+        step = checkpoint.latest_step(run_dir)
+        if step is None:
             raise RunDirError(f"--resume: {run_dir} has no checkpoint yet; start again with --overwrite")
+        if not checkpoint.has_buffer(run_dir, step):
+            raise RunDirError(f"--resume: {checkpoint.no_buffer_message(run_dir, step)}")
+        try:
+            checkpoint.verify(run_dir, step, "state")
+        except checkpoint.CheckpointError as err:
+            raise RunDirError(f"--resume: {err}") from err
+    else:
+        if has_run and not overwrite:
+            raise RunDirError(
+                f"{run_dir} already holds a run ({CONFIG_FILE} exists): pass --resume to continue it, "
+                "--overwrite to replace it, or choose another --out"
+            )
+        if run_dir.exists() and not run_dir.is_dir():
+            raise RunDirError(f"--out {run_dir} exists and is not a directory")
+    problem = folder_problem(run_dir)
+    if problem:
+        raise RunDirError(f"--out {run_dir}: {problem}; choose another --out")
+
+
+def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool) -> tuple[TrainConfig, bool]:
+    """Check the run directory before anything is compiled (:func:`check_run_dir`); returns (config to use, resuming)."""
+    run_dir = Path(run_dir)
+    check_run_dir(run_dir, resume, overwrite)
+    has_run = (run_dir / CONFIG_FILE).is_file()
+    if resume:
+        saved = load_trainer_config(run_dir)
         if config.total_steps > saved.total_steps:  # an explicit, longer --total-steps extends the run
             saved = dataclasses.replace(saved, total_steps=config.total_steps)
         # The device count is this call's, not the run's: a run saved on N devices resumes on M.
         saved = dataclasses.replace(saved, devices=config.devices)
         return saved, True
-    if has_run and not overwrite:
-        raise RunDirError(
-            f"{run_dir} already holds a run ({CONFIG_FILE} exists): pass --resume to continue it, "
-            "--overwrite to replace it, or choose another --out"
-        )
-    if run_dir.exists() and not run_dir.is_dir():
-        raise RunDirError(f"--out {run_dir} exists and is not a directory")
     if has_run and overwrite and parallel.is_main_process():  # asked for: remove every artefact of the old run
         import shutil
 
@@ -166,8 +203,54 @@ def several_runs_error(run_dir: Path, what: str) -> RunDirError:
 
 
 def load_trainer_config(run_dir: Path) -> TrainConfig:
-    """The TrainConfig a run directory was trained with."""
-    return train_config(read_run_config(run_dir))
+    """The TrainConfig a run directory was trained with; RunDirError naming config.json where it cannot be used."""
+    meta = read_run_config(run_dir)
+    try:
+        return train_config(meta)
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise RunDirError(
+            f"{Path(run_dir) / CONFIG_FILE} does not describe a run this version can read ({type(err).__name__}: {err}); "
+            "restore it from a copy, or use the ddpg_jax version that trained the run"
+        ) from err
+
+
+LATEST = "latest"
+"""The link beside the runs ``scripts/train.py`` names itself, to the newest of them (``runs/latest``)."""
+
+
+def link_latest(run_dir: Path) -> Path | None:
+    """Point ``<parent>/latest`` at ``run_dir`` (a relative symbolic link, replaced atomically);
+    returns the link, or None where a file or folder of that name is not a link (it is left)."""
+    import os
+
+    run_dir = Path(run_dir)
+    link = run_dir.parent / LATEST
+    if link.exists() and not link.is_symlink():
+        return None
+    tmp = run_dir.parent / f".{LATEST}.{os.getpid()}"
+    try:
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(run_dir.name, target_is_directory=True)
+        os.replace(tmp, link)
+    except OSError:  # a file system without links: the printed folder is the way back
+        if tmp.is_symlink():
+            tmp.unlink()
+        return None
+    return link
+
+
+def disk_usage(folder: Path) -> tuple[int, int]:
+    """(bytes of every file under ``folder``, bytes of those under its checkpoints/); links are not followed."""
+    total = ckpt = 0
+    folder = Path(folder)
+    for path in folder.rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            size = path.stat().st_size
+            total += size
+            if checkpoint.CHECKPOINT_DIR in path.relative_to(folder).parts:
+                ckpt += size
+    return total, ckpt
 
 
 def load_actor_params(run_dir: Path, step: int | None = None):
@@ -203,7 +286,10 @@ __all__ = [
     "RunDirError",
     "train_config",
     "read_run_config",
+    "check_run_dir",
     "prepare_run_dir",
+    "link_latest",
+    "disk_usage",
     "seed_dir",
     "seed_dirs",
     "load_trainer_config",

@@ -31,6 +31,7 @@ from ddpg_jax.rundir import (
     METRICS_FILE,
     SUMMARY_FILE,
     config_json,
+    link_latest,
     prepare_run_dir,
     read_run_config,
     seed_dir,
@@ -77,6 +78,20 @@ class Logger:
     def close(self):
         if self.tb is not None:
             self.tb.close()
+
+
+def check_robot(robot: str) -> None:
+    """ValueError in one line where ``robot`` (``--robot``) is neither a shipped arm nor a D-H table
+    that loads: the shipped names and how to pass a table."""
+    from ddpg_jax.robot import list_robots, load_robot
+
+    name = str(robot)
+    if not (name.endswith(".toml") or Path(name).is_file()) and name not in list_robots():
+        raise ValueError(
+            f"--robot {name!r} is not a shipped robot; shipped: {', '.join(list_robots())}; "
+            "or pass the path of your own D-H table (--robot my_arm.toml, docs/robots.md)"
+        )
+    load_robot(name)  # a table that does not load says why (file missing, row and field)
 
 
 def evaluation_backend(trainer: Trainer, backend: str | None = None) -> str:
@@ -155,16 +170,25 @@ def train(
     progress: bool = True,
     on_chunk: Callable[[dict], None] | None = None,
     max_chunks: int | None = None,
+    keep_checkpoints: int = checkpoint.KEEP,
+    save_buffer: bool = True,
+    latest_link: bool = False,
 ) -> dict[str, Any]:
     """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped"}
     (with ``config.seeds`` > 1 also "runs": each seed's run directory, rows and evaluation, and
     "summary": their mean / min / max).
 
     ``max_chunks`` stops early after that many chunks of this call (with a checkpoint), which a
-    resume then continues exactly.
+    resume then continues exactly. ``keep_checkpoints``: the newest this many checkpoints stay on
+    disk. ``save_buffer=False``: the checkpoint at the end of a finished run leaves out the replay
+    buffer (it evaluates and exports, but cannot be resumed; a stop's checkpoint keeps it).
+    ``latest_link``: point ``<out's parent>/latest`` at ``out`` (:func:`ddpg_jax.rundir.link_latest`).
     """
     out = Path(out)
+    if isinstance(keep_checkpoints, bool) or not isinstance(keep_checkpoints, int) or keep_checkpoints < 1:
+        raise ValueError(f"--keep-checkpoints={keep_checkpoints!r} is not allowed: a positive integer (the newest N stay on disk)")
     config.validate()
+    check_robot(config.robot)
     config.resolved().validate()  # the machine's auto values too, before the run directory is touched
     config, resuming = prepare_run_dir(out, config, resume, overwrite)
     parallel.sync("ddpg_jax.train: run directory checked")  # several processes: all read it before process 0 writes
@@ -182,13 +206,15 @@ def train(
         """Each run's actor that leaves training: the plain document-layout params (input scale folded)."""
         return split(trainer.plain_actor(state))
 
-    def save(state, step):
+    def save(state, step, final=False):
         plain = trainer.plain_actor(state)
-        checkpoint.save(out, step, state, plain)
+        checkpoint.save(out, step, state, plain, max_to_keep=keep_checkpoints, save_buffer=save_buffer or not final)
         for d, actor in zip(dirs if multi else [], split(plain)):  # each seed's actor, for evaluate / export / load_policy
-            checkpoint.save(d, step, None, actor)
+            checkpoint.save(d, step, None, actor, max_to_keep=keep_checkpoints)
 
     out.mkdir(parents=True, exist_ok=True)
+    if latest_link and main:
+        link_latest(out)
     evaluators = Evaluators(trainer)
     if main and jax.default_backend() != "cpu":  # on a CPU the compile would take cores from training
         evaluators.precompile(evaluation_backend(trainer), config.eval_episodes, config.eval_seed)
@@ -273,14 +299,14 @@ def train(
                 on_chunk(rows[0] if not multi else rows)
             done_here = max_chunks is not None and chunk - start_chunk >= max_chunks
             if flag.stop or done_here or (config.checkpoint_every and chunk % config.checkpoint_every == 0):
-                save(state, chunk)
+                save(state, chunk, final=chunk >= config.num_chunks and not (flag.stop or done_here))
                 last_saved = chunk
             if flag.stop or done_here:
                 stopped = True
                 break
     train_wall_s = time.perf_counter() - t_start  # the training loop, its compiles included
     if last_saved != chunk:
-        save(state, chunk)
+        save(state, chunk, final=not stopped)
     for logger in loggers:
         logger.close()
 
@@ -350,4 +376,4 @@ def plot_curves(out: Path, rows: list[dict]) -> Path | None:
     return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")
 
 
-__all__ = ["train", "final_evaluation", "Evaluators", "summarize_runs"]
+__all__ = ["train", "final_evaluation", "Evaluators", "summarize_runs", "check_robot"]

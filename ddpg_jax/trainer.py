@@ -58,8 +58,11 @@ CHUNK_METRICS = (
 
 
 def hparams_of(config: TrainConfig) -> dict[str, jax.Array]:
-    """A run's ``TrainingState.hparams``: its RUN_PARAMS values as float32 scalars."""
-    return {name: jnp.asarray(float(config.get(name)), jnp.float32) for name in RUN_PARAMS}
+    """A run's ``TrainingState.hparams``: its RUN_PARAMS values as float32 scalars (the task's as its
+    training task has them: ``env_config``, where ``--task`` sets fields such as the pose task's
+    orientation weight)."""
+    env = config.env_config()
+    return {name: jnp.asarray(float(getattr(env, name) if name in TASK_PARAMS else config.get(name)), jnp.float32) for name in RUN_PARAMS}
 
 
 class Trainer:
@@ -179,11 +182,11 @@ class Trainer:
     def plain_actor(self, ts: TrainingState):
         """The plain document-layout params of the policy that leaves training (:meth:`policy_actor`,
         each run's input scale folded in): what checkpoints save as ``actor`` and the export writes."""
-        return self._per_run(lambda actor, hp: self.learner.plain_actor_params(actor, self._learner_hp(hp)))(
+        return self._per_run(lambda actor, hp: self.learner.plain_actor_params(actor, self.learner_hp(hp)))(
             self.policy_actor(ts), ts.hparams
         )
 
-    def _task_weights(self, hp):
+    def task_weights(self, hp):
         """The reward fields of a run's hparams, as ``ReachEnv.step`` takes them (switched-on terms only)."""
         return {
             name: (hp[name] > 0 if name == "terminate_on_success" else hp[name])
@@ -191,7 +194,7 @@ class Trainer:
             if name not in SWITCHES or getattr(self.env_config, name) != SWITCHES[name]
         }
 
-    def _learner_hp(self, hp):
+    def learner_hp(self, hp):
         """The update's values of a run's hparams (``Learner.update``'s ``hp``)."""
         return learner_hparams(self.learner, hp)
 
@@ -244,31 +247,34 @@ class Trainer:
         # On several devices each draws its own noise and minibatches; the carried key stays replicated.
         k_noise, k_warm, k_scale, k_update = parallel.device_keys((k_noise, k_warm, k_scale, k_update), axis_name)
         obs = ts.env.obs
-        std = self.noise_std(ts.env_steps, hp)
-        eps = jax.random.normal(k_noise, ts.noise.shape)
-        if cfg.noise_type == "ou":
-            noise = ts.noise - cfg.ou_theta * ts.noise + std * eps
-        else:
-            noise = std * eps
-        action = self.learner.policy(ts.learner.actor, obs, self._learner_hp(hp)) + noise * ts.noise_scale[:, None]
-        warm = ts.env_steps < cfg.warmup_env_steps
-        random_action = jax.random.uniform(k_warm, action.shape, jnp.float32, -1.0, 1.0)
-        action = jnp.clip(jnp.where(warm, random_action, action), -1.0, 1.0)
+        with jax.named_scope("noise"):  # named scopes label the profile (benchmarks/profile_train.py), nothing else
+            std = self.noise_std(ts.env_steps, hp)
+            eps = jax.random.normal(k_noise, ts.noise.shape)
+            if cfg.noise_type == "ou":
+                noise = ts.noise - cfg.ou_theta * ts.noise + std * eps
+            else:
+                noise = std * eps
+        with jax.named_scope("act"):
+            action = self.learner.policy(ts.learner.actor, obs, self.learner_hp(hp)) + noise * ts.noise_scale[:, None]
+            warm = ts.env_steps < cfg.warmup_env_steps
+            random_action = jax.random.uniform(k_warm, action.shape, jnp.float32, -1.0, 1.0)
+            action = jnp.clip(jnp.where(warm, random_action, action), -1.0, 1.0)
 
-        weights = self._task_weights(hp)
+        weights = self.task_weights(hp)
         env_state = jax.vmap(lambda s, a: self.env.step(s, a, weights))(ts.env, action)
         done = (env_state.terminated + env_state.truncated) > 0
-        buf = buffer.insert(
-            ts.buffer,
-            obs,
-            action,
-            hp["reward_scale"] * env_state.reward,
-            env_state.info["final_obs"],
-            env_state.terminated,
-            env_state.truncated,
-            env_state.info["achieved"],
-            env_state.metrics["tcp_speed"],
-        )
+        with jax.named_scope("buffer_insert"):
+            buf = buffer.insert(
+                ts.buffer,
+                obs,
+                action,
+                hp["reward_scale"] * env_state.reward,
+                env_state.info["final_obs"],
+                env_state.terminated,
+                env_state.truncated,
+                env_state.info["achieved"],
+                env_state.metrics["tcp_speed"],
+            )
         noise = jnp.where(done[:, None], 0.0, noise)
         noise_scale = jnp.where(done, self._draw_scales(k_scale, hp, ts.noise_scale.shape[0]), ts.noise_scale)
         ts = ts.replace(env=env_state, buffer=buf, noise=noise, noise_scale=noise_scale, key=key, env_steps=ts.env_steps + 1)
@@ -286,11 +292,13 @@ class Trainer:
         return ts, step_metrics, k_update
 
     def _updates(self, learner: LearnerState, buf, key, hp, axis_name=None, batch_size=None):
-        lhp = self._learner_hp(hp)
+        lhp = self.learner_hp(hp)
 
         def one(carry, k):
             k_batch, k_target = jax.random.split(k)
-            return self.learner.update(carry, self.sample(buf, k_batch, hp, batch_size), k_target, axis_name=axis_name, hp=lhp)
+            with jax.named_scope("sample"):
+                batch = self.sample(buf, k_batch, hp, batch_size)
+            return self.learner.update(carry, batch, k_target, axis_name=axis_name, hp=lhp)
 
         learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, self.config.updates_per_event))
         return learner, {
@@ -319,7 +327,7 @@ class Trainer:
         if cfg.hindsight_fraction > 0:
             pos_slice, pos_scale = task.obs_slice("tcp_pos_error")
             reach = self.env.reach
-            env_cfg = dataclasses.replace(self.env_config, **self._task_weights(hp))
+            env_cfg = dataclasses.replace(self.env_config, **self.task_weights(hp))
 
             def goal_terms(dist, speed):
                 terms, success = task.goal_terms(dist, speed, reach, env_cfg, jnp)

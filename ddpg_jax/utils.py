@@ -1,10 +1,13 @@
-"""Small process-level helpers called from entry points (scripts, tests), never at import."""
+"""Small process-level helpers called from entry points (scripts, tests), never at import; and the
+checks of files and folders every command shares."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
+import tempfile
 import threading
 from pathlib import Path
 from typing import Any
@@ -148,3 +151,48 @@ class FieldError(ValueError):
     def __init__(self, message: str, field: str | None = None, value: Any = None, allowed: str | None = None):
         super().__init__(message)
         self.field, self.value, self.allowed = field, value, allowed
+
+
+# ------------------------------------------------------------------ checks every command shares
+def folder_problem(folder: str | os.PathLike) -> str | None:
+    """Why files cannot be written in ``folder`` (made with its parents where missing), or None.
+
+    The nearest existing folder on the path is probed with a temporary file that is removed at
+    once: nothing is left behind, and a folder that only looks writable (``/proc``, a read-only
+    mount, a file in the path) is found before any work."""
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        return f"{probe} exists and is not a folder" if probe == folder else f"{probe} is a file, not a folder"
+    try:
+        fd, path = tempfile.mkstemp(dir=probe, prefix=".ddpg_jax-", suffix=".probe")
+        os.close(fd)
+        os.unlink(path)
+    except OSError as err:
+        return f"cannot write in {probe} ({err.strerror or err})"
+    return None
+
+
+def read_json_object(path: str | os.PathLike) -> dict:
+    """The JSON object in ``path``; ValueError naming the file where it is unreadable, not JSON
+    (truncated, say) or not an object."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_bytes())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}; truncated or edited?)") from err
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON (not UTF-8 text: {err.reason})") from err
+    except OSError as err:
+        raise ValueError(f"{path} cannot be read ({err.strerror or err})") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} holds a JSON {type(data).__name__}, not the object ddpg_jax writes there")
+    return data
+
+
+def one_line(message: object, limit: int = 600) -> str:
+    """``message`` on one line (whitespace runs become one space), cut to ``limit`` characters."""
+    text = " ".join(str(message).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."

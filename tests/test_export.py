@@ -787,11 +787,11 @@ runpy.run_path("scripts/export.py", run_name="__main__")
 
 
 @pytest.mark.parametrize("earlier", [("actor.pt", "actor.pt2", "actor.json"), ("actor.pt2",), ("actor.json",)])
-def test_export_refuses_to_overwrite_without_the_flag(earlier, tmp_path):
+def test_export_refuses_to_overwrite_without_the_flag(earlier, run_dir, tmp_path):
     for name in earlier:
         (tmp_path / name).write_bytes(b"old " + name.encode())
     proc = subprocess.run(
-        [sys.executable, "-c", _NO_TORCH_NOR_JAX, str(tmp_path / "no_run"), "--out", str(tmp_path / "actor.pt")],
+        [sys.executable, "-c", _NO_TORCH_NOR_JAX, str(run_dir), "--out", str(tmp_path / "actor.pt")],
         cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
@@ -814,13 +814,13 @@ def test_export_overwrite_replaces_an_earlier_export(script, run_dir, tmp_path, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["actor.json", "actor.pt", "actor.pt2"]
 
 
-def test_missing_torch_error_names_both_install_forms(script, tmp_path, capsys, monkeypatch):
+def test_missing_torch_error_names_both_install_forms(script, run_dir, tmp_path, capsys, monkeypatch):
     import ddpg_jax
 
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails as where it is not installed
     monkeypatch.delitem(sys.modules, "ddpg_jax.export")
     monkeypatch.delattr(ddpg_jax, "export")
-    rc = script.main(script.Args(run_dir=tmp_path, out=tmp_path / "actor.pt"))
+    rc = script.main(script.Args(run_dir=run_dir, out=tmp_path / "actor.pt"))
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: the export needs PyTorch")
     assert 'pip install ".[export]"' in err and 'pip install "ddpg_jax[export]"' in err

@@ -38,6 +38,7 @@ VARIED = dict(
     w_joint_range=0.3,
     w_kernel=1.0,
     w_action=0.05,
+    w_orientation=0.5,
     success_bonus=50.0,
     hold_bonus=2.0,
     terminate_on_success=True,
@@ -127,8 +128,8 @@ def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
 def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     """Two runs of one seed in one program, the second with every run parameter changed: each is
     its own config trained alone (and the two are far apart, so each really used its own values).
-    The first (SMALL) has the hold, settle, action, joint-range and smoothness terms and the action
-    exponent off, which the program switches on for the second: in the first run they compute nothing."""
+    The first (SMALL) has the hold, settle, action, orientation, joint-range and smoothness terms and
+    the action exponent off, which the program switches on for the second: in the first run they compute nothing."""
     a, b = CONFIG, CONFIG.replace(**VARIED)
     assert set(VARIED) == set(RUN_PARAMS)
     assert [name for name, off in SWITCHES.items() if a.get(name) == off] == [
@@ -136,6 +137,7 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
         "w_settle",
         "w_action",
         "action_exponent",
+        "w_orientation",
         "w_joint_range",
         "smoothness_penalty",
     ]

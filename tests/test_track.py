@@ -168,3 +168,25 @@ def test_short_kinematic_track_run_beats_zero_action():
     assert still["track_rms"] == pytest.approx(0.469, abs=0.01)  # the arm stays at its start
     assert learned["track_rms"] <= 0.7 * still["track_rms"], f"track_rms {learned['track_rms']:.3f} vs zero-action {still['track_rms']:.3f}"
     assert learned["track_p95"] < still["track_p95"]
+
+
+def test_export_parity_of_a_track_run(tmp_path, capsys):
+    """``benchmarks/export_parity.py`` on a track run, both sides on C MuJoCo: the consumer's goal
+    follows the JAX evaluation's loops step for step, so the two tracking RMS agree to the export's
+    float32 rounding and the check (median RMS within 10%) passes."""
+    pytest.importorskip("torch")
+    from _small_run import SMALL
+
+    from benchmarks import export_parity
+    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.export import export_run
+    from ddpg_jax.train import train
+
+    run = tmp_path / "track"
+    train(TrainConfig.from_fields(**{**SMALL, "task": "track", "eval_episodes": 4}), out=run, progress=False, max_chunks=1)
+    export_run(run, run / "actor.pt")
+    result = export_parity.main([str(run), "--episodes", "4", "--backend", "cpu", "--out-dir", str(tmp_path / "out")])
+    assert result["config"]["horizon"] == evaluation.TRACK_EVAL_HORIZON
+    assert result["jax_track_rms_median"] > 0.01  # the arm barely follows after one chunk: a real distance
+    assert abs(result["track_rms_relative_diff"]) < 1e-3 and result["within_tolerance"]
+    assert "tracking RMS, median" in capsys.readouterr().out

@@ -314,11 +314,17 @@ def test_invalid_config_refused_before_the_run_dir(tmp_path, monkeypatch, overri
     assert not out.exists()
 
 
-def test_unknown_robot_refused_before_the_run_dir(tmp_path):
+def test_unknown_robot_refused_before_the_run_dir(tmp_path, capsys):
     out = tmp_path / "run"
-    with pytest.raises(ValueError, match=r"unknown environment 'nosuchbot-reach'; known: \[.*'ur5e-reach'"):
+    with pytest.raises(ValueError, match=r"--robot 'nosuchbot' is not a shipped robot; shipped: aubo_i5, ur5e; .*\.toml"):
         train(dataclasses.replace(CONFIG, robot="nosuchbot"), out, progress=False)
     assert not out.exists()
+    # The command: one line on stderr naming the shipped robots and how to pass a table, before any banner.
+    assert load_script("train").main([*cli_args(SMALL), "--robot", "nosuchbot", "--out", str(out), "--no-progress"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and not out.exists()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and "shipped: aubo_i5, ur5e" in lines[0] and "D-H table" in lines[0] and "ur5e-reach" not in lines[0], lines
 
 
 # ---------------------------------------------------------------------------------------- overwrite / crash

@@ -49,8 +49,8 @@ BAD_CONFIGS = [
     ({"algo": "sac"}, "algo", "one of ['ddpg', 'td3']"),
     ({"preset": "paper"}, "preset", "one of ['default', 'document', 'cpu']"),
     ({"task": "push"}, "task", "one of ['pose', 'reach', 'track']"),
-    ({"backend": "gpu"}, "backend", "mjx or kinematic"),
-    ({"backend": "cpu"}, "backend", "mjx or kinematic"),
+    ({"backend": "gpu"}, "backend", "mjx, rigid or kinematic"),
+    ({"backend": "cpu"}, "backend", "mjx, rigid or kinematic"),
     ({"noise_type": "pink"}, "noise_type", "one of ['gaussian', 'ou']"),
     *[({"tau": v}, "tau", "a number in (0, 1]") for v in (0.0, -0.1, 1.5)],
     *[({"policy_ema": v}, "policy_ema", "a number in [0, 1]") for v in (-0.1, 1.5)],
@@ -217,9 +217,9 @@ def test_unknown_preset_refused():
             {"batch_size": 8192, "buffer_size": 4096},
             "error: --batch-size=8192 is not allowed: at most the replay capacity (4096 transitions",
         ),
-        ({"robot": "nosuchbot"}, "error: unknown environment 'nosuchbot-reach'; known: ["),
+        ({"robot": "nosuchbot"}, "error: --robot 'nosuchbot' is not a shipped robot; shipped: aubo_i5, ur5e"),
         ({"preset": "paper"}, "error: --preset='paper' is not allowed"),
-        ({"backend": "cpu"}, "error: --backend='cpu' is not allowed: mjx or kinematic"),
+        ({"backend": "cpu"}, "error: --backend='cpu' is not allowed: mjx, rigid or kinematic"),
     ],
     ids=["num-envs", "updates-per-step", "tau", "batch", "robot", "preset", "backend"],
 )
@@ -227,8 +227,7 @@ def test_train_script_refuses_bad_input(tmp_path, capsys, monkeypatch, overrides
     def no_trainer(*a, **k):
         raise AssertionError("built a Trainer for a refused config")
 
-    if "robot" not in overrides:  # the unknown robot is found while the Trainer builds its env
-        monkeypatch.setattr("ddpg_jax.train.Trainer", no_trainer)
+    monkeypatch.setattr("ddpg_jax.train.Trainer", no_trainer)
     out = tmp_path / "run"
     script = load_script("train")
     rc = script.main([*cli_args({**SMALL, **overrides}), "--out", str(out), "--no-progress"])

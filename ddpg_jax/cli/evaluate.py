@@ -1,9 +1,9 @@
 """Evaluate a trained run: python scripts/evaluate.py RUN_DIR [--episodes 1000] [--backend cpu]
 
 Deterministic policy (exploration off), a fixed seed, N start/goal pairs, a fixed horizon with no
-early stop; prints and saves final_err, avg_err, success rate, final orientation error, first-reach
-step and hold fraction (RUN_DIR/eval_<backend>.json). --backend mjx runs on the GPU (or CPU) with
-MJX, cpu on the C MuJoCo twin, kinematic on the ideal-servo twin; the default is the run's own
+early stop; prints success in % and errors in mm (as train.py's summary does) and saves the figures
+in SI units to RUN_DIR/eval_<backend>.json. The output names the physics it scored on: --backend
+mjx runs MJX, cpu the C MuJoCo twin, kinematic the ideal-servo twin; the default is the run's own
 backend on a GPU and the C MuJoCo twin on a CPU-only machine.
 
 Track runs are also scored at each of --goal-speeds (default 0.05 0.1 0.2 m/s) on the same episodes:
@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
+import textwrap
 from pathlib import Path
 
 import tyro
@@ -31,9 +33,51 @@ class Args:
     seed: int | None = None
     """Evaluation-set seed (default: the run's eval_seed)."""
     backend: str | None = None
-    """mjx, kinematic or cpu (default: the run's backend on a GPU, cpu otherwise)."""
+    """mjx, kinematic, rigid or cpu (default: the run's backend on a GPU, cpu otherwise)."""
     goal_speeds: tuple[float, ...] | None = None
     """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluation.TRACK_GOAL_SPEEDS)."""
+
+
+PHYSICS = {"cpu": "C MuJoCo", "mjx": "MJX", "kinematic": "the kinematic twin (ideal servo)", "rigid": "the rigid-body twin"}
+"""How the output names each backend's physics."""
+
+
+def figure(key: str, value: float, env_cfg) -> tuple[str, str]:
+    """(label with its unit, value as printed) of an evaluation figure: rates in %, distances in mm."""
+    radius = f"{env_cfg.success_radius * 100:g} cm"
+    labels = {
+        "success_rate": (f"success at {radius} [%]", "%"),
+        "success_1cm_rate": ("success at 1 cm [%]", "%"),
+        "reached_rate": (f"reached {radius} at some step [%]", "%"),
+        "left_rate": ("reached, then left [%]", "%"),
+        "near_miss_rate": ("missed, ending within 5 cm [%]", "%"),
+        "hold_fraction": ("steps held after the first reach [%]", "%"),
+        "final_err": ("final error, mean [mm]", "mm"),
+        "final_err_median": ("final error, median [mm]", "mm"),
+        "final_err_p90": ("final error, p90 [mm]", "mm"),
+        "avg_err": ("error over the episode, mean [mm]", "mm"),
+        "final_rot_err": ("final orientation error, mean [deg]", "deg"),
+        "final_rot_err_median_deg": ("final orientation error, median [deg]", "deg_already"),
+        "first_reach_step": ("first reach, mean [control steps]", "steps"),
+        "jitter": ("jitter [action units/step]", "jitter"),
+        "track_rms": ("tracking error RMS [mm]", "mm"),
+        "track_p95": ("tracking error p95 [mm]", "mm"),
+        "track_rms_median": ("tracking error RMS, median [mm]", "mm"),
+        "track_success_rate": ("tracked within 2 cm RMS [%]", "%"),
+        "pose_success_rate": ("pose success [%]", "%"),
+    }
+    label, unit = labels.get(key, (key, ""))
+    if unit == "%":
+        return label, f"{value * 100:.1f}"
+    if unit == "mm":
+        return label, f"{value * 1e3:.1f}"
+    if unit == "deg":
+        return label, f"{math.degrees(value):.1f}"
+    if unit in ("deg_already", "steps"):
+        return label, f"{value:.1f}"
+    if unit == "jitter":
+        return label, f"{value:.3f}"
+    return label, f"{value:.4f}"
 
 
 def main(args: Args) -> int:
@@ -42,34 +86,43 @@ def main(args: Args) -> int:
     utils.enable_compilation_cache()
     import jax
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from ddpg_jax import evaluation
     from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.envs import BACKENDS
     from ddpg_jax.rundir import RunDirError, load_actor_params, seed_dirs
     from ddpg_jax.train import Evaluators, final_evaluation
     from ddpg_jax.trainer import Trainer
+    from ddpg_jax.utils import folder_problem, one_line
 
     if args.episodes <= 0:
         print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)
         return 2
-    if args.backend not in (None, "mjx", "kinematic", "cpu"):
-        print(f"error: --backend={args.backend!r}; allowed: mjx, kinematic, cpu", file=sys.stderr)
+    if args.backend not in (None, *BACKENDS):
+        print(f"error: --backend={args.backend!r}; allowed: {', '.join(BACKENDS)}", file=sys.stderr)
         return 2
     if args.goal_speeds is not None and not (args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)):
         print(f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]", file=sys.stderr)
         return 2
-    try:
+    try:  # the input: the run (its config.json and checkpoint read and checked), before anything compiles
         dirs = seed_dirs(args.run_dir) if (Path(args.run_dir) / "config.json").is_file() else []
         loaded = [(d, *load_actor_params(d)) for d in (dirs or [args.run_dir])]
     except (RunDirError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     config = loaded[0][2]
     if args.goal_speeds is not None and config.task != "track":
         print(f"error: --goal-speeds is for track runs; this run's task is {config.task!r}", file=sys.stderr)
         return 2
     backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
+    for run_dir, *_ in loaded:  # the output: eval_<backend>.json in each run folder
+        out = Path(run_dir) / f"eval_{backend}.json"
+        problem = f"{out} is a folder" if out.is_dir() else folder_problem(run_dir)
+        if problem:
+            print(f"error: cannot save {out}: {problem}; make the run folder writable (or copy the run elsewhere)", file=sys.stderr)
+            return 2
     trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
     seed = config.eval_seed if args.seed is None else args.seed
     env_cfg = trainer.env_config
@@ -97,19 +150,31 @@ def main(args: Args) -> int:
         evals.append(ev)
         print(f"saved {out}")
     step = loaded[0][3]
-    table = Table(title=f"{args.run_dir} (checkpoint {step}, {backend}, {args.episodes} pairs, seed {seed})")
+    why = (
+        ""
+        if args.backend is not None
+        else ": the default on a CPU-only machine"
+        if backend == "cpu" and config.backend != "cpu"
+        else ": the run's own"
+    )
+    physics = PHYSICS.get(backend, f"the {backend} backend")
+    trained = "" if backend == config.backend else f"; it trained on {PHYSICS.get(config.backend, config.backend)}"
+    print(textwrap.fill(f"scored on {physics} (--backend {backend}{why}){trained}", 80, break_long_words=False))
+    table = Table(title=escape(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}"))
     table.add_column("metric")
     if len(loaded) == 1:
         table.add_column("value", justify="right")
         for key in keys:
-            table.add_row(key, f"{evals[0][key]:.4f}")
+            label, value = figure(key, evals[0][key], env_cfg)
+            table.add_row(escape(label), value)
     else:  # several seeds: one column each, then mean / min / max
         names = [Path(d).name for d, *_ in loaded]
         for name in (*names, "mean", "min", "max"):
             table.add_column(name, justify="right")
         for key in keys:
             values = [ev[key] for ev in evals]
-            table.add_row(key, *[f"{v:.4f}" for v in (*values, sum(values) / len(values), min(values), max(values))])
+            shown = [figure(key, v, env_cfg)[1] for v in (*values, sum(values) / len(values), min(values), max(values))]
+            table.add_row(escape(figure(key, values[0], env_cfg)[0]), *shown)
     Console().print(table)
     for (run_dir, *_), ev in zip(loaded, evals):
         if ev.get("by_goal_speed"):
@@ -117,10 +182,10 @@ def main(args: Args) -> int:
                 title=f"{Path(run_dir).name}: track figures by goal speed "
                 f"(last {evaluation.TRACK_SCORED_STEPS} of {evaluation.TRACK_EVAL_HORIZON} steps)"
             )
-            for col in ("goal speed [m/s]", *evaluation.TRACK_SUMMARY_KEYS):
-                speeds.add_column(col, justify="right")
+            for col in ("goal speed [m/s]", *(figure(k, 0.0, env_cfg)[0] for k in evaluation.TRACK_SUMMARY_KEYS)):
+                speeds.add_column(escape(col), justify="right")
             for speed, r in ev["by_goal_speed"].items():
-                speeds.add_row(speed, *(f"{r[k]:.4f}" for k in evaluation.TRACK_SUMMARY_KEYS))
+                speeds.add_row(speed, *(figure(k, r[k], env_cfg)[1] for k in evaluation.TRACK_SUMMARY_KEYS))
             Console().print(speeds)
     return 0
 

@@ -53,7 +53,32 @@ def seed_run_dirs(run_dir: Path) -> list[Path]:
     return [Path(run_dir) / r["dir"] for r in runs]
 
 
+def input_problem(run_dir: Path) -> str | None:
+    """What is wrong with ``run_dir`` as a run to export, read without JAX or torch (the folder and
+    its config.json; the checkpoint is checked by ``export_run`` before anything is written), or None."""
+    from ddpg_jax.utils import read_json_object
+
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        return f"{run_dir} does not exist: pass a training run directory (the --out of scripts/train.py)"
+    if not run_dir.is_dir():
+        return f"{run_dir} is not a folder: pass a training run directory (the --out of scripts/train.py)"
+    if not (run_dir / "config.json").is_file():
+        return f"{run_dir} is not a training run directory: no config.json (pass the --out of scripts/train.py)"
+    try:
+        read_json_object(run_dir / "config.json")
+    except ValueError as err:
+        return f"{err}; restore it from a copy, or train the run again"
+    return None
+
+
 def main(args: Args) -> int:
+    from ddpg_jax.utils import one_line
+
+    problem = input_problem(args.run_dir)  # the input first, then the outputs
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     seeds = seed_run_dirs(args.run_dir)
     if seeds and args.out is not None:
         print(
@@ -89,14 +114,13 @@ def main(args: Args) -> int:
 
     for run_dir, out in jobs:
         try:
-            export_lib.check_output(out)  # before anything heavy
-            result = export_lib.export_run(run_dir, out, step=args.step)
+            result = export_lib.export_run(run_dir, out, step=args.step)  # the run and its checkpoint checked, then --out
         except (export_lib.ExportError, RunDirError, CheckpointError) as err:
-            print(f"error: {err}", file=sys.stderr)
+            print(f"error: {one_line(err)}", file=sys.stderr)
             return 2
         except OSError as err:
             print(
-                f"error: could not write the export ({err}); existing files were left as they were; check --out and free space",
+                f"error: could not write the export ({one_line(err)}); existing files were left as they were; check --out and free space",
                 file=sys.stderr,
             )
             return 2

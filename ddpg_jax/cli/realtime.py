@@ -9,7 +9,8 @@ Goals (--mode): fixed (--goal X Y Z, or a random reachable one), random (a seque
 reachable goals, each held --hold s once reached or given up after --timeout s), circle or figure8
 (a moving goal of --radius m at --speed m/s in --plane around --center, checked reachable by IK).
 
-Live status on stderr; at the end a summary table, and in --out: realtime.json (cycle time
+Live status on stderr; at the end a summary table, and in --out (default: realtime/ beside the
+actor, e.g. runs/x/realtime/; an earlier report there is kept without --overwrite): realtime.json (cycle time
 p50/p99/max, wake-up latency, missed deadlines, inference time, tracking error with its RMS and p95,
 goals reached), realtime.png and realtime_trace.npz (every cycle). An actor driven with goals of a
 task it was not trained for (a reach actor on a circle, a track actor on fixed goals; the export
@@ -65,8 +66,10 @@ class Args:
     """--mode random: give a goal up after this long [s]."""
     seed: int = 0
     """Seed of the start configuration and the goals."""
-    out: Path = Path("realtime_out")
-    """Folder for realtime.json, realtime.png and realtime_trace.npz (created; files in it are replaced)."""
+    out: Path | None = None
+    """Folder for realtime.json, realtime.png and realtime_trace.npz (default: realtime/ beside the actor)."""
+    overwrite: bool = False
+    """Replace an earlier report in --out (and an earlier --record video)."""
     viewer: bool = False
     """Open MuJoCo's interactive viewer (passive; needs a display). Closing it ends the run."""
     record: Path | None = None
@@ -144,7 +147,9 @@ FLAGS = {
 
 
 def _error(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
+    from ddpg_jax.utils import one_line
+
+    print(f"error: {one_line(msg)}", file=sys.stderr)
     return 2
 
 
@@ -189,14 +194,31 @@ def main(args: Args) -> int:
     try:
         config.validate()
         goals.validate()
-        rt.check_out_dir(args.out)
+        actor = rt.load_actor(args.actor)  # the inputs first: the actor and its metadata, a run to fine-tune
+        if args.learn is not None:
+            from ddpg_jax import online
+
+            oc = online.OnlineConfig(
+                batch_size=args.learn_batch,
+                updates_per_call=args.learn_updates_per_call,
+                updates_per_transition=args.learn_updates_per_transition,
+                noise_std=args.learn_noise,
+                seed=args.seed,
+            )
+            learner = online.OnlineLearner(args.learn, oc, out_dir=args.learn_out)
+        out = rt.check_out_dir(args.out if args.out is not None else rt.default_out_dir(args.actor), overwrite=args.overwrite)
         if args.record is not None:
             from ddpg_jax import render
+            from ddpg_jax.utils import folder_problem
 
             if args.record.suffix.lower() not in render.FORMATS:
                 return _error(f"--record {args.record}: the video must end in {' or '.join(render.FORMATS)}")
             if not args.record.parent.is_dir():
                 return _error(f"--record {args.record}: folder {args.record.parent} does not exist")
+            if args.record.exists() and not args.overwrite:
+                return _error(f"--record {args.record} exists: pass --overwrite to replace it, or choose another file")
+            if folder_problem(args.record.parent):
+                return _error(f"--record {args.record}: {folder_problem(args.record.parent)}; choose a writable folder")
             if not (math.isfinite(args.record_fps) and args.record_fps > 0):
                 return _error(f"--record-fps {args.record_fps}: it must be a positive number")
             w, h = args.record_size
@@ -207,21 +229,12 @@ def main(args: Args) -> int:
                 return _error(f"--record: {problem}")
         if args.viewer and rt.viewer_problem():
             return _error(rt.viewer_problem())
-        actor = rt.load_actor(args.actor)
         arm = rt.RealtimeArm(actor.metadata, seed=args.seed)
         plan = rt.GoalPlan(arm, goals)
-        if args.learn is not None:
-            from ddpg_jax import online, utils
+        if learner is not None:
+            from ddpg_jax import utils
 
             utils.enable_compilation_cache()
-            oc = online.OnlineConfig(
-                batch_size=args.learn_batch,
-                updates_per_call=args.learn_updates_per_call,
-                updates_per_transition=args.learn_updates_per_transition,
-                noise_std=args.learn_noise,
-                seed=args.seed,
-            )
-            learner = online.OnlineLearner(args.learn, oc, out_dir=args.learn_out)
             print(f"learning: restoring {args.learn} (checkpoint {learner.step}) and compiling the update ...", file=sys.stderr)
             learner.prepare()
             learner.check_compatible(actor, arm)
@@ -249,7 +262,7 @@ def main(args: Args) -> int:
         status.close()
         if viewer is not None:
             viewer.close()
-    paths = rt.save_report(result, args.out)
+    paths = rt.save_report(result, out)
     rc = 0
     print_summary(result.report, paths)
     if learner is not None:
@@ -340,9 +353,9 @@ def print_summary(report: dict, paths: dict) -> None:
     applied = ", ".join(f"{k} {v}" for k, v in report["applied"].items() if k != "gc_mode")
     lines.append(f"gc {gc_['mode']}: {gc_['collections_in_loop']} collections in the loop; {applied}")
     lines += [f"note: {n}" for n in report["notes"]]
-    lines.append(f"report: {paths['report']}  plot: {paths['plot']}  trace: {paths['trace']}")
+    lines += [f"report: {paths['report']}", f"plot: {paths['plot']}", f"trace: {paths['trace']}"]
     for line in lines:
-        console.print(line, highlight=False)
+        print(line)  # plain lines: the terminal wraps them, rich never breaks a path
 
 
 def cli() -> int:

@@ -165,7 +165,9 @@ def main(args: Args) -> int:
     except fr.RolloutError as err:
         if progress is not None:
             progress.stop()
-        print(f"error: {err}", file=sys.stderr)
+        from ddpg_jax.utils import one_line
+
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     finally:
         if progress is not None:

@@ -1,30 +1,80 @@
-"""Train a policy: python scripts/train.py --num-envs 1024
+"""Train a policy: python scripts/train.py [--num-envs 1024] [--out RUN_DIR]
 
-Units: one env step is one vectorised step of all --num-envs environments (= num_envs
-transitions); --total-steps counts transitions; --updates-per-step is critic updates per env step;
-the logged update-to-data ratio (utd) is updates x batch size / transitions.
-
-On a GPU the default preset trains the MJX arm for 7,813 env steps (8 M transitions at
---num-envs 1024). On a CPU-only machine a command that names no preset takes --preset cpu: the
-kinematic twin on the central quarter of the joint ranges, small enough to learn in minutes.
-Left at 0, --batch-size, --updates-per-step and --total-steps follow the machine and --num-envs
-(the log says what was chosen). --preset document reproduces the source document's table.
---seeds K trains K seeds at once in one program (RUN_DIR/seed_<seed>/ each).
-Ctrl-C saves a checkpoint and exits; --resume continues.
-
-Several devices: --devices all (or a count) splits the envs and the replay buffer over the
-devices, data parallel. Several hosts: start this script once per host with --distributed (SLURM,
-Open MPI, Kubernetes detected) or --coordinator-address HOST:PORT --num-processes N --process-id I.
+Without --out: runs/<robot>-<task>-<algo>-<time>, and runs/latest points at it.
+No --preset on a CPU-only machine: --preset cpu. 0 (--batch-size, ...): auto.
+Ctrl-C saves a checkpoint; --resume continues. More: README.md, docs/task.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+import textwrap
 import time
 from pathlib import Path
 
 import tyro
+
+WIDTH = 80
+"""Columns the printed lines fit (the banner; the summary table is drawn by rich to the terminal)."""
+
+
+def _wrap(text: str) -> str:
+    """``text`` wrapped at word boundaries to :data:`WIDTH` columns (long words, such as paths, stay whole)."""
+    return "\n".join(textwrap.wrap(text, WIDTH, break_long_words=False, break_on_hyphens=False))
+
+
+def _description() -> str:
+    """The module docstring as tyro's help description, its lines kept (tyro joins lines that begin with a letter)."""
+    return "\n".join(f" {line}" for line in (__doc__ or "").splitlines() if line)
+
+
+def readable_float(x: float) -> str:
+    """A default as help shows it: ``1/240`` for 0.004166666666666667, otherwise the shortest repr."""
+    text = repr(float(x))
+    if len(text) > 8 and x != 0:
+        n = round(1 / x)
+        if abs(n) >= 2 and 1 / n == x:
+            return f"1/{n}"
+        return f"{x:.6g}"
+    return text
+
+
+def parse_float(text: str) -> float:
+    """A float flag's value: a number, or a fraction a/b (so that the ``1/240`` help shows parses too)."""
+    if "/" in text:
+        num, _, den = text.partition("/")
+        return float(num) / float(den)
+    return float(text)
+
+
+def _registry():
+    """tyro's rules for float and int flags with readable defaults (1/240, 1_000_000); parsing is float's and int's own."""
+    from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec
+
+    registry = ConstructorRegistry()
+
+    @registry.primitive_rule
+    def numbers(type_info):
+        if type_info.type is float:
+            return PrimitiveConstructorSpec(
+                nargs=1,
+                metavar="FLOAT",
+                instance_from_str=lambda args: parse_float(args[0]),
+                is_instance=lambda x: True if isinstance(x, float) else ("~" if isinstance(x, int) else False),
+                str_from_instance=lambda x: [readable_float(x)],
+            )
+        if type_info.type is int:
+            return PrimitiveConstructorSpec(
+                nargs=1,
+                metavar="INT",
+                instance_from_str=lambda args: int(args[0]),
+                is_instance=lambda x: True if isinstance(x, int) and not isinstance(x, bool) else ("~" if isinstance(x, bool) else False),
+                str_from_instance=lambda x: [f"{x:_}" if abs(x) >= 100_000 else str(x)],
+            )
+        return None
+
+    return registry
 
 
 def _preset_from_argv(argv: list[str]) -> str:
@@ -57,24 +107,27 @@ def main(argv: list[str] | None = None) -> int:
     @dataclasses.dataclass(frozen=True)
     class TrainArgs(TrainConfig):
         out: Path | None = None
-        """Run directory (default: runs/<robot>-<task>-<algo>-<time>)."""
+        """Run folder (none: a new one in runs/)."""
         resume: bool = False
-        """Continue the run in --out from its latest checkpoint."""
+        """Continue the run in --out."""
         overwrite: bool = False
         """Replace a run already in --out."""
+        keep_checkpoints: int = 3
+        """Checkpoints kept, the newest."""
+        save_buffer: bool = True
+        """Replay buffer in the last checkpoint."""
         progress: bool = True
         """Show the progress bar."""
         deterministic: bool = False
-        """GPU: XLA's deterministic kernels (--xla_gpu_deterministic_ops, slower); see docs/benchmarks.md#determinism."""
+        """GPU: deterministic XLA kernels."""
         distributed: bool = False
-        """Multi-host: call jax.distributed.initialize first (every host runs this script; SLURM, Open
-        MPI and Kubernetes jobs are detected, elsewhere give the three flags below)."""
+        """Multi-host: jax.distributed first."""
         coordinator_address: str | None = None
-        """Multi-host: HOST:PORT of process 0's coordinator (implies --distributed; or JAX_COORDINATOR_ADDRESS)."""
+        """Multi-host: HOST:PORT of process 0."""
         num_processes: int | None = None
-        """Multi-host: number of processes (implies --distributed)."""
+        """Multi-host: number of processes."""
         process_id: int | None = None
-        """Multi-host: this process's index in [0, --num-processes)."""
+        """Multi-host: this process's index."""
 
     preset = _preset_from_argv(argv)
     try:
@@ -83,9 +136,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
-    args = tyro.cli(TrainArgs, args=argv, default=TrainArgs(**{name: getattr(defaults, name) for name in fields}), description=__doc__)
+    args = tyro.cli(
+        TrainArgs,
+        args=argv,
+        default=TrainArgs(**{name: getattr(defaults, name) for name in fields}),
+        description=_description(),
+        registry=_registry(),
+    )
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    from ddpg_jax.rundir import check_run_dir
+    from ddpg_jax.train import check_robot
+    from ddpg_jax.utils import one_line
+
     try:
         if args.distributed or any(a is not None for a in (args.coordinator_address, args.num_processes, args.process_id)):
             from ddpg_jax import parallel
@@ -93,16 +156,31 @@ def main(argv: list[str] | None = None) -> int:
             parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
             if args.out is None:
                 raise ValueError("--out is required with --distributed: one run folder that every host sees")
-        config.validate()
+        if args.keep_checkpoints < 1:
+            raise ValueError(f"--keep-checkpoints={args.keep_checkpoints} is not allowed: a positive integer (the newest N stay on disk)")
+        config.validate()  # the inputs: the flags, the robot, a run to resume; then the output folder
+        check_robot(config.robot)
         resolved = config.resolved().validate()  # refuse what the machine's auto values make invalid, before anything runs
-        if jax_process_index() == 0 and not args.resume:
-            print(describe(resolved), flush=True)
-            choices = config.auto_choices()
-            if choices:
-                print(choices, flush=True)
-        result = train(config, out, resume=args.resume, overwrite=args.overwrite, progress=args.progress)
+        check_run_dir(out, args.resume, args.overwrite)
+        if jax_process_index() == 0:
+            if not args.resume:
+                print(describe(resolved), flush=True)
+                choices = config.auto_choices()
+                if choices:
+                    print(_wrap(choices), flush=True)
+            print(f"run folder: {out}" + (" (runs/latest points at it)" if args.out is None else ""), flush=True)
+        result = train(
+            config,
+            out,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=args.progress,
+            keep_checkpoints=args.keep_checkpoints,
+            save_buffer=args.save_buffer,
+            latest_link=args.out is None,
+        )
     except (ValueError, RunDirError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     if jax_process_index() == 0:
         print_summary(result)
@@ -116,15 +194,15 @@ def jax_process_index() -> int:
 
 
 def describe(config) -> str:
-    """One line: what this command trains, and on a CPU preset what the real thing is."""
+    """What this command trains, and on a CPU preset what the real thing is, wrapped to 80 columns."""
     what = (
         f"training {Path(config.robot).stem} {config.task}, {config.learner.algo}, {config.preset} preset: "
         f"{config.backend} backend, {config.num_envs} envs, {config.total_steps:,} transitions"
         f"{f', {config.seeds} seeds at once' if config.seeds > 1 else ''}"
     )
     if config.preset == "cpu":
-        what += " (the kinematic twin on a quarter of the joint ranges, sized for a CPU; the product is --num-envs 1024 on a GPU)"
-    return what
+        what += f" (sized for a CPU: {config.env.sample_fraction:.0%} of each joint's range; the product is --num-envs 1024 on a GPU)"
+    return _wrap(what)
 
 
 def print_summary(result: dict) -> None:
@@ -132,6 +210,8 @@ def print_summary(result: dict) -> None:
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
+
+    from ddpg_jax.rundir import disk_usage
 
     rows = result["rows"]
     last = rows[-1] if rows else {}
@@ -166,29 +246,50 @@ def print_summary(result: dict) -> None:
             "eval final error, median / p90 [mm]",
             *[f"{ev['final_err_median'] * 1e3:.1f} / {ev['final_err_p90'] * 1e3:.1f}" for ev in evals],
         )
-        row("eval final / mean error [m]", *[f"{ev['final_err']:.4f} / {ev['avg_err']:.4f}" for ev in evals])
+        row("eval final / episode error, means [mm]", *[f"{ev['final_err'] * 1e3:.1f} / {ev['avg_err'] * 1e3:.1f}" for ev in evals])
         row("eval hold fraction [-] / jitter [action units/step]", *[f"{ev['hold_fraction']:.2f} / {ev['jitter']:.3f}" for ev in evals])
     elif result["stopped"]:
         row("status", *["stopped early: checkpoint saved, continue with --resume" for _ in runs])
+    total, ckpt = disk_usage(Path(result["run_dir"]))
+    row("run folder on disk [MB] (checkpoints)", *[f"{_mb(total)} ({_mb(ckpt)})" for _ in runs])
     console = Console()
     console.print(table)
     summary = result.get("summary")
     if summary:
         s = summary
-        console.print(
-            f"success over {len(runs)} seeds: mean {s['mean']['success_rate']:.1%}, min {s['min']['success_rate']:.1%}, "
-            f"max {s['max']['success_rate']:.1%} ({result['run_dir']}/summary.json)"
+        print(
+            _wrap(
+                f"success over {len(runs)} seeds: mean {s['mean']['success_rate']:.1%}, min {s['min']['success_rate']:.1%}, "
+                f"max {s['max']['success_rate']:.1%} ({result['run_dir']}/summary.json)"
+            )
         )
+    if ckpt > BIG_CHECKPOINTS:
+        print(_wrap("most of it is checkpoints with their replay buffers: --keep-checkpoints 1 and --no-save-buffer keep less"))
     if not result["stopped"]:
         one = Path(runs[0]["run_dir"])
-        console.print("next:", style="bold")
-        for line in (
-            f"python scripts/evaluate.py {result['run_dir']}",
-            f'pip install ".[export]" && python scripts/export.py {one}',
-            f"python scripts/rollout.py {one / 'actor.pt'}",
-            f"python scripts/realtime.py {one / 'actor.pt'}",
-        ):
-            console.print(f"  {escape(line)}", highlight=False)
+        print("next:")
+        for line in next_commands(Path(result["run_dir"]), one):
+            print(f"  {line}")  # plain lines, never wrapped: each pastes as it is
+    sys.stdout.flush()
+
+
+def _mb(size: int) -> str:
+    """Bytes as megabytes, one decimal below 10 MB."""
+    return f"{size / 1e6:.1f}" if size < 10e6 else f"{size / 1e6:,.0f}"
+
+
+BIG_CHECKPOINTS = 100e6
+"""Checkpoint bytes above which the summary says how to keep fewer."""
+
+
+def next_commands(run_dir: Path, one: Path) -> list[str]:
+    """The commands that continue from a finished run (``one``: its first seed's folder)."""
+    return [
+        f"python scripts/evaluate.py {run_dir}",
+        f'pip install ".[export]" && python scripts/export.py {one}',
+        f"python scripts/rollout.py {one / 'actor.pt'}",
+        f"python scripts/realtime.py {one / 'actor.pt'}",
+    ]
 
 
 if __name__ == "__main__":

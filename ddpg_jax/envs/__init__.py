@@ -1,7 +1,8 @@
-"""Reach environments: a registry by name over three backends that share one task definition.
+"""Reach environments: a registry by name over four backends that share one task definition.
 
     env = make_env("ur5e-reach")                       # MJX (the product)
-    env = make_env("ur5e-reach", backend="kinematic")  # ideal-servo twin, fast on a CPU
+    env = make_env("ur5e-reach", backend="rigid")      # the same arm's dynamics in jnp, fast on a CPU
+    env = make_env("ur5e-reach", backend="kinematic")  # ideal-servo twin, fastest
     env = make_env("ur5e-reach", backend="cpu")        # C MuJoCo twin (numpy), for CPU consumers
 
 Names are ``<robot>-reach`` (fixed goal), ``<robot>-track`` (moving goal) and ``<robot>-pose``
@@ -24,7 +25,7 @@ TASK_DESCRIPTIONS = {
     "pose": "reach a fixed goal position and orientation and stay there",
 }
 """What each task asks of the policy (export metadata, the real-time runner's warnings)."""
-BACKENDS = ("mjx", "kinematic", "cpu")
+BACKENDS = ("mjx", "kinematic", "rigid", "cpu")
 
 
 def task_of(config: ReachConfig) -> str:

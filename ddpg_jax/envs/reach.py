@@ -1,8 +1,9 @@
 """The reach environment in JAX: functional ``reset(key)`` / ``step(state, action)``.
 
-Two physics backends share the task code: MJX (the product, vmapped over thousands of arms) and a
-kinematic twin whose joints follow the servo target ideally (for fast CPU tests and tutorials).
-Both compute the TCP from the jnp D-H kinematics, so for the same joint state they return the
+Three physics backends share the task code: MJX (the product, vmapped over thousands of arms), the
+rigid-body twin (:mod:`ddpg_jax.envs.rigid`: the same arm's joint-space dynamics and servos in jnp,
+fast on a CPU) and a kinematic twin whose joints follow the servo target ideally (for fast CPU tests
+and tutorials). All compute the TCP from the jnp D-H kinematics, so for the same joint state they return the
 same observation, reward and flags. Functions are unbatched: ``jax.vmap`` them over envs (the
 leading axis of every batched leaf is the env axis, ready to shard over devices).
 """
@@ -18,6 +19,7 @@ from flax import struct
 
 from ddpg_jax import kinematics
 from ddpg_jax.envs import task
+from ddpg_jax.envs.rigid import RigidPhysics
 from ddpg_jax.envs.task import ReachConfig, payload_wrench
 from ddpg_jax.robot import Robot
 
@@ -131,7 +133,7 @@ class MJXPhysics:
         return data.qpos, data.qvel
 
 
-PHYSICS = {"mjx": MJXPhysics, "kinematic": KinematicPhysics}
+PHYSICS = {"mjx": MJXPhysics, "kinematic": KinematicPhysics, "rigid": RigidPhysics}
 
 
 class ReachEnv:
@@ -261,7 +263,8 @@ class ReachEnv:
         action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         q, _ = self.physics.joints(state.physics)
         ctrl = task.control(q, action, self.q_min, self.q_max, self.vel_max, self.effort_max, cfg, jnp)
-        phys = self.physics.step(state.physics, ctrl, ts.payload_mass)
+        with jax.named_scope("physics"):  # the profile's labels (benchmarks/profile_train.py)
+            phys = self.physics.step(state.physics, ctrl, ts.payload_mass)
         q1, qd1 = self.physics.joints(phys)
         finite = jnp.all(jnp.isfinite(q1)) & jnp.all(jnp.isfinite(qd1))
         q1 = jnp.where(finite, q1, q)
@@ -276,10 +279,11 @@ class ReachEnv:
         else:
             goal_pos, goal_rot = ts.goal_pos, ts.goal_rot
 
-        tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q1)
-        tcp_speed = jnp.linalg.norm(kinematics.geometric_jacobian(self.dh, q1)[:3] @ qd1)
-        tcp, goal = (tcp_pos, tcp_rot, tcp_speed), (goal_pos, goal_rot)
-        out = task.transition(q1, qd1, finite, tcp, goal, action, ts.prev_action, t, ts.reached, ts.episode_return, self, cfg, jnp)
+        with jax.named_scope("transition"):
+            tcp_pos, tcp_rot = kinematics.tcp_pose(self.dh, q1)
+            tcp_speed = jnp.linalg.norm(kinematics.geometric_jacobian(self.dh, q1)[:3] @ qd1)
+            tcp, goal = (tcp_pos, tcp_rot, tcp_speed), (goal_pos, goal_rot)
+            out = task.transition(q1, qd1, finite, tcp, goal, action, ts.prev_action, t, ts.reached, ts.episode_return, self, cfg, jnp)
         ts = ts.replace(
             goal_pos=goal_pos, goal_rot=goal_rot, prev_action=action, t=t, reached=out["reached"], episode_return=out["episode_return"]
         )
@@ -298,7 +302,8 @@ class ReachEnv:
         if not self.autoreset:
             return new
         key, k_reset = jax.random.split(ts.key)
-        fresh = self.reset(k_reset)
+        with jax.named_scope("reset"):
+            fresh = self.reset(k_reset)
         new = new.replace(task=new.task.replace(key=key))
         pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         return new.replace(

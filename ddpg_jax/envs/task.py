@@ -48,90 +48,67 @@ class ReachConfig:
     """The reach task's settings. Defaults are the document's (sections 2.2-2.3 and 4.2)."""
 
     physics_dt: float = 1.0 / 240.0
-    """Physics step [s] (the document's 1/240 s)."""
+    """Physics step [s]."""
     decimation: int = 4
-    """Physics steps per control step: the policy runs at 1 / (physics_dt * decimation) = 60 Hz."""
+    """Physics steps per control step."""
     horizon: int = 150
-    """Control steps per episode (150 = 2.5 s at 60 Hz)."""
+    """Control steps per episode."""
     action_mode: str = "position"
-    """``"position"``: the servo target becomes clip(q + a * max_step, joint limits), max_step =
-    velocity limit * control period; ``"torque"``: a * effort limit is applied as joint torque."""
+    """position or torque."""
     goal_mode: str = "fixed"
-    """``"fixed"``: one goal per episode; ``"moving"``: the goal runs around a smooth closed loop of
-    in-range joint configurations (:func:`goal_loop`), so every goal pose is reachable."""
+    """fixed or moving (a goal on a path)."""
     goal_speed: float = 0.1
-    """Moving goals: the goal's TCP speed along its path [m/s], from the first step to the last of
-    any horizon (:func:`advance_goal`)."""
+    """Moving goal speed [m/s]."""
     min_goal_distance: float = 0.15
-    """Goals are at least this far from the start TCP position [m]."""
+    """Least goal distance from start [m]."""
     sample_fraction: float = 1.0
-    """Starts and goals are drawn from this fraction of each joint's range, centred on its middle
-    (1 = the whole range). The UR5e's +-360 deg joints repeat every pose 2^6 times over, so a narrower
-    range learns faster (docs/training-notes.md)."""
+    """Share of joint ranges sampled."""
     goal_candidates: int = 16
-    """Random configurations tried per reset to meet ``min_goal_distance`` (the farthest is used if
-    none does; with the shipped arms practically all resets meet it)."""
+    """Tries per reset for a far goal."""
     success_radius: float = 0.02
-    """Success: TCP within this distance of the goal [m] ..."""
+    """Success: TCP this near the goal [m]."""
     settle_speed: float = 0.05
-    """... and moving slower than this [m/s] ("reached and settled")."""
+    """Success: TCP slower than this [m/s]."""
     pose_task: bool = False
-    """Success also needs the orientation error under ``orientation_tolerance_deg``."""
+    """Success needs the orientation too."""
     orientation_tolerance_deg: float = 10.0
-    """Orientation tolerance of the pose variant [deg]."""
+    """Pose task tolerance [deg]."""
     terminate_on_success: bool = True
-    """Training episodes end on success; evaluation runs the full horizon (set False)."""
+    """Training episodes end on success."""
     payload_mass_max: float = 0.0
-    """Random payload at the flange, uniform in [0, payload_mass_max] kg per episode (0 = none).
-    Modelled as the weight of a point mass at the flange (its inertia is neglected)."""
+    """Largest random flange payload [kg]."""
     w_distance: float = 3.0
-    """Weight of the distance term, reward -= w_distance * dist."""
+    """Weight of the distance term."""
     w_action_change: float = 0.05
-    """Weight of the action-change term, reward -= w_action_change * |a - a_prev|."""
+    """Weight of the action-change term."""
     w_action: float = 0.0
-    """Weight of the action-magnitude term, reward -= w_action * sum_j a_j^2: an arm that needs no
-    motion (a joint the goal does not depend on, an arm at its goal) is paid to stay still (0 = off)."""
+    """Weight of the action-magnitude term."""
     success_bonus: float = 100.0
-    """Added once, on the step that succeeds."""
+    """Reward on the first success."""
     hold_bonus: float = 0.0
-    """Added on every step that is reached and settled (the success test), the first included (0 =
-    off). With ``terminate_on_success`` False the arm earns it for staying at the goal, which is
-    what the evaluation scores (the distance at its last step): the reward stays a function of
-    the step alone (the once-only ``success_bonus`` is not: it depends on whether the episode has
-    succeeded before, which the observation does not show), and staying for good is worth
-    ``hold_bonus / (1 - gamma)``."""
+    """Reward per reached, settled step."""
     timeout_penalty: float = 50.0
-    """Subtracted at time-out without success. Non-zero: time-out is terminal (no bootstrap);
-    zero: time-out is a truncation that bootstraps from the kept final observation."""
+    """Time-out penalty (>0: terminal)."""
     w_precision: float = 0.0
-    """Weight of the precision term, reward -= w_precision * log(1 + dist / precision_scale): steep
-    in the last centimetres, where -w_distance * dist barely changes, bounded far away (0 = off)."""
+    """Weight of the precision term."""
     precision_scale: float = 0.01
-    """Distance [m] where the precision term turns from linear (closer) to logarithmic (farther)."""
+    """Precision term: log beyond this [m]."""
     w_settle: float = 0.0
-    """Weight of the settle term, reward -= w_settle * tcp_speed * exp(-dist / settle_scale): the
-    TCP's speed [m/s] costs near the goal and hardly at all far from it, so the arm learns to brake
-    into the goal instead of passing through it (0 = off)."""
+    """Weight of the settle term."""
     settle_scale: float = 0.05
-    """Distance [m] over which the settle term fades: full weight at the goal, 1/e at this distance."""
+    """Settle term fade distance [m]."""
     w_kernel: float = 0.0
-    """Weight of the kernel term, reward += w_kernel * sum_k 1 / (exp(a_k dist) + b + exp(-a_k dist)) over
-    :data:`KERNEL_SCALES` a_k and b = :data:`KERNEL_OFFSET`: about 0.5 per kernel at the goal, each one
-    fading at its own scale (2 cm, 3 mm, 0.2 mm), so being closer pays down to the last tenth of a
-    millimetre (0 = off)."""
+    """Weight of the kernel term."""
     action_exponent: float = 1.0
-    """Position mode: the joint step is max_step * sign(a) |a|^action_exponent (1 = the document's
-    linear rule; 3 = full speed at |a| = 1 and fine steps near a = 0)."""
+    """Step rule exponent: sign(a) |a|^p."""
     w_orientation: float = 0.0
-    """Weight of the orientation term, reward -= w_orientation * angle(R_goal R_tcp^T)."""
+    """Weight of the orientation term."""
     w_joint_range: float = 0.0
-    """Weight of the joint-range penalty (the document's 5.3): sum over joints of
-    max(0, |q - mid| / half_range - (1 - joint_range_margin))^2 / joint_range_margin^2."""
+    """Weight of the joint-range penalty."""
     joint_range_margin: float = 0.1
-    """Fraction of each joint's half range, next to each limit, where the penalty acts."""
+    """Share of range the penalty acts on."""
     normalize_terms: bool = False
-    """Normalise terms before weighting: distance / arm reach, action change / (2 sqrt 6),
-    orientation / pi (the document's advice on mixing metres and radians)."""
+    """Normalise terms before weighting."""
 
     @property
     def control_dt(self) -> float:
