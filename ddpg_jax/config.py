@@ -30,7 +30,7 @@ AUTO_ENV_STEPS_GPU = 7_813
 """The auto length on a GPU in env steps (more envs bring more data to the same number of updates)."""
 AUTO_TOTAL_STEPS_CPU = 4_096
 """The auto length on a CPU-only machine in transitions: a smoke run of the whole pipeline."""
-AUTO_TOTAL_STEPS_CPU_PRESET = 640_000
+AUTO_TOTAL_STEPS_CPU_PRESET = 1_000_000
 """The auto length of ``--preset cpu`` in transitions."""
 AUTO_BATCH_GPU = 8192
 AUTO_BATCH_CPU = 256
@@ -367,12 +367,19 @@ PRESETS: dict[str, dict[str, Any]] = {
         turn_augmentation=0.0,
         policy_ema=0.0,
     ),
-    "cpu": dict(backend="kinematic", num_envs=64, hidden=(128, 128), env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25)),
+    "cpu": dict(
+        backend="rigid",
+        num_envs=64,
+        hidden=(256, 256),
+        critic_hidden=(128, 128),
+        batch_size=128,
+        env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25),
+    ),
 }
 """Each preset's overrides of the default one: ``document`` is the source document's table (its task
 and update as ``ReachConfig`` and ``LearnerConfig`` define them), ``cpu`` a run that learns on a
-laptop's cores in minutes (the kinematic twin on the central quarter of each joint's range; also the
-CPU proxy of the training notes)."""
+laptop's cores in minutes (the rigid-body twin, whose policy runs unchanged on C MuJoCo, on the
+central quarter of each joint's range; the document's actor, a smaller critic)."""
 
 
 def default_preset() -> str:

@@ -40,6 +40,8 @@ TRACK_SUMMARY_KEYS = ("track_rms", "track_p95", "track_success_rate", "track_rms
 POSE_SUMMARY_KEYS = ("pose_success_rate", "final_err_median", "final_rot_err_median_deg")
 """The pose task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
 
+PHYSICS = {"cpu": "C MuJoCo", "mjx": "MJX", "kinematic": "the kinematic twin (ideal servo)", "rigid": "the rigid-body twin"}
+"""How tables name each backend's physics."""
 TRACK_EVAL_HORIZON = 300
 """Control steps of a track evaluation episode (the training horizon stays the task's)."""
 TRACK_SCORED_STEPS = 100

@@ -95,11 +95,12 @@ def check_robot(robot: str) -> None:
 
 
 def evaluation_backend(trainer: Trainer, backend: str | None = None) -> str:
-    """Where a run's evaluation runs: as trained (MJX / kinematic), except MJX on a CPU-only machine,
-    which is slow for 1000 episodes: the C MuJoCo twin (``"cpu"``) there."""
+    """Where a run's evaluation runs: as trained on an accelerator; on a CPU-only machine the C MuJoCo
+    twin (``"cpu"``), the physics a CPU user then runs the policy on (``scripts/evaluate.py`` and real
+    time), whatever the run trained on (MJX is slow there; the twins are not that physics)."""
     if backend is not None:
         return backend
-    return "cpu" if trainer.config.backend == "mjx" and jax.default_backend() == "cpu" else trainer.config.backend
+    return "cpu" if jax.default_backend() == "cpu" else trainer.config.backend
 
 
 class Evaluators:
@@ -185,6 +186,8 @@ def train(
     ``latest_link``: point ``<out's parent>/latest`` at ``out`` (:func:`ddpg_jax.rundir.link_latest`).
     """
     out = Path(out)
+    phases = {"since_import_at_call": time.perf_counter() - utils.IMPORT_TIME}  # where the process's seconds go
+    t_call = time.perf_counter()
     if isinstance(keep_checkpoints, bool) or not isinstance(keep_checkpoints, int) or keep_checkpoints < 1:
         raise ValueError(f"--keep-checkpoints={keep_checkpoints!r} is not allowed: a positive integer (the newest N stay on disk)")
     config.validate()
@@ -194,7 +197,9 @@ def train(
     parallel.sync("ddpg_jax.train: run directory checked")  # several processes: all read it before process 0 writes
     main = parallel.is_main_process()  # process 0 writes logs, plots and the evaluation
     config = config.resolved().validate()
+    t_build = time.perf_counter()
     trainer = Trainer(config)  # builds env and networks; nothing compiled yet
+    phases["checks"], phases["build"] = t_build - t_call, time.perf_counter() - t_build
     multi = trainer.runs is not None
     runs = trainer.runs or [config]
     dirs = [seed_dir(out, r.seed) for r in runs] if multi else [out]
@@ -206,11 +211,15 @@ def train(
         """Each run's actor that leaves training: the plain document-layout params (input scale folded)."""
         return split(trainer.plain_actor(state))
 
+    phases["checkpoints"] = 0.0
+
     def save(state, step, final=False):
+        t_save = time.perf_counter()
         plain = trainer.plain_actor(state)
         checkpoint.save(out, step, state, plain, max_to_keep=keep_checkpoints, save_buffer=save_buffer or not final)
         for d, actor in zip(dirs if multi else [], split(plain)):  # each seed's actor, for evaluate / export / load_policy
             checkpoint.save(d, step, None, actor, max_to_keep=keep_checkpoints)
+        phases["checkpoints"] += time.perf_counter() - t_save
 
     out.mkdir(parents=True, exist_ok=True)
     if latest_link and main:
@@ -221,6 +230,7 @@ def train(
         if config.eval_every:
             evaluators.precompile(evaluation_backend(trainer), min(config.eval_episodes, 256), config.eval_seed)
 
+    t_init = time.perf_counter()
     abstract = parallel.abstract_state(trainer)  # with the shardings of this run's devices
     if resuming:
         state, step = checkpoint.restore(out, "state", abstract)
@@ -247,6 +257,7 @@ def train(
             own.pop("runs")
             (d / CONFIG_FILE).write_text(json.dumps(utils.json_safe(own), indent=2))
     loggers = [Logger(d, resuming, chunk, write=main) for d in dirs]
+    phases["init"] = time.perf_counter() - t_init  # the initial state (its program compiled) or the restored checkpoint
 
     transitions_per_chunk = config.chunk_steps * config.num_envs
     start_chunk, last_saved = chunk, chunk
@@ -305,6 +316,7 @@ def train(
                 stopped = True
                 break
     train_wall_s = time.perf_counter() - t_start  # the training loop, its compiles included
+    phases["first_chunk"], phases["train_loop"] = first_chunk_s, train_wall_s
     if last_saved != chunk:
         save(state, chunk, final=not stopped)
     for logger in loggers:
@@ -328,13 +340,21 @@ def train(
                 train_wall_s=train_wall_s,
                 first_chunk_s=first_chunk_s,
             )
+            phases["final_evaluation"] = phases.get("final_evaluation", 0.0) + ev["eval_s"]
             (d / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
             per_run[i]["eval"] = ev
             if config.rollout_episodes:
                 from ddpg_jax import rollout  # C MuJoCo and the diagnostics: only where a rollout is asked for
 
+                t_roll = time.perf_counter()
                 outcome = rollout.diagnose_run(d, params=_host(actor), episodes=config.rollout_episodes)
                 per_run[i]["rollout"] = outcome.verdict
+                phases["rollout"] = phases.get("rollout", 0.0) + time.perf_counter() - t_roll
+        phases["total_since_import"] = time.perf_counter() - utils.IMPORT_TIME
+        phases["process_over_train_loop"] = phases["total_since_import"] / max(train_wall_s, 1e-9)
+        for p in per_run:  # eval.json gains the timeline of the whole call
+            p["eval"]["phases_s"] = phases
+            (Path(p["run_dir"]) / EVAL_FILE).write_text(json.dumps(utils.json_safe(p["eval"]), indent=2))
         result["eval"] = per_run[0]["eval"]
         if "rollout" in per_run[0]:
             result["rollout"] = per_run[0]["rollout"]

@@ -9,8 +9,12 @@ import os
 import signal
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
+
+IMPORT_TIME = time.perf_counter()
+"""``time.perf_counter()`` when ddpg_jax was first imported (the run's timeline counts from it)."""
 
 
 def default_cache_dir() -> Path:

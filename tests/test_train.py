@@ -37,7 +37,7 @@ from _small_run import SMALL, assert_trees_equal, cli_args, load_script, to_nump
 CONFIG = TrainConfig.from_fields(**SMALL)
 TRANSITIONS_PER_CHUNK = 80 * 8
 TIMING_FIELDS = {"wall_s", "env_steps_per_s", "transitions_per_s"}
-EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id"}
+EVAL_VOLATILE = {"eval_s", "train_wall_s", "first_chunk_s", "run_id", "phases_s"}
 EVAL_KEYS = SUMMARY_KEYS
 
 
@@ -170,10 +170,15 @@ def test_run_directory_contents(runs):
         assert isinstance(ev[k], float) and np.isfinite(ev[k]), (k, ev[k])
     assert 0.0 <= ev["success_rate"] <= 1.0 and 0.0 <= ev["hold_fraction"] <= 1.0
     assert 0.0 <= ev["first_reach_step"] <= 150 and ev["final_err"] >= 0 and ev["avg_err"] >= 0 and ev["jitter"] >= 0
-    assert ev["episodes"] == 8 and ev["backend"] == "kinematic" and ev["seed"] == CONFIG.eval_seed
+    assert ev["episodes"] == 8 and ev["backend"] == "cpu" and ev["seed"] == CONFIG.eval_seed  # a CPU-only machine: C MuJoCo
     assert ev["transitions"] == 4 * TRANSITIONS_PER_CHUNK and ev["updates"] == updates_after(320)
     assert ev["run_id"] == meta["run_id"]
     assert runs.straight_result["eval"]["success_rate"] == ev["success_rate"]
+    phases = ev["phases_s"]  # where the call's seconds went
+    assert {"checks", "build", "init", "first_chunk", "train_loop", "checkpoints", "final_evaluation", "total_since_import"} <= set(phases)
+    assert phases["train_loop"] == ev["train_wall_s"] and phases["first_chunk"] == ev["first_chunk_s"]
+    assert phases["total_since_import"] >= phases["since_import_at_call"] + phases["train_loop"] + phases["final_evaluation"]
+    assert phases["process_over_train_loop"] == pytest.approx(phases["total_since_import"] / phases["train_loop"])
 
 
 def test_load_policy_matches_the_learner(runs):
@@ -198,16 +203,17 @@ def test_load_policy_matches_the_learner(runs):
         np.testing.assert_allclose(action, np.asarray(learner.policy(state.policy, obs)), rtol=1e-6, atol=1e-6)
 
 
-def test_evaluate_script_writes_eval_kinematic(runs, capsys):
+def test_evaluate_script_writes_eval_cpu(runs, capsys):
     evaluate = load_script("evaluate")
-    rc = evaluate.main(evaluate.Args(run_dir=runs.straight, episodes=8, backend="kinematic"))
+    rc = evaluate.main(evaluate.Args(run_dir=runs.straight, episodes=8))
     assert rc == 0
-    ev = json.loads((runs.straight / "eval_kinematic.json").read_text())
-    assert ev["checkpoint_step"] == 4 and ev["episodes"] == 8 and ev["backend"] == "kinematic"
+    ev = json.loads((runs.straight / "eval_cpu.json").read_text())
+    assert ev["checkpoint_step"] == 4 and ev["episodes"] == 8 and ev["backend"] == "cpu"  # C MuJoCo on a CPU-only machine
     train_ev = json.loads((runs.straight / "eval.json").read_text())
-    for k in EVAL_KEYS:  # the same pairs, the same policy, the same backend: the same numbers
+    for k in EVAL_KEYS:  # the same pairs, the same policy, the same physics: the same numbers
         assert ev[k] == pytest.approx(train_ev[k], rel=1e-6, abs=1e-7), k
-    assert "eval_kinematic.json" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "eval_cpu.json" in out and "scored on C MuJoCo" in out
 
 
 def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
@@ -223,9 +229,9 @@ def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
     evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
     assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
     ev = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic", evaluators=evaluators)
-    train_ev = json.loads((runs.straight / "eval.json").read_text())
+    fresh = final_evaluation(trainer, params, CONFIG.eval_episodes, CONFIG.eval_seed, backend="kinematic")
     for k in EVAL_KEYS:
-        assert ev[k] == train_ev[k], k
+        assert ev[k] == fresh[k], k
     first = evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
     assert not evaluators._pending and evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed) is first
 

@@ -523,8 +523,14 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
     assert TrainConfig(num_envs=64).auto_choices() == "auto (CPU, 64 envs): batch size 256, updates per step 4, total steps 4096"
     assert default_preset() == "cpu"
     cpu = preset_config("cpu").resolved()
-    assert (cpu.backend, cpu.num_envs, cpu.hidden, cpu.env.sample_fraction) == ("kinematic", 64, (128, 128), 0.25)
-    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (256, 4.0, 640_000)
+    assert (cpu.backend, cpu.num_envs, cpu.hidden, cpu.critic_hidden, cpu.env.sample_fraction) == (
+        "rigid",
+        64,
+        (256, 256),
+        (128, 128),
+        0.25,
+    )
+    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (128, 4.0, 1_000_000)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert default_preset() == "default"
     gpu = TrainConfig(num_envs=1024).resolved()
@@ -553,14 +559,17 @@ def test_compile_concurrently_builds_each_program_from_its_shapes():
 
 def test_the_main_job_on_a_cpu_trains_what_the_readme_says():
     """``python scripts/train.py`` with no flags on a CPU-only machine: the cpu preset, which the
-    README's set-up section describes (the kinematic twin on the central quarter of each joint's
-    range) and whose auto sizes fit a CPU."""
-    readme = (REPO / "README.md").read_text()
-    assert "pip install . && python scripts/train.py\n" in readme
-    assert "the `cpu` preset: the kinematic twin on the\ncentral quarter of each joint's range" in readme
+    README's set-up section describes (the rigid-body twin on the central quarter of each joint's
+    range, the document's actor) and whose auto sizes fit a CPU."""
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert "pip install . && python scripts/train.py " in readme
+    assert (
+        "the `cpu` preset: the rigid-body twin (the arm's dynamics in JAX, whose policy runs unchanged on C MuJoCo) on the central quarter of each joint's range"
+        in readme
+    )
     script = load_script("train")
     assert script._preset_from_argv([]) == "cpu" and script._preset_from_argv(["--preset", "document"]) == "document"
     config = preset_config(script._preset_from_argv([])).resolved()
-    assert (config.backend, config.env.sample_fraction, config.hidden) == ("kinematic", 0.25, (128, 128))
-    assert (config.batch_size, config.updates_per_step, config.total_steps) == (256, 4.0, 640_000)
+    assert (config.backend, config.env.sample_fraction, config.hidden) == ("rigid", 0.25, (256, 256))
+    assert (config.batch_size, config.updates_per_step, config.total_steps) == (128, 4.0, 1_000_000)
     assert config.validate() is config

@@ -38,10 +38,6 @@ class Args:
     """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluation.TRACK_GOAL_SPEEDS)."""
 
 
-PHYSICS = {"cpu": "C MuJoCo", "mjx": "MJX", "kinematic": "the kinematic twin (ideal servo)", "rigid": "the rigid-body twin"}
-"""How the output names each backend's physics."""
-
-
 def figure(key: str, value: float, env_cfg) -> tuple[str, str]:
     """(label with its unit, value as printed) of an evaluation figure: rates in %, distances in mm."""
     radius = f"{env_cfg.success_radius * 100:g} cm"
@@ -157,8 +153,8 @@ def main(args: Args) -> int:
         if backend == "cpu" and config.backend != "cpu"
         else ": the run's own"
     )
-    physics = PHYSICS.get(backend, f"the {backend} backend")
-    trained = "" if backend == config.backend else f"; it trained on {PHYSICS.get(config.backend, config.backend)}"
+    physics = evaluation.PHYSICS.get(backend, f"the {backend} backend")
+    trained = "" if backend == config.backend else f"; it trained on {evaluation.PHYSICS.get(config.backend, config.backend)}"
     print(textwrap.fill(f"scored on {physics} (--backend {backend}{why}){trained}", 80, break_long_words=False))
     table = Table(title=escape(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}"))
     table.add_column("metric")

@@ -231,13 +231,19 @@ def print_summary(result: dict) -> None:
     row("updates [critic] (update-to-data ratio)", *[f"{int(last.get('updates', 0)):,} ({last.get('utd', 0):.2f})" for _ in runs])
     walls = [(r.get("eval") or {}).get("train_wall_s", last.get("wall_s", 0)) for r in runs]  # eval.json's train_wall_s
     row("training loop wall clock [s] (compile included)", *[f"{w:.1f}" for w in walls])
+    totals = [((r.get("eval") or {}).get("phases_s") or {}).get("total_since_import") for r in runs]
+    if all(t is not None for t in totals):
+        row("whole run [s] (start-up, evaluation, checkpoints)", *[f"{t:.1f}" for t in totals])
     tps = last.get("transitions_per_s", 0) * len(runs)
     row("transitions/s, last chunk (all runs)", *[f"{tps:,.0f}" for _ in runs])
     evals = [r.get("eval") for r in runs]
     if all(evals):
         ev0 = evals[0]
+        from ddpg_jax.evaluation import PHYSICS
+
+        physics = PHYSICS.get(ev0.get("backend"), ev0.get("backend"))
         row(
-            f"eval success at {cfg.env.success_radius * 100:g} cm [%] ({ev0['episodes']} pairs)",
+            f"eval success at {cfg.env.success_radius * 100:g} cm [%] ({ev0['episodes']} pairs, {physics})",
             *[f"{ev['success_rate']:.1%}" for ev in evals],
         )
         if all("success_1cm_rate" in ev for ev in evals):
