@@ -346,8 +346,8 @@ def torch_device_info(device: torch.device) -> dict[str, Any]:
 
 def evaluate_policy(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q) -> dict:
     """Summary of ddpg_jax's C MuJoCo evaluator on the pairs (q0, goal_q) for ``policy_batch``."""
-    from ddpg_jax import evaluation
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.config import eval_env_config
 
     per_episode = evaluation.evaluate_cpu(robot, eval_env_config(env_config), policy_batch, q0, goal_q)
     summary = evaluation.summarize(per_episode)
@@ -396,7 +396,7 @@ def train(
     The returned record holds the trained ``agent`` under ``"agent"`` (drop it before saving).
     """
     from ddpg_jax.envs.cpu import CpuReachEnv
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     config = config.validate()
     t_origin = time.perf_counter() if t_origin is None else t_origin

@@ -153,8 +153,8 @@ class IKPlanner:
         import jax
         import jax.numpy as jnp
 
-        from ddpg_jax import kinematics
         from ddpg_jax.envs import task
+        from ddpg_jax.model import kinematics
 
         self.config = config.validate()
         self.env_config = env_config
@@ -293,9 +293,9 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
     """
     import jax
 
-    from ddpg_jax import evaluation
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.config import eval_env_config
 
     probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
     _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
@@ -308,9 +308,9 @@ def eval_paths(robot, env_config, num_episodes: int, seed: int):
     as the JAX evaluator draws them (:func:`ddpg_jax.evaluation.eval_goal_paths`)."""
     import jax
 
-    from ddpg_jax import evaluation
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.config import eval_env_config
 
     probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
     keys, _, goal_q = evaluation.eval_set(probe, num_episodes, seed)
@@ -335,9 +335,9 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
     """
     import jax
 
-    from ddpg_jax import evaluation
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.cpu import CpuReachEnv
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.config import eval_env_config
 
     eval_cfg = eval_env_config(env_config)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
@@ -507,9 +507,9 @@ def parse_args(argv: list[str] | None = None):
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     config, args = parse_args(argv)
-    from ddpg_jax import evaluation
     from ddpg_jax.envs import make_config
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.model.robot import load_robot
 
     robot = load_robot(args.robot)
     env_cfg = make_config(args.task, sample_fraction=args.sample_fraction)

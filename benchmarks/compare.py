@@ -129,7 +129,7 @@ def _raise(msg):
 
 def ddpg_config(args):
     """ddpg_jax's TrainConfig: the default preset at ``--num-envs`` with the overrides (validated)."""
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     try:
         overrides = _common.config_fields(args.ddpg_overrides)
@@ -172,10 +172,10 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
     """
     import jax
 
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
+    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.learn.trainer import Trainer
 
     t_start = time.perf_counter()
     trainer = Trainer(config)
@@ -490,7 +490,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the comparison; returns the saved payload with ``"path"`` and ``"png"`` added."""
     args = parse_args(argv)
     from benchmarks import baseline_document, baseline_ik
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache()
     import jax

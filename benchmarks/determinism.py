@@ -34,7 +34,7 @@ MODES = ("default", "deterministic")
 
 def child(args) -> int:
     """One run: train, hash the final state, save the actor's parameters, print one JSON line."""
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     if args.deterministic:
         utils.request_deterministic_ops()
@@ -42,8 +42,8 @@ def child(args) -> int:
     import jax
     import numpy as np
 
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.learn.trainer import Trainer
 
     cfg = preset_config(
         "default",

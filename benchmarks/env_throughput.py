@@ -195,7 +195,7 @@ def bare_rollout(model, ctrl_fn: Callable, decimation: int, steps: int, actions:
     """Jitted ``(data, key) -> data``: per control step set ``ctrl`` and run ``decimation`` ``mjx.step``."""
     import jax
 
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     mjx = utils.quiet_mjx_import()
 
@@ -486,7 +486,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     import jax
 
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
     from ddpg_jax.envs import make_env
 
     if args.cache:

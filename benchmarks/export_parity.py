@@ -74,8 +74,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def _check_inputs(args: argparse.Namespace) -> dict[str, Any]:
     """Everything that can be refused without touching a device: returns the run's config.json and the actor's metadata."""
-    from ddpg_jax.rollout import RolloutError, read_actor_metadata
-    from ddpg_jax.rundir import RunDirError, read_run_config, seed_dirs, several_runs_error
+    from ddpg_jax.evaluate.rollout import RolloutError, read_actor_metadata
+    from ddpg_jax.runs.rundir import RunDirError, read_run_config, seed_dirs, several_runs_error
 
     if args.episodes < 1:
         raise Refused(f"--episodes={args.episodes}: it must be an integer >= 1")
@@ -117,8 +117,8 @@ def jax_side(trainer, params, backend: str, episodes: int, seed: int):
     import jax
     import numpy as np
 
-    from ddpg_jax import evaluation
-    from ddpg_jax.rollout import start_goal_pairs
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.evaluate.rollout import start_goal_pairs
 
     robot, env_cfg = trainer.env.robot, trainer.env_config
     per_episode = evaluation.evaluate_episodes(robot, env_cfg, trainer.learner.plain_policy, params, episodes, seed, backend)
@@ -162,7 +162,7 @@ def consumer_side(actor, arm, q0, goal_q, goals=None) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from ddpg_jax import evaluation
+    from ddpg_jax.evaluate import evaluation
 
     env_cfg = arm.env_config
     horizon = evaluation.eval_horizon(env_cfg)
@@ -241,16 +241,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     except Refused as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache()
     import numpy as np
 
-    from ddpg_jax import evaluation, realtime
-    from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.rundir import RunDirError, load_actor_params
-    from ddpg_jax.train import evaluation_backend
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.deploy import realtime
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.rundir import RunDirError, load_actor_params
+    from ddpg_jax.training.loop import evaluation_backend
 
     actor_path, meta = checked["actor"], checked["metadata"]
     try:

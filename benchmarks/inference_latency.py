@@ -68,12 +68,12 @@ def _fresh_export(out: Path, seed: int):
     import jax
     import jax.numpy as jnp
 
-    from ddpg_jax import export as export_lib
-    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.deploy import export as export_lib
     from ddpg_jax.envs.task import OBS_SIZE, ReachConfig
-    from ddpg_jax.networks import Actor
-    from ddpg_jax.robot import load_robot
-    from ddpg_jax.rundir import FORMAT_VERSION, config_json
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.learn.networks import Actor
+    from ddpg_jax.model.robot import load_robot
+    from ddpg_jax.runs.rundir import FORMAT_VERSION, config_json
 
     config = TrainConfig()
     params = Actor(hidden=config.hidden).init(jax.random.PRNGKey(seed), jnp.zeros((1, OBS_SIZE)))["params"]
@@ -114,13 +114,13 @@ def build_variants(args, workdir: Path) -> tuple[dict[str, Callable[[], Any]], d
     import numpy as np
     import torch
 
-    from ddpg_jax import export as export_lib
+    from ddpg_jax.deploy import export as export_lib
     from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     out = workdir / "actor.pt"
     if args.run_dir is not None:
-        from ddpg_jax.rundir import load_actor_params
+        from ddpg_jax.runs.rundir import load_actor_params
 
         result = export_lib.export_run(args.run_dir, out)
         params, config, _ = load_actor_params(args.run_dir, result.metadata["run"]["checkpoint_step"])

@@ -33,8 +33,8 @@ def measure(devices: int, num_envs: int, batch_size: int, chunks: int, chunk_ste
     """Throughput of the training chunk on ``devices`` devices (compile excluded)."""
     import jax
 
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.learn.trainer import Trainer
 
     # total_steps only sets the noise schedule's length: fixed, so --chunks does not change the program.
     cfg = preset_config(
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     for name in ("envs_per_device", "batch_per_device", "chunks", "chunk_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} is not allowed: a positive integer")
-    from ddpg_jax import utils  # imports no JAX: XLA_FLAGS set below still applies
+    from ddpg_jax.core import utils  # imports no JAX: XLA_FLAGS set below still applies
 
     if args.virtual_cpu_devices:
         if "jax" in sys.modules:

@@ -48,10 +48,10 @@ def make_probe(config, backend: str, probe_config):
     programs compile once and serve every run of that layout (:func:`networks`)."""
     import jax.numpy as jnp
 
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.precision import PrecisionProbe
-    from ddpg_jax.trainer import make_env_for, make_learner
+    from ddpg_jax.evaluate.precision import PrecisionProbe
+    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.learn.trainer import make_env_for, make_learner
 
     learner = make_learner(config)
     env = ReachEnv(make_env_for(config).robot, eval_env_config(config.env_config()), backend=backend, autoreset=False)
@@ -70,7 +70,7 @@ def networks(learner, policy, critic, hparams: dict) -> dict:
     of its run parameters and its action exponent."""
     import jax.numpy as jnp
 
-    from ddpg_jax.trainer import learner_hparams
+    from ddpg_jax.learn.trainer import learner_hparams
 
     hp = {k: jnp.asarray(v, jnp.float32) for k, v in hparams.items()}
     return {
@@ -84,8 +84,8 @@ def networks(learner, policy, critic, hparams: dict) -> dict:
 def layout_key(config) -> str:
     """What a probe's programs depend on: every field that is not a run parameter, and whether the
     networks scale their input."""
-    from ddpg_jax import utils
-    from ddpg_jax.config import RUN_FIELDS
+    from ddpg_jax.core import utils
+    from ddpg_jax.learn.config import RUN_FIELDS
 
     return json.dumps([utils.json_safe({k: v for k, v in config.flat().items() if k not in RUN_FIELDS}), config.pos_error_gain == 1.0])
 
@@ -107,14 +107,15 @@ def main(argv=None) -> int:
     import jax
 
     from benchmarks._common import device_info, save_results
-    from ddpg_jax import rundir, utils
-    from ddpg_jax.precision import ProbeConfig, plot_probe, run_probe
+    from ddpg_jax.core import utils
+    from ddpg_jax.evaluate.precision import ProbeConfig, plot_probe, run_probe
+    from ddpg_jax.runs import rundir
 
     utils.enable_compilation_cache()
     items = []
     if args.source.suffix == ".npz":
-        from ddpg_jax.config import preset_config
-        from ddpg_jax.trainer import make_learner
+        from ddpg_jax.learn.config import preset_config
+        from ddpg_jax.learn.trainer import make_learner
 
         runs = load_npz_runs(args.source)
         chosen = range(len(runs)) if args.runs is None else args.runs
@@ -135,8 +136,9 @@ def main(argv=None) -> int:
             }
             items.append((f"{i}: {run['robot']} {run['label']} seed {run['seed']}", config, policy, critic, hparams))
     else:
-        from ddpg_jax import checkpoint, parallel
-        from ddpg_jax.trainer import Trainer
+        from ddpg_jax.learn import parallel
+        from ddpg_jax.learn.trainer import Trainer
+        from ddpg_jax.runs import checkpoint
 
         try:
             config = rundir.load_trainer_config(args.source)

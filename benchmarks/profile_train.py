@@ -203,10 +203,10 @@ def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides:
     import jax.numpy as jnp
     import optax
 
-    from ddpg_jax import buffer
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.learner import soft_update
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn import buffer
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.learn.learner import soft_update
+    from ddpg_jax.learn.trainer import Trainer
 
     cfg = preset_config(
         "default",

@@ -69,12 +69,12 @@ def make_run(run_dir: Path, decimation: int) -> Path:
     backend, default networks) with the task at ``decimation``; returns its exported ``actor.pt``."""
     import json
 
-    from ddpg_jax import checkpoint
-    from ddpg_jax import export as export_lib
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.robot import load_robot
-    from ddpg_jax.rundir import FORMAT_VERSION, config_json
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.deploy import export as export_lib
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.model.robot import load_robot
+    from ddpg_jax.runs import checkpoint
+    from ddpg_jax.runs.rundir import FORMAT_VERSION, config_json
 
     config = TrainConfig(backend="kinematic", buffer_size=20_000, total_steps=80_000).resolved().validate()
     trainer = Trainer(config)
@@ -108,8 +108,8 @@ def run_case(
     learn_batch: int = 256,
     **overrides,
 ) -> dict[str, Any]:
-    from ddpg_jax import online
-    from ddpg_jax import realtime as rt
+    from ddpg_jax.deploy import online
+    from ddpg_jax.deploy import realtime as rt
 
     actor = rt.load_actor(actor_path)
     learner = None
@@ -159,7 +159,7 @@ def run_case(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache()
     info = _common.device_info()

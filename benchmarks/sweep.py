@@ -39,7 +39,7 @@ SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_er
 def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, object]]:
     """(label, TrainConfig) of every run: each entry's overrides over ``base`` with ``seeds`` seeds
     (``seed``, ``seed + 1``, ... from the entry's own ``seed``, default 0). Unknown fields raise."""
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     runs = []
     for i, entry in enumerate(entries):
@@ -55,7 +55,7 @@ def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, objec
 
 def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
     """The runs grouped into programs: runs that differ only in ``RUN_FIELDS`` share one."""
-    from ddpg_jax.config import RUN_FIELDS
+    from ddpg_jax.learn.config import RUN_FIELDS
 
     def key(config):
         return tuple((k, v) for k, v in config.flat().items() if k not in RUN_FIELDS)
@@ -82,11 +82,11 @@ def run_program(
     import jax
     import numpy as np
 
-    from ddpg_jax import utils
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.core import utils
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
+    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.learn.trainer import Trainer
 
     t0 = time.perf_counter()
     configs = [c for _, c in runs]
@@ -289,7 +289,7 @@ def main(argv=None) -> int:
         p.error(f"{args.sweep}: not a readable JSON sweep ({err})")
     if not isinstance(entries, list) or not entries:
         p.error(f"{args.sweep}: a sweep is a non-empty JSON list of entries")
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
     base = {"num_envs": args.num_envs, "total_steps": args.total_steps, **({"backend": args.backend} if args.backend else {})}

@@ -50,7 +50,7 @@ CURVE_KEYS = (
 def sweep_config(overrides: dict):
     """The ``TrainConfig`` of one run's JSON overrides (a sweep entry without its label): the
     ``preset`` they name (default: ``default``) with the rest as fields; unknown names raise."""
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     fields = config_fields(overrides)
     return preset_config(fields.pop("preset", "default"), **fields)
@@ -68,11 +68,11 @@ def run_to_target(
 ) -> dict:
     import jax
 
-    from ddpg_jax import utils
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.core import utils
     from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
+    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.learn.trainer import Trainer
 
     def clock():
         return time.perf_counter() - t_origin
@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error(f"--seeds={args.seeds} is not allowed: a positive integer")
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     if args.deterministic:
         utils.request_deterministic_ops()

@@ -27,8 +27,8 @@ from benchmarks._common import config_fields, json_object  # noqa: E402
 def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict, seeds: int = 1) -> dict:
     import jax
 
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.learn.trainer import Trainer
 
     cfg = preset_config(
         "default",
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     overrides = config_fields(args.overrides)
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     if args.deterministic:
         utils.request_deterministic_ops()

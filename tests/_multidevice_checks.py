@@ -29,8 +29,10 @@ from _small_run import SMALL, to_numpy  # noqa: E402
 from jax.sharding import Mesh  # noqa: E402
 from jax.sharding import PartitionSpec as P
 
-from ddpg_jax import checkpoint, parallel, utils  # noqa: E402
-from ddpg_jax.learner import Learner, LearnerConfig  # noqa: E402
+from ddpg_jax.core import utils  # noqa: E402
+from ddpg_jax.learn import parallel
+from ddpg_jax.learn.learner import Learner, LearnerConfig  # noqa: E402
+from ddpg_jax.runs import checkpoint
 
 utils.enable_compilation_cache()
 DEVICES = 4
@@ -150,8 +152,8 @@ def update_equivalence() -> dict:
 
 # ------------------------------------------------------------------------------- validation
 def validation() -> dict:
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.learn.trainer import Trainer
 
     def message(**overrides):
         try:
@@ -179,9 +181,9 @@ def _lap(what, t0=[time.perf_counter(), time.process_time()]):  # noqa: B006 - c
 
 
 def runs(out: Path) -> dict:
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.train import train
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import train
 
     def config(devices):
         return TrainConfig.from_fields(**{**SMALL, "devices": devices})

@@ -11,7 +11,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # faster on a CPU, and at 8 envs the tests spend far more time compiling than running. The level
 # changes no arithmetic (no fast-math); subprocesses the tests start inherit it, and the
 # persistent cache keys on XLA_FLAGS, so these programs never mix with a user's.
-from ddpg_jax import utils  # noqa: E402  (imports no JAX)
+from ddpg_jax.core import utils  # noqa: E402  (imports no JAX)
 
 os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=1", replace=False)
 
@@ -22,21 +22,21 @@ utils.enable_compilation_cache()
 
 @pytest.fixture(scope="session")
 def ur5e():
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     return load_robot("ur5e")
 
 
 @pytest.fixture(scope="session")
 def aubo_i5():
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     return load_robot("aubo_i5")
 
 
 @pytest.fixture(scope="session", params=["ur5e", "aubo_i5"])
 def shipped_robot(request):
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     return load_robot(request.param)
 

@@ -34,7 +34,7 @@ TINY_BASELINE = dict(total_steps=300, batch_size=64, warmup_steps=100, eval_ever
 
 @pytest.fixture(scope="module")
 def robot():
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     return load_robot("ur5e")
 
@@ -61,7 +61,7 @@ def baseline_run(out_dir):
 
 # ------------------------------------------------------------------------------------ the document baseline
 def test_defaults_are_the_documents_table_and_preset():
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     c, doc = bd.BaselineConfig(), preset_config("document")
     assert (c.actor_lr, c.critic_lr, c.gamma, c.tau, c.batch_size, c.buffer_size) == (1e-4, 1e-3, 0.99, 0.005, 256, 1_000_000)
@@ -190,7 +190,7 @@ def _flax_actor_with_signal(seed=0):
     import jax
     import jax.numpy as jnp
 
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     params = Actor().init(jax.random.PRNGKey(seed), jnp.zeros((1, 24)))["params"]
     return {**params, "Dense_2": {"kernel": params["Dense_2"]["kernel"] * 300.0, "bias": params["Dense_2"]["bias"]}}
@@ -200,9 +200,9 @@ def test_evaluation_matches_ddpg_jax_cpu_evaluator(robot):
     """The same policy (Flax weights copied into the baseline's torch Actor) scores the same on the same pairs."""
     import torch
 
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.train import final_evaluation
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import final_evaluation
 
     trainer = Trainer(preset_config("document", backend="kinematic", num_envs=8, total_steps=8))
     params = _flax_actor_with_signal()
@@ -291,8 +291,8 @@ def test_ik_metrics_are_consistent(robot, ik_reach):
 
 
 def test_ik_moving_goals_resolve_every_step(robot):
-    from ddpg_jax import evaluation
     from ddpg_jax.envs import make_config
+    from ddpg_jax.evaluate import evaluation
 
     cfg = make_config("track")
     q0, goal_q = bik.eval_pairs(robot, cfg, N_PAIRS, 12345)

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from ddpg_jax.config import preset_config
+from ddpg_jax.learn.config import preset_config
 
 
 @pytest.fixture(scope="module")

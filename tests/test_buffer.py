@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddpg_jax import buffer
+from ddpg_jax.learn import buffer
 
 
 def _row(step, num_envs):
@@ -314,7 +314,7 @@ def test_turn_shift_probability_zero_keeps_and_one_turns_every_joint_that_can():
 
 def test_n_step_return_is_the_same_in_numpy_and_jax():
     """The shared n-step sum (device replay and the online learner's host replay): exact values, both namespaces."""
-    from ddpg_jax.returns import n_step_return
+    from ddpg_jax.learn.returns import n_step_return
 
     rewards = np.array([[1.0, 2.0, 4.0], [1.0, 2.0, 4.0], [1.0, 2.0, 4.0]], np.float32)
     terminated = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)

@@ -25,8 +25,8 @@ import pytest
 import tyro
 from _small_run import SMALL, cli_args, load_script  # noqa: E402  (tests/ is on sys.path)
 
-from ddpg_jax import checkpoint
-from ddpg_jax.utils import folder_problem, one_line, read_json_object
+from ddpg_jax.core.utils import folder_problem, one_line, read_json_object
+from ddpg_jax.runs import checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 CHUNKS = SMALL["total_steps"] // (SMALL["num_envs"] * SMALL["chunk_steps"])  # 4: a checkpoint after each
@@ -72,7 +72,7 @@ def first_run(tmp_path_factory):
 def actor(first_run, tmp_path_factory):
     """The run's actor exported to a folder of its own (actor.pt, .pt2, .json)."""
     pytest.importorskip("torch")
-    from ddpg_jax.export import export_run
+    from ddpg_jax.deploy.export import export_run
 
     path = tmp_path_factory.mktemp("actor") / "actor.pt"
     export_run(first_run[1], path)
@@ -113,7 +113,7 @@ def test_train_prints_the_next_commands_as_plain_unwrapped_lines(first_run):
 
 def test_train_summary_gives_the_run_folders_size(first_run):
     _, run, text = first_run
-    from ddpg_jax.rundir import disk_usage
+    from ddpg_jax.runs.rundir import disk_usage
 
     total, ckpt = disk_usage(run)
     assert 0 < ckpt < total
@@ -135,8 +135,8 @@ def test_a_checkpoint_without_its_buffer_restores_with_an_empty_one_only_when_as
     import jax
     import numpy as np
 
-    from ddpg_jax.rundir import load_trainer_config
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.runs.rundir import load_trainer_config
 
     _, run, _ = first_run
     abstract = jax.eval_shape(Trainer(load_trainer_config(run)).init)
@@ -151,7 +151,7 @@ def test_a_checkpoint_without_its_buffer_restores_with_an_empty_one_only_when_as
 
 def test_resume_of_a_checkpoint_without_its_buffer_says_so_in_one_line(first_run, monkeypatch, capsys):
     base, run, _ = first_run
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
     before = snapshot(run)
     assert load_script("train").main(["--out", str(base / "runs" / "latest"), "--resume", "--no-progress"]) == 2
     line = one_error_line(capsys.readouterr())
@@ -180,9 +180,9 @@ def test_evaluate_scores_in_percent_and_mm_and_names_the_physics(first_run, caps
 @pytest.mark.skipif(not ON_LINUX_PROC, reason="needs Linux's /proc")
 def test_unwritable_or_impossible_folders_are_one_line_before_any_work(first_run, actor, tmp_path, monkeypatch, capsys):
     _, run, _ = first_run
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _fail)
-    monkeypatch.setattr("ddpg_jax.rollout.rollout", _fail)
-    monkeypatch.setattr("ddpg_jax.realtime.run", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.rollout.rollout", _fail)
+    monkeypatch.setattr("ddpg_jax.deploy.realtime.run", _fail)
     (tmp_path / "README.md").write_text("a file")
     train, rollout, realtime = load_script("train"), load_script("rollout"), load_script("realtime")
     small = [*cli_args(SMALL), "--no-progress"]
@@ -216,7 +216,7 @@ def test_evaluate_checks_its_output_before_evaluating(first_run, tmp_path, monke
     bad = copy_run(first_run[1], tmp_path / "run")
     (bad / "eval_kinematic.json").unlink(missing_ok=True)  # an earlier evaluation of the shared run
     (bad / "eval_kinematic.json").mkdir()
-    monkeypatch.setattr("ddpg_jax.train.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
     evaluate = load_script("evaluate")
     assert evaluate.main(evaluate.Args(run_dir=bad, episodes=4, backend="kinematic")) == 2
     line = one_error_line(capsys.readouterr())
@@ -227,9 +227,9 @@ def test_evaluate_checks_its_output_before_evaluating(first_run, tmp_path, monke
 @pytest.fixture
 def commands(monkeypatch):
     """The run-directory commands, each (name, call(run_dir) -> exit code), with their work replaced by a failure."""
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _fail)
-    monkeypatch.setattr("ddpg_jax.train.final_evaluation", _fail)
-    monkeypatch.setattr("ddpg_jax.rollout.rollout", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.rollout.rollout", _fail)
     evaluate, train, rollout = load_script("evaluate"), load_script("train"), load_script("rollout")
     calls = {
         "evaluate": lambda d: evaluate.main(evaluate.Args(run_dir=d, episodes=4, backend="kinematic")),
@@ -238,7 +238,7 @@ def commands(monkeypatch):
     }
     if importlib_util_find("torch"):
         export = load_script("export")
-        monkeypatch.setattr("ddpg_jax.export.export_params", _fail)
+        monkeypatch.setattr("ddpg_jax.deploy.export.export_params", _fail)
         calls["export"] = lambda d: export.main(export.Args(run_dir=d))
     return calls
 
@@ -289,7 +289,7 @@ def test_damaged_checkpoint_data_of_the_same_size_is_one_line(first_run, tmp_pat
             raw = bytearray(p.read_bytes())
             raw[len(raw) // 2 :] = bytes(b ^ 0x5A for b in raw[len(raw) // 2 :])
             p.write_bytes(bytes(raw))
-    monkeypatch.setattr("ddpg_jax.train.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
     evaluate = load_script("evaluate")
     assert evaluate.main(evaluate.Args(run_dir=bad, episodes=4, backend="kinematic")) == 2
     captured = capfd.readouterr()
@@ -304,7 +304,7 @@ def test_resume_of_a_truncated_state_is_one_line_before_any_work(first_run, tmp_
     for p in (bad / "checkpoints" / str(CHUNKS - 1) / "state").rglob("d/*"):
         if p.is_file():
             p.write_bytes(b"")
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _fail)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
     before = snapshot(bad)
     assert load_script("train").main(["--out", str(bad), "--resume", "--no-progress"]) == 2
     line = one_error_line(capsys.readouterr())
@@ -332,8 +332,8 @@ def _with_metadata(actor: Path, dest: Path, change) -> Path:
 
 
 def test_corrupt_export_metadata_is_one_line_naming_the_actor(actor, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("ddpg_jax.rollout.rollout", _fail)
-    monkeypatch.setattr("ddpg_jax.realtime.run", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.rollout.rollout", _fail)
+    monkeypatch.setattr("ddpg_jax.deploy.realtime.run", _fail)
     rollout, realtime = load_script("rollout"), load_script("realtime")
     bad = {
         "truncated": _with_metadata(actor, tmp_path / "truncated.pt", lambda b: b[: len(b) // 2]),
@@ -406,16 +406,16 @@ def test_readable_defaults_parse_back_to_the_same_numbers(tmp_path, monkeypatch)
         got["config"] = config
         raise SystemExit(0)
 
-    monkeypatch.setattr("ddpg_jax.train.train", capture)
+    monkeypatch.setattr("ddpg_jax.training.loop.train", capture)
     with pytest.raises(SystemExit):
         script.main([*cli_args(SMALL), "--physics-dt", "1/240", "--buffer-size", "1_024", "--out", str(tmp_path / "run"), "--no-progress"])
-    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.learn.config import TrainConfig
 
     assert got["config"] == TrainConfig.from_fields(**SMALL)  # the same config, bit for bit
 
 
 def test_banner_fits_80_columns_at_word_boundaries():
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     script = load_script("train")
     config = preset_config("cpu").resolved()
@@ -452,7 +452,7 @@ def test_read_json_object_names_the_file(tmp_path):
 
 
 def test_link_latest_replaces_a_link_and_leaves_a_folder(tmp_path):
-    from ddpg_jax.rundir import link_latest
+    from ddpg_jax.runs.rundir import link_latest
 
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()

@@ -90,7 +90,7 @@ def test_observation_layout_and_scalings(ur5e):
 
 
 def test_tcp_pose_equals_dh_forward_kinematics(shipped_robot):
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     env = cpu_env(shipped_robot)
     rng = np.random.default_rng(3)
@@ -341,8 +341,8 @@ def _loop_run(robot, goal_speed, steps):
 
 
 def test_moving_goal_moves_at_goal_speed_along_reachable_poses(ur5e):
-    from ddpg_jax import kinematics
     from ddpg_jax.envs.task import goal_loop
+    from ddpg_jax.model import kinematics
 
     env, path, goals, rots, angles = _loop_run(ur5e, 0.1, 300)
     # Every goal is the pose of an in-limit configuration on the joint-space loop (jnp D-H kinematics).
@@ -363,8 +363,8 @@ def test_moving_goal_moves_at_goal_speed_along_reachable_poses(ur5e):
 
 def test_moving_goal_laps_its_loop_in_arc_length_over_speed(ur5e):
     """At 1 m/s the goal closes its loop (the angle wraps) after the loop's TCP length / (speed x control period) steps."""
-    from ddpg_jax import kinematics
     from ddpg_jax.envs.task import goal_loop
+    from ddpg_jax.model import kinematics
 
     env, path, goals, _, angles = _loop_run(ur5e, 1.0, 300)
     fine, _ = goal_loop(*path, np.linspace(0.0, 2.0 * math.pi, 20001), np)

@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-from ddpg_jax import utils
+from ddpg_jax.core import utils
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import diagnostics as D
-from ddpg_jax import kinematics, plots
+from ddpg_jax.evaluate import diagnostics as D
+from ddpg_jax.evaluate import plots
+from ddpg_jax.model import kinematics
 
 T = 150
 MAX_STEP = math.radians(3.0)  # shipped arms: 180 deg/s at 60 Hz

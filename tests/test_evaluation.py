@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import evaluation
 from ddpg_jax.envs import make_config, task
+from ddpg_jax.evaluate import evaluation
 
 
 def _track_dist():

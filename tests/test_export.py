@@ -28,10 +28,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from ddpg_jax import export as export_lib  # noqa: E402
-from ddpg_jax.checkpoint import CheckpointError  # noqa: E402
+from ddpg_jax.deploy import export as export_lib  # noqa: E402
 from ddpg_jax.envs import task  # noqa: E402
-from ddpg_jax.rundir import EVAL_FILE, RunDirError, read_run_config  # noqa: E402
+from ddpg_jax.runs.checkpoint import CheckpointError  # noqa: E402
+from ddpg_jax.runs.rundir import EVAL_FILE, RunDirError, read_run_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 ATOL = 1e-5  # observations and joint angles of the CPU env (float64 arithmetic, no float32 matmul)
@@ -51,8 +51,8 @@ def _env(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.train import train
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.training.loop import train
 
     out = tmp_path_factory.mktemp("export_run") / "run"
     config = preset_config(
@@ -84,7 +84,7 @@ def paths(cli):
 
 @pytest.fixture(scope="module")
 def flax_actor(run_dir):
-    from ddpg_jax.rundir import load_actor_params, load_policy
+    from ddpg_jax.runs.rundir import load_actor_params, load_policy
 
     params, config, step = load_actor_params(run_dir)
     policy = load_policy(run_dir)
@@ -108,7 +108,7 @@ def _assert_float32_actions(params, obs, *actions_of: tuple[str, np.ndarray], cl
 
 
 def _robot_and_config(run_dir):
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     saved = read_run_config(run_dir)
     return load_robot(saved["train"]["robot"]), task.ReachConfig(**saved["env"])
@@ -147,7 +147,7 @@ def test_cli_writes_document_actor(cli, paths, flax_actor):
 
 
 def test_metadata(paths, run_dir, flax_actor):
-    from ddpg_jax import mjcf
+    from ddpg_jax.model import mjcf
 
     robot, env_config = _robot_and_config(run_dir)
     _, _, step, _ = flax_actor
@@ -389,8 +389,8 @@ def _parity_states(robot, env_config, policy):
     """10,000 random states (random goals, in-limit q, qdot up to the speed limits, prev actions)
     with their observations by ``task.observe`` (batched), those of the first ``ENV_STATES`` by
     ``CpuReachEnv.set_state`` too, and the observations of JAX-policy rollouts of CpuReachEnv."""
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.cpu import CpuReachEnv
+    from ddpg_jax.learn.config import eval_env_config
 
     env = CpuReachEnv(robot, eval_env_config(env_config), seed=0)
     rng = np.random.default_rng(1)
@@ -494,8 +494,8 @@ def test_consumer_observations_match_cpu_env(consumer):
 def test_consumer_drives_the_arm_like_cpu_env(consumer, flax_actor):
     """Replaying the consumer's actions in CpuReachEnv gives its observations and joint angles,
     and its TorchScript actions on its own observations are the JAX policy's."""
-    from ddpg_jax.config import eval_env_config
     from ddpg_jax.envs.cpu import CpuReachEnv
+    from ddpg_jax.learn.config import eval_env_config
 
     params, _, _, policy = flax_actor
     out = consumer["out"]
@@ -526,7 +526,7 @@ def test_other_widths_keep_the_layout(run_dir, tmp_path):
     import jax
     import jax.numpy as jnp
 
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     hidden = (32, 16, 8)
     actor = Actor(hidden=hidden)
@@ -742,12 +742,12 @@ def test_not_a_run_directory_exits_2(script, tmp_path, capsys):
 
 @pytest.mark.parametrize("case", ["parent_is_file", "missing_folder", "wrong_suffix", "sidecar_is_folder", "read_only"])
 def test_unwritable_output_exits_2_before_any_work(case, script, run_dir, tmp_path, capsys, monkeypatch):
-    import ddpg_jax.rundir
+    import ddpg_jax.runs.rundir as rundir
 
     def must_not_run(*a, **k):
         raise AssertionError("the checkpoint was read before the output path was checked")
 
-    monkeypatch.setattr(ddpg_jax.rundir, "load_actor_params", must_not_run)
+    monkeypatch.setattr(rundir, "load_actor_params", must_not_run)
     expect = {"parent_is_file": "is not a folder", "missing_folder": "does not exist", "wrong_suffix": "must end in .pt",
               "sidecar_is_folder": "is a folder", "read_only": "cannot write"}[case]  # fmt: skip
     if case == "parent_is_file":
@@ -815,11 +815,13 @@ def test_export_overwrite_replaces_an_earlier_export(script, run_dir, tmp_path, 
 
 
 def test_missing_torch_error_names_both_install_forms(script, run_dir, tmp_path, capsys, monkeypatch):
-    import ddpg_jax
+    import ddpg_jax.deploy
 
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch now fails as where it is not installed
-    monkeypatch.delitem(sys.modules, "ddpg_jax.export")
-    monkeypatch.delattr(ddpg_jax, "export")
+    monkeypatch.delitem(sys.modules, "ddpg_jax.deploy.export")
+    monkeypatch.delitem(sys.modules, "ddpg_jax.export", raising=False)  # the old path, an alias of the same module
+    monkeypatch.delattr(ddpg_jax.deploy, "export")
+    monkeypatch.delattr(ddpg_jax, "export", raising=False)
     rc = script.main(script.Args(run_dir=run_dir, out=tmp_path / "actor.pt"))
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: the export needs PyTorch")
@@ -886,14 +888,14 @@ def test_export_parity_benchmark_on_cpu(run_dir, paths, tmp_path, monkeypatch, c
     from the same pairs, so they agree on every episode's success, and their final errors differ only
     by float32 actions (the export's bound) fed back through 150 steps: 1e-4 m (a trained run's figure:
     docs/benchmarks.md#export-parity). A missing actor.pt is refused before the checkpoint is read."""
-    import ddpg_jax.rundir
+    import ddpg_jax.runs.rundir as rundir
 
     monkeypatch.syspath_prepend(str(REPO))
     from benchmarks import export_parity
 
     missing = tmp_path / "none" / "actor.pt"
     with monkeypatch.context() as m:
-        m.setattr(ddpg_jax.rundir, "load_actor_params", lambda *a, **k: pytest.fail("the checkpoint was read before the actor was checked"))
+        m.setattr(rundir, "load_actor_params", lambda *a, **k: pytest.fail("the checkpoint was read before the actor was checked"))
         with pytest.raises(SystemExit) as refused:
             export_parity.main([str(run_dir), "--actor", str(missing), "--episodes", "8", "--out-dir", str(tmp_path)])
     err = capsys.readouterr().err

@@ -7,8 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ddpg_jax import kinematics
-from ddpg_jax.mjcf import load_model
+from ddpg_jax.model import kinematics
+from ddpg_jax.model.mjcf import load_model
 
 
 def _mujoco_site_poses(robot, qs):

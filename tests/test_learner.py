@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.learner import Learner, LearnerConfig, project_distribution, soft_update
+from ddpg_jax.learn.learner import Learner, LearnerConfig, project_distribution, soft_update
 
 OBS, ACT = 4, 2
 
@@ -277,7 +277,7 @@ def test_unknown_algo_is_refused():
 def test_input_scale_scales_both_networks_and_folds_exactly_into_the_plain_actor():
     """The training actor and critic see obs * input_scale; the plain actor (what checkpoints and the
     export hold) computes the same actions bit for bit on the unscaled observation (power-of-two scale)."""
-    from ddpg_jax.networks import Actor, Critic
+    from ddpg_jax.learn.networks import Actor, Critic
 
     scale = (1.0, 4.0, 4.0, 1.0)
     learner = Learner(LearnerConfig(), OBS, ACT, hidden=(16, 16), critic_layer_norm=True, input_scale=scale)
@@ -303,7 +303,7 @@ def test_input_scale_scales_both_networks_and_folds_exactly_into_the_plain_actor
 
 def test_trainer_scales_only_the_position_error():
     from ddpg_jax.envs import task
-    from ddpg_jax.trainer import network_input_scale
+    from ddpg_jax.learn.trainer import network_input_scale
 
     assert network_input_scale(1.0) is None
     scale = np.asarray(network_input_scale(4.0))

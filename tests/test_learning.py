@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.config import preset_config
-from ddpg_jax.train import final_evaluation, train
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.learn.config import preset_config
+from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.training.loop import final_evaluation, train
 
 CONFIG = dict(
     backend="kinematic",

@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from ddpg_jax.mjcf import generate_mjcf, load_model, shipped_mjcf_path
+from ddpg_jax.model.mjcf import generate_mjcf, load_model, shipped_mjcf_path
 
 
 def test_shipped_models_are_the_generator_output(shipped_robot):

@@ -24,11 +24,11 @@ import numpy as np
 import pytest
 from _small_run import SMALL, cli_args, load_script, updates_after  # noqa: E402  (tests/ is on sys.path)
 
-from ddpg_jax import parallel
-from ddpg_jax.config import TrainConfig
-from ddpg_jax.rundir import load_actor_params, load_policy
-from ddpg_jax.train import train
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.learn import parallel
+from ddpg_jax.learn.config import TrainConfig
+from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.runs.rundir import load_actor_params, load_policy
+from ddpg_jax.training.loop import train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -148,7 +148,7 @@ def test_policy_and_export_of_a_four_device_run_on_one_device(checks, tmp_path):
     )
 
     pytest.importorskip("torch")
-    from ddpg_jax import export
+    from ddpg_jax.deploy import export
 
     result = export.export_run(out / "four", tmp_path / "actor.pt")
     assert result.paths.torchscript.is_file() and result.max_abs_diff < 1e-5, result.max_abs_diff
@@ -185,7 +185,7 @@ def test_train_script_refuses_missing_devices(tmp_path, capsys, monkeypatch):
     def no_trainer(*a, **k):
         raise AssertionError("built a Trainer for a refused config")
 
-    monkeypatch.setattr("ddpg_jax.train.Trainer", no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", no_trainer)
     out = tmp_path / "run"
     rc = load_script("train").main([*cli_args(SMALL), "--devices", "2", "--out", str(out), "--no-progress"])
     assert rc == 2

@@ -52,7 +52,7 @@ def _client(nb, cwd: Path):
 
 
 def _kernel_env(name: str) -> dict[str, str]:
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     env = dict(os.environ, JAX_PLATFORMS="cpu", DDPG_JAX_CACHE_DIR=str(utils.default_cache_dir()))
     if name == "bring_your_own_arm":  # a new arm: nothing in the cache is its program (see the docstring)
@@ -139,7 +139,7 @@ def test_committed_notebooks_have_no_outputs_and_no_logic():
 
 
 def test_quickstart_trains_the_small_config(executed):
-    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.learn.config import TrainConfig
 
     _, cwd = _ran(executed, "quickstart")
     run_dir = cwd / "runs" / "quickstart" / "run"
@@ -154,7 +154,7 @@ def test_quickstart_trains_the_small_config(executed):
 
 
 def test_quickstart_shows_kinematics_evaluation_and_replay(executed):
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     nb, cwd = _ran(executed, "quickstart")
     text = _printed(nb)
@@ -208,9 +208,9 @@ def test_quickstart_export_runs_with_torch_like_jax(executed):
 
 
 def test_bring_your_own_arm_table_model_and_fk(executed):
-    from ddpg_jax import mjcf
     from ddpg_jax.envs import make_config, task
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model import mjcf
+    from ddpg_jax.model.robot import load_robot
 
     nb, cwd = _ran(executed, "bring_your_own_arm")
     text = _printed(nb)

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import kinematics
 from ddpg_jax.envs import make_config, make_env, task
-from ddpg_jax.precision import PrecisionProbe, ProbeConfig, end_modes, run_probe, summarize_modes
+from ddpg_jax.evaluate.precision import PrecisionProbe, ProbeConfig, end_modes, run_probe, summarize_modes
+from ddpg_jax.model import kinematics
 
 DT = 1.0 / 60.0
 

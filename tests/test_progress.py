@@ -10,8 +10,8 @@ import json
 import pytest
 from rich.console import Console
 
-from ddpg_jax import progress as P
-from ddpg_jax.config import TrainConfig
+from ddpg_jax.learn.config import TrainConfig
+from ddpg_jax.training import progress as P
 
 CONFIG = TrainConfig(num_envs=8, total_steps=4_400, chunk_steps=50)  # 550 env steps: 11 chunks
 

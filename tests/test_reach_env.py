@@ -51,7 +51,7 @@ def test_batched_shapes_and_observation_size(kin_env):
 
 
 def test_goals_are_far_enough_and_reachable(kin_env):
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     q0, goal_q = jax.jit(jax.vmap(kin_env.sample_start_goal))(jax.random.split(jax.random.PRNGKey(1), 256))
     p0, _ = kinematics.tcp_pose(kin_env.dh, q0)
@@ -130,13 +130,13 @@ def test_hold_bonus_is_paid_on_every_settled_step_and_the_success_bonus_once():
 
 
 def _tcp(env, state):
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     return kinematics.tcp_pose(env.dh, state.physics.q)[0]
 
 
 def _rot(env, state):
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     return kinematics.tcp_pose(env.dh, state.physics.q)[1]
 
@@ -154,7 +154,7 @@ def test_evaluation_mode_runs_the_full_horizon():
 
 def test_evaluation_summary_says_where_the_misses_lie():
     from ddpg_jax.envs import task
-    from ddpg_jax.evaluation import summarize
+    from ddpg_jax.evaluate.evaluation import summarize
 
     dist = np.array(
         [
@@ -227,7 +227,7 @@ def test_action_exponent_moves_each_joint_by_max_step_times_signed_power():
     is the same; p = 1 is the document's rule, and p outside [1, 5] is refused by name."""
     from ddpg_jax.envs import task
     from ddpg_jax.envs.cpu import CpuReachEnv
-    from ddpg_jax.robot import load_robot
+    from ddpg_jax.model.robot import load_robot
 
     cfg = dataclasses.replace(make_config("reach", horizon=10), terminate_on_success=False, action_exponent=3.0)
     env = make_env("ur5e-reach", backend="kinematic", config=cfg, autoreset=False)

@@ -24,8 +24,8 @@ pytest.importorskip("torch")
 
 from _small_run import SMALL, load_script  # noqa: E402
 
-from ddpg_jax import online  # noqa: E402
-from ddpg_jax import realtime as rt
+from ddpg_jax.deploy import online  # noqa: E402
+from ddpg_jax.deploy import realtime as rt
 from ddpg_jax.envs.cpu import CpuReachEnv  # noqa: E402
 
 PACED_S = 2.0
@@ -40,8 +40,8 @@ unit test's."""
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.train import train
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.training.loop import train
 
     out = tmp_path_factory.mktemp("realtime_run") / "run"
     train(TrainConfig.from_fields(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
@@ -50,7 +50,7 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def actor_path(run_dir, tmp_path_factory):
-    from ddpg_jax.export import export_run
+    from ddpg_jax.deploy.export import export_run
 
     out = tmp_path_factory.mktemp("realtime_actor") / "actor.pt"
     export_run(run_dir, out)
@@ -108,7 +108,7 @@ def test_paced_run_report(paced):
 def test_tracking_error_matches_forward_kinematics(paced):
     import jax
 
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     result, paths = paced
     report = json.loads(paths["report"].read_text())
@@ -154,7 +154,7 @@ def test_arm_applies_the_metadatas_action_exponent(actor_path):
     metadata whose exponent disagrees with its env_config is refused."""
     import copy
 
-    from ddpg_jax.export import action_rule
+    from ddpg_jax.deploy.export import action_rule
 
     meta = copy.deepcopy(rt.load_actor(actor_path).metadata)
     assert meta["action"]["exponent"] == 1.0
@@ -222,8 +222,8 @@ def test_observation_equals_cpu_env(actor_path):
 
 
 def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path):
-    from ddpg_jax.export import export_run, float32_bound, outside_bound
-    from ddpg_jax.rundir import load_policy, read_run_config
+    from ddpg_jax.deploy.export import export_run, float32_bound, outside_bound
+    from ddpg_jax.runs.rundir import load_policy, read_run_config
 
     actor = rt.load_actor(actor_path)
     initial = [w.detach().numpy().copy() for w, _ in actor.linears]
@@ -291,7 +291,7 @@ def test_transition_labels_follow_the_task_rules():
 
 
 def test_render_video_draws_the_goal(paced, tmp_path):
-    from ddpg_jax import render
+    from ddpg_jax.evaluate import render
 
     problem = render.gl_status()
     if problem:
@@ -360,8 +360,8 @@ def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
 
 def test_task_warnings_follow_the_trained_task(actor_path):
     """A reach actor on moving goals, a track actor on fixed goals or at far another speed: warned; matching tasks: not."""
+    from ddpg_jax.deploy.export import task_metadata
     from ddpg_jax.envs import make_config
-    from ddpg_jax.export import task_metadata
 
     reach = rt.load_actor(actor_path).metadata
     assert reach["task"] == task_metadata(make_config("reach"), "reach") and rt.trained_task(reach)["name"] == "reach"

@@ -12,10 +12,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from ddpg_jax import mjcf
 from ddpg_jax.envs import make_config, make_env, rigid
 from ddpg_jax.envs.cpu import CpuReachEnv
-from ddpg_jax.robot import load_robot
+from ddpg_jax.model import mjcf
+from ddpg_jax.model.robot import load_robot
 
 ARMS = ("ur5e", "aubo_i5")
 

@@ -7,8 +7,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from ddpg_jax import kinematics
-from ddpg_jax.robot import RobotTableError, list_robots, load_robot, robot_from_table, robot_table_path
+from ddpg_jax.model import kinematics
+from ddpg_jax.model.robot import RobotTableError, list_robots, load_robot, robot_from_table, robot_table_path
 
 
 def test_shipped_robots_are_listed():

@@ -19,11 +19,11 @@ import pytest
 import tyro
 from _small_run import SMALL, cli_args, load_script  # noqa: E402  (tests/ is on sys.path)
 
-from ddpg_jax import diagnostics as D
-from ddpg_jax import kinematics
-from ddpg_jax import rollout as fr
-from ddpg_jax.config import TrainConfig
 from ddpg_jax.envs import task
+from ddpg_jax.evaluate import diagnostics as D
+from ddpg_jax.evaluate import rollout as fr
+from ddpg_jax.learn.config import TrainConfig
+from ddpg_jax.model import kinematics
 
 EPISODES = 3
 HORIZON = task.ReachConfig().horizon
@@ -132,8 +132,8 @@ def test_report_matches_the_npz_and_the_evaluation(rollouts, trained, ur5e):
     assert report["evaluation"]["episodes"] == EPISODES
 
     # The rollout is the evaluation: same pairs as eval_set, same numbers as evaluate_cpu.
-    from ddpg_jax import evaluation
-    from ddpg_jax.rundir import load_policy, read_run_config
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.runs.rundir import load_policy, read_run_config
 
     run_dir, _ = trained
     env_cfg = task.ReachConfig(**read_run_config(run_dir)["env"])
@@ -166,7 +166,7 @@ def test_report_matches_the_npz_and_the_evaluation(rollouts, trained, ur5e):
 
 
 def test_end_of_training_call_rolls_out_the_run_into_its_folder(rollouts, trained):
-    from ddpg_jax.rundir import load_actor_params
+    from ddpg_jax.runs.rundir import load_actor_params
 
     run_dir, _ = trained
     stale = run_dir / fr.RUN_ROLLOUT_DIR / fr.REPORT_MD
@@ -290,7 +290,7 @@ def test_video_is_refused_without_gl_and_renders_the_rollout_through_render(roll
     """--video calls ddpg_jax.render exactly as documented. A real software-GL render of one episode
     took ~37 s on this machine, so render_video itself is stood in for here (render.py has its own
     tests); gl_status's answer decides, before any work, whether the rollout runs."""
-    render = pytest.importorskip("ddpg_jax.render")
+    render = pytest.importorskip("ddpg_jax.evaluate.render")
     run_dir, _ = trained
     out, video = tmp_path / "out", tmp_path / "rollout.mp4"
     calls = []

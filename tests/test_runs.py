@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from _small_run import SMALL, WARMUP_ENV_STEPS, assert_trees_equal, to_numpy  # noqa: E402  (tests/ is on sys.path)
 
-from ddpg_jax.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
-from ddpg_jax.rundir import RunDirError, load_policy, seed_dirs
-from ddpg_jax.train import train
-from ddpg_jax.trainer import Trainer, hparams_of
+from ddpg_jax.learn.config import RUN_PARAMS, SWITCHES, TrainConfig, group_config
+from ddpg_jax.learn.trainer import Trainer, hparams_of
+from ddpg_jax.runs.rundir import RunDirError, load_policy, seed_dirs
+from ddpg_jax.training.loop import train
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = TrainConfig.from_fields(**SMALL)
@@ -259,7 +259,8 @@ def test_export_script_exports_every_seed_into_its_own_folder(seed_runs):
 
 
 def test_rollout_and_fine_tuning_name_the_seed_directories_of_several_runs(seed_runs):
-    from ddpg_jax import online, rollout
+    from ddpg_jax.deploy import online
+    from ddpg_jax.evaluate import rollout
 
     whole, _ = seed_runs
     with pytest.raises(rollout.RolloutError, match="holds 3 runs trained at once; roll out one of them: .*seed_0"):

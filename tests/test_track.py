@@ -11,10 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import evaluation, kinematics
 from ddpg_jax.envs import make_config, task
 from ddpg_jax.envs.cpu import CpuReachEnv
 from ddpg_jax.envs.reach import ReachEnv
+from ddpg_jax.evaluate import evaluation
+from ddpg_jax.model import kinematics
 
 N, T = 8, 300
 SPEED_TOL, MAX_SPEED_TOL = 0.2, 0.5
@@ -109,7 +110,7 @@ def test_goal_paths_are_reachable(goal_runs, ur5e):
 
 def test_cpu_and_kinematic_evaluators_score_the_same_track_episodes(ur5e):
     """eval_goal_paths gives evaluate_cpu the JAX evaluator's loops: the same goals, the same figures (zero actions)."""
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.learn.config import eval_env_config
 
     env_cfg = eval_env_config(make_config("track"))
     env = ReachEnv(ur5e, env_cfg, backend="kinematic", autoreset=False)
@@ -152,8 +153,8 @@ TRAIN = dict(
 def test_short_kinematic_track_run_beats_zero_action():
     """The learned (averaged) policy's tracking RMS is at most 70% of the zero-action policy's on the same
     16 evaluation episodes (300 steps, the last 100 scored); the zero-action policy is the actor with zero weights."""
-    from ddpg_jax.config import TrainConfig, eval_env_config
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.learn.config import TrainConfig, eval_env_config
+    from ddpg_jax.learn.trainer import Trainer
 
     trainer = Trainer(TrainConfig.from_fields(**TRAIN))
     state = trainer.init()
@@ -178,9 +179,9 @@ def test_export_parity_of_a_track_run(tmp_path, capsys):
     from _small_run import SMALL
 
     from benchmarks import export_parity
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.export import export_run
-    from ddpg_jax.train import train
+    from ddpg_jax.deploy.export import export_run
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.training.loop import train
 
     run = tmp_path / "track"
     train(TrainConfig.from_fields(**{**SMALL, "task": "track", "eval_episodes": 4}), out=run, progress=False, max_chunks=1)

@@ -23,12 +23,12 @@ import jax
 import numpy as np
 import pytest
 
-from ddpg_jax import checkpoint
-from ddpg_jax.config import TrainConfig
-from ddpg_jax.evaluation import SUMMARY_KEYS
-from ddpg_jax.rundir import RunDirError, load_actor_params, load_policy, load_trainer_config
-from ddpg_jax.train import train
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.evaluate.evaluation import SUMMARY_KEYS
+from ddpg_jax.learn.config import TrainConfig
+from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.runs import checkpoint
+from ddpg_jax.runs.rundir import RunDirError, load_actor_params, load_policy, load_trainer_config
+from ddpg_jax.training.loop import train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -220,7 +220,7 @@ def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
     """Evaluators.precompile compiles on a thread from the actor's shapes (a GPU run overlaps it
     with training); its evaluation equals the run's own final evaluation, and each evaluator is
     built once."""
-    from ddpg_jax.train import Evaluators, final_evaluation
+    from ddpg_jax.training.loop import Evaluators, final_evaluation
 
     trainer = Trainer(CONFIG)
     params, _, _ = load_actor_params(runs.straight)
@@ -248,7 +248,7 @@ def test_evaluate_script_refuses_bad_input(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------------------- refusals
 def test_existing_run_refused_and_untouched(runs, monkeypatch, capsys):
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
     d = runs.straight
     before = snapshot(d)
     with pytest.raises(RunDirError) as err:
@@ -265,7 +265,7 @@ def test_existing_run_refused_and_untouched(runs, monkeypatch, capsys):
 
 
 def test_resume_refused_without_a_run(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(RunDirError, match="holds no run to resume"):
@@ -283,7 +283,7 @@ def test_resume_refused_without_a_run(tmp_path, monkeypatch, capsys):
 
 
 def test_resume_refused_without_a_checkpoint(runs, tmp_path, monkeypatch):
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
     d = tmp_path / "no_checkpoint"
     d.mkdir()
     shutil.copy(runs.straight / "config.json", d / "config.json")
@@ -294,7 +294,7 @@ def test_resume_refused_without_a_checkpoint(runs, tmp_path, monkeypatch):
 
 
 def test_out_that_is_a_file_refused(tmp_path, monkeypatch):
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(RunDirError, match="is not a directory"):
@@ -313,7 +313,7 @@ def test_out_that_is_a_file_refused(tmp_path, monkeypatch):
     ids=["num_envs", "updates_per_step", "gamma", "algo"],
 )
 def test_invalid_config_refused_before_the_run_dir(tmp_path, monkeypatch, overrides, match):
-    monkeypatch.setattr("ddpg_jax.train.Trainer", _no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
     out = tmp_path / "run"
     with pytest.raises(ValueError, match=match):
         train(CONFIG.replace(**overrides), out, progress=False)
@@ -400,7 +400,7 @@ def trainer_config_of_cli(monkeypatch, capsys):
     def capture(config):
         raise _Captured(config)
 
-    monkeypatch.setattr("ddpg_jax.train.Trainer", capture)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", capture)
     script = load_script("train")
 
     def config_of(argv):
@@ -424,7 +424,7 @@ def test_resume_without_a_length_keeps_the_saved_total(runs, monkeypatch):
     def capture(config):
         raise _Captured(config)
 
-    monkeypatch.setattr("ddpg_jax.train.Trainer", capture)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", capture)
     with pytest.raises(_Captured) as got:
         train(dataclasses.replace(CONFIG, total_steps=0), runs.straight, resume=True, progress=False)
     config = got.value.args[0]
@@ -516,7 +516,7 @@ def flat_meta(config, drop=(), **extra) -> dict:
 
 
 def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
-    from ddpg_jax.rundir import train_config
+    from ddpg_jax.runs.rundir import train_config
 
     old = flat_meta(CONFIG, drop=("critic_joint_features",))
     assert train_config(old).critic_joint_features is False  # the critic such a run trained
@@ -525,7 +525,7 @@ def test_runs_saved_before_the_critic_joint_features_keep_their_critic():
 
 
 def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_they_trained():
-    from ddpg_jax.rundir import train_config
+    from ddpg_jax.runs.rundir import train_config
 
     added = (
         "pos_error_gain",
@@ -558,7 +558,7 @@ def test_runs_saved_before_the_position_error_gain_and_precision_term_keep_what_
 def test_a_format_1_config_reads_as_it_trained_and_format_2_round_trips():
     """config.json of format 1 (flat, the task as trained in ``env``, ``replay_episodes``) reads into
     the same TrainConfig as the nested format 2 that runs write now."""
-    from ddpg_jax.rundir import FORMAT_VERSION, config_json, train_config
+    from ddpg_jax.runs.rundir import FORMAT_VERSION, config_json, train_config
 
     config = CONFIG.replace(horizon=120, gamma=0.9, rollout_episodes=3, hold_bonus=1.5)
     old = {**flat_meta(config), "env": dataclasses.asdict(config.env_config())}

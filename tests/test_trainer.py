@@ -17,10 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax.config import TrainConfig, preset_config
 from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.learner import LearnerConfig
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.learn.config import TrainConfig, preset_config
+from ddpg_jax.learn.learner import LearnerConfig
+from ddpg_jax.learn.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,7 +109,7 @@ def test_bad_config_refused_before_compiling(monkeypatch, overrides, flag, allow
         raise AssertionError("compiled a program for an invalid config")
 
     monkeypatch.setattr(jax, "jit", no_compile)
-    monkeypatch.setattr("ddpg_jax.trainer.make_env_for", no_compile)
+    monkeypatch.setattr("ddpg_jax.learn.trainer.make_env_for", no_compile)
     with pytest.raises(ValueError, match="is not allowed"):
         Trainer(config)
 
@@ -141,7 +141,7 @@ def test_good_config_accepted(overrides):
 
 
 def test_settle_term_reaches_the_training_and_evaluation_task():
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.learn.config import eval_env_config
 
     assert small().env_config().w_settle == 0.0
     config = small(w_settle=2.0)
@@ -163,7 +163,7 @@ def test_terminate_on_success_reaches_the_training_task_only():
     config = small(terminate_on_success=True)
     assert config.env_config().terminate_on_success is True
     assert config.env_config() == dataclasses.replace(small().env_config(), terminate_on_success=True)
-    from ddpg_jax.config import eval_env_config
+    from ddpg_jax.learn.config import eval_env_config
 
     assert eval_env_config(config.env_config()) == eval_env_config(small().env_config())  # evaluation unchanged
 
@@ -227,7 +227,7 @@ def test_train_script_refuses_bad_input(tmp_path, capsys, monkeypatch, overrides
     def no_trainer(*a, **k):
         raise AssertionError("built a Trainer for a refused config")
 
-    monkeypatch.setattr("ddpg_jax.train.Trainer", no_trainer)
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", no_trainer)
     out = tmp_path / "run"
     script = load_script("train")
     rc = script.main([*cli_args({**SMALL, **overrides}), "--out", str(out), "--no-progress"])
@@ -439,7 +439,7 @@ def test_chunks_learn_and_reset(seed0):
 
 
 def test_buffer_stores_the_tcp_position_and_speed_of_next_obs(trainer, seed0):
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     buf = seed0[0][2].buffer
     q = buf.next_obs[..., :6] * np.pi
@@ -509,7 +509,7 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
     batch 256 and 1 to 4 updates per env step (about 16 sampled per collected transition); on a GPU
     7,813 env steps (8 M transitions at 1,024 envs, whole chunks of 50 env steps), batch 8,192 from
     1,024 envs (8 per env below, at least 256) and 8 updates. Given values are kept."""
-    from ddpg_jax.config import AUTO_ENV_STEPS_GPU, TrainConfig, default_preset, preset_config
+    from ddpg_jax.learn.config import AUTO_ENV_STEPS_GPU, TrainConfig, default_preset, preset_config
 
     auto = TrainConfig().resolved()
     assert (auto.total_steps, auto.batch_size, auto.updates_per_step) == (4096, 256, 1.0)  # 8 envs
@@ -544,7 +544,7 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
 def test_compile_concurrently_builds_each_program_from_its_shapes():
     """utils.compile_concurrently (benchmarks/time_to_success.py --overlap): every program compiles
     from shapes alone, gives the jitted function's numbers, and takes only the shapes it was built for."""
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     double = jax.jit(lambda x: 2.0 * x)
     matmul = jax.jit(lambda a, b: a @ b)

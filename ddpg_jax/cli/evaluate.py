@@ -77,7 +77,7 @@ def figure(key: str, value: float, env_cfg) -> tuple[str, str]:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache()
     import jax
@@ -85,13 +85,13 @@ def main(args: Args) -> int:
     from rich.markup import escape
     from rich.table import Table
 
-    from ddpg_jax import evaluation
-    from ddpg_jax.checkpoint import CheckpointError
+    from ddpg_jax.core.utils import folder_problem, one_line
     from ddpg_jax.envs import BACKENDS
-    from ddpg_jax.rundir import RunDirError, load_actor_params, seed_dirs
-    from ddpg_jax.train import Evaluators, final_evaluation
-    from ddpg_jax.trainer import Trainer
-    from ddpg_jax.utils import folder_problem, one_line
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.rundir import RunDirError, load_actor_params, seed_dirs
+    from ddpg_jax.training.loop import Evaluators, final_evaluation
 
     if args.episodes <= 0:
         print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)

@@ -56,7 +56,7 @@ def seed_run_dirs(run_dir: Path) -> list[Path]:
 def input_problem(run_dir: Path) -> str | None:
     """What is wrong with ``run_dir`` as a run to export, read without JAX or torch (the folder and
     its config.json; the checkpoint is checked by ``export_run`` before anything is written), or None."""
-    from ddpg_jax.utils import read_json_object
+    from ddpg_jax.core.utils import read_json_object
 
     run_dir = Path(run_dir)
     if not run_dir.exists():
@@ -73,7 +73,7 @@ def input_problem(run_dir: Path) -> str | None:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax.utils import one_line
+    from ddpg_jax.core.utils import one_line
 
     problem = input_problem(args.run_dir)  # the input first, then the outputs
     if problem:
@@ -98,7 +98,7 @@ def main(args: Args) -> int:
             )
             return 2
     try:
-        from ddpg_jax import export as export_lib
+        from ddpg_jax.deploy import export as export_lib
     except ImportError as err:  # torch is an optional dependency
         if (err.name or "").split(".")[0] != "torch":
             print(
@@ -109,8 +109,8 @@ def main(args: Args) -> int:
         print(f"error: the export needs PyTorch ({err}); install it with pip install \".[export]\" in a clone of ddpg_jax, "
               f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
         return 2
-    from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.rundir import RunDirError
+    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.rundir import RunDirError
 
     for run_dir, out in jobs:
         try:

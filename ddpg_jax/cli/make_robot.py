@@ -30,8 +30,8 @@ class Args:
 def main(args: Args) -> int:
     import numpy as np
 
-    from ddpg_jax.mjcf import generate_mjcf, load_model
-    from ddpg_jax.robot import RobotTableError, load_robot
+    from ddpg_jax.model.mjcf import generate_mjcf, load_model
+    from ddpg_jax.model.robot import RobotTableError, load_robot
 
     try:
         robot = load_robot(args.table)
@@ -48,7 +48,7 @@ def main(args: Args) -> int:
         import jax
         import mujoco
 
-        from ddpg_jax import kinematics
+        from ddpg_jax.model import kinematics
 
         model = load_model(robot)
         data = mujoco.MjData(model)

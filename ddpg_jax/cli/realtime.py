@@ -147,7 +147,7 @@ FLAGS = {
 
 
 def _error(msg: str) -> int:
-    from ddpg_jax.utils import one_line
+    from ddpg_jax.core.utils import one_line
 
     print(f"error: {one_line(msg)}", file=sys.stderr)
     return 2
@@ -167,7 +167,7 @@ def _flag_error(err: ValueError) -> str:
 def main(args: Args) -> int:
     if args.learn is not None:  # the learner's XLA runs single-threaded: the control thread keeps a core
         os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-    from ddpg_jax import realtime as rt
+    from ddpg_jax.deploy import realtime as rt
 
     config = rt.RealtimeConfig(
         duration_s=args.duration,
@@ -196,7 +196,7 @@ def main(args: Args) -> int:
         goals.validate()
         actor = rt.load_actor(args.actor)  # the inputs first: the actor and its metadata, a run to fine-tune
         if args.learn is not None:
-            from ddpg_jax import online
+            from ddpg_jax.deploy import online
 
             oc = online.OnlineConfig(
                 batch_size=args.learn_batch,
@@ -208,8 +208,8 @@ def main(args: Args) -> int:
             learner = online.OnlineLearner(args.learn, oc, out_dir=args.learn_out)
         out = rt.check_out_dir(args.out if args.out is not None else rt.default_out_dir(args.actor), overwrite=args.overwrite)
         if args.record is not None:
-            from ddpg_jax import render
-            from ddpg_jax.utils import folder_problem
+            from ddpg_jax.core.utils import folder_problem
+            from ddpg_jax.evaluate import render
 
             if args.record.suffix.lower() not in render.FORMATS:
                 return _error(f"--record {args.record}: the video must end in {' or '.join(render.FORMATS)}")
@@ -232,7 +232,7 @@ def main(args: Args) -> int:
         arm = rt.RealtimeArm(actor.metadata, seed=args.seed)
         plan = rt.GoalPlan(arm, goals)
         if learner is not None:
-            from ddpg_jax import utils
+            from ddpg_jax.core import utils
 
             utils.enable_compilation_cache()
             print(f"learning: restoring {args.learn} (checkpoint {learner.step}) and compiling the update ...", file=sys.stderr)
@@ -276,7 +276,7 @@ def main(args: Args) -> int:
             saved = learner.save()
             print(f"fine-tuned run saved to {saved}: python scripts/export.py {saved} --out {saved}/actor.pt")
     if args.record is not None:
-        from ddpg_jax import render
+        from ddpg_jax.evaluate import render
 
         stride = max(1, round(result.report["control_rate_hz"] / args.record_fps))
         fps = result.report["control_rate_hz"] / stride

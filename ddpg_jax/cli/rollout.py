@@ -32,7 +32,7 @@ from typing import Literal
 
 import tyro
 
-from ddpg_jax.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
+from ddpg_jax.evaluate.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,12 +121,12 @@ def _summary(outcome, console) -> None:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache()
     from rich.console import Console
 
-    from ddpg_jax import rollout as fr
+    from ddpg_jax.evaluate import rollout as fr
 
     console = Console()
     config = fr.RolloutConfig(
@@ -165,7 +165,7 @@ def main(args: Args) -> int:
     except fr.RolloutError as err:
         if progress is not None:
             progress.stop()
-        from ddpg_jax.utils import one_line
+        from ddpg_jax.core.utils import one_line
 
         print(f"error: {one_line(err)}", file=sys.stderr)
         return 2

@@ -87,22 +87,22 @@ def _preset_from_argv(argv: list[str]) -> str:
             return arg.split("=", 1)[1]
     if any(a.split("=")[0] in ("--distributed", "--coordinator-address", "--num-processes", "--process-id") for a in argv):
         return "default"
-    from ddpg_jax.config import default_preset
+    from ddpg_jax.learn.config import default_preset
 
     return default_preset()
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     if "--deterministic" in argv:  # before anything starts JAX's backends (choosing the preset may)
         utils.request_deterministic_ops()
     utils.enable_compilation_cache()
-    from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.config import TrainConfig, preset_config
-    from ddpg_jax.rundir import RunDirError
-    from ddpg_jax.train import train
+    from ddpg_jax.learn.config import TrainConfig, preset_config
+    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.rundir import RunDirError
+    from ddpg_jax.training.loop import train
 
     @dataclasses.dataclass(frozen=True)
     class TrainArgs(TrainConfig):
@@ -145,13 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    from ddpg_jax.rundir import check_run_dir
-    from ddpg_jax.train import check_robot
-    from ddpg_jax.utils import one_line
+    from ddpg_jax.core.utils import one_line
+    from ddpg_jax.runs.rundir import check_run_dir
+    from ddpg_jax.training.loop import check_robot
 
     try:
         if args.distributed or any(a is not None for a in (args.coordinator_address, args.num_processes, args.process_id)):
-            from ddpg_jax import parallel
+            from ddpg_jax.learn import parallel
 
             parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
             if args.out is None:
@@ -211,7 +211,7 @@ def print_summary(result: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    from ddpg_jax.rundir import disk_usage
+    from ddpg_jax.runs.rundir import disk_usage
 
     rows = result["rows"]
     last = rows[-1] if rows else {}
@@ -239,7 +239,7 @@ def print_summary(result: dict) -> None:
     evals = [r.get("eval") for r in runs]
     if all(evals):
         ev0 = evals[0]
-        from ddpg_jax.evaluation import PHYSICS
+        from ddpg_jax.evaluate.evaluation import PHYSICS
 
         physics = PHYSICS.get(ev0.get("backend"), ev0.get("backend"))
         row(

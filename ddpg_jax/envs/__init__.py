@@ -16,7 +16,7 @@ import dataclasses
 from pathlib import Path
 
 from ddpg_jax.envs.task import OBS_LAYOUT, OBS_SIZE, ReachConfig  # noqa: F401  (re-exported)
-from ddpg_jax.robot import list_robots, load_robot
+from ddpg_jax.model.robot import list_robots, load_robot
 
 TASKS: dict[str, dict] = {"reach": {}, "track": {"goal_mode": "moving"}, "pose": {"pose_task": True, "w_orientation": 1.0}}
 TASK_DESCRIPTIONS = {

@@ -27,10 +27,10 @@ import math
 import mujoco
 import numpy as np
 
-from ddpg_jax import mjcf
 from ddpg_jax.envs import task
 from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.robot import Robot
+from ddpg_jax.model import mjcf
+from ddpg_jax.model.robot import Robot
 
 # C MuJoCo resets an unstable state itself (to qpos0) and counts one of these warnings; the JAX
 # backends see NaN instead. Either way the step is reported as non-finite.

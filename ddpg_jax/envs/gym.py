@@ -23,7 +23,7 @@ from gymnasium import spaces
 
 from ddpg_jax import envs
 from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE, ReachConfig
-from ddpg_jax.robot import load_robot
+from ddpg_jax.model.robot import load_robot
 
 NAMESPACE = "ddpg_jax"
 VERSION = 0

@@ -17,11 +17,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ddpg_jax import kinematics
 from ddpg_jax.envs import task
 from ddpg_jax.envs.rigid import RigidPhysics
 from ddpg_jax.envs.task import ReachConfig, payload_wrench
-from ddpg_jax.robot import Robot
+from ddpg_jax.model import kinematics
+from ddpg_jax.model.robot import Robot
 
 
 @struct.dataclass
@@ -94,7 +94,8 @@ class MJXPhysics:
     name = "mjx"
 
     def __init__(self, robot: Robot, config: ReachConfig):
-        from ddpg_jax import mjcf, utils
+        from ddpg_jax.core import utils
+        from ddpg_jax.model import mjcf
 
         mjx = utils.quiet_mjx_import()
         self._mjx = mjx

@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 
 from ddpg_jax.envs.task import GRAVITY, ReachConfig
-from ddpg_jax.robot import Robot
+from ddpg_jax.model.robot import Robot
 
 
 class RigidModel(NamedTuple):
@@ -179,7 +179,7 @@ class RigidPhysics:
     name = "rigid"
 
     def __init__(self, robot: Robot, config: ReachConfig):
-        from ddpg_jax import mjcf
+        from ddpg_jax.model import mjcf
 
         if config.action_mode != "position":
             raise ValueError(

@@ -11,7 +11,7 @@ import dataclasses
 import math
 from typing import Any
 
-from ddpg_jax import rotations
+from ddpg_jax.model import rotations
 
 # --------------------------------------------------------------------------------------------
 # Observation: order and scalings, the single definition reused by export and real-time runner.

@@ -13,8 +13,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ddpg_jax import rotations
-from ddpg_jax.robot import DHParams
+from ddpg_jax.model import rotations
+from ddpg_jax.model.robot import DHParams
 
 
 def dh_transform(theta, d, a, alpha):

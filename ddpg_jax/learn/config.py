@@ -20,10 +20,10 @@ from typing import Annotated, Any, Sequence
 import jax
 import tyro
 
-from ddpg_jax import buffer
 from ddpg_jax.envs import TASKS
 from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.learner import LearnerConfig
+from ddpg_jax.learn import buffer
+from ddpg_jax.learn.learner import LearnerConfig
 
 NOISE_TYPES = ("gaussian", "ou")
 AUTO_ENV_STEPS_GPU = 7_813
@@ -244,8 +244,8 @@ class TrainConfig:
     # --------------------------------------------------------------- validation
     def validate(self) -> "TrainConfig":
         """Refuse bad input before anything is compiled; the message names the flag and what is allowed."""
-        from ddpg_jax import parallel
         from ddpg_jax.envs import BACKENDS
+        from ddpg_jax.learn import parallel
 
         def bad(field, allowed):
             raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")

@@ -47,10 +47,10 @@ from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
-from ddpg_jax import diagnostics
-from ddpg_jax.diagnostics import DiagnosticsConfig
 from ddpg_jax.envs import task
-from ddpg_jax.robot import Robot, robot_from_table
+from ddpg_jax.evaluate import diagnostics
+from ddpg_jax.evaluate.diagnostics import DiagnosticsConfig
+from ddpg_jax.model.robot import Robot, robot_from_table
 
 NPZ_FILE = "rollout.npz"
 REPORT_MD = "report.md"
@@ -197,7 +197,7 @@ class PolicySource:
 
 
 def _default_eval_seed() -> int:
-    from ddpg_jax.config import TrainConfig
+    from ddpg_jax.learn.config import TrainConfig
 
     return int(TrainConfig.eval_seed)
 
@@ -223,7 +223,7 @@ def _robot(table: Any, where: str) -> Robot:
 
 
 def _saved_steps(run_dir: Path) -> list[int]:
-    from ddpg_jax import checkpoint
+    from ddpg_jax.runs import checkpoint
 
     folder = run_dir / checkpoint.CHECKPOINT_DIR
     if not folder.is_dir():
@@ -232,8 +232,8 @@ def _saved_steps(run_dir: Path) -> list[int]:
 
 
 def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
-    from ddpg_jax import checkpoint
-    from ddpg_jax.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config, several_runs_error
+    from ddpg_jax.runs import checkpoint
+    from ddpg_jax.runs.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config, several_runs_error
 
     if not (run_dir / CONFIG_FILE).is_file():
         raise RolloutError(
@@ -361,7 +361,7 @@ def _jax_policy(params, hidden: Sequence[int]) -> Callable[[np.ndarray], np.ndar
     import jax
 
     from ddpg_jax.envs.task import ACTION_SIZE
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     actor = Actor(action_size=ACTION_SIZE, hidden=tuple(hidden))
     apply = jax.jit(lambda p, obs: actor.apply({"params": p}, obs))
@@ -371,7 +371,7 @@ def _jax_policy(params, hidden: Sequence[int]) -> Callable[[np.ndarray], np.ndar
 def _torch_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
     import torch  # the actor.pt path only: this is what consumes an exported TorchScript actor
 
-    from ddpg_jax import export
+    from ddpg_jax.deploy import export
 
     module, _ = export.load_torchscript(path)
 
@@ -400,14 +400,14 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
                 f'rolling out {spec.path} needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
             ) from err
         except Exception as err:  # noqa: BLE001 (torch raises many types for a damaged archive)
-            from ddpg_jax.utils import one_line
+            from ddpg_jax.core.utils import one_line
 
             raise RolloutError(
                 f"{spec.path} could not be loaded ({one_line(f'{type(err).__name__}: {err}', 200)}); re-export it with scripts/export.py"
             ) from err
     if params is None:
-        from ddpg_jax.checkpoint import CheckpointError
-        from ddpg_jax.rundir import load_actor_params
+        from ddpg_jax.runs.checkpoint import CheckpointError
+        from ddpg_jax.runs.rundir import load_actor_params
 
         try:
             params, _, loaded = load_actor_params(spec.path, spec.info["checkpoint_step"])
@@ -434,7 +434,7 @@ def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, 
 
     Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (``ddpg_jax.train.final_evaluation``).
     """
-    from ddpg_jax import evaluation
+    from ddpg_jax.evaluate import evaluation
 
     _, q0, goal_q = evaluation.eval_set(evaluation.pair_probe(robot, env_config), episodes, seed)
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
@@ -574,7 +574,7 @@ def _pick(episodes: Sequence[dict], count: int | str) -> list[int]:
 
 def plot_episode(record: dict, i: int, ep: dict, folder: Path, config: DiagnosticsConfig) -> list[Path]:
     """The four PNGs of episode ``i``: TCP path (3-D), distance, actions, manipulability."""
-    from ddpg_jax import plots
+    from ddpg_jax.evaluate import plots
 
     c = ep["checks"]
     jitter = sorted(set(c["jitter"]["steps"]) | set(c["jitter"]["abrupt_steps"]))
@@ -627,7 +627,7 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
         raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
-    from ddpg_jax.utils import folder_problem
+    from ddpg_jax.core.utils import folder_problem
 
     problem = folder_problem(out)
     if problem:
@@ -655,7 +655,7 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
 def check_video_backend() -> None:
     """Raise :class:`RolloutError` unless offscreen rendering works (``ddpg_jax.render.gl_status``)."""
     try:
-        from ddpg_jax import render
+        from ddpg_jax.evaluate import render
     except ImportError as err:
         raise RolloutError(f"--video needs ddpg_jax.render, which cannot be imported ({err}); drop --video") from err
     reason = render.gl_status()
@@ -668,7 +668,7 @@ def check_video_backend() -> None:
 
 def render_rollout(robot: Robot, record: dict, episodes: Sequence[int], path: Path, fps: float) -> Path:
     """Render the given episodes back to back (each from its start at rest) with ``ddpg_jax.render``."""
-    from ddpg_jax import render
+    from ddpg_jax.evaluate import render
 
     qpos = np.concatenate([np.concatenate([record["start_q"][i][None], record["q"][i]]) for i in episodes])
     goal = np.concatenate([np.concatenate([record["goal_pos"][i][:1], record["goal_pos"][i]]) for i in episodes])
@@ -777,12 +777,12 @@ def rollout_and_report(
             on_progress("plots", k + 1, len(plotted))
     top_plots = []
     if curve_rows and config.plot_curves:
-        from ddpg_jax import plots
+        from ddpg_jax.evaluate import plots
 
         top_plots.append(plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})"))
     elif curve_rows and (spec.path / PLOTS_DIR / CURVES_PNG).is_file():
         top_plots.append(spec.path / PLOTS_DIR / CURVES_PNG)
-    from ddpg_jax import evaluation
+    from ddpg_jax.evaluate import evaluation
 
     result = {
         "rollout": meta,

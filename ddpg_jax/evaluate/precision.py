@@ -30,9 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ddpg_jax import kinematics
 from ddpg_jax.envs import task
-from ddpg_jax.evaluation import eval_set
+from ddpg_jax.evaluate.evaluation import eval_set
+from ddpg_jax.model import kinematics
 
 
 @dataclasses.dataclass(frozen=True)

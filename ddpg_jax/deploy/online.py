@@ -47,9 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ddpg_jax import utils
+from ddpg_jax.core import utils
 from ddpg_jax.envs import task
-from ddpg_jax.returns import n_step_return
+from ddpg_jax.learn.returns import n_step_return
 
 ONLINE_FILE = "online.json"
 
@@ -294,7 +294,7 @@ def check_learn_out(out: str | os.PathLike) -> Path:
             raise OnlineError(f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)")
     elif not out.parent.is_dir():
         raise OnlineError(f"--learn-out {out}: its parent folder {out.parent} does not exist")
-    from ddpg_jax.utils import folder_problem
+    from ddpg_jax.core.utils import folder_problem
 
     problem = folder_problem(out)
     if problem:
@@ -318,8 +318,8 @@ class OnlineLearner:
         out_dir: str | os.PathLike | None = None,
         step: int | None = None,
     ):
-        from ddpg_jax import checkpoint
-        from ddpg_jax.rundir import CONFIG_FILE, RunDirError, read_run_config, train_config
+        from ddpg_jax.runs import checkpoint
+        from ddpg_jax.runs.rundir import CONFIG_FILE, RunDirError, read_run_config, train_config
 
         self.config = config.validate()
         self.run_dir = Path(run_dir)
@@ -371,9 +371,9 @@ class OnlineLearner:
         import jax
         import jax.numpy as jnp
 
-        from ddpg_jax import checkpoint
-        from ddpg_jax.robot import robot_from_table
-        from ddpg_jax.trainer import Trainer
+        from ddpg_jax.learn.trainer import Trainer
+        from ddpg_jax.model.robot import robot_from_table
+        from ddpg_jax.runs import checkpoint
 
         t0 = time.perf_counter()
         trainer = Trainer(self.train_config)
@@ -563,8 +563,8 @@ class OnlineLearner:
         """Write the fine-tuned run to :attr:`out_dir` (checkpoint first, then config.json and online.json)."""
         import jax
 
-        from ddpg_jax import checkpoint
-        from ddpg_jax.rundir import CONFIG_FILE
+        from ddpg_jax.runs import checkpoint
+        from ddpg_jax.runs.rundir import CONFIG_FILE
 
         if self._thread is not None and self._thread.is_alive():
             raise OnlineError("stop() the learner before save()")

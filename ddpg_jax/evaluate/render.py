@@ -162,7 +162,7 @@ def render_video(
     rendering cannot work here (the :func:`gl_status` message) or fails; an existing file at
     ``out_path`` is replaced only by a complete video.
     """
-    from ddpg_jax.robot import Robot
+    from ddpg_jax.model.robot import Robot
 
     if not isinstance(robot, Robot):
         raise ValueError(f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}")
@@ -206,7 +206,7 @@ def render_video(
             limit = timeout_s if timeout_s is not None else 120.0 + 0.2 * qpos.shape[0]
             try:
                 proc = subprocess.run(
-                    [sys.executable, "-m", "ddpg_jax.render", str(Path(tmp) / "job.json")],
+                    [sys.executable, "-m", "ddpg_jax.evaluate.render", str(Path(tmp) / "job.json")],
                     env=_child_env(backend),
                     capture_output=True,
                     text=True,
@@ -261,8 +261,8 @@ def _add_geom(mujoco, scene, kind, size, pos, rgba, mat=None) -> None:
 def _render_job(job: dict) -> None:
     import mujoco
 
-    from ddpg_jax import mjcf
-    from ddpg_jax.robot import robot_from_table
+    from ddpg_jax.model import mjcf
+    from ddpg_jax.model.robot import robot_from_table
 
     robot = robot_from_table(job["table"])
     arrays = np.load(job["npz"])

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ddpg_jax.returns import n_step_return
+from ddpg_jax.learn.returns import n_step_return
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 OBS_KEYS = ("obs", "next_obs", "next_obs1")

@@ -21,10 +21,13 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from ddpg_jax import checkpoint, evaluation, parallel, utils
-from ddpg_jax.config import TrainConfig, eval_env_config, update_to_data_ratio
-from ddpg_jax.progress import Progress
-from ddpg_jax.rundir import (
+from ddpg_jax.core import utils
+from ddpg_jax.evaluate import evaluation
+from ddpg_jax.learn import parallel
+from ddpg_jax.learn.config import TrainConfig, eval_env_config, update_to_data_ratio
+from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.runs import checkpoint
+from ddpg_jax.runs.rundir import (
     CONFIG_FILE,
     EVAL_FILE,
     FORMAT_VERSION,
@@ -36,7 +39,7 @@ from ddpg_jax.rundir import (
     read_run_config,
     seed_dir,
 )
-from ddpg_jax.trainer import Trainer
+from ddpg_jax.training.progress import Progress
 
 
 class Logger:
@@ -83,7 +86,7 @@ class Logger:
 def check_robot(robot: str) -> None:
     """ValueError in one line where ``robot`` (``--robot``) is neither a shipped arm nor a D-H table
     that loads: the shipped names and how to pass a table."""
-    from ddpg_jax.robot import list_robots, load_robot
+    from ddpg_jax.model.robot import list_robots, load_robot
 
     name = str(robot)
     if not (name.endswith(".toml") or Path(name).is_file()) and name not in list_robots():
@@ -344,7 +347,7 @@ def train(
             (d / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
             per_run[i]["eval"] = ev
             if config.rollout_episodes:
-                from ddpg_jax import rollout  # C MuJoCo and the diagnostics: only where a rollout is asked for
+                from ddpg_jax.evaluate import rollout  # C MuJoCo and the diagnostics: only where a rollout is asked for
 
                 t_roll = time.perf_counter()
                 outcome = rollout.diagnose_run(d, params=_host(actor), episodes=config.rollout_episodes)
@@ -390,7 +393,7 @@ def _host(params):
 def plot_curves(out: Path, rows: list[dict]) -> Path | None:
     if not rows:
         return None
-    from ddpg_jax import plots
+    from ddpg_jax.evaluate import plots
 
     (out / "plots").mkdir(exist_ok=True)
     return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")

@@ -22,7 +22,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ddpg_jax.networks import Actor, Critic, fold_input_scale
+from ddpg_jax.learn.networks import Actor, Critic, fold_input_scale
 
 ALGOS = ("ddpg", "td3")
 

@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ddpg_jax import buffer, parallel
-from ddpg_jax.buffer import ReplayBuffer
-from ddpg_jax.config import LEARNER_PARAMS, RUN_PARAMS, SWITCHES, TASK_PARAMS, TrainConfig, group_config, run_configs
 from ddpg_jax.envs import make_env, task
-from ddpg_jax.learner import RUN_PARAMS as UPDATE_PARAMS
-from ddpg_jax.learner import Learner, LearnerState, soft_update, with_learning_rate
+from ddpg_jax.learn import buffer, parallel
+from ddpg_jax.learn.buffer import ReplayBuffer
+from ddpg_jax.learn.config import LEARNER_PARAMS, RUN_PARAMS, SWITCHES, TASK_PARAMS, TrainConfig, group_config, run_configs
+from ddpg_jax.learn.learner import RUN_PARAMS as UPDATE_PARAMS
+from ddpg_jax.learn.learner import Learner, LearnerState, soft_update, with_learning_rate
 
 
 @struct.dataclass

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddpg_jax.robot import Robot
+from ddpg_jax.model.robot import Robot
 
 DEFAULT_TIMESTEP = 1.0 / 240.0
 ACTUATOR_MODES = ("position", "torque")

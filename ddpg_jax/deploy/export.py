@@ -57,9 +57,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ddpg_jax import mjcf, utils
+from ddpg_jax.core import utils
 from ddpg_jax.envs import task
-from ddpg_jax.robot import Robot, robot_from_table
+from ddpg_jax.model import mjcf
+from ddpg_jax.model.robot import Robot, robot_from_table
 
 FORMAT = "ddpg_jax.actor"
 FORMAT_VERSION = 1
@@ -123,6 +124,10 @@ class ExportResult:
 
 class TorchActor(nn.Module):
     """The document's actor: ``net(state) * max_action`` with ``net`` = Linear-ReLU-...-Linear-Tanh."""
+
+    # TorchScript and torch.export record the class by its qualified name (``__torch__.ddpg_jax.export.TorchActor``
+    # in every actor.pt): it keeps the module path of its first exports, so the archives stay byte for byte.
+    __module__ = "ddpg_jax.export"
 
     def __init__(
         self,
@@ -329,7 +334,7 @@ def build_metadata(
         env_config = task.ReachConfig(**env_values).validate()
     except (TypeError, ValueError) as err:
         raise ExportError(f"the run's task config is invalid: {err}") from err
-    from ddpg_jax.rundir import flat_train
+    from ddpg_jax.runs.rundir import flat_train
 
     train = flat_train(run_config) if run_config.get("train") else {}
     xml = mjcf.generate_mjcf(robot, timestep=env_config.physics_dt, actuator=env_config.action_mode)
@@ -538,7 +543,7 @@ def write_files(contents: Mapping[Path, bytes]) -> None:
 
 
 def _jax_actions(params, hidden: Sequence[int], obs: np.ndarray) -> np.ndarray:
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     actor = Actor(action_size=task.ACTION_SIZE, hidden=tuple(hidden))
     return np.asarray(actor.apply({"params": params}, obs))
@@ -719,8 +724,8 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     (no checkpoint, or it cannot be read) or :class:`ExportError` (bad output path, unusable run),
     each before anything is written; existing files are left untouched.
     """
-    from ddpg_jax import checkpoint
-    from ddpg_jax.rundir import EVAL_FILE, RunDirError, load_actor_params, load_trainer_config, read_run_config
+    from ddpg_jax.runs import checkpoint
+    from ddpg_jax.runs.rundir import EVAL_FILE, RunDirError, load_actor_params, load_trainer_config, read_run_config
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -741,7 +746,7 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     eval_path = run_dir / EVAL_FILE
     evaluation = None
     if eval_path.is_file():
-        from ddpg_jax.utils import read_json_object
+        from ddpg_jax.core.utils import read_json_object
 
         try:
             evaluation = read_json_object(eval_path)

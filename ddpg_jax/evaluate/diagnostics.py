@@ -330,7 +330,7 @@ def _quality_fn():
     """The jitted (dh, q (N, n)) -> (manipulability (N,), cond (N,)), built on first use."""
     import jax
 
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     def quality(dh, q):
         jac = kinematics.geometric_jacobian(dh, q)

@@ -29,10 +29,11 @@ from typing import Callable
 
 import jax
 
-from ddpg_jax import checkpoint, parallel
-from ddpg_jax.config import TrainConfig
+from ddpg_jax.runs import checkpoint
+from ddpg_jax.learn import parallel
+from ddpg_jax.learn.config import TrainConfig
 from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.learner import LearnerConfig
+from ddpg_jax.learn.learner import LearnerConfig
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -97,7 +98,7 @@ def config_json(config: TrainConfig) -> dict:
 def read_run_config(run_dir: Path) -> dict:
     """A run directory's config.json; RunDirError naming the folder or the file where there is none
     or it cannot be read (truncated, not JSON)."""
-    from ddpg_jax.utils import read_json_object
+    from ddpg_jax.core.utils import read_json_object
 
     path = Path(run_dir) / CONFIG_FILE
     if not Path(run_dir).exists():
@@ -114,7 +115,7 @@ def check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """The checks of :func:`prepare_run_dir` that change nothing: the run to resume (its config.json
     and latest checkpoint readable, the replay buffer in it), or the folder to start one in (no run
     there without ``overwrite``; a folder that can be made and written). RunDirError otherwise."""
-    from ddpg_jax.utils import folder_problem
+    from ddpg_jax.core.utils import folder_problem
 
     run_dir = Path(run_dir)
     has_run = (run_dir / CONFIG_FILE).is_file()
@@ -257,7 +258,7 @@ def load_actor_params(run_dir: Path, step: int | None = None):
     """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's
     device. The params are the plain document-layout actor's (any position-error gain folded in)."""
     from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
-    from ddpg_jax.learner import Learner
+    from ddpg_jax.learn.learner import Learner
 
     config = load_trainer_config(run_dir)
     if config.seeds > 1:
@@ -271,7 +272,7 @@ def load_actor_params(run_dir: Path, step: int | None = None):
 def load_policy(run_dir: Path, step: int | None = None) -> Callable:
     """A jitted ``obs (..., 24) -> action (..., 6)`` in [-1, 1] from a run's checkpoint."""
     from ddpg_jax.envs.task import ACTION_SIZE
-    from ddpg_jax.networks import Actor
+    from ddpg_jax.learn.networks import Actor
 
     params, config, _ = load_actor_params(run_dir, step)
     actor = Actor(action_size=ACTION_SIZE, hidden=tuple(config.hidden))

@@ -61,10 +61,11 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from ddpg_jax import mjcf, utils
+from ddpg_jax.core import utils
 from ddpg_jax.envs import task
 from ddpg_jax.envs.cpu import CpuReachEnv
-from ddpg_jax.robot import Robot, RobotTableError, robot_from_table
+from ddpg_jax.model import mjcf
+from ddpg_jax.model.robot import Robot, RobotTableError, robot_from_table
 
 GOAL_MODES = ("fixed", "random", "circle", "figure8")
 PATH_MODES = ("circle", "figure8")
@@ -276,7 +277,7 @@ _REQUIRED_METADATA = (
 
 def check_metadata(meta: Any, source: str = "the actor") -> dict:
     """Check that ``meta`` is an export of this format with every field the runner reads."""
-    from ddpg_jax.export import FORMAT, FORMAT_VERSION
+    from ddpg_jax.deploy.export import FORMAT, FORMAT_VERSION
 
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise RealtimeError(f"{source} carries no {FORMAT} metadata: export it with scripts/export.py")
@@ -306,7 +307,7 @@ def load_actor(path: str | os.PathLike) -> ExportedActor:
     if not path.is_file():
         raise RealtimeError(f"{path}: no such file; export a run first: python scripts/export.py RUN_DIR --out {path.with_suffix('.pt')}")
     try:
-        from ddpg_jax import export as export_lib  # imports torch
+        from ddpg_jax.deploy import export as export_lib  # imports torch
     except ImportError as err:
         raise RealtimeError(
             f'running an exported actor needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
@@ -1297,7 +1298,7 @@ def default_out_dir(actor_path: str | os.PathLike) -> Path:
 def check_out_dir(out: str | os.PathLike, overwrite: bool = True) -> Path:
     """The report folder: created if missing (its parent must exist), writable, and, without
     ``overwrite``, holding no earlier report; raises :class:`RealtimeError`."""
-    from ddpg_jax.utils import folder_problem
+    from ddpg_jax.core.utils import folder_problem
 
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -1,0 +1,1 @@
+"""A training run: the loop around the jitted chunk (logging, evaluation, checkpoints) and its progress display."""
