@@ -346,8 +346,8 @@ def torch_device_info(device: torch.device) -> dict[str, Any]:
 
 def evaluate_policy(robot, env_config, policy_batch: Callable[[np.ndarray], np.ndarray], q0, goal_q) -> dict:
     """Summary of ddpg_jax's C MuJoCo evaluator on the pairs (q0, goal_q) for ``policy_batch``."""
+    from ddpg_jax.envs.task import eval_env_config
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.config import eval_env_config
 
     per_episode = evaluation.evaluate_cpu(robot, eval_env_config(env_config), policy_batch, q0, goal_q)
     summary = evaluation.summarize(per_episode)

@@ -293,11 +293,9 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
     """
     import jax
 
-    from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.config import eval_env_config
 
-    probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
+    probe = evaluation.eval_env(robot, env_config, "kinematic")
     _, q0, goal_q = evaluation.eval_set(probe, num_episodes, seed)
     q0, goal_q = jax.device_get((q0, goal_q))
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
@@ -308,11 +306,9 @@ def eval_paths(robot, env_config, num_episodes: int, seed: int):
     as the JAX evaluator draws them (:func:`ddpg_jax.evaluation.eval_goal_paths`)."""
     import jax
 
-    from ddpg_jax.envs.reach import ReachEnv
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.config import eval_env_config
 
-    probe = ReachEnv(robot, eval_env_config(env_config), backend="kinematic", autoreset=False)
+    probe = evaluation.eval_env(robot, env_config, "kinematic")
     keys, _, goal_q = evaluation.eval_set(probe, num_episodes, seed)
     ends, sides = jax.device_get(evaluation.eval_goal_paths(probe, keys, goal_q))
     return np.asarray(ends, np.float64), np.asarray(sides, np.float64)
@@ -336,8 +332,8 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
     import jax
 
     from ddpg_jax.envs.cpu import CpuReachEnv
+    from ddpg_jax.envs.task import eval_env_config
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.config import eval_env_config
 
     eval_cfg = eval_env_config(env_config)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)

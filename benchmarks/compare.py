@@ -172,26 +172,23 @@ def train_ddpg_jax(config, budget_s: float, target: float, eval_every: int, log=
     """
     import jax
 
-    from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.evaluate.evaluation import make_evaluator, summarize
     from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import run_chunks
 
     t_start = time.perf_counter()
     trainer = Trainer(config)
-    eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=config.backend, autoreset=False)
-    evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, config.eval_episodes, config.eval_seed)
+    # the training actor (learner layout) on the evaluation's pairs
+    evaluate = make_evaluator(
+        trainer.env.robot, trainer.env_config, trainer.learner.policy, config.eval_episodes, config.eval_seed, config.backend
+    )
     state = trainer.init()
     per_chunk = config.chunk_steps * config.num_envs
     eval_s, chunk_times, curve, reached = 0.0, [], [], None
     chunk, stop = 0, "total_steps"
     first_chunk_s = None
-    while chunk < config.num_chunks:
-        t0 = time.perf_counter()
-        state, m = trainer.train_chunk(state)
-        m = jax.device_get(m)  # waits for the chunk
-        dt = time.perf_counter() - t0
-        chunk += 1
+    for step in run_chunks(trainer, state):  # the training loop's own (metrics fetched: it waits for each chunk)
+        state, m, dt, chunk = step.state, step.metrics, step.seconds, step.index
         if chunk == 1:
             first_chunk_s = dt
         else:

@@ -2,7 +2,7 @@
 metadata alone, against the JAX evaluation of the run's checkpoint, on the same start/goal pairs.
 
 1. JAX side: the checkpointed actor (``ddpg_jax.rundir.load_actor_params``) on the evaluation's
-   fixed pairs (the run's ``eval_seed``) with the evaluator ``ddpg_jax.train.final_evaluation``
+   fixed pairs (the run's ``eval_seed``) with the evaluator ``ddpg_jax.evaluate.evaluation.make_evaluator``
    uses for the backend: ``evaluation.make_jax_evaluator`` (mjx, kinematic) or
    ``evaluation.evaluate_cpu`` (cpu: the C MuJoCo twin); the per-episode figures are kept.
 2. Consumer: ``realtime.load_actor(actor.pt)`` and ``realtime.RealtimeArm(metadata)``, unpaced, one
@@ -14,7 +14,7 @@ metadata alone, against the JAX evaluation of the run's checkpoint, on the same 
    and p90 of both, per-episode agreement (success, max |final_err difference|), wall times; saved
    to ``<out-dir>/export_parity_<backend>-<device>.json`` with the per-episode figures.
 
-The default backend is the run's own (``ddpg_jax.train.evaluation_backend``: MJX on a CPU-only
+The default backend is the run's own (``ddpg_jax.evaluate.evaluation.backend_for``: MJX on a CPU-only
 machine becomes cpu), so a kinematic or MJX run measures the sim-to-sim gap to C MuJoCo physics;
 ``--backend cpu`` puts both sides on the same physics and measures the export alone. Track runs:
 the consumer's goal moves along the JAX evaluation's loops (``goal_sequences``), and the check is
@@ -110,7 +110,7 @@ def _check_inputs(args: argparse.Namespace) -> dict[str, Any]:
     return {"actor": actor, "run_config": run_config, "metadata": meta}
 
 
-def jax_side(trainer, params, backend: str, episodes: int, seed: int):
+def jax_side(robot, env_cfg, policy, params, backend: str, episodes: int, seed: int):
     """(per-episode metrics, q0, goal_q, paths) of the JAX evaluation on ``backend``
     (``evaluation.evaluate_episodes``), the pairs it ran (``rollout.start_goal_pairs``) and, for
     moving goals, their loops ((path_end, path_side), ``evaluation.eval_goal_paths``; else None)."""
@@ -120,8 +120,7 @@ def jax_side(trainer, params, backend: str, episodes: int, seed: int):
     from ddpg_jax.evaluate import evaluation
     from ddpg_jax.evaluate.rollout import start_goal_pairs
 
-    robot, env_cfg = trainer.env.robot, trainer.env_config
-    per_episode = evaluation.evaluate_episodes(robot, env_cfg, trainer.learner.plain_policy, params, episodes, seed, backend)
+    per_episode = evaluation.evaluate_episodes(robot, env_cfg, policy, params, episodes, seed, backend)
     q0, goal_q = start_goal_pairs(robot, env_cfg, episodes, seed)
     paths = None
     if env_cfg.goal_mode == "moving":
@@ -135,7 +134,6 @@ def goal_sequences(robot, env_config, q0, goal_q, paths, horizon: int):
     """Each episode's goal after every control step, (N, horizon + 1, 3) positions and (N, horizon + 1,
     3, 3) rotations (index 0: the start), as the task moves it along its loop (``CpuReachEnv``: the
     goal's motion depends on its loop alone, not on the arm)."""
-    import dataclasses
 
     import numpy as np
 
@@ -248,10 +246,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from ddpg_jax.deploy import realtime
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.trainer import Trainer
     from ddpg_jax.runs.checkpoint import CheckpointError
     from ddpg_jax.runs.rundir import RunDirError, load_actor_params
-    from ddpg_jax.training.loop import evaluation_backend
 
     actor_path, meta = checked["actor"], checked["metadata"]
     try:
@@ -266,19 +262,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     except (RunDirError, CheckpointError, realtime.RealtimeError, Refused) as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))  # as scripts/evaluate.py
-    backend = evaluation_backend(trainer, args.backend)
+    robot, env_cfg, policy = evaluation.parts_of(config)  # as scripts/evaluate.py: no trainer
+    backend = evaluation.backend_for(config.backend, args.backend)
     seed = config.eval_seed
-    pose = bool(trainer.env_config.pose_task)
-    track = trainer.env_config.goal_mode == "moving"
+    pose = bool(env_cfg.pose_task)
+    track = env_cfg.goal_mode == "moving"
     info = _common.device_info()
 
     t0 = time.perf_counter()
-    jax_ep, q0, goal_q, paths = jax_side(trainer, params, backend, args.episodes, seed)
+    jax_ep, q0, goal_q, paths = jax_side(robot, env_cfg, policy, params, backend, args.episodes, seed)
     jax_s = time.perf_counter() - t0
     horizon = evaluation.eval_horizon(arm.env_config)
     t0 = time.perf_counter()
-    goals = goal_sequences(trainer.env.robot, trainer.env_config, q0, goal_q, paths, horizon) if track else None
+    goals = goal_sequences(robot, env_cfg, q0, goal_q, paths, horizon) if track else None
     con_ep = consumer_side(actor, arm, q0, goal_q, goals)
     consumer_s = time.perf_counter() - t0
 
@@ -295,8 +291,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "Consumer: realtime.load_actor + realtime.RealtimeArm(metadata), unpaced, TorchScript batch 1 on one torch thread; "
         "success scored by evaluation.task_metrics from the arm's own state at the last of the evaluation horizon's steps.",
     ]
-    if trainer.env_config.payload_mass_max > 0:
-        notes.append(f"the JAX side draws payloads up to {trainer.env_config.payload_mass_max} kg; RealtimeArm carries none")
+    if env_cfg.payload_mass_max > 0:
+        notes.append(f"the JAX side draws payloads up to {env_cfg.payload_mass_max} kg; RealtimeArm carries none")
     payload = {
         "config": {
             "run_dir": _common.shown_path(args.run_dir),
@@ -315,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "results": rows,
         **result,
-        "jax": {k: jax_sum[k] for k in evaluation.summary_keys(trainer.env_config) if k in jax_sum},
+        "jax": {k: jax_sum[k] for k in evaluation.summary_keys(env_cfg) if k in jax_sum},
         "consumer": {k: con_sum[k] for k in (*evaluation.summary_keys(arm.env_config), "final_tcp_speed") if k in con_sum},
         "wall_s": {"jax": jax_s, "consumer": consumer_s, "consumer_per_step_us": 1e6 * consumer_s / (args.episodes * horizon)},
         "per_episode": {

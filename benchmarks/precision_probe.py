@@ -48,13 +48,12 @@ def make_probe(config, backend: str, probe_config):
     programs compile once and serve every run of that layout (:func:`networks`)."""
     import jax.numpy as jnp
 
-    from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.evaluate import evaluation
     from ddpg_jax.evaluate.precision import PrecisionProbe
-    from ddpg_jax.learn.config import eval_env_config
     from ddpg_jax.learn.trainer import make_env_for, make_learner
 
     learner = make_learner(config)
-    env = ReachEnv(make_env_for(config).robot, eval_env_config(config.env_config()), backend=backend, autoreset=False)
+    env = evaluation.eval_env(make_env_for(config).robot, config.env_config(), backend)
 
     def actor(nets, obs):
         return learner.policy(nets["policy"], obs, nets["lhp"])

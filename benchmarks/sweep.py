@@ -83,18 +83,18 @@ def run_program(
     import numpy as np
 
     from ddpg_jax.core import utils
-    from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.evaluate.evaluation import make_evaluator, summarize
     from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import run_chunks
 
     t0 = time.perf_counter()
     configs = [c for _, c in runs]
     trainer = Trainer(configs[0], runs=configs if len(configs) > 1 else None)
     cfg = trainer.config
     k = len(configs)
-    eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
-    evaluate = make_jax_evaluator(eval_env, trainer.learner.plain_policy, eval_episodes, cfg.eval_seed)
+    evaluate = make_evaluator(
+        trainer.env.robot, trainer.env_config, trainer.learner.plain_policy, eval_episodes, cfg.eval_seed, cfg.backend
+    )
     if k > 1 and trainer.env_config.action_exponent != 1.0:  # each run moves by its own action rule
         evaluate_all = jax.jit(jax.vmap(lambda params, p: evaluate(params, {"action_exponent": p})))
         eval_inputs = jax.jit(lambda s: (trainer.plain_actor(s), s.hparams["action_exponent"]))
@@ -115,12 +115,9 @@ def run_program(
     train_chunk, evaluate_all = compiled["chunk"], compiled["eval"]
     curves: list[list[dict]] = [[] for _ in range(k)]
     chunk, train_s, transitions = 0, 0.0, 0
-    while chunk < cfg.num_chunks:
-        t_chunk = time.perf_counter()
-        state, metrics = train_chunk(state)
-        jax.block_until_ready(metrics)
-        train_s += time.perf_counter() - t_chunk
-        chunk += 1
+    for step in run_chunks(trainer, state, train_chunk=train_chunk):  # the training loop's own (metrics fetched: it waits)
+        state, chunk = step.state, step.index
+        train_s += step.seconds
         transitions = chunk * cfg.chunk_steps * cfg.num_envs
         over = time.perf_counter() - t0 >= budget_s
         if chunk % eval_every and chunk != cfg.num_chunks and not over:

@@ -69,10 +69,9 @@ def run_to_target(
     import jax
 
     from ddpg_jax.core import utils
-    from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluate.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.learn.config import eval_env_config
+    from ddpg_jax.evaluate.evaluation import make_evaluator, summarize
     from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import run_chunks
 
     def clock():
         return time.perf_counter() - t_origin
@@ -82,8 +81,8 @@ def run_to_target(
     trainer = Trainer(cfg)
     cfg = trainer.config  # resolved: total_steps 0 = the machine's default length
     eval_actor = eval_actor and cfg.policy_ema > 0  # only an averaged policy has an actor of its own to compare
-    eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
-    evaluate = make_jax_evaluator(eval_env, trainer.learner.policy, eval_episodes, cfg.eval_seed)
+    # the training actor (learner layout) on the evaluation's pairs: the averaged policy or the actor itself below
+    evaluate = make_evaluator(trainer.env.robot, trainer.env_config, trainer.learner.policy, eval_episodes, cfg.eval_seed, cfg.backend)
     train_chunk = trainer.train_chunk
     phases["built_s"] = clock()
     if overlap:  # the three programs compile at once, from their input shapes
@@ -100,10 +99,9 @@ def run_to_target(
     jax.block_until_ready(state)
     phases["init_s"] = clock()
     curve, reached = [], None
-    chunk = 0
-    while chunk < cfg.num_chunks and clock() < budget_s:
-        state, m = train_chunk(state)
-        chunk += 1
+    # The training loop's own chunks, unsynchronised, while the budget lasts (checked before each chunk).
+    for step in run_chunks(trainer, state, train_chunk=train_chunk, fetch=False) if clock() < budget_s else ():
+        state, m, chunk = step.state, step.metrics, step.index
         if chunk == 1:
             jax.block_until_ready(m)
             phases["first_chunk_s"] = clock()
@@ -128,6 +126,8 @@ def run_to_target(
             if ev["success_rate"] >= target and reached is None:
                 reached = point
                 break
+        if clock() >= budget_s:
+            break
     print("PHASES", json.dumps(phases), flush=True)
     out = {
         "config": {**overrides, "preset": cfg.preset, "total_steps": cfg.total_steps},

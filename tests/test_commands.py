@@ -216,7 +216,7 @@ def test_evaluate_checks_its_output_before_evaluating(first_run, tmp_path, monke
     bad = copy_run(first_run[1], tmp_path / "run")
     (bad / "eval_kinematic.json").unlink(missing_ok=True)  # an earlier evaluation of the shared run
     (bad / "eval_kinematic.json").mkdir()
-    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.evaluation.evaluate_policy", _fail)
     evaluate = load_script("evaluate")
     assert evaluate.main(evaluate.Args(run_dir=bad, episodes=4, backend="kinematic")) == 2
     line = one_error_line(capsys.readouterr())
@@ -228,7 +228,7 @@ def test_evaluate_checks_its_output_before_evaluating(first_run, tmp_path, monke
 def commands(monkeypatch):
     """The run-directory commands, each (name, call(run_dir) -> exit code), with their work replaced by a failure."""
     monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
-    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.evaluation.evaluate_policy", _fail)
     monkeypatch.setattr("ddpg_jax.evaluate.rollout.rollout", _fail)
     evaluate, train, rollout = load_script("evaluate"), load_script("train"), load_script("rollout")
     calls = {
@@ -289,7 +289,7 @@ def test_damaged_checkpoint_data_of_the_same_size_is_one_line(first_run, tmp_pat
             raw = bytearray(p.read_bytes())
             raw[len(raw) // 2 :] = bytes(b ^ 0x5A for b in raw[len(raw) // 2 :])
             p.write_bytes(bytes(raw))
-    monkeypatch.setattr("ddpg_jax.training.loop.final_evaluation", _fail)
+    monkeypatch.setattr("ddpg_jax.evaluate.evaluation.evaluate_policy", _fail)
     evaluate = load_script("evaluate")
     assert evaluate.main(evaluate.Args(run_dir=bad, episodes=4, backend="kinematic")) == 2
     captured = capfd.readouterr()

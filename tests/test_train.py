@@ -219,12 +219,13 @@ def test_evaluate_script_writes_eval_cpu(runs, capsys):
 def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
     """Evaluators.precompile compiles on a thread from the actor's shapes (a GPU run overlaps it
     with training); its evaluation equals the run's own final evaluation, and each evaluator is
-    built once."""
-    from ddpg_jax.training.loop import Evaluators, final_evaluation
+    built once; scripts/evaluate.py's evaluation (no trainer: evaluation.parts_of) is the same."""
+    from ddpg_jax.evaluate import evaluation
+    from ddpg_jax.training.loop import final_evaluation, run_evaluators
 
     trainer = Trainer(CONFIG)
     params, _, _ = load_actor_params(runs.straight)
-    evaluators = Evaluators(trainer)
+    evaluators = run_evaluators(trainer)
     evaluators.precompile("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
     evaluators.precompile("cpu", CONFIG.eval_episodes, CONFIG.eval_seed)  # nothing to compile for the C MuJoCo twin
     assert list(evaluators._pending) == [("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)]
@@ -234,6 +235,9 @@ def test_precompiled_evaluator_gives_the_training_runs_numbers(runs):
         assert ev[k] == fresh[k], k
     first = evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed)
     assert not evaluators._pending and evaluators.get("kinematic", CONFIG.eval_episodes, CONFIG.eval_seed) is first
+    robot, env_config, policy = evaluation.parts_of(trainer.config)
+    alone = evaluation.evaluate_policy(robot, env_config, policy, params, CONFIG.eval_episodes, CONFIG.eval_seed, "kinematic")
+    assert alone == fresh
 
 
 def test_evaluate_script_refuses_bad_input(tmp_path, capsys):

@@ -22,6 +22,13 @@ import textwrap
 from pathlib import Path
 
 import tyro
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from ddpg_jax.core import utils
+from ddpg_jax.core.utils import folder_problem, one_line
+from ddpg_jax.envs import BACKENDS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,21 +84,11 @@ def figure(key: str, value: float, env_cfg) -> tuple[str, str]:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax.core import utils
-
     utils.enable_compilation_cache()
-    import jax
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
-
-    from ddpg_jax.core.utils import folder_problem, one_line
-    from ddpg_jax.envs import BACKENDS
+    # here, not at the top: JAX, MuJoCo, orbax (and torch) load in seconds; --help and refused input answer at once
     from ddpg_jax.evaluate import evaluation
-    from ddpg_jax.learn.trainer import Trainer
     from ddpg_jax.runs.checkpoint import CheckpointError
     from ddpg_jax.runs.rundir import RunDirError, load_actor_params, seed_dirs
-    from ddpg_jax.training.loop import Evaluators, final_evaluation
 
     if args.episodes <= 0:
         print(f"error: --episodes={args.episodes} must be a positive integer", file=sys.stderr)
@@ -112,32 +109,25 @@ def main(args: Args) -> int:
     if args.goal_speeds is not None and config.task != "track":
         print(f"error: --goal-speeds is for track runs; this run's task is {config.task!r}", file=sys.stderr)
         return 2
-    backend = args.backend or (config.backend if jax.default_backend() != "cpu" else "cpu")
+    backend = evaluation.backend_for(config.backend, args.backend)
     for run_dir, *_ in loaded:  # the output: eval_<backend>.json in each run folder
         out = Path(run_dir) / f"eval_{backend}.json"
         problem = f"{out} is a folder" if out.is_dir() else folder_problem(run_dir)
         if problem:
             print(f"error: cannot save {out}: {problem}; make the run folder writable (or copy the run elsewhere)", file=sys.stderr)
             return 2
-    trainer = Trainer(dataclasses.replace(config, num_envs=1, buffer_size=max(config.batch_size, 1)))
+    robot, env_cfg, policy = evaluation.parts_of(config)  # the run's arm, task and actor: no trainer
     seed = config.eval_seed if args.seed is None else args.seed
-    env_cfg = trainer.env_config
     keys = evaluation.summary_keys(env_cfg)
     evals = []
-    evaluators = Evaluators(trainer)  # one jitted evaluator for every seed
+    evaluators = evaluation.Evaluators(robot, env_cfg, policy)  # one jitted evaluator for every seed
     for run_dir, params, _, step in loaded:
-        ev = final_evaluation(trainer, params, args.episodes, seed, backend=backend, evaluators=evaluators)
+        ev = evaluation.evaluate_policy(robot, env_cfg, policy, params, args.episodes, seed, backend, evaluators=evaluators)
         ev["checkpoint_step"] = step
         if env_cfg.goal_mode == "moving":
             ev["by_goal_speed"] = {
                 f"{speed:g}": evaluation.evaluate_policy(
-                    trainer.env.robot,
-                    dataclasses.replace(env_cfg, goal_speed=speed),
-                    trainer.learner.plain_policy,
-                    params,
-                    args.episodes,
-                    seed,
-                    backend,
+                    robot, dataclasses.replace(env_cfg, goal_speed=speed), policy, params, args.episodes, seed, backend
                 )
                 for speed in args.goal_speeds or evaluation.TRACK_GOAL_SPEEDS
             }

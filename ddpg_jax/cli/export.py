@@ -23,6 +23,8 @@ from pathlib import Path
 
 import tyro
 
+from ddpg_jax.core.utils import one_line, read_json_object
+
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -56,8 +58,6 @@ def seed_run_dirs(run_dir: Path) -> list[Path]:
 def input_problem(run_dir: Path) -> str | None:
     """What is wrong with ``run_dir`` as a run to export, read without JAX or torch (the folder and
     its config.json; the checkpoint is checked by ``export_run`` before anything is written), or None."""
-    from ddpg_jax.core.utils import read_json_object
-
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return f"{run_dir} does not exist: pass a training run directory (the --out of scripts/train.py)"
@@ -73,8 +73,6 @@ def input_problem(run_dir: Path) -> str | None:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax.core.utils import one_line
-
     problem = input_problem(args.run_dir)  # the input first, then the outputs
     if problem:
         print(f"error: {problem}", file=sys.stderr)
@@ -97,7 +95,7 @@ def main(args: Args) -> int:
                 file=sys.stderr,
             )
             return 2
-    try:
+    try:  # here, not at the top: torch (optional, the export extra) and JAX load only for an export to do
         from ddpg_jax.deploy import export as export_lib
     except ImportError as err:  # torch is an optional dependency
         if (err.name or "").split(".")[0] != "torch":
@@ -109,7 +107,7 @@ def main(args: Args) -> int:
         print(f"error: the export needs PyTorch ({err}); install it with pip install \".[export]\" in a clone of ddpg_jax, "
               f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
         return 2
-    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.checkpoint import CheckpointError  # with the export: JAX and orbax
     from ddpg_jax.runs.rundir import RunDirError
 
     for run_dir, out in jobs:

@@ -14,7 +14,11 @@ import dataclasses
 import sys
 from pathlib import Path
 
+import numpy as np
 import tyro
+
+from ddpg_jax.model.mjcf import generate_mjcf, load_model
+from ddpg_jax.model.robot import RobotTableError, load_robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,11 +32,6 @@ class Args:
 
 
 def main(args: Args) -> int:
-    import numpy as np
-
-    from ddpg_jax.model.mjcf import generate_mjcf, load_model
-    from ddpg_jax.model.robot import RobotTableError, load_robot
-
     try:
         robot = load_robot(args.table)
     except RobotTableError as err:
@@ -45,6 +44,7 @@ def main(args: Args) -> int:
     tmp.replace(out)
     print(f"wrote {out} ({robot.title}: {robot.num_joints} joints, D-H convention of the source: {robot.published_convention})")
     if args.check:
+        # here, not at the top: JAX and MuJoCo (seconds to load) only for the check
         import jax
         import mujoco
 

@@ -38,6 +38,13 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
+from rich.console import Console
+from rich.table import Table
+
+from ddpg_jax.core import utils
+from ddpg_jax.core.utils import folder_problem, one_line
+from ddpg_jax.deploy import realtime as rt
+from ddpg_jax.evaluate import render
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,8 +154,6 @@ FLAGS = {
 
 
 def _error(msg: str) -> int:
-    from ddpg_jax.core.utils import one_line
-
     print(f"error: {one_line(msg)}", file=sys.stderr)
     return 2
 
@@ -167,7 +172,6 @@ def _flag_error(err: ValueError) -> str:
 def main(args: Args) -> int:
     if args.learn is not None:  # the learner's XLA runs single-threaded: the control thread keeps a core
         os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-    from ddpg_jax.deploy import realtime as rt
 
     config = rt.RealtimeConfig(
         duration_s=args.duration,
@@ -196,7 +200,7 @@ def main(args: Args) -> int:
         goals.validate()
         actor = rt.load_actor(args.actor)  # the inputs first: the actor and its metadata, a run to fine-tune
         if args.learn is not None:
-            from ddpg_jax.deploy import online
+            from ddpg_jax.deploy import online  # JAX, for --learn only (a run without it never imports JAX)
 
             oc = online.OnlineConfig(
                 batch_size=args.learn_batch,
@@ -208,9 +212,6 @@ def main(args: Args) -> int:
             learner = online.OnlineLearner(args.learn, oc, out_dir=args.learn_out)
         out = rt.check_out_dir(args.out if args.out is not None else rt.default_out_dir(args.actor), overwrite=args.overwrite)
         if args.record is not None:
-            from ddpg_jax.core.utils import folder_problem
-            from ddpg_jax.evaluate import render
-
             if args.record.suffix.lower() not in render.FORMATS:
                 return _error(f"--record {args.record}: the video must end in {' or '.join(render.FORMATS)}")
             if not args.record.parent.is_dir():
@@ -232,8 +233,6 @@ def main(args: Args) -> int:
         arm = rt.RealtimeArm(actor.metadata, seed=args.seed)
         plan = rt.GoalPlan(arm, goals)
         if learner is not None:
-            from ddpg_jax.core import utils
-
             utils.enable_compilation_cache()
             print(f"learning: restoring {args.learn} (checkpoint {learner.step}) and compiling the update ...", file=sys.stderr)
             learner.prepare()
@@ -276,8 +275,6 @@ def main(args: Args) -> int:
             saved = learner.save()
             print(f"fine-tuned run saved to {saved}: python scripts/export.py {saved} --out {saved}/actor.pt")
     if args.record is not None:
-        from ddpg_jax.evaluate import render
-
         stride = max(1, round(result.report["control_rate_hz"] / args.record_fps))
         fps = result.report["control_rate_hz"] / stride
         t0 = time.perf_counter()
@@ -302,9 +299,6 @@ def main(args: Args) -> int:
 
 
 def print_summary(report: dict, paths: dict) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     def ms(d, key):
         return "-" if d is None or d.get(key) is None else f"{d[key]:.3f}"
 

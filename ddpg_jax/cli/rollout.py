@@ -31,16 +31,19 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
+from ddpg_jax.core import utils
+from ddpg_jax.core.utils import one_line
 from ddpg_jax.evaluate.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class Thresholds(DiagnosticsConfig):
     """Every threshold of the checks (ddpg_jax.diagnostics.DiagnosticsConfig)."""
-
-    success_radius: float | None = None
-    """Success radius of the verdicts [m] (default: the task's, ReachConfig.success_radius)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,18 +75,11 @@ class Args:
 
 
 def _diagnostics_config(thresholds: Thresholds) -> DiagnosticsConfig:
-    """A DiagnosticsConfig of the thresholds; a None success radius becomes the default (the
-    rollout then uses the task's, passed as RolloutConfig.success_radius=None)."""
-    values = {f.name: getattr(thresholds, f.name) for f in dataclasses.fields(DiagnosticsConfig)}
-    if values["success_radius"] is None:
-        values["success_radius"] = DiagnosticsConfig.success_radius
-    return DiagnosticsConfig(**values)
+    """The thresholds as a DiagnosticsConfig (a None success radius: the task's)."""
+    return DiagnosticsConfig(**{f.name: getattr(thresholds, f.name) for f in dataclasses.fields(DiagnosticsConfig)})
 
 
 def _summary(outcome, console) -> None:
-    from rich.markup import escape
-    from rich.table import Table
-
     report = outcome.report
     meta, overall = report["rollout"], report["overall"]
 
@@ -121,16 +117,12 @@ def _summary(outcome, console) -> None:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax.core import utils
-
     utils.enable_compilation_cache()
-    from rich.console import Console
-
-    from ddpg_jax.evaluate import rollout as fr
+    from ddpg_jax.evaluate import rollout as fr  # here, not at the top: JAX, MuJoCo and orbax load in seconds
 
     console = Console()
     config = fr.RolloutConfig(
-        episodes=args.episodes, seed=args.seed, step=args.step, success_radius=args.thresholds.success_radius,
+        episodes=args.episodes, seed=args.seed, step=args.step,
         plot_episodes=args.plot_episodes, video=args.video, video_episodes=args.video_episodes,
         video_fps=args.video_fps, overwrite=args.overwrite,
     )  # fmt: skip
@@ -138,8 +130,6 @@ def main(args: Args) -> int:
     t0 = time.perf_counter()
     try:
         if args.progress:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
             progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                 TimeElapsedColumn(), TextColumn("{task.fields[rate]}"), console=console)  # fmt: skip
             progress.start()
@@ -165,8 +155,6 @@ def main(args: Args) -> int:
     except fr.RolloutError as err:
         if progress is not None:
             progress.stop()
-        from ddpg_jax.core.utils import one_line
-
         print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     finally:

@@ -14,6 +14,13 @@ import time
 from pathlib import Path
 
 import tyro
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec
+
+from ddpg_jax.core import utils
+from ddpg_jax.core.utils import one_line
 
 WIDTH = 80
 """Columns the printed lines fit (the banner; the summary table is drawn by rich to the terminal)."""
@@ -50,8 +57,6 @@ def parse_float(text: str) -> float:
 
 def _registry():
     """tyro's rules for float and int flags with readable defaults (1/240, 1_000_000); parsing is float's and int's own."""
-    from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec
-
     registry = ConstructorRegistry()
 
     @registry.primitive_rule
@@ -87,18 +92,17 @@ def _preset_from_argv(argv: list[str]) -> str:
             return arg.split("=", 1)[1]
     if any(a.split("=")[0] in ("--distributed", "--coordinator-address", "--num-processes", "--process-id") for a in argv):
         return "default"
-    from ddpg_jax.learn.config import default_preset
+    from ddpg_jax.learn.config import default_preset  # JAX: only where the machine chooses the preset
 
     return default_preset()
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    from ddpg_jax.core import utils
-
     if "--deterministic" in argv:  # before anything starts JAX's backends (choosing the preset may)
         utils.request_deterministic_ops()
     utils.enable_compilation_cache()
+    # here, not at the top: JAX, MuJoCo and orbax load in seconds; --help and refused input answer at once
     from ddpg_jax.learn.config import TrainConfig, preset_config
     from ddpg_jax.runs.checkpoint import CheckpointError
     from ddpg_jax.runs.rundir import RunDirError
@@ -145,13 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    from ddpg_jax.core.utils import one_line
-    from ddpg_jax.runs.rundir import check_run_dir
+    from ddpg_jax.runs.rundir import check_run_dir  # as above: after the flags are parsed
     from ddpg_jax.training.loop import check_robot
 
     try:
         if args.distributed or any(a is not None for a in (args.coordinator_address, args.num_processes, args.process_id)):
-            from ddpg_jax.learn import parallel
+            from ddpg_jax.learn import parallel  # as above
 
             parallel.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
             if args.out is None:
@@ -188,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def jax_process_index() -> int:
-    import jax
+    import jax  # as in main: JAX loads only for a run
 
     return jax.process_index()
 
@@ -207,11 +210,7 @@ def describe(config) -> str:
 
 def print_summary(result: dict) -> None:
     """The run's figures with their units, one row per seed for several, and the next commands."""
-    from rich.console import Console
-    from rich.markup import escape
-    from rich.table import Table
-
-    from ddpg_jax.runs.rundir import disk_usage
+    from ddpg_jax.runs.rundir import disk_usage  # as in main: JAX loads only for a run
 
     rows = result["rows"]
     last = rows[-1] if rows else {}
@@ -239,7 +238,7 @@ def print_summary(result: dict) -> None:
     evals = [r.get("eval") for r in runs]
     if all(evals):
         ev0 = evals[0]
-        from ddpg_jax.evaluate.evaluation import PHYSICS
+        from ddpg_jax.evaluate.evaluation import PHYSICS  # as in main
 
         physics = PHYSICS.get(ev0.get("backend"), ev0.get("backend"))
         row(

@@ -3,6 +3,8 @@ checks of files and folders every command shares."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -10,8 +12,11 @@ import signal
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 IMPORT_TIME = time.perf_counter()
 """``time.perf_counter()`` when ddpg_jax was first imported (the run's timeline counts from it)."""
@@ -28,7 +33,7 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path:
     MJX programs take 10-60 s to compile on a CPU; with the cache a repeat run loads them in
     seconds. Returns the cache folder.
     """
-    import jax
+    import jax  # here, not at the top: ddpg_jax (this module) is imported before XLA_FLAGS may be set
 
     cache = Path(path) if path is not None else default_cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
@@ -65,7 +70,7 @@ def request_deterministic_ops() -> str:
     ``XLA_FLAGS``. The persistent compilation cache keys on the flags, so such programs never mix
     with the others.
     """
-    from jax._src import xla_bridge
+    from jax._src import xla_bridge  # here, not at the top: importing ddpg_jax never imports jax
 
     flags = os.environ.get("XLA_FLAGS", "")
     if "--xla_gpu_deterministic_ops" in flags:
@@ -89,7 +94,6 @@ def compile_concurrently(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
     its inputs exist. A ``Compiled`` takes exactly the shapes it was built for and keeps the jitted
     function's donation.
     """
-    from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max_workers=max(1, len(jobs))) as pool:
         futures = {name: pool.submit(fn.lower(*args).compile) for name, (fn, args) in jobs.items()}
@@ -98,8 +102,6 @@ def compile_concurrently(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
 
 def quiet_mjx_import():
     """Import ``mujoco.mjx`` without its "Failed to import warp" lines on stdout (harmless)."""
-    import contextlib
-    import io
 
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx  # noqa: F401
@@ -109,7 +111,6 @@ def quiet_mjx_import():
 def json_safe(x: Any) -> Any:
     """JSON-safe copy: numpy scalars to numbers, non-finite floats to None (JSON has no NaN),
     tuples to lists, paths to strings, dict keys to strings."""
-    import numpy as np
 
     if isinstance(x, dict):
         return {str(k): json_safe(v) for k, v in x.items()}

@@ -37,7 +37,8 @@ Latency at batch 1 on one CPU thread: ``benchmarks/inference_latency.py`` (figur
 ``torch.export.load(...).module()`` is the slower form, because the unlifted module flattens its
 input pytree and checks shape guards in Python on every call.
 
-This module is the only one of the package that imports torch.
+This module imports torch at its top (the export's optional dependency, ``pip install ".[export]"``);
+the loaders of its files are :mod:`ddpg_jax.runs.policy`'s (also names of this module).
 """
 
 from __future__ import annotations
@@ -45,9 +46,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import importlib
 import io
 import json
 import os
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -57,15 +60,16 @@ import numpy as np
 import torch
 from torch import nn
 
+import ddpg_jax
 from ddpg_jax.core import utils
-from ddpg_jax.envs import task
+from ddpg_jax.core.utils import read_json_object
+from ddpg_jax.envs import TASK_DESCRIPTIONS, TASKS, task, task_of
 from ddpg_jax.model import mjcf
 from ddpg_jax.model.robot import Robot, robot_from_table
+from ddpg_jax.runs import checkpoint, policy
+from ddpg_jax.runs.policy import FORMAT, FORMAT_VERSION, METADATA_FILE, load_program, load_torchscript, torchscript_deprecation_silenced  # noqa: F401  (the loaders and format names, also as export's own)
+from ddpg_jax.runs.rundir import EVAL_FILE, RunDirError, flat_train, load_actor_params, load_trainer_config, read_run_config
 
-FORMAT = "ddpg_jax.actor"
-FORMAT_VERSION = 1
-METADATA_FILE = "metadata.json"
-"""Name of the metadata inside the ``.pt`` (``_extra_files``) and ``.pt2`` (``extra_files``) archives."""
 EXAMPLE_BATCH = 2
 """Example batch for ``torch.export``: a dynamic batch dimension needs an example of size >= 2."""
 CHECK_INPUTS = 512
@@ -79,8 +83,6 @@ faulty CPU kernel call, not a faulty file (seen on one CI machine; docs/deploy.m
 TANH_ABS_ERR = 1e-6
 """Allowance for a float32 ``tanh`` implementation's own error, absolute (outputs lie in [-1, 1]):
 above what XLA's and torch's CPU ``tanh`` were seen to differ from float64 by (docs/deploy.md#export)."""
-
-_TORCHSCRIPT_DEPRECATION = r"`torch\.jit\.\w+` is deprecated"
 
 
 class ExportError(ValueError):
@@ -197,14 +199,6 @@ def architecture(module: TorchActor) -> str:
     return f"Sequential({', '.join(parts)}) * max_action"
 
 
-@contextlib.contextmanager
-def torchscript_deprecation_silenced():
-    """Silence PyTorch's "`torch.jit.*` is deprecated" warnings inside this block only."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=_TORCHSCRIPT_DEPRECATION, category=DeprecationWarning)
-        yield
-
-
 def torchscript_bytes(module: TorchActor, metadata_json: str) -> bytes:
     """The TorchScript archive of ``module`` with ``metadata.json`` as an extra file."""
     buf = io.BytesIO()
@@ -228,26 +222,6 @@ def program_bytes(module: TorchActor, metadata_json: str) -> bytes:
     buf = io.BytesIO()
     torch.export.save(export_program(module), buf, extra_files={METADATA_FILE: metadata_json})
     return buf.getvalue()
-
-
-# ------------------------------------------------------------------------------------------------
-# Loading (torch only; a consumer without ddpg_jax does the same with torch's own calls)
-# ------------------------------------------------------------------------------------------------
-
-
-def load_torchscript(path: str | os.PathLike) -> tuple[torch.jit.ScriptModule, dict]:
-    """(module, metadata) of a ``.pt`` file."""
-    extra = {METADATA_FILE: ""}
-    with torchscript_deprecation_silenced():
-        module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
-    return module.eval(), json.loads(extra[METADATA_FILE])
-
-
-def load_program(path: str | os.PathLike) -> tuple[nn.Module, dict]:
-    """(callable module, metadata) of a ``.pt2`` file."""
-    extra = {METADATA_FILE: ""}
-    program = torch.export.load(str(path), extra_files=extra)
-    return program.module(), json.loads(extra[METADATA_FILE])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -334,8 +308,6 @@ def build_metadata(
         env_config = task.ReachConfig(**env_values).validate()
     except (TypeError, ValueError) as err:
         raise ExportError(f"the run's task config is invalid: {err}") from err
-    from ddpg_jax.runs.rundir import flat_train
-
     train = flat_train(run_config) if run_config.get("train") else {}
     xml = mjcf.generate_mjcf(robot, timestep=env_config.physics_dt, actuator=env_config.action_mode)
     max_step = task.max_step(np.asarray(robot.vel_max, np.float64), env_config)
@@ -447,8 +419,6 @@ def build_metadata(
 def task_metadata(env_config: task.ReachConfig, trained_task: str | None = None) -> dict:
     """The task a policy was trained for: its name (the run's, else :func:`ddpg_jax.envs.task_of`),
     what it asks, the goal mode and speed, and the success test."""
-    from ddpg_jax.envs import TASK_DESCRIPTIONS, TASKS, task_of
-
     name = trained_task if trained_task in TASKS else task_of(env_config)
     moving = env_config.goal_mode == "moving"
     return {
@@ -462,15 +432,10 @@ def task_metadata(env_config: task.ReachConfig, trained_task: str | None = None)
 
 
 def _package_version() -> str:
-    import ddpg_jax
-
     return ddpg_jax.__version__
 
 
 def _module_version(name: str) -> str | None:
-    import importlib
-    import sys
-
     mod = sys.modules.get(name)
     if mod is None:
         try:
@@ -543,10 +508,7 @@ def write_files(contents: Mapping[Path, bytes]) -> None:
 
 
 def _jax_actions(params, hidden: Sequence[int], obs: np.ndarray) -> np.ndarray:
-    from ddpg_jax.learn.networks import Actor
-
-    actor = Actor(action_size=task.ACTION_SIZE, hidden=tuple(hidden))
-    return np.asarray(actor.apply({"params": params}, obs))
+    return np.asarray(policy.actor_network(hidden).apply({"params": params}, obs))
 
 
 def _torch_actions(module, obs: np.ndarray) -> np.ndarray:
@@ -724,9 +686,6 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     (no checkpoint, or it cannot be read) or :class:`ExportError` (bad output path, unusable run),
     each before anything is written; existing files are left untouched.
     """
-    from ddpg_jax.runs import checkpoint
-    from ddpg_jax.runs.rundir import EVAL_FILE, RunDirError, load_actor_params, load_trainer_config, read_run_config
-
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunDirError(f"{run_dir} is not a folder: pass a training run directory (the --out of scripts/train.py)")
@@ -746,8 +705,6 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     eval_path = run_dir / EVAL_FILE
     evaluation = None
     if eval_path.is_file():
-        from ddpg_jax.core.utils import read_json_object
-
         try:
             evaluation = read_json_object(eval_path)
         except ValueError as err:

@@ -45,11 +45,18 @@ import time
 import uuid
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ddpg_jax.core import utils
+from ddpg_jax.core import checks, utils
+from ddpg_jax.core.utils import folder_problem
 from ddpg_jax.envs import task
 from ddpg_jax.learn.returns import n_step_return
+from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.model.robot import robot_from_table
+from ddpg_jax.runs import checkpoint
+from ddpg_jax.runs.rundir import CONFIG_FILE, RunDirError, read_run_config, train_config
 
 ONLINE_FILE = "online.json"
 
@@ -81,29 +88,33 @@ class OnlineConfig:
     """Seed of the replay sampling and the update's randomness."""
 
     def validate(self) -> "OnlineConfig":
-        def bad(name, allowed):
-            value = getattr(self, name)
-            raise OnlineError(f"OnlineConfig.{name}={value!r} is not allowed: {allowed}", name, value, allowed)
-
-        for name in ("batch_size", "updates_per_call", "buffer_size"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                bad(name, "a positive integer")
-        if isinstance(self.start_after, bool) or not isinstance(self.start_after, int) or self.start_after < 0:
-            bad("start_after", "an integer >= 0 (0 = batch size)")
-        if not (
-            isinstance(self.updates_per_transition, (int, float))
-            and math.isfinite(self.updates_per_transition)
-            and self.updates_per_transition > 0
-        ):
-            bad("updates_per_transition", "a positive number")
-        if self.noise_std is not None and not (math.isfinite(self.noise_std) and 0 <= self.noise_std <= 1):
-            bad("noise_std", "in [0, 1] (actions are in [-1, 1])")
-        if self.batch_size > self.buffer_size:
-            bad("batch_size", f"at most the online buffer size ({self.buffer_size})")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            bad("seed", "an integer")
-        return self
+        counts = [
+            (name, checks.is_int(getattr(self, name)) and getattr(self, name) > 0, "a positive integer")
+            for name in ("batch_size", "updates_per_call", "buffer_size")
+        ]
+        return checks.check(
+            self,
+            [
+                *counts,
+                ("start_after", checks.is_int(self.start_after) and self.start_after >= 0, "an integer >= 0 (0 = batch size)"),
+                (
+                    "updates_per_transition",
+                    isinstance(self.updates_per_transition, (int, float))
+                    and math.isfinite(self.updates_per_transition)
+                    and self.updates_per_transition > 0,
+                    "a positive number",
+                ),
+                (
+                    "noise_std",
+                    lambda: self.noise_std is None or (math.isfinite(self.noise_std) and 0 <= self.noise_std <= 1),
+                    "in [0, 1] (actions are in [-1, 1])",
+                ),
+                ("batch_size", lambda: self.batch_size <= self.buffer_size, f"at most the online buffer size ({self.buffer_size})"),
+                ("seed", checks.is_int(self.seed), "an integer"),
+            ],
+            checks.ATTRIBUTE,
+            OnlineError,
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,7 +276,6 @@ class HostReplay:
 
     def batch_spec(self, calls: int, batch: int) -> dict:
         """Shapes and dtypes of :meth:`sample`'s output, for compiling an update ahead of time."""
-        import jax
 
         rows = {
             "obs": self.obs,
@@ -294,7 +304,6 @@ def check_learn_out(out: str | os.PathLike) -> Path:
             raise OnlineError(f"--learn-out {out} is not empty; choose a new folder for the fine-tuned run (nothing is overwritten)")
     elif not out.parent.is_dir():
         raise OnlineError(f"--learn-out {out}: its parent folder {out.parent} does not exist")
-    from ddpg_jax.core.utils import folder_problem
 
     problem = folder_problem(out)
     if problem:
@@ -318,9 +327,6 @@ class OnlineLearner:
         out_dir: str | os.PathLike | None = None,
         step: int | None = None,
     ):
-        from ddpg_jax.runs import checkpoint
-        from ddpg_jax.runs.rundir import CONFIG_FILE, RunDirError, read_run_config, train_config
-
         self.config = config.validate()
         self.run_dir = Path(run_dir)
         if not self.run_dir.is_dir():
@@ -368,12 +374,6 @@ class OnlineLearner:
     # ---------------------------------------------------------------- set-up (before the loop)
     def prepare(self) -> "OnlineLearner":
         """Restore the checkpoint, compile the update (ahead of time) and publish version 0."""
-        import jax
-        import jax.numpy as jnp
-
-        from ddpg_jax.learn.trainer import Trainer
-        from ddpg_jax.model.robot import robot_from_table
-        from ddpg_jax.runs import checkpoint
 
         t0 = time.perf_counter()
         trainer = Trainer(self.train_config)
@@ -444,8 +444,6 @@ class OnlineLearner:
             raise OnlineError(f"the actor's layers {shapes} differ from the run's networks {mine}: re-export the run")
 
     def _publish(self) -> None:
-        import jax
-
         layers = actor_layers_numpy(jax.device_get(self.learner.plain_actor_params(self.state.actor)))
         version = 0 if self.published is None else self.published.version + 1
         wall = 0.0 if self._t_start is None else time.perf_counter() - self._t_start
@@ -521,8 +519,6 @@ class OnlineLearner:
                 self._busy_s += dt
                 self._call_s.append(dt)
                 if self.calls % 10 == 1:
-                    import jax
-
                     row = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     row.update(updates=self.updates, transitions=self.stored, wall_s=time.perf_counter() - self._t_start)
                     self.metrics_history.append(row)
@@ -561,10 +557,6 @@ class OnlineLearner:
 
     def save(self) -> Path:
         """Write the fine-tuned run to :attr:`out_dir` (checkpoint first, then config.json and online.json)."""
-        import jax
-
-        from ddpg_jax.runs import checkpoint
-        from ddpg_jax.runs.rundir import CONFIG_FILE
 
         if self._thread is not None and self._thread.is_alive():
             raise OnlineError("stop() the learner before save()")

@@ -72,9 +72,9 @@ def make_env(name: str | Path, backend: str = "mjx", task: str | None = None, co
     if config is None:
         config = make_config(task_name)
     if backend == "cpu":
-        from ddpg_jax.envs.cpu import CpuReachEnv
+        from ddpg_jax.envs.cpu import CpuReachEnv  # MuJoCo: imported on first use, so import ddpg_jax stays cheap
 
         return CpuReachEnv(robot, config, **kwargs)
-    from ddpg_jax.envs.reach import ReachEnv
+    from ddpg_jax.envs.reach import ReachEnv  # JAX: imported on first use, so import ddpg_jax stays cheap
 
     return ReachEnv(robot, config, backend=backend, **kwargs)

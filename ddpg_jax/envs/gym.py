@@ -54,7 +54,7 @@ def register_envs() -> list[str]:
 def rendering_available() -> bool:
     """Whether ``mujoco.Renderer`` can get an OpenGL context in this process: the backend MuJoCo
     chose at import (``MUJOCO_GL``) is headless (EGL, OSMesa) or has a display to open."""
-    import mujoco
+    import mujoco  # on first use: the Gymnasium ids are registered at import ddpg_jax, which imports no MuJoCo
 
     ctx = getattr(mujoco, "GLContext", None)
     if ctx is None:
@@ -101,7 +101,7 @@ class ReachGymEnv(gymnasium.Env):
                 f"render_mode={render_mode!r} needs an OpenGL context, which MuJoCo cannot create here: "
                 "without a display set MUJOCO_GL=egl (or osmesa) before importing mujoco"
             )
-        from ddpg_jax.envs.cpu import CpuReachEnv
+        from ddpg_jax.envs.cpu import CpuReachEnv  # on first use, as above: import ddpg_jax imports no MuJoCo
 
         self.name = name
         self.env = CpuReachEnv(load_robot(robot_name), config)
@@ -148,7 +148,7 @@ class ReachGymEnv(gymnasium.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        import mujoco
+        import mujoco  # on first use, as above
 
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.env.model, self.height, self.width)

@@ -17,10 +17,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ddpg_jax.core import utils
 from ddpg_jax.envs import task
 from ddpg_jax.envs.rigid import RigidPhysics
 from ddpg_jax.envs.task import ReachConfig, payload_wrench
-from ddpg_jax.model import kinematics
+from ddpg_jax.model import kinematics, mjcf
 from ddpg_jax.model.robot import Robot
 
 
@@ -94,9 +95,6 @@ class MJXPhysics:
     name = "mjx"
 
     def __init__(self, robot: Robot, config: ReachConfig):
-        from ddpg_jax.core import utils
-        from ddpg_jax.model import mjcf
-
         mjx = utils.quiet_mjx_import()
         self._mjx = mjx
         self.mj_model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)

@@ -26,6 +26,7 @@ import numpy as np
 from flax import struct
 
 from ddpg_jax.envs.task import GRAVITY, ReachConfig
+from ddpg_jax.model import mjcf
 from ddpg_jax.model.robot import Robot
 
 
@@ -179,8 +180,6 @@ class RigidPhysics:
     name = "rigid"
 
     def __init__(self, robot: Robot, config: ReachConfig):
-        from ddpg_jax.model import mjcf
-
         if config.action_mode != "position":
             raise ValueError(
                 f"the rigid backend supports action_mode='position' only, got {config.action_mode!r}; "

@@ -11,6 +11,7 @@ import dataclasses
 import math
 from typing import Any
 
+from ddpg_jax.core import checks
 from ddpg_jax.model import rotations
 
 # --------------------------------------------------------------------------------------------
@@ -41,6 +42,9 @@ def obs_slice(name: str) -> tuple[slice, float]:
 GRAVITY = 9.81
 ACTION_MODES = ("position", "torque")
 GOAL_MODES = ("fixed", "moving")
+SUCCESS_RADIUS = 0.02
+"""The success radius [m] (the document's 0.02 m, section 2.3): ``ReachConfig``'s default, declared once;
+everything else (evaluation, diagnostics, real time, export metadata) reads a task config's."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +69,7 @@ class ReachConfig:
     """Share of joint ranges sampled."""
     goal_candidates: int = 16
     """Tries per reset for a far goal."""
-    success_radius: float = 0.02
+    success_radius: float = SUCCESS_RADIUS
     """Success: TCP this near the goal [m]."""
     settle_speed: float = 0.05
     """Success: TCP slower than this [m/s]."""
@@ -115,41 +119,40 @@ class ReachConfig:
         return self.physics_dt * self.decimation
 
     def validate(self) -> "ReachConfig":
-        """Raise ``ValueError`` naming the bad field (as its command-line flag) and what is allowed; return self."""
-        checks = [
-            ("physics_dt", self.physics_dt > 0 and math.isfinite(self.physics_dt), "> 0"),
-            ("decimation", isinstance(self.decimation, int) and self.decimation >= 1, "an integer >= 1"),
-            ("horizon", isinstance(self.horizon, int) and self.horizon >= 1, "an integer >= 1"),
-            ("action_mode", self.action_mode in ACTION_MODES, f"one of {list(ACTION_MODES)}"),
-            ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
-            ("goal_speed", self.goal_speed >= 0 and math.isfinite(self.goal_speed), "a finite speed >= 0 [m/s]"),
-            ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
-            ("sample_fraction", 0 < self.sample_fraction <= 1, "in (0, 1]"),
-            ("goal_candidates", isinstance(self.goal_candidates, int) and self.goal_candidates >= 1, "an integer >= 1"),
-            ("success_radius", self.success_radius > 0, "> 0"),
-            ("settle_speed", self.settle_speed > 0, "> 0"),
-            ("orientation_tolerance_deg", 0 < self.orientation_tolerance_deg <= 180, "in (0, 180]"),
-            ("payload_mass_max", self.payload_mass_max >= 0, ">= 0"),
-            ("joint_range_margin", 0 < self.joint_range_margin <= 1, "in (0, 1]"),
-            ("timeout_penalty", self.timeout_penalty >= 0, "a number >= 0"),
-            ("w_distance", self.w_distance >= 0, "a number >= 0 (the document's is 3)"),
-            ("w_action_change", self.w_action_change >= 0, "a number >= 0 (the document's is 0.05)"),
-            ("w_precision", self.w_precision >= 0, "a number >= 0 (0 = the document's reward)"),
-            ("precision_scale", self.precision_scale > 0, "> 0"),
-            ("w_settle", self.w_settle >= 0, "a number >= 0 (0 = off)"),
-            ("w_kernel", self.w_kernel >= 0, "a number >= 0 (0 = off)"),
-            ("w_action", self.w_action >= 0, "a number >= 0 (0 = off)"),
-            ("action_exponent", 1 <= self.action_exponent <= 5, "a number in [1, 5] (1 = the document's linear rule)"),
-            ("settle_scale", self.settle_scale > 0, "> 0"),
-            ("w_orientation", self.w_orientation >= 0, "a number >= 0 (0 = off)"),
-            ("w_joint_range", self.w_joint_range >= 0, "a number >= 0 (0 = off)"),
-            ("success_bonus", self.success_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
-            ("hold_bonus", self.hold_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
-        ]
-        for name, ok, allowed in checks:
-            if not ok:
-                raise ValueError(f"--{name.replace('_', '-')}={getattr(self, name)!r} is not allowed: {allowed}")
-        return self
+        """Raise ``ValueError`` (a ``FieldError``) naming the bad field (as its command-line flag) and what is allowed; return self."""
+        return checks.check(
+            self,
+            [
+                ("physics_dt", self.physics_dt > 0 and math.isfinite(self.physics_dt), "> 0"),
+                ("decimation", checks.is_int(self.decimation) and self.decimation >= 1, "an integer >= 1"),
+                ("horizon", checks.is_int(self.horizon) and self.horizon >= 1, "an integer >= 1"),
+                ("action_mode", self.action_mode in ACTION_MODES, f"one of {list(ACTION_MODES)}"),
+                ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
+                ("goal_speed", self.goal_speed >= 0 and math.isfinite(self.goal_speed), "a finite speed >= 0 [m/s]"),
+                ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
+                ("sample_fraction", 0 < self.sample_fraction <= 1, "in (0, 1]"),
+                ("goal_candidates", checks.is_int(self.goal_candidates) and self.goal_candidates >= 1, "an integer >= 1"),
+                ("success_radius", self.success_radius > 0, "> 0"),
+                ("settle_speed", self.settle_speed > 0, "> 0"),
+                ("orientation_tolerance_deg", 0 < self.orientation_tolerance_deg <= 180, "in (0, 180]"),
+                ("payload_mass_max", self.payload_mass_max >= 0, ">= 0"),
+                ("joint_range_margin", 0 < self.joint_range_margin <= 1, "in (0, 1]"),
+                ("timeout_penalty", self.timeout_penalty >= 0, "a number >= 0"),
+                ("w_distance", self.w_distance >= 0, "a number >= 0 (the document's is 3)"),
+                ("w_action_change", self.w_action_change >= 0, "a number >= 0 (the document's is 0.05)"),
+                ("w_precision", self.w_precision >= 0, "a number >= 0 (0 = the document's reward)"),
+                ("precision_scale", self.precision_scale > 0, "> 0"),
+                ("w_settle", self.w_settle >= 0, "a number >= 0 (0 = off)"),
+                ("w_kernel", self.w_kernel >= 0, "a number >= 0 (0 = off)"),
+                ("w_action", self.w_action >= 0, "a number >= 0 (0 = off)"),
+                ("action_exponent", 1 <= self.action_exponent <= 5, "a number in [1, 5] (1 = the document's linear rule)"),
+                ("settle_scale", self.settle_scale > 0, "> 0"),
+                ("w_orientation", self.w_orientation >= 0, "a number >= 0 (0 = off)"),
+                ("w_joint_range", self.w_joint_range >= 0, "a number >= 0 (0 = off)"),
+                ("success_bonus", self.success_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
+                ("hold_bonus", self.hold_bonus >= 0, "a number >= 0 (a bonus is added; 0 = none)"),
+            ],
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -313,6 +316,11 @@ def is_success(dist, rot_err, tcp_speed, config: ReachConfig, xp):
     if config.pose_task:
         ok = ok & (rot_err < math.radians(config.orientation_tolerance_deg))
     return ok
+
+
+def eval_env_config(config: ReachConfig) -> ReachConfig:
+    """Evaluation semantics: the same task, fixed horizon, no early stop (every evaluation and rollout)."""
+    return dataclasses.replace(config, terminate_on_success=False)
 
 
 def outcome(success, t, config: ReachConfig, xp):

@@ -5,19 +5,31 @@ same start/goal pairs (:func:`eval_set`), on MJX / the kinematic twin (jitted, b
 C MuJoCo twin (CPU, numpy). The track task adds its tracking figures (:func:`track_metrics`, over
 the last ``TRACK_SCORED_STEPS`` of a ``TRACK_EVAL_HORIZON``-step episode), the pose task its
 success at both tolerances (:func:`pose_metrics`).
+
+The one builder of evaluations is :func:`make_evaluator` (a robot, a task config, a policy, the pairs'
+count and seed, a backend: no trainer), over the evaluation env :func:`eval_env`; :class:`Evaluators`
+keeps the jitted ones of a run (and compiles one on a background thread); :func:`evaluate_policy`
+scores a policy's parameters with it. The training loop, ``scripts/evaluate.py``, the export's parity
+benchmark, sweeps and the other benchmarks evaluate through these.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from typing import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ddpg_jax.envs import task
+from ddpg_jax.envs.cpu import CpuReachEnv
+from ddpg_jax.envs.reach import ReachEnv
+from ddpg_jax.model.robot import Robot, load_robot
+from ddpg_jax.runs import policy
 
 SUMMARY_KEYS = (
     "success_rate",
@@ -199,9 +211,7 @@ def evaluate_cpu(
     ``horizon`` as :func:`make_jax_evaluator`'s; ``paths``: moving goals' (path_end, path_side)
     (N, 6) each (:func:`eval_goal_paths`), default drawn by episode i's env seeded with i.
     """
-    from ddpg_jax.envs.cpu import CpuReachEnv
-
-    cfg = dataclasses.replace(env_config, terminate_on_success=False)
+    cfg = task.eval_env_config(env_config)
     horizon = _horizon(horizon, cfg)
     q0, goal_q = np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
     envs = [CpuReachEnv(robot, cfg, seed=i) for i in range(len(q0))]
@@ -224,43 +234,132 @@ def evaluate_cpu(
     return metrics
 
 
+JAX_BACKENDS = ("mjx", "kinematic", "rigid")
+"""Backends whose evaluation is one jitted program (:func:`make_jax_evaluator`); ``cpu`` runs C MuJoCo."""
+
+
+def eval_env(robot, env_config, backend: str) -> ReachEnv:
+    """The evaluation env of a JAX backend: the task with the evaluation semantics
+    (:func:`ddpg_jax.envs.task.eval_env_config`), no auto-reset."""
+    return ReachEnv(robot, task.eval_env_config(env_config), backend=backend, autoreset=False)
+
+
 def pair_probe(robot, env_config):
     """The kinematic twin that draws :func:`eval_set`'s pairs (and moving goals' loops) for any
     backend's evaluation: position actions, which it alone accepts and sampling ignores."""
-    from ddpg_jax.envs.reach import ReachEnv
-
     cfg = dataclasses.replace(env_config, terminate_on_success=False, action_mode="position")
     return ReachEnv(robot, cfg, backend="kinematic", autoreset=False)
+
+
+def make_evaluator(robot, env_config, policy: Callable, num_episodes: int, seed: int, backend: str, horizon: int | None = None):
+    """The evaluator of ``policy(params, obs) -> action`` (deterministic) on :func:`eval_set`'s pairs for
+    ``seed``: ``evaluate(params) -> per-episode metrics`` (:func:`task_metrics` and ``jitter``).
+
+    ``backend`` mjx / kinematic / rigid: :func:`make_jax_evaluator` on :func:`eval_env` (jitted: it
+    has ``.lower``; it also takes ``weights``); ``cpu``: the C MuJoCo twin (:func:`evaluate_cpu`) on
+    the JAX evaluator's episodes, moving goals' loops included (:func:`eval_goal_paths`), numpy
+    results. The one place an evaluation env and evaluator are built."""
+    if backend == "cpu":
+        cfg = task.eval_env_config(env_config)
+        probe = pair_probe(robot, cfg)
+        keys, q0, goal_q = eval_set(probe, num_episodes, seed)
+        paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
+        act = jax.jit(policy)
+        q0, goal_q = np.asarray(q0), np.asarray(goal_q)
+
+        def evaluate(params) -> dict:
+            return evaluate_cpu(robot, cfg, lambda obs: np.asarray(act(params, obs)), q0, goal_q, horizon=horizon, paths=paths)
+
+        return evaluate
+    if backend in JAX_BACKENDS:
+        return make_jax_evaluator(eval_env(robot, env_config, backend), policy, num_episodes, seed, horizon)
+    raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, rigid, cpu")
+
+
+def parts_of(config) -> tuple[Robot, task.ReachConfig, Callable]:
+    """What evaluating a run of ``config`` (a ``TrainConfig``) takes, without building its trainer: the
+    robot (as the trainer loads it), the training task and the plain actor's ``apply(params, obs)``
+    (:func:`ddpg_jax.runs.policy.actor_apply`, the program of ``Learner.plain_policy``)."""
+    return load_robot(config.robot), config.env_config(), policy.actor_apply(config.hidden)
+
+
+def backend_for(trained_backend: str, backend: str | None = None) -> str:
+    """Where a run's evaluation runs: ``backend`` when given; else as trained on an accelerator, and on a
+    CPU-only machine the C MuJoCo twin (``"cpu"``), the physics a CPU user then runs the policy on
+    (``scripts/evaluate.py`` and real time), whatever the run trained on (MJX is slow there; the
+    twins are not that physics)."""
+    if backend is not None:
+        return backend
+    return "cpu" if jax.default_backend() == "cpu" else trained_backend
+
+
+class Evaluators:
+    """The evaluators of one policy (:func:`make_evaluator`), one per (backend, episodes, seed), each
+    built and compiled once.
+
+    ``precompile`` compiles a JAX one on a background thread from the parameters' shapes
+    (``param_shapes``: a function that returns them, called once), so a run's final evaluation
+    compiles while training runs instead of after it (a GPU run: the host thread only waits for
+    the device while a chunk runs).
+    """
+
+    def __init__(self, robot, env_config, policy: Callable, param_shapes: Callable[[], Any] | None = None):
+        self.robot, self.env_config, self.policy = robot, env_config, policy
+        self._param_shapes = param_shapes
+        self._built: dict[tuple, Any] = {}
+        self._pending: dict[tuple, Any] = {}
+
+    def get(self, backend: str, num_episodes: int, seed: int):
+        key = (backend, num_episodes, seed)
+        if key in self._pending:
+            self._built[key] = self._pending.pop(key).result()  # a compile error surfaces here
+        if key not in self._built:
+            self._built[key] = self._build(*key)
+        return self._built[key]
+
+    def precompile(self, backend: str, num_episodes: int, seed: int) -> None:
+        key = (backend, num_episodes, seed)
+        if key in self._built or key in self._pending or backend == "cpu":
+            return
+        evaluate, shapes = self._build(*key), self._shapes
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ddpg_jax-eval-compile")
+        self._pending[key] = pool.submit(lambda: evaluate.lower(shapes).compile())
+        pool.shutdown(wait=False)
+
+    @functools.cached_property
+    def _shapes(self):
+        """The parameters' shapes (traced once, whatever the number of evaluators)."""
+        if self._param_shapes is None:
+            raise ValueError("Evaluators.precompile needs param_shapes")
+        return self._param_shapes()
+
+    def _build(self, backend: str, num_episodes: int, seed: int):
+        return make_evaluator(self.robot, self.env_config, self.policy, num_episodes, seed, backend)
 
 
 def evaluate_episodes(
     robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str, horizon: int | None = None
 ) -> dict:
     """Per-episode metrics of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs
-    for ``seed``: jitted on ``backend`` mjx / kinematic, or on the C MuJoCo twin ("cpu") with the JAX
-    evaluator's episodes, moving goals' loops included (:func:`eval_goal_paths`)."""
-    from ddpg_jax.envs.reach import ReachEnv
-
-    cfg = dataclasses.replace(env_config, terminate_on_success=False)
-    if backend == "cpu":
-        probe = pair_probe(robot, cfg)
-        keys, q0, goal_q = eval_set(probe, num_episodes, seed)
-        paths = jax.device_get(eval_goal_paths(probe, keys, goal_q)) if cfg.goal_mode == "moving" else None
-        act = jax.jit(policy)
-        per_episode = evaluate_cpu(
-            robot, cfg, lambda obs: np.asarray(act(params, obs)), np.asarray(q0), np.asarray(goal_q), horizon=horizon, paths=paths
-        )
-    elif backend in ("mjx", "kinematic", "rigid"):
-        env = ReachEnv(robot, cfg, backend=backend, autoreset=False)
-        per_episode = jax.device_get(make_jax_evaluator(env, policy, num_episodes, seed, horizon)(params))
-    else:
-        raise ValueError(f"backend={backend!r}; allowed: mjx, kinematic, rigid, cpu")
-    return per_episode
+    for ``seed`` (:func:`make_evaluator`), on the host."""
+    return jax.device_get(make_evaluator(robot, env_config, policy, num_episodes, seed, backend, horizon)(params))
 
 
 def evaluate_policy(
-    robot, env_config, policy: Callable, params, num_episodes: int, seed: int, backend: str, horizon: int | None = None
+    robot,
+    env_config,
+    policy: Callable,
+    params,
+    num_episodes: int,
+    seed: int,
+    backend: str,
+    horizon: int | None = None,
+    evaluators: Evaluators | None = None,
 ) -> dict:
-    """:func:`summarize` of :func:`evaluate_episodes`, with the backend and seed."""
-    per_episode = evaluate_episodes(robot, env_config, policy, params, num_episodes, seed, backend, horizon)
+    """:func:`summarize` of :func:`evaluate_episodes`, with the backend and seed; ``evaluators`` (of
+    the same robot, task and policy) keeps the evaluators of repeated calls (``horizon`` None only)."""
+    if evaluators is not None and horizon is None:
+        per_episode = jax.device_get(evaluators.get(backend, num_episodes, seed)(params))
+    else:
+        per_episode = evaluate_episodes(robot, env_config, policy, params, num_episodes, seed, backend, horizon)
     return {**summarize(per_episode), "backend": backend, "seed": seed}

@@ -18,6 +18,7 @@ _JOINT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"
 
 
 def _figure(figsize, projection_3d: bool = False):
+    # matplotlib (~0.5 s to import) on the first figure: the modules that plot import this one at their top
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddpg_jax.core import checks
 from ddpg_jax.envs import task
 from ddpg_jax.evaluate.evaluation import eval_set
 from ddpg_jax.model import kinematics
@@ -67,16 +68,15 @@ class ProbeConfig:
     """Damping of the IK step [m]."""
 
     def validate(self) -> "ProbeConfig":
-        for name in ("episodes", "window", "cycle_turns", "samples", "continue_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}={value!r} is not allowed: a positive integer")
-        for name in ("park_range", "cycle_band", "near_radius", "near_goal", "ik_damping"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)!r} is not allowed: a positive number")
-        if self.samples < 4:
-            raise ValueError(f"samples={self.samples} is not allowed: at least 4")
-        return self
+        counts = ("episodes", "window", "cycle_turns", "samples", "continue_steps")
+        sizes = ("park_range", "cycle_band", "near_radius", "near_goal", "ik_damping")
+        return checks.check(
+            self,
+            [(name, checks.is_int(getattr(self, name)) and getattr(self, name) >= 1, "a positive integer") for name in counts]
+            + [(name, lambda name=name: getattr(self, name) > 0, "a positive number") for name in sizes]
+            + [("samples", lambda: self.samples >= 4, "at least 4")],
+            "{field}={value!r} is not allowed: {allowed}",
+        )
 
 
 # ------------------------------------------------------------------------------- end modes
@@ -414,10 +414,10 @@ def run_probe(probe: PrecisionProbe, nets, log=print) -> dict:
 def plot_probe(results: dict, path, title: str = "") -> None:
     """Four panels: final errors by end mode, one-step distance ratio by policy, Q against the error
     scale, and the counterfactuals' success."""
-    import matplotlib
+    import matplotlib  # only where the probe is plotted (~0.5 s to import); the Agg backend set before pyplot
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after matplotlib.use
 
     arrays = results.get("arrays", {})
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))

@@ -22,6 +22,7 @@ is written to a temporary name beside ``out_path`` and moved into place when com
 from __future__ import annotations
 
 import functools
+import importlib.util
 import json
 import math
 import os
@@ -31,6 +32,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ddpg_jax.model import mjcf
+from ddpg_jax.model.robot import Robot, robot_from_table
 
 BACKENDS = ("egl", "osmesa")
 """Software/headless OpenGL backends tried, in order, when ``MUJOCO_GL`` is not set."""
@@ -96,8 +100,6 @@ def _working_backend() -> tuple[str | None, tuple[str, ...]]:
 
 
 def _mp4_writer_problem() -> str | None:
-    import importlib.util
-
     if importlib.util.find_spec("imageio_ffmpeg") is None:
         return (
             "writing MP4 needs imageio-ffmpeg (it ships an ffmpeg binary): pip install 'ddpg_jax[render]' "
@@ -162,7 +164,6 @@ def render_video(
     rendering cannot work here (the :func:`gl_status` message) or fails; an existing file at
     ``out_path`` is replaced only by a complete video.
     """
-    from ddpg_jax.model.robot import Robot
 
     if not isinstance(robot, Robot):
         raise ValueError(f"robot must be a ddpg_jax.robot.Robot (load_robot(name) or robot_from_table(table)), got {type(robot).__name__}")
@@ -259,10 +260,7 @@ def _add_geom(mujoco, scene, kind, size, pos, rgba, mat=None) -> None:
 
 
 def _render_job(job: dict) -> None:
-    import mujoco
-
-    from ddpg_jax.model import mjcf
-    from ddpg_jax.model.robot import robot_from_table
+    import mujoco  # in the child process, after MUJOCO_GL is set: MuJoCo picks its GL backend at import
 
     robot = robot_from_table(job["table"])
     arrays = np.load(job["npz"])
@@ -282,7 +280,7 @@ def _render_job(job: dict) -> None:
     writer = None
     gif_frames = []
     if out.lower().endswith(".mp4"):
-        import imageio_ffmpeg
+        import imageio_ffmpeg  # optional (the render extra): MP4 only
 
         writer = imageio_ffmpeg.write_frames(out, (width, height), fps=fps, macro_block_size=2, output_params=["-f", "mp4"])
         writer.send(None)
@@ -310,7 +308,7 @@ def _render_job(job: dict) -> None:
             writer.close()
         renderer.close()
     if writer is None:
-        from PIL import Image
+        from PIL import Image  # GIF only (matplotlib's dependency)
 
         images = [Image.fromarray(f) for f in gif_frames]
         images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0)

@@ -41,16 +41,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import zipfile
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
+from ddpg_jax.core import checks
+from ddpg_jax.core.utils import FieldError, folder_problem, one_line
 from ddpg_jax.envs import task
-from ddpg_jax.evaluate import diagnostics
+from ddpg_jax.envs.cpu import CpuReachEnv
+from ddpg_jax.evaluate import diagnostics, evaluation, plots, render
 from ddpg_jax.evaluate.diagnostics import DiagnosticsConfig
+from ddpg_jax.learn.config import TrainConfig
 from ddpg_jax.model.robot import Robot, robot_from_table
+from ddpg_jax.runs import checkpoint, policy
+from ddpg_jax.runs.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, load_actor_params, read_run_config, several_runs_error
 
 NPZ_FILE = "rollout.npz"
 REPORT_MD = "report.md"
@@ -61,7 +66,7 @@ RUN_ROLLOUT_DIR = "rollout"
 CURVES_PNG = "training_curves.png"
 EPISODE_PLOTS = ("path", "distance", "actions", "manipulability")
 """Per-episode PNGs: ``plots/episode_<i>_<name>.png``."""
-ACTOR_FORMAT = "ddpg_jax.actor"
+ACTOR_FORMAT = policy.FORMAT
 
 NPZ_KEYS: dict[str, str] = {
     "obs": "(E, T, 24) float32: the observation the policy saw at step t (task.OBS_LAYOUT)",
@@ -87,7 +92,7 @@ NPZ_KEYS: dict[str, str] = {
 }
 
 
-class RolloutError(ValueError):
+class RolloutError(FieldError):
     """The rollout cannot be done as asked; the message says what is wrong and how to fix it."""
 
 
@@ -101,8 +106,6 @@ class RolloutConfig:
     """Seed of the start/goal pairs (evaluation.eval_set); None: the run's eval_seed."""
     step: int | None = None
     """Checkpoint of a run directory to roll out (None: the latest); not for an actor.pt."""
-    success_radius: float | None = None
-    """Success radius of the verdicts [m]; None: the task's (ReachConfig.success_radius)."""
     plot_episodes: int | Literal["all"] = 4
     """Episodes that get PNG plots: the worst N (failed verdicts first, then by final_err), 0 for
     none, or "all"."""
@@ -122,39 +125,24 @@ class RolloutConfig:
         """Raise :class:`RolloutError` naming the bad field and what is allowed; return self."""
 
         def count(x, allow_all: bool, minimum: int) -> bool:
-            return (allow_all and x == "all") or (isinstance(x, int) and not isinstance(x, bool) and x >= minimum)
+            return (allow_all and x == "all") or (checks.is_int(x) and x >= minimum)
 
-        checks = [
-            ("episodes", count(self.episodes, False, 1), "an integer >= 1"),
-            (
-                "seed",
-                self.seed is None or (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0),
-                "None or an integer >= 0",
-            ),
-            (
-                "step",
-                self.step is None or (isinstance(self.step, int) and not isinstance(self.step, bool) and self.step >= 0),
-                "None or a saved checkpoint step",
-            ),
-            (
-                "success_radius",
-                self.success_radius is None or (_finite(self.success_radius) and self.success_radius > 0),
-                "None or > 0 [m]",
-            ),
-            ("plot_episodes", count(self.plot_episodes, True, 0), "an integer >= 0 or 'all'"),
-            ("video_episodes", count(self.video_episodes, True, 1), "an integer >= 1 or 'all'"),
-            ("video_fps", self.video_fps is None or (_finite(self.video_fps) and self.video_fps > 0), "None or > 0"),
-        ]
-        for name, ok, allowed in checks:
-            if not ok:
-                raise RolloutError(f"{name}={getattr(self, name)!r}; allowed: {allowed}")
+        checks.check(
+            self,
+            [
+                ("episodes", count(self.episodes, False, 1), "an integer >= 1"),
+                ("seed", self.seed is None or (checks.is_int(self.seed) and self.seed >= 0), "None or an integer >= 0"),
+                ("step", self.step is None or (checks.is_int(self.step) and self.step >= 0), "None or a saved checkpoint step"),
+                ("plot_episodes", count(self.plot_episodes, True, 0), "an integer >= 0 or 'all'"),
+                ("video_episodes", count(self.video_episodes, True, 1), "an integer >= 1 or 'all'"),
+                ("video_fps", self.video_fps is None or (checks.is_number(self.video_fps) and self.video_fps > 0), "None or > 0"),
+            ],
+            "{field}={value!r}; allowed: {allowed}",
+            RolloutError,
+        )
         if self.video is not None and Path(self.video).suffix.lower() != ".mp4":
             raise RolloutError(f"video={self.video}: the video must be an .mp4 file, e.g. --video rollout.mp4")
         return self
-
-
-def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -197,8 +185,6 @@ class PolicySource:
 
 
 def _default_eval_seed() -> int:
-    from ddpg_jax.learn.config import TrainConfig
-
     return int(TrainConfig.eval_seed)
 
 
@@ -222,19 +208,7 @@ def _robot(table: Any, where: str) -> Robot:
         raise RolloutError(f"{where} has no usable robot table ({type(err).__name__}: {err})") from err
 
 
-def _saved_steps(run_dir: Path) -> list[int]:
-    from ddpg_jax.runs import checkpoint
-
-    folder = run_dir / checkpoint.CHECKPOINT_DIR
-    if not folder.is_dir():
-        return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
-
-
 def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
-    from ddpg_jax.runs import checkpoint
-    from ddpg_jax.runs.rundir import CONFIG_FILE, METRICS_FILE, RunDirError, flat_train, read_run_config, several_runs_error
-
     if not (run_dir / CONFIG_FILE).is_file():
         raise RolloutError(
             f"{run_dir} is not a training run directory: no {CONFIG_FILE}; "
@@ -253,7 +227,7 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
         ) from err
     if saved.get("runs"):
         raise RolloutError(str(several_runs_error(run_dir, "roll out")))
-    steps = _saved_steps(run_dir)
+    steps = checkpoint.saved_steps(run_dir)
     latest = checkpoint.latest_step(run_dir) if steps else None
     if latest is None:
         raise RolloutError(
@@ -286,17 +260,12 @@ def _run_spec(run_dir: Path, step: int | None) -> SourceSpec:
 
 
 def read_actor_metadata(path: Path) -> dict:
-    """The metadata inside an exported ``actor.pt`` (its ``extra/metadata.json``), read without torch."""
+    """The metadata inside an exported ``actor.pt`` (:func:`ddpg_jax.runs.policy.read_actor_metadata`), read
+    without torch; :class:`RolloutError` where it cannot be."""
     try:
-        with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist() if n.endswith("/extra/metadata.json")]
-            if not names:
-                raise RolloutError(f"{path} holds no metadata.json: it is not an actor exported by scripts/export.py; re-export it")
-            return json.loads(archive.read(names[0]).decode())
-    except zipfile.BadZipFile as err:
-        raise RolloutError(f"{path} is not a TorchScript archive ({err}); pass the actor.pt written by scripts/export.py") from err
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise RolloutError(f"{path}: its metadata cannot be read ({type(err).__name__}: {err}); re-export the actor") from err
+        return policy.read_actor_metadata(path)
+    except policy.ActorFileError as err:
+        raise RolloutError(str(err)) from err
 
 
 def _actor_spec(path: Path, step: int | None) -> SourceSpec:
@@ -357,66 +326,29 @@ def inspect_source(source: str | Path, step: int | None = None) -> SourceSpec:
     return _actor_spec(path, step)
 
 
-def _jax_policy(params, hidden: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
-    import jax
-
-    from ddpg_jax.envs.task import ACTION_SIZE
-    from ddpg_jax.learn.networks import Actor
-
-    actor = Actor(action_size=ACTION_SIZE, hidden=tuple(hidden))
-    apply = jax.jit(lambda p, obs: actor.apply({"params": p}, obs))
-    return lambda obs: np.asarray(apply(params, np.asarray(obs, np.float32)))
-
-
-def _torch_policy(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    import torch  # the actor.pt path only: this is what consumes an exported TorchScript actor
-
-    from ddpg_jax.deploy import export
-
-    module, _ = export.load_torchscript(path)
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        # One intra-op thread per call, restored after: for a batch this small torch's thread-pool
-        # wake-ups cost far more than the arithmetic.
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with torch.inference_mode():
-                return module(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))).numpy()
-        finally:
-            torch.set_num_threads(threads)
-
-    return policy
-
-
 def load_source(source: str | Path | SourceSpec, step: int | None = None, params=None) -> PolicySource:
     """Load the frozen policy of a run directory (its checkpoint, or ``params`` when given) or an actor.pt."""
     spec = source if isinstance(source, SourceSpec) else inspect_source(source, step)
     if spec.kind == "torchscript":
         try:
-            return PolicySource(spec, _torch_policy(spec.path))
+            return PolicySource(spec, policy.torchscript_policy(spec.path))
         except ImportError as err:
             raise RolloutError(
                 f'rolling out {spec.path} needs PyTorch ({err}): pip install ".[export]" in a clone, or pip install "ddpg_jax[export]"'
             ) from err
         except Exception as err:  # noqa: BLE001 (torch raises many types for a damaged archive)
-            from ddpg_jax.core.utils import one_line
-
             raise RolloutError(
                 f"{spec.path} could not be loaded ({one_line(f'{type(err).__name__}: {err}', 200)}); re-export it with scripts/export.py"
             ) from err
     if params is None:
-        from ddpg_jax.runs.checkpoint import CheckpointError
-        from ddpg_jax.runs.rundir import load_actor_params
-
         try:
             params, _, loaded = load_actor_params(spec.path, spec.info["checkpoint_step"])
-        except CheckpointError as err:
+        except checkpoint.CheckpointError as err:
             raise RolloutError(f"{err}; re-train or resume the run, or rollout another checkpoint (--step)") from err
         spec = dataclasses.replace(spec, info={**spec.info, "checkpoint_step": int(loaded)})
     else:
         spec = dataclasses.replace(spec, info={**spec.info, "checkpoint_step": "in memory"})
-    return PolicySource(spec, _jax_policy(params, spec.hidden))
+    return PolicySource(spec, policy.batch_policy(params, spec.hidden))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -424,18 +356,15 @@ def load_source(source: str | Path | SourceSpec, step: int | None = None, params
 # ------------------------------------------------------------------------------------------------
 
 
-def rollout_env_config(env_config: task.ReachConfig) -> task.ReachConfig:
-    """The evaluation semantics: the same task with a fixed horizon and no early stop."""
-    return dataclasses.replace(env_config, terminate_on_success=False)
+rollout_env_config = task.eval_env_config
+"""The evaluation semantics: the same task with a fixed horizon and no early stop."""
 
 
 def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluation.eval_set`'s pairs.
 
-    Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (``ddpg_jax.train.final_evaluation``).
+    Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (:func:`ddpg_jax.evaluate.evaluation.make_evaluator`).
     """
-    from ddpg_jax.evaluate import evaluation
-
     _, q0, goal_q = evaluation.eval_set(evaluation.pair_probe(robot, env_config), episodes, seed)
     return np.asarray(q0, np.float64), np.asarray(goal_q, np.float64)
 
@@ -456,8 +385,6 @@ def rollout(
     ``i`` draws anything random (a moving goal's path, a payload) from ``default_rng((seed, i))``.
     ``on_step(t, T)`` is called after every control step. Everything but ``meta``.
     """
-    from ddpg_jax.envs.cpu import CpuReachEnv
-
     cfg = rollout_env_config(env_config)
     start_q = np.asarray(start_q, np.float64)
     goal_q = np.asarray(goal_q, np.float64)
@@ -574,8 +501,6 @@ def _pick(episodes: Sequence[dict], count: int | str) -> list[int]:
 
 def plot_episode(record: dict, i: int, ep: dict, folder: Path, config: DiagnosticsConfig) -> list[Path]:
     """The four PNGs of episode ``i``: TCP path (3-D), distance, actions, manipulability."""
-    from ddpg_jax.evaluate import plots
-
     c = ep["checks"]
     jitter = sorted(set(c["jitter"]["steps"]) | set(c["jitter"]["abrupt_steps"]))
     jumps = c["jump"]["steps"]
@@ -627,8 +552,6 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
     if not out.exists() and not out.parent.is_dir():
         raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
-    from ddpg_jax.core.utils import folder_problem
-
     problem = folder_problem(out)
     if problem:
         raise RolloutError(f"--out {out}: {problem}; choose a writable --out")
@@ -653,11 +576,7 @@ def check_outputs(out: Path, config: RolloutConfig) -> None:
 
 
 def check_video_backend() -> None:
-    """Raise :class:`RolloutError` unless offscreen rendering works (``ddpg_jax.render.gl_status``)."""
-    try:
-        from ddpg_jax.evaluate import render
-    except ImportError as err:
-        raise RolloutError(f"--video needs ddpg_jax.render, which cannot be imported ({err}); drop --video") from err
+    """Raise :class:`RolloutError` unless offscreen rendering works (:func:`ddpg_jax.evaluate.render.gl_status`)."""
     reason = render.gl_status()
     if reason is not None:
         raise RolloutError(
@@ -667,9 +586,7 @@ def check_video_backend() -> None:
 
 
 def render_rollout(robot: Robot, record: dict, episodes: Sequence[int], path: Path, fps: float) -> Path:
-    """Render the given episodes back to back (each from its start at rest) with ``ddpg_jax.render``."""
-    from ddpg_jax.evaluate import render
-
+    """Render the given episodes back to back (each from its start at rest) with :mod:`ddpg_jax.evaluate.render`."""
     qpos = np.concatenate([np.concatenate([record["start_q"][i][None], record["q"][i]]) for i in episodes])
     goal = np.concatenate([np.concatenate([record["goal_pos"][i][:1], record["goal_pos"][i]]) for i in episodes])
     try:
@@ -716,8 +633,8 @@ def rollout_and_report(
 
     Everything is checked first (source, step, thresholds, output folder, video and GL) and
     :class:`RolloutError` raised before any work. ``out`` defaults to :func:`default_out`. The
-    verdicts' success radius is ``config.success_radius`` or, when None, the task's: it replaces
-    ``diagnostics_config.success_radius`` so the report's success is the evaluation's.
+    verdicts' success radius is ``diagnostics_config.success_radius`` or, when None (the default),
+    the task's (:meth:`DiagnosticsConfig.for_task`), so the report's success is the evaluation's.
     ``params``: the actor's parameters of a run directory, to roll out them instead of its
     checkpoint. ``on_progress(phase, done, total)`` reports the phases "rollout" (control steps),
     "video" (frames; before and after rendering) and "plots" (episodes).
@@ -731,7 +648,7 @@ def rollout_and_report(
     spec = inspect_source(source, config.step)
     if params is not None and spec.kind != "run":
         raise RolloutError("params: in-memory actor parameters go with a run directory, not an actor.pt")
-    diag = dataclasses.replace(diag, success_radius=config.success_radius or spec.env_config.success_radius)
+    diag = diag.for_task(spec.env_config)
     out = Path(out) if out is not None else default_out(spec)
     check_outputs(out, config)
     if config.video is not None:
@@ -777,13 +694,9 @@ def rollout_and_report(
             on_progress("plots", k + 1, len(plotted))
     top_plots = []
     if curve_rows and config.plot_curves:
-        from ddpg_jax.evaluate import plots
-
         top_plots.append(plots.plot_training_curves(curve_rows, plots_dir / CURVES_PNG, title=f"Training curves ({spec.path.name})"))
     elif curve_rows and (spec.path / PLOTS_DIR / CURVES_PNG).is_file():
         top_plots.append(spec.path / PLOTS_DIR / CURVES_PNG)
-    from ddpg_jax.evaluate import evaluation
-
     result = {
         "rollout": meta,
         "evaluation": evaluation.summarize(evaluation_metrics(record, diag.success_radius)),

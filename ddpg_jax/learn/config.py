@@ -20,9 +20,10 @@ from typing import Annotated, Any, Sequence
 import jax
 import tyro
 
-from ddpg_jax.envs import TASKS
-from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.learn import buffer
+from ddpg_jax.core import checks
+from ddpg_jax.envs import BACKENDS, TASKS, task
+from ddpg_jax.envs.task import ReachConfig, eval_env_config  # noqa: F401  (eval_env_config: its old home; task owns it)
+from ddpg_jax.learn import buffer, parallel
 from ddpg_jax.learn.learner import LearnerConfig
 
 NOISE_TYPES = ("gaussian", "ou")
@@ -244,11 +245,9 @@ class TrainConfig:
     # --------------------------------------------------------------- validation
     def validate(self) -> "TrainConfig":
         """Refuse bad input before anything is compiled; the message names the flag and what is allowed."""
-        from ddpg_jax.envs import BACKENDS
-        from ddpg_jax.learn import parallel
 
-        def bad(field, allowed):
-            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+        def bad(field, allowed):  # the flag's name and what is allowed (ddpg_jax.core.checks.FLAG)
+            checks.fail(self, field, allowed)
 
         if self.preset not in PRESETS:
             bad("preset", f"one of {list(PRESETS)}")
@@ -267,17 +266,17 @@ class TrainConfig:
             bad("backend", "mjx, rigid or kinematic (the C MuJoCo backend is for evaluation and real time)")
         if self.noise_type not in NOISE_TYPES:
             bad("noise_type", f"one of {list(NOISE_TYPES)}")
-        if isinstance(self.total_steps, bool) or not isinstance(self.total_steps, int) or self.total_steps < 0:
+        if not checks.is_int(self.total_steps) or self.total_steps < 0:
             bad("total_steps", "a positive integer (or 0 for the machine's default length)")
         for field in ("num_envs", "buffer_size", "chunk_steps", "eval_episodes", "n_step", "seeds"):
             value = getattr(self, field)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            if not checks.is_int(value) or value <= 0:
                 bad(field, "a positive integer")
-        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size < 0:
+        if not checks.is_int(self.batch_size) or self.batch_size < 0:
             bad("batch_size", "a positive integer (or 0 for this machine's default)")
         for field in ("warmup_steps", "eval_every", "checkpoint_every", "rollout_episodes"):
             value = getattr(self, field)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            if not checks.is_int(value) or value < 0:
                 bad(field, "an integer >= 0")
         if self.buffer_size < self.num_envs:
             bad("buffer_size", f"at least --num-envs ({self.num_envs}): one env step must fit")
@@ -310,19 +309,17 @@ class TrainConfig:
             bad("noise_decay_fraction", "in (0, 1]")
         if not 0 <= self.per_env_noise_min <= 1:
             bad("per_env_noise_min", "in [0, 1]")
-        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+        if not self.hidden or any(not checks.is_int(h) or h <= 0 for h in self.hidden):
             bad("hidden", "one or more positive layer widths")
-        if any((not isinstance(h, int)) or h <= 0 for h in self.critic_hidden):
+        if any(not checks.is_int(h) or h <= 0 for h in self.critic_hidden):
             bad("critic_hidden", "positive layer widths (or none: the same as --hidden)")
         if not 0 <= self.hindsight_fraction <= 1:
             bad("hindsight_fraction", "in [0, 1]")
         if not 0 <= self.turn_augmentation <= 1:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
-        if isinstance(self.hindsight_window, bool) or not isinstance(self.hindsight_window, int) or self.hindsight_window <= 0:
+        if not checks.is_int(self.hindsight_window) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
         if self.hindsight_fraction > 0:
-            from ddpg_jax.envs import task
-
             why = task.relabel_unsupported(self.env_config())
             if why:
                 bad("hindsight_fraction", f"0 for this task: hindsight goals do not support {why}")
@@ -468,11 +465,6 @@ def group_config(runs: Sequence[TrainConfig]) -> TrainConfig:
 def run_configs(config: TrainConfig) -> list[TrainConfig]:
     """The runs of ``config``: ``seeds`` copies with seeds ``seed``, ``seed + 1``, ..."""
     return [dataclasses.replace(config, seed=config.seed + i, seeds=1) for i in range(config.seeds)]
-
-
-def eval_env_config(env_config: ReachConfig) -> ReachConfig:
-    """Evaluation semantics: the same task, fixed horizon, no early stop."""
-    return dataclasses.replace(env_config, terminate_on_success=False)
 
 
 def update_to_data_ratio(updates: int, batch_size: int, transitions: int) -> float:

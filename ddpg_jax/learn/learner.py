@@ -22,6 +22,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from ddpg_jax.core import checks
 from ddpg_jax.learn.networks import Actor, Critic, fold_input_scale
 
 ALGOS = ("ddpg", "td3")
@@ -64,8 +65,8 @@ class LearnerConfig:
     def validate(self) -> "LearnerConfig":
         """Raise ValueError naming the bad flag and what is allowed; return self."""
 
-        def bad(field, allowed):
-            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+        def bad(field, allowed):  # the flag's name and what is allowed (ddpg_jax.core.checks.FLAG)
+            checks.fail(self, field, allowed)
 
         if self.algo not in ALGOS:
             bad("algo", f"one of {list(ALGOS)}")
@@ -78,14 +79,14 @@ class LearnerConfig:
                 bad(field, "a positive number")
         if not self.max_grad_norm >= 0:
             bad("max_grad_norm", "a number >= 0 (0 = no clipping)")
-        if isinstance(self.policy_delay, bool) or not isinstance(self.policy_delay, int) or self.policy_delay <= 0:
+        if not checks.is_int(self.policy_delay) or self.policy_delay <= 0:
             bad("policy_delay", "a positive integer")
         for field in ("target_noise", "target_noise_clip", "preactivation_penalty"):
             if not getattr(self, field) >= 0:
                 bad(field, "a number >= 0")
         if not self.smoothness_penalty >= 0:
             bad("smoothness_penalty", "a number >= 0 (0 = off)")
-        if self.critic_atoms != 0 and not (isinstance(self.critic_atoms, int) and self.critic_atoms >= 2):
+        if self.critic_atoms != 0 and not (checks.is_int(self.critic_atoms) and self.critic_atoms >= 2):
             bad("critic_atoms", "0 (a scalar critic) or an integer >= 2")
         if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
             bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from pathlib import Path
 from typing import Any, Sequence
 
 import jax
@@ -419,7 +420,6 @@ def learner_hparams(learner: Learner, hp: dict) -> dict:
 
 def make_env_for(config: TrainConfig, env_config=None):
     """The training env of a config (auto-reset on)."""
-    from pathlib import Path
 
     env_config = env_config if env_config is not None else config.env_config()
     if Path(config.robot).suffix == ".toml":

@@ -164,6 +164,6 @@ def shipped_mjcf_path(robot: Robot) -> Path:
 
 def load_model(robot: Robot, **kwargs):
     """Compile the generated MJCF into a ``mujoco.MjModel`` (kwargs as :func:`generate_mjcf`)."""
-    import mujoco
+    import mujoco  # here only: MuJoCo picks its GL backend at import, which render's child process sets first
 
     return mujoco.MjModel.from_xml_string(generate_mjcf(robot, **kwargs))

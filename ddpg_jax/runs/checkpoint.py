@@ -26,6 +26,7 @@ import contextlib
 import gc
 import io
 import json
+import logging
 import math
 import re
 import sys
@@ -34,6 +35,10 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import tensorstore as ts
 
 CHECKPOINT_DIR = "checkpoints"
 KEEP = 3
@@ -51,8 +56,6 @@ class NoBufferError(CheckpointError):
 
 
 def _manager(run_dir: Path, create: bool, max_to_keep: int = KEEP):
-    import orbax.checkpoint as ocp
-
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not create and not directory.is_dir():
         raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder: it is not a training run directory (or it never saved)")
@@ -76,9 +79,6 @@ def buffer_leaves(tree: Any) -> set[int]:
 
 
 def _unpack(abstract: Any, packed: dict, drop: Iterable[int] = ()) -> Any:
-    import jax.numpy as jnp
-    import numpy as np
-
     leaves, treedef = jax.tree.flatten(abstract)
 
     def empty(leaf):
@@ -97,7 +97,6 @@ def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: i
 
     ``max_to_keep``: older checkpoints beyond this many are deleted. ``save_buffer=False`` leaves the
     state's replay buffer out (the step's metadata says so)."""
-    import orbax.checkpoint as ocp
 
     mngr = _manager(run_dir, create=True, max_to_keep=max_to_keep)
     items = {"actor": ocp.args.StandardSave(_pack(actor_params))}
@@ -189,7 +188,6 @@ def verify(run_dir: Path, step: int, item: str) -> None:
     key = (str(folder.absolute()), tuple(files))
     if key in _VERIFIED:  # read back already by this process, unchanged since (a resume checks, then restores)
         return
-    import tensorstore as ts
 
     base = {"driver": "ocdbt", "base": f"file://{folder.absolute()}/"}
     array = None
@@ -253,9 +251,6 @@ def _on_local_devices(abstract: Any) -> Any:
 def saved_shapes(run_dir: Path, step: int, item: str) -> dict[str, tuple[int, ...]] | None:
     """Shapes of the arrays of a saved item by packed key (orbax's metadata; nothing is read), or
     None where the metadata cannot be read (then the restore itself reports the problem)."""
-    import logging
-
-    import orbax.checkpoint as ocp
 
     absl = logging.getLogger("absl")
     level = absl.level
@@ -301,7 +296,6 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None, re
     state saved without its replay buffer raises :class:`NoBufferError`, or with
     ``require_buffer=False`` restores with an empty buffer (zeros).
     """
-    import orbax.checkpoint as ocp
 
     mngr = _manager(run_dir, create=False)
     step = mngr.latest_step() if step is None else step

@@ -24,16 +24,19 @@ folder (:func:`link_latest`).
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from pathlib import Path
 from typing import Callable
 
 import jax
 
-from ddpg_jax.runs import checkpoint
+from ddpg_jax.core.utils import folder_problem, read_json_object
+from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE, ReachConfig
 from ddpg_jax.learn import parallel
 from ddpg_jax.learn.config import TrainConfig
-from ddpg_jax.envs.task import ReachConfig
-from ddpg_jax.learn.learner import LearnerConfig
+from ddpg_jax.learn.learner import Learner, LearnerConfig
+from ddpg_jax.runs import checkpoint, policy
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -98,8 +101,6 @@ def config_json(config: TrainConfig) -> dict:
 def read_run_config(run_dir: Path) -> dict:
     """A run directory's config.json; RunDirError naming the folder or the file where there is none
     or it cannot be read (truncated, not JSON)."""
-    from ddpg_jax.core.utils import read_json_object
-
     path = Path(run_dir) / CONFIG_FILE
     if not Path(run_dir).exists():
         raise RunDirError(f"{run_dir} does not exist: pass a training run directory (the --out of scripts/train.py)")
@@ -115,8 +116,6 @@ def check_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """The checks of :func:`prepare_run_dir` that change nothing: the run to resume (its config.json
     and latest checkpoint readable, the replay buffer in it), or the folder to start one in (no run
     there without ``overwrite``; a folder that can be made and written). RunDirError otherwise."""
-    from ddpg_jax.core.utils import folder_problem
-
     run_dir = Path(run_dir)
     has_run = (run_dir / CONFIG_FILE).is_file()
     if resume:
@@ -161,8 +160,6 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
         saved = dataclasses.replace(saved, devices=config.devices)
         return saved, True
     if has_run and overwrite and parallel.is_main_process():  # asked for: remove every artefact of the old run
-        import shutil
-
         old_seeds = [p.name for p in seed_dirs(run_dir)]
         for name in (
             CONFIG_FILE,
@@ -222,8 +219,6 @@ LATEST = "latest"
 def link_latest(run_dir: Path) -> Path | None:
     """Point ``<parent>/latest`` at ``run_dir`` (a relative symbolic link, replaced atomically);
     returns the link, or None where a file or folder of that name is not a link (it is left)."""
-    import os
-
     run_dir = Path(run_dir)
     link = run_dir.parent / LATEST
     if link.exists() and not link.is_symlink():
@@ -257,9 +252,6 @@ def disk_usage(folder: Path) -> tuple[int, int]:
 def load_actor_params(run_dir: Path, step: int | None = None):
     """(actor params, TrainConfig, step) of a run's latest (or given) checkpoint, on this machine's
     device. The params are the plain document-layout actor's (any position-error gain folded in)."""
-    from ddpg_jax.envs.task import ACTION_SIZE, OBS_SIZE
-    from ddpg_jax.learn.learner import Learner
-
     config = load_trainer_config(run_dir)
     if config.seeds > 1:
         raise several_runs_error(run_dir, "load")
@@ -270,13 +262,9 @@ def load_actor_params(run_dir: Path, step: int | None = None):
 
 
 def load_policy(run_dir: Path, step: int | None = None) -> Callable:
-    """A jitted ``obs (..., 24) -> action (..., 6)`` in [-1, 1] from a run's checkpoint."""
-    from ddpg_jax.envs.task import ACTION_SIZE
-    from ddpg_jax.learn.networks import Actor
-
+    """A jitted ``obs (..., 24) -> action (..., 6)`` in [-1, 1] from a run's checkpoint (:func:`ddpg_jax.runs.policy.jitted_policy`)."""
     params, config, _ = load_actor_params(run_dir, step)
-    actor = Actor(action_size=ACTION_SIZE, hidden=tuple(config.hidden))
-    return jax.jit(lambda obs: actor.apply({"params": params}, obs))
+    return policy.jitted_policy(params, config.hidden)
 
 
 __all__ = [

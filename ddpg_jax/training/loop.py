@@ -4,28 +4,29 @@
     from ddpg_jax.train import train
     result = train(preset_config("default", num_envs=1024), "runs/ur5e")
 
-The run directory's layout and loaders are :mod:`ddpg_jax.rundir`; the jitted chunk is
-:class:`ddpg_jax.trainer.Trainer`.
+The run directory's layout and loaders are :mod:`ddpg_jax.runs.rundir`; the jitted chunk is
+:class:`ddpg_jax.learn.trainer.Trainer`; evaluation is :mod:`ddpg_jax.evaluate.evaluation`'s. The
+loop itself, :func:`run_chunks`, is what the benchmarks' training loops run too.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
 
 from ddpg_jax.core import utils
-from ddpg_jax.evaluate import evaluation
+from ddpg_jax.evaluate import evaluation, plots, rollout
 from ddpg_jax.learn import parallel
-from ddpg_jax.learn.config import TrainConfig, eval_env_config, update_to_data_ratio
+from ddpg_jax.learn.config import TrainConfig, update_to_data_ratio
 from ddpg_jax.learn.trainer import Trainer
+from ddpg_jax.model.robot import list_robots, load_robot
 from ddpg_jax.runs import checkpoint
 from ddpg_jax.runs.rundir import (
     CONFIG_FILE,
@@ -59,7 +60,7 @@ class Logger:
         elif self.path.exists():
             self.path.unlink()
         try:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import SummaryWriter  # optional at run time (and ~2 s to import): the log's second copy
 
             self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
         except Exception:  # TensorBoard is optional at run time
@@ -86,8 +87,6 @@ class Logger:
 def check_robot(robot: str) -> None:
     """ValueError in one line where ``robot`` (``--robot``) is neither a shipped arm nor a D-H table
     that loads: the shipped names and how to pass a table."""
-    from ddpg_jax.model.robot import list_robots, load_robot
-
     name = str(robot)
     if not (name.endswith(".toml") or Path(name).is_file()) and name not in list_robots():
         raise ValueError(
@@ -98,72 +97,76 @@ def check_robot(robot: str) -> None:
 
 
 def evaluation_backend(trainer: Trainer, backend: str | None = None) -> str:
-    """Where a run's evaluation runs: as trained on an accelerator; on a CPU-only machine the C MuJoCo
-    twin (``"cpu"``), the physics a CPU user then runs the policy on (``scripts/evaluate.py`` and real
-    time), whatever the run trained on (MJX is slow there; the twins are not that physics)."""
-    if backend is not None:
-        return backend
-    return "cpu" if jax.default_backend() == "cpu" else trainer.config.backend
+    """Where the run of ``trainer`` is evaluated (:func:`ddpg_jax.evaluate.evaluation.backend_for` of its backend)."""
+    return evaluation.backend_for(trainer.config.backend, backend)
 
 
-class Evaluators:
-    """A run's jitted evaluators, one per (backend, episodes, seed), built and compiled once.
-
-    ``precompile`` compiles one on a background thread from the actor's shapes, so the final
-    evaluation's compile overlaps training instead of following it (a GPU run: the host thread
-    only waits for the device while a chunk runs).
-    """
-
-    def __init__(self, trainer: Trainer):
-        self.trainer = trainer
-        self._built: dict[tuple, Any] = {}
-        self._pending: dict[tuple, Any] = {}
-
-    def get(self, backend: str, num_episodes: int, seed: int):
-        key = (backend, num_episodes, seed)
-        if key in self._pending:
-            self._built[key] = self._pending.pop(key).result()  # a compile error surfaces here
-        if key not in self._built:
-            self._built[key] = self._build(*key)
-        return self._built[key]
-
-    def precompile(self, backend: str, num_episodes: int, seed: int) -> None:
-        key = (backend, num_episodes, seed)
-        if key in self._built or key in self._pending or backend == "cpu":
-            return
-        from concurrent.futures import ThreadPoolExecutor
-
-        evaluate, shapes = self._build(*key), self._actor_shapes
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ddpg_jax-eval-compile")
-        self._pending[key] = pool.submit(lambda: evaluate.lower(shapes).compile())
-        pool.shutdown(wait=False)
-
-    @functools.cached_property
-    def _actor_shapes(self):
-        """Shapes of the plain actor's params (traced once, whatever the number of evaluators)."""
-        learner = self.trainer.learner
-        return jax.eval_shape(lambda k: learner.plain_actor_params(learner.init(k).actor), jax.random.PRNGKey(0))
-
-    def _build(self, backend: str, num_episodes: int, seed: int):
-        from ddpg_jax.envs.reach import ReachEnv
-
-        trainer = self.trainer
-        env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=backend, autoreset=False)
-        return evaluation.make_jax_evaluator(env, trainer.learner.plain_policy, num_episodes, seed)
+def run_evaluators(trainer: Trainer) -> evaluation.Evaluators:
+    """The evaluators of a run's plain actor (``trainer.learner.plain_policy`` on its robot and task),
+    with the actor's shapes for a background compile."""
+    learner = trainer.learner
+    return evaluation.Evaluators(
+        trainer.env.robot,
+        trainer.env_config,
+        learner.plain_policy,
+        param_shapes=lambda: jax.eval_shape(lambda k: learner.plain_actor_params(learner.init(k).actor), jax.random.PRNGKey(0)),
+    )
 
 
 def final_evaluation(
-    trainer: Trainer, actor_params, num_episodes: int, seed: int, backend: str | None = None, evaluators: Evaluators | None = None
+    trainer: Trainer,
+    actor_params,
+    num_episodes: int,
+    seed: int,
+    backend: str | None = None,
+    evaluators: evaluation.Evaluators | None = None,
 ) -> dict:
     """Evaluate the plain actor (``trainer.learner.plain_actor_params``, what checkpoints save as
-    ``actor``) on ``num_episodes`` fixed pairs; MJX / kinematic as trained, or the CPU twin
-    (:func:`evaluation_backend`). ``evaluators`` keeps the jitted evaluators of repeated calls."""
-    backend = evaluation_backend(trainer, backend)
-    env_cfg = eval_env_config(trainer.env_config)
-    if backend == "cpu":  # the JAX evaluator's episodes (a track task's goal loops too), on C MuJoCo
-        return evaluation.evaluate_policy(trainer.env.robot, env_cfg, trainer.learner.plain_policy, actor_params, num_episodes, seed, "cpu")
-    evaluate = (evaluators or Evaluators(trainer)).get(backend, num_episodes, seed)
-    return {**evaluation.summarize(jax.device_get(evaluate(actor_params))), "backend": backend, "seed": seed}
+    ``actor``) on ``num_episodes`` fixed pairs: :func:`ddpg_jax.evaluate.evaluation.evaluate_policy` on
+    the run's robot and task, MJX / kinematic as trained or the CPU twin (:func:`evaluation_backend`).
+    ``evaluators`` (:func:`run_evaluators`) keeps the jitted evaluators of repeated calls."""
+    return evaluation.evaluate_policy(
+        trainer.env.robot,
+        trainer.env_config,
+        trainer.learner.plain_policy,
+        actor_params,
+        num_episodes,
+        seed,
+        evaluation_backend(trainer, backend),
+        evaluators=evaluators,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Chunk:
+    """One trained chunk of :func:`run_chunks`."""
+
+    index: int
+    """Chunks done so far, this one included."""
+    state: Any
+    """The training state after it (the one before was donated)."""
+    metrics: dict
+    """Its metrics (on the host with ``fetch``, else the device arrays)."""
+    seconds: float
+    """Its wall time, fetching the metrics included (with ``fetch``: the chunk's own time)."""
+
+
+def run_chunks(trainer: Trainer, state, start: int = 0, stop: int | None = None, train_chunk=None, fetch: bool = True) -> Iterator[Chunk]:
+    """The loop every training shares (:func:`train`, the benchmarks' sweeps and curves): ``train_chunk``
+    (default ``trainer.train_chunk``, or its compiled form) from chunk ``start`` until ``stop``
+    (default ``config.num_chunks``), yielding each :class:`Chunk`; the caller logs, evaluates,
+    checkpoints and stops (``break``) between them. ``fetch``: copy each chunk's metrics to the host
+    (which waits for it)."""
+    train_chunk = trainer.train_chunk if train_chunk is None else train_chunk
+    stop = trainer.config.num_chunks if stop is None else stop
+    chunk = start
+    while chunk < stop:
+        t0 = time.perf_counter()
+        state, metrics = train_chunk(state)
+        if fetch:
+            metrics = jax.device_get(metrics)
+        chunk += 1
+        yield Chunk(chunk, state, metrics, time.perf_counter() - t0)
 
 
 def train(
@@ -227,7 +230,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     if latest_link and main:
         link_latest(out)
-    evaluators = Evaluators(trainer)
+    evaluators = run_evaluators(trainer)
     if main and jax.default_backend() != "cpu":  # on a CPU the compile would take cores from training
         evaluators.precompile(evaluation_backend(trainer), config.eval_episodes, config.eval_seed)
         if config.eval_every:
@@ -269,14 +272,10 @@ def train(
     first_chunk_s = None
     bar = Progress(config, enabled=progress and main, start=chunk)
     with utils.StopFlag() as flag, bar:
-        while chunk < config.num_chunks:
-            t0 = time.perf_counter()
-            state, metrics = trainer.train_chunk(state)
-            metrics = jax.device_get(metrics)
-            dt = time.perf_counter() - t0
+        for step in run_chunks(trainer, state, start=chunk):
+            state, metrics, dt, chunk = step.state, step.metrics, step.seconds, step.index
             if first_chunk_s is None:
                 first_chunk_s = dt
-            chunk += 1
             transitions = chunk * transitions_per_chunk
             common = dict(
                 chunk=chunk,
@@ -347,8 +346,6 @@ def train(
             (d / EVAL_FILE).write_text(json.dumps(utils.json_safe(ev), indent=2))
             per_run[i]["eval"] = ev
             if config.rollout_episodes:
-                from ddpg_jax.evaluate import rollout  # C MuJoCo and the diagnostics: only where a rollout is asked for
-
                 t_roll = time.perf_counter()
                 outcome = rollout.diagnose_run(d, params=_host(actor), episodes=config.rollout_episodes)
                 per_run[i]["rollout"] = outcome.verdict
@@ -393,10 +390,8 @@ def _host(params):
 def plot_curves(out: Path, rows: list[dict]) -> Path | None:
     if not rows:
         return None
-    from ddpg_jax.evaluate import plots
-
     (out / "plots").mkdir(exist_ok=True)
     return plots.plot_training_curves(rows, out / "plots" / "training_curves.png")
 
 
-__all__ = ["train", "final_evaluation", "Evaluators", "summarize_runs", "check_robot"]
+__all__ = ["train", "run_chunks", "Chunk", "final_evaluation", "run_evaluators", "evaluation_backend", "summarize_runs", "check_robot"]

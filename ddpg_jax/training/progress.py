@@ -7,6 +7,7 @@ While the first chunk compiles it shows the seconds elapsed and how long that to
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import math
 import os
@@ -17,7 +18,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
+from rich.console import Console, Group
+from rich.live import Live
+from rich.progress_bar import ProgressBar
+from rich.table import Table
+from rich.text import Text
 
 TIMES_FILE = "ddpg_jax_first_chunk_s.json"
 """First-chunk seconds of earlier runs, per device kind and config shape, in the compilation-cache folder."""
@@ -45,7 +52,6 @@ def _now() -> float:
 
 def compile_key(config: Any) -> str:
     """The key of a config's first-chunk time: device platform and kind, jax version, XLA_FLAGS and :data:`SHAPE_FIELDS`."""
-    import jax
 
     device = jax.devices()[0]
     values = config.flat() if hasattr(config, "flat") else vars(config)
@@ -56,7 +62,6 @@ def compile_key(config: Any) -> str:
 
 def default_times_dir() -> Path | None:
     """JAX's persistent compilation-cache folder, or None where the cache is off."""
-    import jax
 
     folder = jax.config.jax_compilation_cache_dir
     return Path(folder) if folder else None
@@ -180,9 +185,6 @@ class Progress:
     def __enter__(self):
         if not self.enabled:
             return self
-        import importlib.util
-
-        from rich.console import Console
 
         self.t_enter = _now()
         try:
@@ -202,7 +204,6 @@ class Progress:
             self._timer = threading.Thread(target=self._tick, name="ddpg_jax-progress", daemon=True)
             self._timer.start()
             return self
-        from rich.live import Live
 
         self.live = Live(get_renderable=self.renderable, console=console, refresh_per_second=4)
         self.live.__enter__()
@@ -286,10 +287,6 @@ class Progress:
 
     def renderable(self, width: int | None = None):
         """The live display: the bar with chunks, elapsed and ETA; below it the stats (or "compiling"), fit to ``width``."""
-        from rich.console import Group
-        from rich.progress_bar import ProgressBar
-        from rich.table import Table
-        from rich.text import Text
 
         width = width or (self.console.width if self.console is not None else 80)
         now = _now()
