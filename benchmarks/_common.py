@@ -180,7 +180,7 @@ def json_object(text: str) -> dict:
 
 
 def config_fields(overrides: dict) -> dict:
-    """JSON ``TrainConfig`` overrides as field values by their own names (``ddpg_jax.config.field_names``):
+    """JSON ``TrainConfig`` overrides as field values by their own names (``ddpg_jax.learn.config.field_names``):
     lists (widths such as ``hidden`` and ``critic_hidden``) become tuples, as the frozen, hashable
     configs hold them. A name that is no field raises ValueError naming it (no JAX device is touched)."""
     from ddpg_jax.learn.config import field_names

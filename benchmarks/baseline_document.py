@@ -28,7 +28,7 @@ terminal here (the -50 penalty makes them so, as in ``--preset document``).
 It measures env transitions/s of its training loop (evaluation excluded, with a breakdown of where
 the time goes) and evaluates the deterministic actor every ``--eval-every`` transitions on a small
 fixed set of start/goal pairs, then at the end on ``--final-eval-episodes`` pairs: the same pairs
-(:func:`ddpg_jax.evaluation.eval_set`, seed 12345), the same C MuJoCo evaluator and metrics
+(:func:`ddpg_jax.evaluate.evaluation.eval_set`, seed 12345), the same C MuJoCo evaluator and metrics
 (``success_rate``, ``final_err``, ``avg_err``, ``jitter``, ...) as ``ddpg_jax``'s CPU evaluation.
 It stops at ``--total-steps`` transitions, after ``--budget-s`` seconds of training, or (with
 ``--stop-at-target``) when the evaluation reaches ``--target`` success, and saves the curve of success
@@ -133,20 +133,21 @@ class BaselineConfig:
 
     def validate(self) -> "BaselineConfig":
         """Raise ``ValueError`` naming the bad field and what is allowed; return self."""
+        from ddpg_jax.core import checks
         from ddpg_jax.envs import TASKS
 
-        def bad(field, allowed):
-            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+        def bad(field, allowed):  # the flag's name and what is allowed (ddpg_jax.core.checks.FLAG)
+            checks.fail(self, field, allowed)
 
         if self.task not in TASKS:
             bad("task", f"one of {sorted(TASKS)}")
         for field in ("total_steps", "batch_size", "buffer_size", "hidden", "critic_every", "actor_every", "eval_episodes"):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not checks.is_int(v) or v < 1:
                 bad(field, "a positive integer")
         for field in ("warmup_steps", "eval_every", "final_eval_episodes", "torch_threads"):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            if not checks.is_int(v) or v < 0:
                 bad(field, "an integer >= 0")
         if self.batch_size > self.buffer_size:
             bad("batch_size", f"at most --buffer-size ({self.buffer_size})")

@@ -10,7 +10,7 @@ kinematics and interpolation; a moving goal means solving again"):
 
 * **fixed goals** (``reach`` / ``pose``): at the first control step the planner reads the goal from
   the observation (TCP position from the joint angles, minus the observed TCP error), solves
-  :func:`ddpg_jax.kinematics.solve_ik` from the current configuration and ``--restarts - 1``
+  :func:`ddpg_jax.model.kinematics.solve_ik` from the current configuration and ``--restarts - 1``
   random ones, moves each joint of each solution by whole turns to its equivalent nearest the
   start (the UR5e's joints span +-2 pi), keeps the converged solution *nearest the start* (least
   time at the joint velocity limits), and interpolates in joint space from start to solution within the velocity
@@ -19,16 +19,16 @@ kinematics and interpolation; a moving goal means solving again"):
 * **moving goals** (``track``): every control step it solves IK again for the goal's current
   position, warm-started from the previous solution, and steps towards it; the solve's wall-clock
   per control step is reported (batched over the episodes, per arm, and for one arm alone). The
-  track figures (:func:`ddpg_jax.evaluation.track_metrics`: RMS and p95 distance over the last
+  track figures (:func:`ddpg_jax.evaluate.evaluation.track_metrics`: RMS and p95 distance over the last
   100 control steps of a 300-step episode, the fraction of episodes under 2 cm RMS) are reported
   at each of ``--goal-speeds`` (default 0.05 / 0.1 / 0.2 m/s), on the same loops
-  (:func:`ddpg_jax.evaluation.eval_goal_paths`, the JAX evaluator's) at every speed.
+  (:func:`ddpg_jax.evaluate.evaluation.eval_goal_paths`, the JAX evaluator's) at every speed.
 
 Each plan is executed as the env's normalised actions, ``a = clip((w_next - q) / max_step, -1, 1)``
 (``w_next`` the next waypoint, ``max_step`` = velocity limit x control period), through the same
 action rule and PD servo on the same C MuJoCo twin, on the same start/goal pairs
-(:func:`ddpg_jax.evaluation.eval_set`, seed 12345) and with the same evaluator and metrics
-(:func:`ddpg_jax.evaluation.evaluate_cpu`) as the learned policies, so its figures sit beside theirs
+(:func:`ddpg_jax.evaluate.evaluation.eval_set`, seed 12345) and with the same evaluator and metrics
+(:func:`ddpg_jax.evaluate.evaluation.evaluate_cpu`) as the learned policies, so its figures sit beside theirs
 (the pose task adds success at 2 cm and 10 degrees and the median angle error). Also reported: time to goal
 (first step within the success radius), TCP and joint path length over the episode, the path's
 ratio to the straight line, jitter (mean sum over joints of |a_t - a_{t-1}|), the IK's convergence
@@ -80,12 +80,14 @@ class IKConfig:
     """Moving goals: also time one arm's solve alone every step (the real-time cost for one robot)."""
 
     def validate(self) -> "IKConfig":
-        def bad(field, allowed):
-            raise ValueError(f"--{field.replace('_', '-')}={getattr(self, field)!r} is not allowed: {allowed}")
+        from ddpg_jax.core import checks
+
+        def bad(field, allowed):  # the flag's name and what is allowed (ddpg_jax.core.checks.FLAG)
+            checks.fail(self, field, allowed)
 
         for field in ("restarts", "max_iters", "track_iters"):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not checks.is_int(v) or v < 1:
                 bad(field, "a positive integer")
         if self.profile not in PROFILES:
             bad("profile", f"one of {list(PROFILES)}")
@@ -144,7 +146,7 @@ class IKPlanner:
     """The IK planner as a batched policy ``obs (N, 24) -> actions (N, 6)`` for one evaluation.
 
     Called once per control step, in order, for all N episodes (the contract of
-    :func:`ddpg_jax.evaluation.evaluate_cpu`). It sees only observations: joint angles (``q / pi``)
+    :func:`ddpg_jax.evaluate.evaluation.evaluate_cpu`). It sees only observations: joint angles (``q / pi``)
     and the TCP's error to the goal, from which it recovers the goal's position by forward
     kinematics. Records what it saw (``q_history``) and what its solves cost.
     """
@@ -303,7 +305,7 @@ def eval_pairs(robot, env_config, num_episodes: int, seed: int):
 
 def eval_paths(robot, env_config, num_episodes: int, seed: int):
     """(path_end, path_side) (N, 6) float64: the moving goals' loops of :func:`eval_pairs`'s episodes,
-    as the JAX evaluator draws them (:func:`ddpg_jax.evaluation.eval_goal_paths`)."""
+    as the JAX evaluator draws them (:func:`ddpg_jax.evaluate.evaluation.eval_goal_paths`)."""
     import jax
 
     from ddpg_jax.evaluate import evaluation
@@ -327,7 +329,7 @@ def run(robot, env_config, q0, goal_q, config: IKConfig = IKConfig(), horizon: i
     The metrics are ddpg_jax's evaluator's (``success_rate``, ``final_err``, ``avg_err``, ``jitter``,
     ``first_reach_step``, ..., the track or pose figures) plus the planner's (time to goal, path
     lengths, IK convergence and cost). ``horizon`` and ``paths`` (moving goals' loops, :func:`eval_paths`)
-    as :func:`ddpg_jax.evaluation.evaluate_cpu`'s. ``per_episode`` holds the per-episode arrays.
+    as :func:`ddpg_jax.evaluate.evaluation.evaluate_cpu`'s. ``per_episode`` holds the per-episode arrays.
     """
     import jax
 

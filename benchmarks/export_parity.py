@@ -1,7 +1,7 @@
 """Export parity: a run's exported actor.pt, driven in C MuJoCo by a consumer built from its
 metadata alone, against the JAX evaluation of the run's checkpoint, on the same start/goal pairs.
 
-1. JAX side: the checkpointed actor (``ddpg_jax.rundir.load_actor_params``) on the evaluation's
+1. JAX side: the checkpointed actor (``ddpg_jax.runs.rundir.load_actor_params``) on the evaluation's
    fixed pairs (the run's ``eval_seed``) with the evaluator ``ddpg_jax.evaluate.evaluation.make_evaluator``
    uses for the backend: ``evaluation.make_jax_evaluator`` (mjx, kinematic) or
    ``evaluation.evaluate_cpu`` (cpu: the C MuJoCo twin); the per-episode figures are kept.

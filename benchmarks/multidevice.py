@@ -4,7 +4,7 @@
     python benchmarks/multidevice.py --virtual-cpu-devices 4 --backend kinematic \\
         --envs-per-device 16 --batch-per-device 64 --hidden 32 32 --chunk-steps 20   # CPU smoke
 
-For each device count D (``TrainConfig.devices``, ddpg_jax/parallel.py) the full training chunk
+For each device count D (``TrainConfig.devices``, ddpg_jax/learn/parallel.py) the full training chunk
 (env steps, replay, updates) is compiled and run once (compile time reported apart), run once more,
 then timed over ``--chunks`` chunks (median chunk time):
 

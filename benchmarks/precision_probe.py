@@ -4,7 +4,7 @@
     python benchmarks/precision_probe.py learn-params.npz --runs 0 1 2      # runs saved by sweep.py --save-params
     python benchmarks/precision_probe.py runs/ur5e --backend kinematic --episodes 256
 
-Runs :func:`ddpg_jax.precision.run_probe` on each policy (the evaluation's fixed pairs, the run's own
+Runs :func:`ddpg_jax.evaluate.precision.run_probe` on each policy (the evaluation's fixed pairs, the run's own
 task, backend and evaluation seed unless given) and writes one JSON (per run: end modes, the
 near-goal comparison, continuations, counterfactuals) and one PNG per run.
 """

@@ -1,7 +1,7 @@
 """The real-time loop on this machine: cycle cost unpaced, deadline misses paced at 60 Hz
 and 240 Hz, with and without online learning, under normal scheduling and SCHED_FIFO.
 
-Cases (each a ``ddpg_jax.realtime.run`` in this process, random reachable goals):
+Cases (each a ``ddpg_jax.deploy.realtime.run`` in this process, random reachable goals):
 
 * ``unpaced``: cycles back to back at the 60 Hz actor (decimation 4): the cost of one cycle
   (observation, TorchScript inference, action rule, 4 physics steps, bookkeeping). Target p99 < 1 ms.

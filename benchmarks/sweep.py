@@ -6,7 +6,7 @@
 SWEEP.json is a list of entries, each a label and TrainConfig overrides over the default preset
 (``{"label": "hold bonus", "hold_bonus": 3.0, "terminate_on_success": false}``). Every entry runs
 with ``--seeds`` seeds; entries (and seeds) that differ only in the fields that change no shape
-(``ddpg_jax.config.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
+(``ddpg_jax.learn.config.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
 other groups run as programs of their own, one after another. Every run is evaluated on the same
 fixed pairs (``--eval-episodes``, the evaluation seed of the config) every ``--eval-every`` chunks,
 so all runs are compared at the same transition counts. Writes one JSON (every run's curve, and per
@@ -31,7 +31,7 @@ _REPO = Path(__file__).resolve().parent.parent
 from benchmarks._common import config_fields  # noqa: E402
 
 POINT_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
-"""The evaluation figures (``ddpg_jax.evaluation.summarize``) kept at every point of a run's curve."""
+"""The evaluation figures (``ddpg_jax.evaluate.evaluation.summarize``) kept at every point of a run's curve."""
 SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "jitter")
 """The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 

@@ -1,6 +1,6 @@
 """The module paths of ddpg_jax before its layers became packages (issue 40), as aliases.
 
-``import ddpg_jax.export`` (or ``from ddpg_jax import rollout``, ``monkeypatch.setattr("ddpg_jax.train.X")``)
+``import ddpg_jax.export`` (or ``from ddpg_jax import rollout``, ``monkeypatch.setattr("ddpg_jax.train.X", ...)``)
 still works: each old path in :data:`MOVED` is the *same module object* as its new home, so
 attributes, private names and monkeypatching behave as before. Nothing is imported until an old
 path is asked for. The README's "Changes" table lists the same moves; new code imports the new paths

@@ -1,4 +1,4 @@
-"""The track and pose figures of ddpg_jax.evaluation on hand-made distances and states (no compile).
+"""The track and pose figures of ddpg_jax.evaluate.evaluation on hand-made distances and states (no compile).
 
 Track: RMS and 95th percentile of the distance over the last ``TRACK_SCORED_STEPS`` of a
 ``TRACK_EVAL_HORIZON``-step episode, tracked when the RMS is under 2 cm. Pose: success at the last

@@ -664,15 +664,18 @@ def test_export_evaluates_a_faulty_call_again(flax_actor, run_dir, tmp_path, mon
     assert result.max_abs_diff <= 2 * result.metadata["export_check"]["float32_bound"]["max"]
 
 
-def test_torch_is_imported_only_by_the_export_module():
+TORCH_USERS = {
+    "ddpg_jax/deploy/export.py": "the export itself: torch at its top",
+    "ddpg_jax/runs/exported.py": "reads an exported actor (rollout, real time): torch inside its loaders",
+    "ddpg_jax/deploy/realtime/actor.py": "runs an exported actor in the real-time loop: torch inside its functions",
+    "ddpg_jax/deploy/realtime/loop.py": "as above",
+}
+
+
+def test_torch_is_imported_only_by_the_export_and_the_exported_actors_consumers():
     offenders = []
     for path in (REPO / "ddpg_jax").rglob("*.py"):
-        if path.name == "export.py" and path.parent.name == "ddpg_jax":
-            continue
-        if path.name == "rollout.py" and path.parent.name == "ddpg_jax":
-            continue  # rolls out an exported actor.pt: imports torch lazily, on that path only
-        if path.name == "realtime.py" and path.parent.name == "ddpg_jax":
-            continue  # runs an exported actor.pt in the real-time loop: imports torch lazily, inside its functions
+        name = str(path.relative_to(REPO))
         for node in ast.walk(ast.parse(path.read_text())):
             names = (
                 [a.name for a in node.names]
@@ -681,7 +684,10 @@ def test_torch_is_imported_only_by_the_export_module():
                 if isinstance(node, ast.ImportFrom)
                 else []
             )
-            offenders += [f"{path.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] == "torch"]
+            if any(n.split(".")[0] == "torch" for n in names):
+                lazy = node.col_offset > 0
+                if name not in TORCH_USERS or (name != "ddpg_jax/deploy/export.py" and not lazy):
+                    offenders.append(f"{name}:{node.lineno}")
     assert offenders == []
 
 

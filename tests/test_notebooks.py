@@ -198,7 +198,7 @@ def test_quickstart_export_runs_with_torch_like_jax(executed):
     assert 0 < bound < 1e-2
     for form in ("torch.jit", "torch.export"):
         assert int(_number(text, rf"max \|{form} - jax\| over (\d+) rolled out")) == rolled_out
-        # each side is within the bound of the exact actions (ddpg_jax.export.float32_bound)
+        # each side is within the bound of the exact actions (ddpg_jax.deploy.export.float32_bound)
         assert _number(text, rf"max \|{form} - jax\| over \d+ rolled out observations: (\S+)") <= 2 * bound
 
 

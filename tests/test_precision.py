@@ -1,4 +1,4 @@
-"""The precision probe (ddpg_jax/precision.py): end modes of hand-made distance series, and the
+"""The precision probe (ddpg_jax/evaluate/precision.py): end modes of hand-made distance series, and the
 whole probe on the kinematic twin with policies whose behaviour is known: a DLS oracle that
 finishes every reach, and the same oracle that stops 15 mm short (it parks)."""
 

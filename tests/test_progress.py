@@ -1,4 +1,4 @@
-"""The training progress display (ddpg_jax/progress.py): 80-column layout, the compiling phase with
+"""The training progress display (ddpg_jax/training/progress.py): 80-column layout, the compiling phase with
 its remembered first-chunk time, per-run success, and printed lines where no live bar works. No
 training: rows are made by hand and the clock is a test clock."""
 

@@ -5,7 +5,7 @@ One small kinematic training run (tests/_small_run.py's SMALL, one chunk, compil
 through the persistent cache) is exported in a module fixture, as tests/test_export.py does. The
 paced run's report is checked against independent recomputations from its recorded trace: the
 deadline count from the cycle times, the tracking error from D-H forward kinematics
-(ddpg_jax.kinematics) of the recorded joint angles, the reached goals from the recorded distances
+(ddpg_jax.model.kinematics) of the recorded joint angles, the reached goals from the recorded distances
 and speeds, and the physics by replaying the recorded actions through CpuReachEnv.step.
 """
 
@@ -26,6 +26,7 @@ from _small_run import SMALL, load_script  # noqa: E402
 
 from ddpg_jax.deploy import online  # noqa: E402
 from ddpg_jax.deploy import realtime as rt
+from ddpg_jax.envs import task
 from ddpg_jax.envs.cpu import CpuReachEnv  # noqa: E402
 
 PACED_S = 2.0
@@ -159,7 +160,7 @@ def test_arm_applies_the_metadatas_action_exponent(actor_path):
     meta = copy.deepcopy(rt.load_actor(actor_path).metadata)
     assert meta["action"]["exponent"] == 1.0
     meta["env_config"]["action_exponent"] = 3.0
-    meta["action"].update(action_rule(rt.task.ReachConfig(**meta["env_config"])))
+    meta["action"].update(action_rule(task.ReachConfig(**meta["env_config"])))
     assert meta["action"]["exponent"] == 3.0 and "|a|**exponent" in meta["action"]["formula"]
     arm = rt.RealtimeArm(meta)
     env = CpuReachEnv(arm.robot, arm.env.config)
@@ -214,6 +215,38 @@ def test_observation_equals_cpu_env(actor_path):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-5, err_msg=f"state {i}")
         angles.append(np.linalg.norm(want[15:18]))
     assert max(angles) > 3.0 and min(angles) < 1e-6
+
+
+def test_a_goal_is_reached_by_the_tasks_success_test(actor_path):
+    """GoalPlan counts a goal reached with task.is_success: within the radius and settled, and for a
+    pose task also within its orientation tolerance (the angle from RealtimeArm.rot_error, the
+    env's rot_err)."""
+    import dataclasses
+
+    arm = rt.RealtimeArm(rt.load_actor(actor_path).metadata)
+    radius, tol = arm.env_config.success_radius, math.radians(arm.env_config.orientation_tolerance_deg)
+    reach = rt.GoalPlan(arm, rt.GoalConfig("fixed", seed=0))
+    assert not reach.update(0, 0.1, 2 * radius, 0.0) and not reach.events[-1]["reached"]
+    assert not reach.update(1, 0.2, 0.5 * radius, 10.0) and not reach.events[-1]["reached"]  # not settled
+    reach.update(2, 0.3, 0.5 * radius, 0.0, rot_err=3.0)  # a reach task ignores the orientation
+    assert reach.events[-1]["reached"] and reach.events[-1]["t_reached"] == 0.3
+    arm.env_config = dataclasses.replace(arm.env_config, pose_task=True)
+    pose = rt.GoalPlan(arm, rt.GoalConfig("fixed", seed=0))
+    pose.update(0, 0.1, 0.5 * radius, 0.0, rot_err=2 * tol)
+    assert not pose.events[-1]["reached"]
+    pose.update(1, 0.2, 0.5 * radius, 0.0, rot_err=0.5 * tol)
+    assert pose.events[-1]["reached"] and pose.events[-1]["t_reached"] == 0.2
+    env = CpuReachEnv(arm.robot, arm.env.config)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q, goal = rng.uniform(arm.q_min, arm.q_max), rng.uniform(arm.q_min, arm.q_max)
+        env.reset_to(goal, goal)
+        goal_rot = env.tcp_rot.copy()
+        env.reset_to(q, goal)
+        env.set_goal(env.goal_pos, goal_rot)
+        _, _, _, _, info = env.step(np.zeros(6))
+        arm.set_state(env.q, env.qdot)
+        assert arm.rot_error(goal_rot) == pytest.approx(info["rot_err"], abs=1e-6)
 
 
 # ------------------------------------------------------------------------------------------------

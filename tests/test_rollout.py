@@ -22,6 +22,7 @@ from _small_run import SMALL, cli_args, load_script  # noqa: E402  (tests/ is on
 from ddpg_jax.envs import task
 from ddpg_jax.evaluate import diagnostics as D
 from ddpg_jax.evaluate import rollout as fr
+from ddpg_jax.evaluate.diagnostics import report as D_report
 from ddpg_jax.learn.config import TrainConfig
 from ddpg_jax.model import kinematics
 
@@ -149,7 +150,7 @@ def test_report_matches_the_npz_and_the_evaluation(rollouts, trained, ur5e):
     assert f"**Overall verdict: {report['overall']['verdict']}**" in md
     for i, ep in enumerate(report["episodes"]):
         assert f"### episode {i}: {ep['verdict']}" in md
-        assert f"| episode {i} | {ep['verdict']} | {D._fmt(ep['metrics']['final_err'])} |" in md
+        assert f"| episode {i} | {ep['verdict']} | {D_report._fmt(ep['metrics']['final_err'])} |" in md
         for name in ep["failures"]:
             assert ep["remedies"][name] in md
     worst = fr.worst_first(report["episodes"])[0]
@@ -287,7 +288,7 @@ def test_bad_input_exits_2_before_any_work_and_keeps_the_report(rollouts, traine
 
 
 def test_video_is_refused_without_gl_and_renders_the_rollout_through_render(rollouts, trained, tmp_path, monkeypatch, capsys):
-    """--video calls ddpg_jax.render exactly as documented. A real software-GL render of one episode
+    """--video calls ddpg_jax.evaluate.render exactly as documented. A real software-GL render of one episode
     took ~37 s on this machine, so render_video itself is stood in for here (render.py has its own
     tests); gl_status's answer decides, before any work, whether the rollout runs."""
     render = pytest.importorskip("ddpg_jax.evaluate.render")

@@ -8,7 +8,7 @@ backend on a GPU and the C MuJoCo twin on a CPU-only machine.
 
 Track runs are also scored at each of --goal-speeds (default 0.05 0.1 0.2 m/s) on the same episodes:
 RMS and p95 distance over the last 100 control steps of a 300-step episode and the fraction of
-episodes under 2 cm RMS (ddpg_jax.evaluation.track_metrics), saved under "by_goal_speed"; pose runs
+episodes under 2 cm RMS (ddpg_jax.evaluate.evaluation.track_metrics), saved under "by_goal_speed"; pose runs
 add success at 2 cm and 10 degrees and the median angle error.
 """
 
@@ -42,7 +42,7 @@ class Args:
     backend: str | None = None
     """mjx, kinematic, rigid or cpu (default: the run's backend on a GPU, cpu otherwise)."""
     goal_speeds: tuple[float, ...] | None = None
-    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluation.TRACK_GOAL_SPEEDS)."""
+    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluate.evaluation.TRACK_GOAL_SPEEDS)."""
 
 
 def figure(key: str, value: float, env_cfg) -> tuple[str, str]:

@@ -42,7 +42,7 @@ class Args:
 def existing_outputs(out: Path) -> list[Path]:
     """The files of an earlier export that writing ``out`` (``*.pt``) would replace: it, its .pt2 and .json."""
     if out.suffix != ".pt":
-        return []  # the export refuses the name itself (ddpg_jax.export.check_output)
+        return []  # the export refuses the name itself (ddpg_jax.deploy.export.check_output)
     return [p for p in (out, out.with_suffix(".pt2"), out.with_suffix(".json")) if p.is_file()]
 
 

@@ -12,7 +12,7 @@ threshold is an option below.
 Writes (default RUN_DIR/rollout/, or <actor>_rollout/ beside an actor.pt):
 
   rollout.npz        every step (obs, action, q, qdot, tcp_pos, tcp_rot, goal_pos, dist, rot_err, ...),
-                    arrays (episodes, T, ...); keys documented in ddpg_jax.rollout.NPZ_KEYS
+                    arrays (episodes, T, ...); keys documented in ddpg_jax.evaluate.rollout.NPZ_KEYS
   report.md/.json   the verdict overall and per episode and the document's remedy for each failure
   plots/*.png       TCP path (3-D), distance, actions and manipulability of the worst episodes;
                     the training curves
@@ -43,7 +43,7 @@ from ddpg_jax.evaluate.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
 
 @dataclasses.dataclass(frozen=True)
 class Thresholds(DiagnosticsConfig):
-    """Every threshold of the checks (ddpg_jax.diagnostics.DiagnosticsConfig)."""
+    """Every threshold of the checks (ddpg_jax.evaluate.diagnostics.DiagnosticsConfig)."""
 
 
 @dataclasses.dataclass(frozen=True)

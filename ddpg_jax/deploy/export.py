@@ -2,7 +2,7 @@
 
     python scripts/export.py RUN_DIR --out actor.pt      # writes actor.pt, actor.pt2, actor.json
 
-    from ddpg_jax.export import export_run
+    from ddpg_jax.deploy.export import export_run
     result = export_run("runs/ur5e", "actor.pt")           # ExportResult(paths, metadata, max_abs_diff)
 
 The exported module is the document's actor, whatever the widths and depth of the trained one::
@@ -681,8 +681,8 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, step: int | N
     """Export the actor of a run directory's latest (or given) checkpoint to ``out`` (``*.pt``).
 
     The input first (the folder, config.json, eval.json, the checkpoint: every byte of its actor
-    read back), then the output (:func:`check_output`). Raises ``ddpg_jax.rundir.RunDirError``
-    (not a run directory, config.json or eval.json unreadable), ``ddpg_jax.checkpoint.CheckpointError``
+    read back), then the output (:func:`check_output`). Raises ``ddpg_jax.runs.rundir.RunDirError``
+    (not a run directory, config.json or eval.json unreadable), ``ddpg_jax.runs.checkpoint.CheckpointError``
     (no checkpoint, or it cannot be read) or :class:`ExportError` (bad output path, unusable run),
     each before anything is written; existing files are left untouched.
     """

@@ -10,15 +10,15 @@ another thread fed through a thread-safe queue. Here
 * the learner thread drains the queue, pairs consecutive entries into transitions labelled with
   the trained task's reward, termination and truncation rules (:class:`TransitionLabeler`, the
   rules of :mod:`ddpg_jax.envs.task`, as ``CpuReachEnv.step`` applies them), stores them in a host
-  replay ring, and runs ``updates_per_call`` DDPG/TD3 updates of :class:`ddpg_jax.learner.Learner`
+  replay ring, and runs ``updates_per_call`` DDPG/TD3 updates of :class:`ddpg_jax.learn.learner.Learner`
   per jitted call (one ``lax.scan``; XLA runs without the GIL), at most ``updates_per_transition``
   updates per received transition. After each call it publishes the new actor weights as a new
   immutable :class:`PublishedWeights` object: the assignment of one attribute, so the control
   thread sees either the old or the new weights, never a mix.
 * :meth:`OnlineLearner.save` writes the fine-tuned run as a new run directory (``config.json`` with
   a new run id and where it came from, a checkpoint of the whole ``TrainingState`` with the
-  fine-tuned learner state, ``online.json``), which ``ddpg_jax.rundir.load_policy``,
-  ``ddpg_jax.export.export_run`` and ``scripts/train.py --resume`` read like any run.
+  fine-tuned learner state, ``online.json``), which ``ddpg_jax.runs.rundir.load_policy``,
+  ``ddpg_jax.deploy.export.export_run`` and ``scripts/train.py --resume`` read like any run.
 
 The learner starts from the run directory's checkpoint (actor, critic, targets, optimiser states:
 a training run, not only an exported actor, since learning needs the critic and the optimiser).
@@ -229,7 +229,7 @@ class HostReplay:
     A stored transition *continues* the one before it when its observation is that one's next
     observation and that one was not terminal (goal changes and episode ends break the chain);
     :meth:`sample` sums rewards over up to ``n`` consecutive transitions of one chain, as the
-    training run's replay does (``ddpg_jax.returns.n_step_return``, shared with ``ddpg_jax.buffer.sample_n_step``), and
+    training run's replay does (``ddpg_jax.learn.returns.n_step_return``, shared with ``ddpg_jax.learn.buffer.sample_n_step``), and
     never crosses the cursor.
     """
 

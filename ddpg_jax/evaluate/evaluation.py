@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ddpg_jax.core import checks
 from ddpg_jax.envs import task
 from ddpg_jax.envs.cpu import CpuReachEnv
 from ddpg_jax.envs.reach import ReachEnv
@@ -81,7 +82,7 @@ def eval_horizon(env_config) -> int:
 def _horizon(horizon, env_config) -> int:
     if horizon is None:
         return eval_horizon(env_config)
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+    if not checks.is_int(horizon) or horizon < 1:
         raise ValueError(f"horizon={horizon!r}; allowed: an integer >= 1 (control steps per episode) or None (eval_horizon)")
     return horizon
 
@@ -90,7 +91,7 @@ def track_metrics(dist, xp, last: int = TRACK_SCORED_STEPS, radius: float = TRAC
     """Per-episode tracking figures of the distances ``dist`` (..., T) over their last ``last``
     steps (all of them when T < last): ``track_rms``, ``track_p95`` (95th percentile) and
     ``track_success`` (1 where the RMS is under ``radius``)."""
-    if isinstance(last, bool) or not isinstance(last, int) or last < 1:
+    if not checks.is_int(last) or last < 1:
         raise ValueError(f"last={last!r}; allowed: an integer >= 1 (scored control steps)")
     scored = dist[..., -last:]
     rms = xp.sqrt(xp.mean(scored**2, axis=-1))

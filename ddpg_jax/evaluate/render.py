@@ -1,13 +1,13 @@
 """Offscreen rendering of a recorded arm trajectory with the goal drawn, to MP4 (or GIF).
 
-    from ddpg_jax import render
+    from ddpg_jax.evaluate import render
     problem = render.gl_status()          # None when render_video can work here, else what is missing
     render.render_video(robot, qpos, goal_pos, "out.mp4", fps=60)   # qpos (T, 6), goal_pos (T, 3)
 
 MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first imported, and the
 package imports mujoco long before anyone asks for a video; a headless machine also needs a
 software backend (Mesa's EGL with llvmpipe, or OSMesa) rather than the default GLFW window. So the
-frames are rendered in a child process (``python -m ddpg_jax.render JOB``) started with the
+frames are rendered in a child process (``python -m ddpg_jax.evaluate.render JOB``) started with the
 backend that :func:`gl_status` found working: the caller's process settings are left alone, and
 a GL driver that crashes takes only the child down. :func:`gl_status` probes ``MUJOCO_GL`` when it
 is set, else ``egl`` then ``osmesa`` (and ``glfw`` where a display exists), each in a short child
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ddpg_jax.core import checks
 from ddpg_jax.model import mjcf
 from ddpg_jax.model.robot import Robot, robot_from_table
 
@@ -156,7 +157,7 @@ def render_video(
     goal_radius: float = DEFAULT_GOAL_RADIUS,
     timeout_s: float | None = None,
 ) -> Path:
-    """Render joint trajectory ``qpos`` (T, 6) [rad] of ``robot`` (a :class:`ddpg_jax.robot.Robot`)
+    """Render joint trajectory ``qpos`` (T, 6) [rad] of ``robot`` (a :class:`ddpg_jax.model.robot.Robot`)
     with the goal at ``goal_pos`` (T, 3) [m] drawn in each frame, at ``fps`` frames per second, to
     ``out_path`` (``.mp4`` or ``.gif``). Returns the path written.
 
@@ -171,10 +172,10 @@ def render_video(
     goal_pos = _array("goal_pos", goal_pos, 3)
     if qpos.shape[0] != goal_pos.shape[0]:
         raise ValueError(f"qpos has {qpos.shape[0]} frames and goal_pos {goal_pos.shape[0]}; they must match")
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+    if not checks.is_number(fps) or not fps > 0:
         raise ValueError(f"fps={fps!r}; it must be a positive number of frames per second")
     for name, v, hi in (("width", width, MAX_WIDTH), ("height", height, MAX_HEIGHT)):
-        if isinstance(v, bool) or not isinstance(v, int) or not 16 <= v <= hi or v % 2:
+        if not checks.is_int(v) or not 16 <= v <= hi or v % 2:
             raise ValueError(f"{name}={v!r}; it must be an even number of pixels in [16, {hi}]")
     if not (isinstance(goal_radius, (int, float)) and math.isfinite(goal_radius) and goal_radius > 0):
         raise ValueError(f"goal_radius={goal_radius!r}; it must be a positive distance [m]")

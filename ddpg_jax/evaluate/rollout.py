@@ -3,27 +3,27 @@
     python scripts/rollout.py runs/ur5e                   # a training run directory
     python scripts/rollout.py runs/ur5e/actor.pt          # or its exported TorchScript actor
 
-    from ddpg_jax import rollout
+    from ddpg_jax.evaluate import rollout
     outcome = rollout.rollout_and_report("runs/ur5e")          # -> runs/ur5e/rollout/
     outcome = rollout.diagnose_run(run_dir, params=actor)     # end-of-training call
 
 The policy is frozen (deterministic, no exploration) and rolled out on the C MuJoCo twin
 (:class:`~ddpg_jax.envs.cpu.CpuReachEnv`) with the evaluation semantics of
 :func:`ddpg_jax.envs.task.episode_metrics`: ``terminate_on_success`` off, the full horizon, no
-early stop. The start/goal pairs are :func:`ddpg_jax.evaluation.eval_set`'s for the seed (default:
+early stop. The start/goal pairs are :func:`ddpg_jax.evaluate.evaluation.eval_set`'s for the seed (default:
 the run's ``eval_seed``), so a run directory and its exported ``actor.pt`` roll out the same pairs,
 and ``--episodes N --seed S`` rolls out the pairs ``scripts/evaluate.py --episodes N --seed S
 --backend cpu`` evaluates. Every step is recorded (:data:`NPZ_KEYS`), each episode is checked by
-:func:`ddpg_jax.diagnostics.analyze_episode` (with the robot's D-H manipulability, condition number
+:func:`ddpg_jax.evaluate.diagnostics.analyze_episode` (with the robot's D-H manipulability, condition number
 and joint limits), a run directory's ``metrics.jsonl`` by
-:func:`~ddpg_jax.diagnostics.analyze_curves`, and the output folder receives::
+:func:`~ddpg_jax.evaluate.diagnostics.analyze_curves`, and the output folder receives::
 
     OUT/rollout.npz        every step of every episode (keys: NPZ_KEYS; arrays (episodes, T, ...))
     OUT/report.md         verdict overall and per episode, the document's remedy per failure
     OUT/report.json       the same, plain JSON (every check's numbers)
     OUT/plots/*.png       per plotted episode: TCP path 3-D, distance, actions, manipulability;
                           training_curves.png (run directories)
-    --video out.mp4       the rollout rendered offscreen (ddpg_jax.render)
+    --video out.mp4       the rollout rendered offscreen (ddpg_jax.evaluate.render)
 
 Row ``t`` of every (episodes, T, ...) array is control step ``t + 1``: ``obs[t]`` is what the
 policy saw, ``action[t]`` what it answered (clipped to [-1, 1], as applied), and the state
@@ -33,7 +33,7 @@ physics steps. ``dist[:, -1]`` is the evaluation's ``final_err`` and ``dist.mean
 
 Nothing is written before everything was checked (source, checkpoint step, output folder, video
 path and offscreen GL) and nothing existing is replaced without ``overwrite``. torch is imported
-only on the ``actor.pt`` path (through :mod:`ddpg_jax.export` and for the tensor conversion).
+only on the ``actor.pt`` path (:func:`ddpg_jax.runs.policy.torchscript_policy`, the loader every consumer shares).
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ class RolloutConfig:
     """Video frame rate; None: the control rate (real time)."""
     plot_curves: bool = True
     """Plot a run directory's training curves into OUT/plots; False links the run's own
-    plots/training_curves.png instead (when it exists; ddpg_jax.train writes it at the end)."""
+    plots/training_curves.png instead (when it exists; ddpg_jax.training.loop writes it at the end)."""
     overwrite: bool = False
     """Replace an existing report / npz / video in the output folder."""
 
@@ -361,7 +361,7 @@ rollout_env_config = task.eval_env_config
 
 
 def start_goal_pairs(robot: Robot, env_config: task.ReachConfig, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluation.eval_set`'s pairs.
+    """(start_q, goal_q), each (episodes, 6) float64: :func:`ddpg_jax.evaluate.evaluation.eval_set`'s pairs.
 
     Drawn by the kinematic twin's sampling rule, which is the run's evaluation's (:func:`ddpg_jax.evaluate.evaluation.make_evaluator`).
     """
@@ -468,7 +468,8 @@ def read_metrics(path: Path) -> list[dict]:
 
 def analyze_rollout(record: dict, robot: Robot, config: DiagnosticsConfig) -> list[dict]:
     """:func:`diagnostics.analyze_episode` of every episode, each with its name, evaluation metrics,
-    start configuration and goal."""
+    start configuration and goal (a None success radius: :meth:`DiagnosticsConfig.for_task`'s default)."""
+    config = config.for_task()
     per = evaluation_metrics(record, config.success_radius)
     out = []
     for i in range(len(record["dist"])):
@@ -501,6 +502,7 @@ def _pick(episodes: Sequence[dict], count: int | str) -> list[int]:
 
 def plot_episode(record: dict, i: int, ep: dict, folder: Path, config: DiagnosticsConfig) -> list[Path]:
     """The four PNGs of episode ``i``: TCP path (3-D), distance, actions, manipulability."""
+    config = config.for_task()
     c = ep["checks"]
     jitter = sorted(set(c["jitter"]["steps"]) | set(c["jitter"]["abrupt_steps"]))
     jumps = c["jump"]["steps"]
@@ -725,7 +727,7 @@ def diagnose_run(
 ) -> RolloutOutcome:
     """End-of-training rollout of a run into ``RUN_DIR/rollout/`` (replacing an older rollout there).
 
-    For ``ddpg_jax.train.train`` after the final evaluation: ``params`` (the in-memory plain actor,
+    For ``ddpg_jax.training.loop.train`` after the final evaluation: ``params`` (the in-memory plain actor,
     ``trainer.plain_actor(state)``, one run's) skips reading the checkpoint back; the pairs are the run's
     ``eval_seed``'s. The report links the run's own ``plots/training_curves.png`` instead of
     drawing it again. Raises :class:`RolloutError` on a run directory that cannot be rolled out.

@@ -1,7 +1,7 @@
 """The training configuration: ``TrainConfig``, its presets, the machine's auto values, validation.
 
 ``TrainConfig`` holds the task's settings as ``env`` (a :class:`~ddpg_jax.envs.task.ReachConfig`) and
-the update's as ``learner`` (a :class:`~ddpg_jax.learner.LearnerConfig`), each defined once in its own
+the update's as ``learner`` (a :class:`~ddpg_jax.learn.learner.LearnerConfig`), each defined once in its own
 module; the command line shows every field under its own name (``--w-precision``, ``--gamma``). A
 field's default is set once: in its dataclass, or, where the trainer's default preset differs
 from the document's task or update, in :data:`TRAINING_TASK` / :data:`TRAINING_LEARNER`. The other

@@ -104,7 +104,7 @@ class LearnerState:
     updates: jax.Array  # () int32 critic updates done
 
 
-RUN_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty", "input_scale")
+UPDATE_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty", "input_scale")
 """The values an update may take per call (``hp``) instead of from the config: the runs of one
 vmapped program may differ in them. The learning rates live in the optimiser states instead."""
 
@@ -140,7 +140,7 @@ class Learner:
         input_scale: tuple[float, ...] | None = None,
     ):
         """``hidden``: the actor's widths (and the critic's unless ``critic_hidden`` is given);
-        ``critic_joint_angles``: see :class:`ddpg_jax.networks.Critic`; ``input_scale``: per-feature
+        ``critic_joint_angles``: see :class:`ddpg_jax.learn.networks.Critic`; ``input_scale``: per-feature
         factors both networks apply to the observation (None: none). The actor that leaves
         training (checkpoint item ``actor``, export) is :meth:`plain_actor_params`, on the plain observation."""
         self.config = config.validate()
@@ -257,13 +257,13 @@ class Learner:
     def update(self, state: LearnerState, batch, key, axis_name: str | None = None, hp=None):
         """One critic update, and an actor + target update every ``policy_delay`` critic updates.
 
-        ``hp``: per-call values of :data:`RUN_PARAMS` (a vmapped run's own; missing ones: the config's).
+        ``hp``: per-call values of :data:`UPDATE_PARAMS` (a vmapped run's own; missing ones: the config's).
 
         ``axis_name``: data parallelism. Each device along that mapped axis holds its own part of
         the batch (equal sizes); the critic and actor gradients and the returned metrics are
         averaged over the axis (``lax.pmean``), so every device applies the update of the whole
         batch. For ``shard_map(check_vma=False)`` or ``pmap`` (with ``check_vma=True`` JAX already
-        sums the gradient of a replicated parameter; see ddpg_jax/parallel.py).
+        sums the gradient of a replicated parameter; see ddpg_jax/learn/parallel.py).
         """
         cfg = self.config
         mean = (lambda x: x) if axis_name is None else (lambda x: jax.lax.pmean(x, axis_name))

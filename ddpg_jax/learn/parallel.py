@@ -14,7 +14,7 @@ The per-device program is the trainer's pure chunk program for one device's shar
   losses) with ``lax.pmean``, so every device applies the same update to the same parameters: the
   global batch is ``batch_size``, as on one device;
 - the per-device metrics are combined with ``psum`` / ``pmean`` as the trainer declares each
-  (``ddpg_jax.trainer.STEP_REDUCTIONS``).
+  (``ddpg_jax.learn.trainer.STEP_REDUCTIONS``).
 
 ``shard_map`` runs with ``check_vma=False`` (the classic ``pmap`` semantics: the gradient with
 respect to a replicated parameter is the device's own, averaged explicitly by the learner); that

@@ -1,8 +1,8 @@
 """n-step returns of sampled windows, over an array namespace ``xp`` (``numpy`` or ``jax.numpy``).
 
-One definition for the training run's device replay (:func:`ddpg_jax.buffer.sample_n_step`, windows
+One definition for the training run's device replay (:func:`ddpg_jax.learn.buffer.sample_n_step`, windows
 of one env's consecutive slots) and the online learner's host replay
-(:class:`ddpg_jax.online.HostReplay`, chains of single transitions): each finds its windows in its
+(:class:`ddpg_jax.deploy.online.HostReplay`, chains of single transitions): each finds its windows in its
 own layout and hands the windows' rewards and flags here.
 """
 

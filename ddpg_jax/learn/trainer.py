@@ -3,7 +3,7 @@
 ``Trainer(config)`` builds the env, the learner and the jitted programs; ``Trainer.init()`` gives the
 initial state and ``Trainer.train_chunk(state)`` runs ``chunk_steps`` env steps with their updates as
 one jitted ``lax.scan`` (the state is donated). Several runs (``--seeds``, sweeps) train in one
-program, vmapped over a leading run axis. The loop around it is :func:`ddpg_jax.train.train`.
+program, vmapped over a leading run axis. The loop around it is :func:`ddpg_jax.training.loop.train`.
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ from ddpg_jax.envs import make_env, task
 from ddpg_jax.learn import buffer, parallel
 from ddpg_jax.learn.buffer import ReplayBuffer
 from ddpg_jax.learn.config import LEARNER_PARAMS, RUN_PARAMS, SWITCHES, TASK_PARAMS, TrainConfig, group_config, run_configs
-from ddpg_jax.learn.learner import RUN_PARAMS as UPDATE_PARAMS
-from ddpg_jax.learn.learner import Learner, LearnerState, soft_update, with_learning_rate
+from ddpg_jax.learn.learner import UPDATE_PARAMS, Learner, LearnerState, soft_update, with_learning_rate
 
 
 @struct.dataclass
@@ -88,7 +87,7 @@ class Trainer:
         self.train_chunk = jax.jit(self.chunk_fn(), donate_argnums=0)
         self.init_program = jax.jit(self.init_runs if self.runs is not None else self.init_one)
         """The jitted initial state from :meth:`run_keys` (sharded over the mesh with several devices)."""
-        # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/parallel.py).
+        # Several devices: the same chunk, shard_mapped over a 1-D mesh (ddpg_jax/learn/parallel.py).
         self.devices = parallel.resolve_devices(config.devices)
         self.mesh = parallel.make_mesh(self.devices)
         self.state_shardings = None  # one device: wherever jit puts the state

@@ -1,7 +1,7 @@
 """Differentiable kinematics of D-H chains in ``jax.numpy``.
 
 Every function takes joint coordinates ``q`` of shape ``(..., n)`` (any batch shape; the D-H
-angle is ``q + theta_offset``, see :mod:`ddpg_jax.robot`) and is safe under ``jit``, ``vmap``
+angle is ``q + theta_offset``, see :mod:`ddpg_jax.model.robot`) and is safe under ``jit``, ``vmap``
 and ``grad``. Frames are 4x4 homogeneous matrices; positions in metres.
 """
 

@@ -3,7 +3,7 @@
 Layout (chosen for MJX speed, docs/robots.md): one body per link, each carrying a hinge about
 its own z axis, each child body placed by its parent row's D-H transform; no joint-less
 intermediate bodies. Body i sits at frame i-1 of the chain rotated by the row's theta offset,
-so MuJoCo's ``qpos[i]`` is the D-H angle minus the offset (:mod:`ddpg_jax.robot`). The flange
+so MuJoCo's ``qpos[i]`` is the D-H angle minus the offset (:mod:`ddpg_jax.model.robot`). The flange
 frame is the site ``tcp`` on the last link.
 
 Links are capsules from their joint to the next joint origin carrying the table's masses;
@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ddpg_jax.core import checks
 from ddpg_jax.model.robot import Robot
 
 DEFAULT_TIMESTEP = 1.0 / 240.0
@@ -84,7 +85,7 @@ def generate_mjcf(
         raise ValueError(f"timestep={timestep!r}; it must be a positive number of seconds")
     if payload_mass < 0:
         raise ValueError(f"payload_mass={payload_mass!r}; it must be >= 0 kg")
-    if isinstance(ls_iterations, bool) or not isinstance(ls_iterations, int) or ls_iterations < 1:
+    if not checks.is_int(ls_iterations) or ls_iterations < 1:
         raise ValueError(f"ls_iterations={ls_iterations!r}; it must be an integer >= 1")
     dh = robot.dh
     n = robot.num_joints

@@ -24,6 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ddpg_jax.core import checks
+
 NUM_JOINTS = 6
 CONVENTIONS = ("standard", "modified")
 
@@ -210,7 +212,7 @@ def robot_from_table(table: dict, path: Path | None = None) -> Robot:
                 value = _ROW_DEFAULTS[field] / _ROW_FIELDS[field][0]
             else:
                 value = row[field]
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if not (checks.is_int(value) or isinstance(value, float)):
                 raise fail(f"joint row {i}: field '{field}' must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise fail(f"joint row {i}: field '{field}' is {value}; it must be finite")

@@ -6,7 +6,7 @@ returning, because the training loop donates the state's buffers to the next chu
 always pass an abstract target placed on this process's devices, so a run saved on a GPU loads
 on a CPU-only machine.
 
-Several devices (ddpg_jax/parallel.py): orbax saves the global arrays (each shard written by the
+Several devices (ddpg_jax/learn/parallel.py): orbax saves the global arrays (each shard written by the
 process that holds it), and a restore into an abstract state that carries the trainer's
 shardings (``parallel.abstract_state(trainer)``) lays them out for the mesh of this run, so a
 run saved on N devices resumes on M (the env axis is re-sharded; ``num_envs`` stays the same).

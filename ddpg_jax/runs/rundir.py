@@ -9,7 +9,7 @@ Layout::
     RUN_DIR/checkpoints/N/    orbax: the whole TrainingState ("state") and the actor ("actor")
     RUN_DIR/plots/*.png       training curves (reward, critic loss, actor loss, success rate)
     RUN_DIR/eval.json         the final evaluation
-    RUN_DIR/rollout/          the frozen-policy rollout and its diagnostics (ddpg_jax.rollout)
+    RUN_DIR/rollout/          the frozen-policy rollout and its diagnostics (ddpg_jax.evaluate.rollout)
 
 Several seeds trained at once (``--seeds K``): RUN_DIR/config.json and RUN_DIR/checkpoints/ hold
 the whole run (every state leaf with a leading run axis), RUN_DIR/summary.json each seed's final

@@ -1,7 +1,7 @@
 """Training a run: the Python loop around the jitted trainer that logs, evaluates and checkpoints.
 
-    from ddpg_jax.config import preset_config
-    from ddpg_jax.train import train
+    from ddpg_jax.learn.config import preset_config
+    from ddpg_jax.training.loop import train
     result = train(preset_config("default", num_envs=1024), "runs/ur5e")
 
 The run directory's layout and loaders are :mod:`ddpg_jax.runs.rundir`; the jitted chunk is
@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator
 import jax
 import numpy as np
 
-from ddpg_jax.core import utils
+from ddpg_jax.core import checks, utils
 from ddpg_jax.evaluate import evaluation, plots, rollout
 from ddpg_jax.learn import parallel
 from ddpg_jax.learn.config import TrainConfig, update_to_data_ratio
@@ -189,12 +189,12 @@ def train(
     resume then continues exactly. ``keep_checkpoints``: the newest this many checkpoints stay on
     disk. ``save_buffer=False``: the checkpoint at the end of a finished run leaves out the replay
     buffer (it evaluates and exports, but cannot be resumed; a stop's checkpoint keeps it).
-    ``latest_link``: point ``<out's parent>/latest`` at ``out`` (:func:`ddpg_jax.rundir.link_latest`).
+    ``latest_link``: point ``<out's parent>/latest`` at ``out`` (:func:`ddpg_jax.runs.rundir.link_latest`).
     """
     out = Path(out)
     phases = {"since_import_at_call": time.perf_counter() - utils.IMPORT_TIME}  # where the process's seconds go
     t_call = time.perf_counter()
-    if isinstance(keep_checkpoints, bool) or not isinstance(keep_checkpoints, int) or keep_checkpoints < 1:
+    if not checks.is_int(keep_checkpoints) or keep_checkpoints < 1:
         raise ValueError(f"--keep-checkpoints={keep_checkpoints!r} is not allowed: a positive integer (the newest N stay on disk)")
     config.validate()
     check_robot(config.robot)

@@ -155,7 +155,7 @@ def clock(seconds: float | None) -> str:
 
 
 class Progress:
-    """The progress of ``ddpg_jax.train.train``: a live two-line bar in a terminal or Jupyter (with
+    """The progress of ``ddpg_jax.training.loop.train``: a live two-line bar in a terminal or Jupyter (with
     ipywidgets), else one printed line per chunk (and a "compiling" line every :data:`LINE_INTERVAL_S`)."""
 
     def __init__(self, config: Any, enabled: bool, start: int, *, console: Any = None, times_dir: Path | None = None):

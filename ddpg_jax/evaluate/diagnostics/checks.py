@@ -41,8 +41,8 @@ def _quality_fn():
 def kinematic_quality(dh, q) -> KinematicQuality:
     """Manipulability and condition number along a joint trajectory ``q`` of shape (T, n).
 
-    Uses :func:`ddpg_jax.kinematics.geometric_jacobian`, :func:`~ddpg_jax.kinematics.manipulability`
-    and :func:`~ddpg_jax.kinematics.condition_number`, in float64 so values near a singularity
+    Uses :func:`ddpg_jax.model.kinematics.geometric_jacobian`, :func:`~ddpg_jax.model.kinematics.manipulability`
+    and :func:`~ddpg_jax.model.kinematics.condition_number`, in float64 so values near a singularity
     keep their digits. Jitted, with the rows padded to a power of two (at least 256) so that
     trajectories of different lengths share a few compiled programs (cheaper than running the
     same maths op by op for every new length).
