@@ -343,7 +343,12 @@ def evaluate_episodes(
 ) -> dict:
     """Per-episode metrics of the deterministic ``policy(params, obs)`` on :func:`eval_set`'s pairs
     for ``seed`` (:func:`make_evaluator`), on the host."""
-    return jax.device_get(make_evaluator(robot, env_config, policy, num_episodes, seed, backend, horizon)(params))
+    return _on_host(make_evaluator(robot, env_config, policy, num_episodes, seed, backend, horizon)(params), backend)
+
+
+def _on_host(per_episode: dict, backend: str) -> dict:
+    """A JAX evaluator's metrics copied to the host (in the pytree's key order); C MuJoCo's are there already, in theirs."""
+    return per_episode if backend == "cpu" else jax.device_get(per_episode)
 
 
 def evaluate_policy(
@@ -360,7 +365,7 @@ def evaluate_policy(
     """:func:`summarize` of :func:`evaluate_episodes`, with the backend and seed; ``evaluators`` (of
     the same robot, task and policy) keeps the evaluators of repeated calls (``horizon`` None only)."""
     if evaluators is not None and horizon is None:
-        per_episode = jax.device_get(evaluators.get(backend, num_episodes, seed)(params))
+        per_episode = _on_host(evaluators.get(backend, num_episodes, seed)(params), backend)
     else:
         per_episode = evaluate_episodes(robot, env_config, policy, params, num_episodes, seed, backend, horizon)
     return {**summarize(per_episode), "backend": backend, "seed": seed}
