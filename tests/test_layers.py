@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import importlib
 import importlib.util
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -176,6 +177,16 @@ def test_pyproject_lists_every_package():
     listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     packages = {module_name(p.parent / "__init__.py") for p in PACKAGE.rglob("__init__.py")}
     assert packages - listed == set(), "pyproject.toml's [tool.setuptools] packages misses these (pip install . would too)"
+
+
+def test_git_keeps_every_module():
+    """No module of the package is git-ignored (``runs/`` and ``realtime/``, the commands' outputs, name
+    two packages too), so a clone, and ``pip install .`` from it, has every one."""
+    if not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    files = [str(p.relative_to(REPO)) for p in sorted(PACKAGE.rglob("*.py"))]
+    out = subprocess.run(["git", "check-ignore", "--no-index", *files], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.stdout.split() == []
 
 
 def test_no_module_is_over_800_lines():
