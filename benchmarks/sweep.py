@@ -6,7 +6,7 @@
 SWEEP.json is a list of entries, each a label and TrainConfig overrides over the default preset
 (``{"label": "hold bonus", "hold_bonus": 3.0, "terminate_on_success": false}``). Every entry runs
 with ``--seeds`` seeds; entries (and seeds) that differ only in the fields that change no shape
-(``ddpg_jax.config.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
+(``ddpg_jax.learn.config.RUN_PARAMS``) train together in one jitted program, vmapped over a run axis; the
 other groups run as programs of their own, one after another. Every run is evaluated on the same
 fixed pairs (``--eval-episodes``, the evaluation seed of the config) every ``--eval-every`` chunks,
 so all runs are compared at the same transition counts. Writes one JSON (every run's curve, and per
@@ -31,7 +31,7 @@ _REPO = Path(__file__).resolve().parent.parent
 from benchmarks._common import config_fields  # noqa: E402
 
 POINT_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
-"""The evaluation figures (``ddpg_jax.evaluation.summarize``) kept at every point of a run's curve."""
+"""The evaluation figures (``ddpg_jax.evaluate.evaluation.summarize``) kept at every point of a run's curve."""
 SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "jitter")
 """The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 
@@ -39,7 +39,7 @@ SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_er
 def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, object]]:
     """(label, TrainConfig) of every run: each entry's overrides over ``base`` with ``seeds`` seeds
     (``seed``, ``seed + 1``, ... from the entry's own ``seed``, default 0). Unknown fields raise."""
-    from ddpg_jax.config import preset_config
+    from ddpg_jax.learn.config import preset_config
 
     runs = []
     for i, entry in enumerate(entries):
@@ -55,7 +55,7 @@ def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, objec
 
 def programs(runs: list[tuple[str, object]]) -> list[list[tuple[str, object]]]:
     """The runs grouped into programs: runs that differ only in ``RUN_FIELDS`` share one."""
-    from ddpg_jax.config import RUN_FIELDS
+    from ddpg_jax.learn.config import RUN_FIELDS
 
     def key(config):
         return tuple((k, v) for k, v in config.flat().items() if k not in RUN_FIELDS)
@@ -82,19 +82,19 @@ def run_program(
     import jax
     import numpy as np
 
-    from ddpg_jax import utils
-    from ddpg_jax.config import eval_env_config
-    from ddpg_jax.envs.reach import ReachEnv
-    from ddpg_jax.evaluation import make_jax_evaluator, summarize
-    from ddpg_jax.trainer import Trainer
+    from ddpg_jax.core import utils
+    from ddpg_jax.evaluate.evaluation import make_evaluator, summarize
+    from ddpg_jax.learn.trainer import Trainer
+    from ddpg_jax.training.loop import run_chunks
 
     t0 = time.perf_counter()
     configs = [c for _, c in runs]
     trainer = Trainer(configs[0], runs=configs if len(configs) > 1 else None)
     cfg = trainer.config
     k = len(configs)
-    eval_env = ReachEnv(trainer.env.robot, eval_env_config(trainer.env_config), backend=cfg.backend, autoreset=False)
-    evaluate = make_jax_evaluator(eval_env, trainer.learner.plain_policy, eval_episodes, cfg.eval_seed)
+    evaluate = make_evaluator(
+        trainer.env.robot, trainer.env_config, trainer.learner.plain_policy, eval_episodes, cfg.eval_seed, cfg.backend
+    )
     if k > 1 and trainer.env_config.action_exponent != 1.0:  # each run moves by its own action rule
         evaluate_all = jax.jit(jax.vmap(lambda params, p: evaluate(params, {"action_exponent": p})))
         eval_inputs = jax.jit(lambda s: (trainer.plain_actor(s), s.hparams["action_exponent"]))
@@ -115,12 +115,9 @@ def run_program(
     train_chunk, evaluate_all = compiled["chunk"], compiled["eval"]
     curves: list[list[dict]] = [[] for _ in range(k)]
     chunk, train_s, transitions = 0, 0.0, 0
-    while chunk < cfg.num_chunks:
-        t_chunk = time.perf_counter()
-        state, metrics = train_chunk(state)
-        jax.block_until_ready(metrics)
-        train_s += time.perf_counter() - t_chunk
-        chunk += 1
+    for step in run_chunks(trainer, state, train_chunk=train_chunk):  # the training loop's own (metrics fetched: it waits)
+        state, chunk = step.state, step.index
+        train_s += step.seconds
         transitions = chunk * cfg.chunk_steps * cfg.num_envs
         over = time.perf_counter() - t0 >= budget_s
         if chunk % eval_every and chunk != cfg.num_chunks and not over:
@@ -289,7 +286,7 @@ def main(argv=None) -> int:
         p.error(f"{args.sweep}: not a readable JSON sweep ({err})")
     if not isinstance(entries, list) or not entries:
         p.error(f"{args.sweep}: a sweep is a non-empty JSON list of entries")
-    from ddpg_jax import utils
+    from ddpg_jax.core import utils
 
     utils.enable_compilation_cache(tempfile.mkdtemp() if args.cold else None)
     base = {"num_envs": args.num_envs, "total_steps": args.total_steps, **({"backend": args.backend} if args.backend else {})}

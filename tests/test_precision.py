@@ -1,4 +1,4 @@
-"""The precision probe (ddpg_jax/precision.py): end modes of hand-made distance series, and the
+"""The precision probe (ddpg_jax/evaluate/precision.py): end modes of hand-made distance series, and the
 whole probe on the kinematic twin with policies whose behaviour is known: a DLS oracle that
 finishes every reach, and the same oracle that stops 15 mm short (it parks)."""
 
@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ddpg_jax import kinematics
 from ddpg_jax.envs import make_config, make_env, task
-from ddpg_jax.precision import PrecisionProbe, ProbeConfig, end_modes, run_probe, summarize_modes
+from ddpg_jax.evaluate.precision import PrecisionProbe, ProbeConfig, end_modes, run_probe, summarize_modes
+from ddpg_jax.model import kinematics
 
 DT = 1.0 / 60.0
 

@@ -1,4 +1,4 @@
-"""The training progress display (ddpg_jax/progress.py): 80-column layout, the compiling phase with
+"""The training progress display (ddpg_jax/training/progress.py): 80-column layout, the compiling phase with
 its remembered first-chunk time, per-run success, and printed lines where no live bar works. No
 training: rows are made by hand and the clock is a test clock."""
 
@@ -10,8 +10,8 @@ import json
 import pytest
 from rich.console import Console
 
-from ddpg_jax import progress as P
-from ddpg_jax.config import TrainConfig
+from ddpg_jax.learn.config import TrainConfig
+from ddpg_jax.training import progress as P
 
 CONFIG = TrainConfig(num_envs=8, total_steps=4_400, chunk_steps=50)  # 550 env steps: 11 chunks
 

@@ -5,7 +5,7 @@ One small kinematic training run (tests/_small_run.py's SMALL, one chunk, compil
 through the persistent cache) is exported in a module fixture, as tests/test_export.py does. The
 paced run's report is checked against independent recomputations from its recorded trace: the
 deadline count from the cycle times, the tracking error from D-H forward kinematics
-(ddpg_jax.kinematics) of the recorded joint angles, the reached goals from the recorded distances
+(ddpg_jax.model.kinematics) of the recorded joint angles, the reached goals from the recorded distances
 and speeds, and the physics by replaying the recorded actions through CpuReachEnv.step.
 """
 
@@ -24,8 +24,9 @@ pytest.importorskip("torch")
 
 from _small_run import SMALL, load_script  # noqa: E402
 
-from ddpg_jax import online  # noqa: E402
-from ddpg_jax import realtime as rt
+from ddpg_jax.deploy import online  # noqa: E402
+from ddpg_jax.deploy import realtime as rt
+from ddpg_jax.envs import task
 from ddpg_jax.envs.cpu import CpuReachEnv  # noqa: E402
 
 PACED_S = 2.0
@@ -40,8 +41,8 @@ unit test's."""
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from ddpg_jax.config import TrainConfig
-    from ddpg_jax.train import train
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.training.loop import train
 
     out = tmp_path_factory.mktemp("realtime_run") / "run"
     train(TrainConfig.from_fields(**SMALL), out=out, progress=False, max_chunks=1)  # one chunk: learnt weights, a checkpoint
@@ -50,7 +51,7 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def actor_path(run_dir, tmp_path_factory):
-    from ddpg_jax.export import export_run
+    from ddpg_jax.deploy.export import export_run
 
     out = tmp_path_factory.mktemp("realtime_actor") / "actor.pt"
     export_run(run_dir, out)
@@ -108,7 +109,7 @@ def test_paced_run_report(paced):
 def test_tracking_error_matches_forward_kinematics(paced):
     import jax
 
-    from ddpg_jax import kinematics
+    from ddpg_jax.model import kinematics
 
     result, paths = paced
     report = json.loads(paths["report"].read_text())
@@ -154,12 +155,12 @@ def test_arm_applies_the_metadatas_action_exponent(actor_path):
     metadata whose exponent disagrees with its env_config is refused."""
     import copy
 
-    from ddpg_jax.export import action_rule
+    from ddpg_jax.deploy.export import action_rule
 
     meta = copy.deepcopy(rt.load_actor(actor_path).metadata)
     assert meta["action"]["exponent"] == 1.0
     meta["env_config"]["action_exponent"] = 3.0
-    meta["action"].update(action_rule(rt.task.ReachConfig(**meta["env_config"])))
+    meta["action"].update(action_rule(task.ReachConfig(**meta["env_config"])))
     assert meta["action"]["exponent"] == 3.0 and "|a|**exponent" in meta["action"]["formula"]
     arm = rt.RealtimeArm(meta)
     env = CpuReachEnv(arm.robot, arm.env.config)
@@ -216,14 +217,46 @@ def test_observation_equals_cpu_env(actor_path):
     assert max(angles) > 3.0 and min(angles) < 1e-6
 
 
+def test_a_goal_is_reached_by_the_tasks_success_test(actor_path):
+    """GoalPlan counts a goal reached with task.is_success: within the radius and settled, and for a
+    pose task also within its orientation tolerance (the angle from RealtimeArm.rot_error, the
+    env's rot_err)."""
+    import dataclasses
+
+    arm = rt.RealtimeArm(rt.load_actor(actor_path).metadata)
+    radius, tol = arm.env_config.success_radius, math.radians(arm.env_config.orientation_tolerance_deg)
+    reach = rt.GoalPlan(arm, rt.GoalConfig("fixed", seed=0))
+    assert not reach.update(0, 0.1, 2 * radius, 0.0) and not reach.events[-1]["reached"]
+    assert not reach.update(1, 0.2, 0.5 * radius, 10.0) and not reach.events[-1]["reached"]  # not settled
+    reach.update(2, 0.3, 0.5 * radius, 0.0, rot_err=3.0)  # a reach task ignores the orientation
+    assert reach.events[-1]["reached"] and reach.events[-1]["t_reached"] == 0.3
+    arm.env_config = dataclasses.replace(arm.env_config, pose_task=True)
+    pose = rt.GoalPlan(arm, rt.GoalConfig("fixed", seed=0))
+    pose.update(0, 0.1, 0.5 * radius, 0.0, rot_err=2 * tol)
+    assert not pose.events[-1]["reached"]
+    pose.update(1, 0.2, 0.5 * radius, 0.0, rot_err=0.5 * tol)
+    assert pose.events[-1]["reached"] and pose.events[-1]["t_reached"] == 0.2
+    env = CpuReachEnv(arm.robot, arm.env.config)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q, goal = rng.uniform(arm.q_min, arm.q_max), rng.uniform(arm.q_min, arm.q_max)
+        env.reset_to(goal, goal)
+        goal_rot = env.tcp_rot.copy()
+        env.reset_to(q, goal)
+        env.set_goal(env.goal_pos, goal_rot)
+        _, _, _, _, info = env.step(np.zeros(6))
+        arm.set_state(env.q, env.qdot)
+        assert arm.rot_error(goal_rot) == pytest.approx(info["rot_err"], abs=1e-6)
+
+
 # ------------------------------------------------------------------------------------------------
 # Online learning
 # ------------------------------------------------------------------------------------------------
 
 
 def test_learning_thread_consumes_swaps_and_saves(run_dir, actor_path, tmp_path):
-    from ddpg_jax.export import export_run, float32_bound, outside_bound
-    from ddpg_jax.rundir import load_policy, read_run_config
+    from ddpg_jax.deploy.export import export_run, float32_bound, outside_bound
+    from ddpg_jax.runs.rundir import load_policy, read_run_config
 
     actor = rt.load_actor(actor_path)
     initial = [w.detach().numpy().copy() for w, _ in actor.linears]
@@ -291,7 +324,7 @@ def test_transition_labels_follow_the_task_rules():
 
 
 def test_render_video_draws_the_goal(paced, tmp_path):
-    from ddpg_jax import render
+    from ddpg_jax.evaluate import render
 
     problem = render.gl_status()
     if problem:
@@ -360,8 +393,8 @@ def test_script_runs_and_refuses_bad_input(actor_path, tmp_path, capsys):
 
 def test_task_warnings_follow_the_trained_task(actor_path):
     """A reach actor on moving goals, a track actor on fixed goals or at far another speed: warned; matching tasks: not."""
+    from ddpg_jax.deploy.export import task_metadata
     from ddpg_jax.envs import make_config
-    from ddpg_jax.export import task_metadata
 
     reach = rt.load_actor(actor_path).metadata
     assert reach["task"] == task_metadata(make_config("reach"), "reach") and rt.trained_task(reach)["name"] == "reach"

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import tyro
 
+from ddpg_jax.core.utils import one_line, read_json_object
+
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -40,7 +42,7 @@ class Args:
 def existing_outputs(out: Path) -> list[Path]:
     """The files of an earlier export that writing ``out`` (``*.pt``) would replace: it, its .pt2 and .json."""
     if out.suffix != ".pt":
-        return []  # the export refuses the name itself (ddpg_jax.export.check_output)
+        return []  # the export refuses the name itself (ddpg_jax.deploy.export.check_output)
     return [p for p in (out, out.with_suffix(".pt2"), out.with_suffix(".json")) if p.is_file()]
 
 
@@ -56,8 +58,6 @@ def seed_run_dirs(run_dir: Path) -> list[Path]:
 def input_problem(run_dir: Path) -> str | None:
     """What is wrong with ``run_dir`` as a run to export, read without JAX or torch (the folder and
     its config.json; the checkpoint is checked by ``export_run`` before anything is written), or None."""
-    from ddpg_jax.utils import read_json_object
-
     run_dir = Path(run_dir)
     if not run_dir.exists():
         return f"{run_dir} does not exist: pass a training run directory (the --out of scripts/train.py)"
@@ -73,8 +73,6 @@ def input_problem(run_dir: Path) -> str | None:
 
 
 def main(args: Args) -> int:
-    from ddpg_jax.utils import one_line
-
     problem = input_problem(args.run_dir)  # the input first, then the outputs
     if problem:
         print(f"error: {problem}", file=sys.stderr)
@@ -97,8 +95,8 @@ def main(args: Args) -> int:
                 file=sys.stderr,
             )
             return 2
-    try:
-        from ddpg_jax import export as export_lib
+    try:  # here, not at the top: torch (optional, the export extra) and JAX load only for an export to do
+        from ddpg_jax.deploy import export as export_lib
     except ImportError as err:  # torch is an optional dependency
         if (err.name or "").split(".")[0] != "torch":
             print(
@@ -109,8 +107,8 @@ def main(args: Args) -> int:
         print(f"error: the export needs PyTorch ({err}); install it with pip install \".[export]\" in a clone of ddpg_jax, "
               f"or pip install \"ddpg_jax[export]\" where the package is installed", file=sys.stderr)  # fmt: skip
         return 2
-    from ddpg_jax.checkpoint import CheckpointError
-    from ddpg_jax.rundir import RunDirError
+    from ddpg_jax.runs.checkpoint import CheckpointError  # with the export: JAX and orbax
+    from ddpg_jax.runs.rundir import RunDirError
 
     for run_dir, out in jobs:
         try:
