@@ -153,7 +153,7 @@ def test_jitter_fires_at_the_planted_steps_and_joints(reach):
         pytest.approx(-0.6 + smooth[110, 5] - smooth[109, 5]),
     ]
     assert j["chatter_joints"] == []
-    assert res["failures"] == ["jitter"] and res["verdict"] == D.VERDICT_POOR
+    assert res["failures"] == ["jitter"] and res["verdict"] == D.VERDICT_FLAWED and res["metrics"]["success"]
     assert "0.05" in res["remedies"]["jitter"]
 
 
@@ -278,7 +278,7 @@ def test_oscillation_counts_each_crossing_through_the_goal():
     assert osc["turn_steps"] == list(range(51, 70, 2)) and osc["radial_reversals"] == 10
     assert osc["crossings"] == 5 and osc["flagged"]
     assert abs(abs(np.dot(osc["principal_direction"], u)) - 1.0) < 1e-9
-    assert res["failures"] == ["oscillation"] and res["verdict"] == D.VERDICT_POOR
+    assert res["failures"] == ["oscillation"] and res["verdict"] == D.VERDICT_FLAWED
     assert res["metrics"]["success"]
 
 
@@ -339,7 +339,7 @@ def test_detour_ratio_matches_the_geometry():
     expected = (2 * length - d_r) / np.linalg.norm(p_r - p0)
     assert det["ratio"] == pytest.approx(expected, rel=1e-9) and 2.1 < det["ratio"] < 2.3
     assert det["flagged"] and res["failures"] == ["detour"]  # avg_err / initial is 0.52: no sprint
-    assert res["verdict"] == D.VERDICT_POOR and "--normalize-terms" in res["remedies"]["detour"]
+    assert res["verdict"] == D.VERDICT_FLAWED and "--normalize-terms" in res["remedies"]["detour"]
 
 
 def test_last_moment_sprint():
@@ -352,7 +352,7 @@ def test_last_moment_sprint():
     assert sp["avg_over_initial"] == pytest.approx(138 / 150, rel=1e-12)
     assert sp["flagged"] and res["metrics"]["success"]
     assert res["checks"]["detour"]["ratio"] == pytest.approx(1.0)
-    assert res["failures"] == ["sprint"] and res["verdict"] == D.VERDICT_POOR
+    assert res["failures"] == ["sprint"] and res["verdict"] == D.VERDICT_FLAWED
     # The optional absolute rule.
     cfg = D.DiagnosticsConfig(sprint_avg_fraction=10.0, sprint_avg_err_abs=0.25)
     sp2 = D.analyze_episode(**synthetic(tcp), config=cfg)["checks"]["sprint"]
@@ -528,14 +528,14 @@ def test_write_report_markdown_and_plain_json(tmp_path, reach):
     paths = D.write_report(result, tmp_path / "out")
     data = json.loads(paths["json"].read_text())  # strict JSON: NaN/inf written as null
     assert data["seed"] == 7 and data["cond_max"] is None
-    assert [e["verdict"] for e in data["episodes"]] == [D.VERDICT_OK, D.VERDICT_POOR]
+    assert [e["verdict"] for e in data["episodes"]] == [D.VERDICT_OK, D.VERDICT_FLAWED]
     ov = data["overall"]
-    assert ov["verdict"] == D.VERDICT_POOR and ov["verdict_counts"][D.VERDICT_OK] == 1
+    assert ov["verdict"] == D.VERDICT_FLAWED and ov["verdict_counts"][D.VERDICT_OK] == 1  # both end on the goal
     assert ov["failure_counts"] == {"jitter": 1} and ov["remedies"]["jitter"] == D.REMEDIES["jitter"]
     json.dumps(data, allow_nan=False)
     md = paths["markdown"].read_text()
-    assert "**Overall verdict: converged to a poor policy**" in md
-    assert "### jittery: converged to a poor policy" in md and "### episode 0: ok" in md
+    assert "**Overall verdict: reaches, with flaws**" in md
+    assert "### jittery: reaches, with flaws" in md and "### episode 0: ok" in md
     assert D.REMEDIES["jitter"] in md and "40 (joints [2], spike)" in md
     assert f"## Remedies\n\n{D.REMEDY_FLAGS_NOTE}\n" in md  # where the remedies' flags go
     # A single analysed episode is accepted too.
@@ -622,3 +622,20 @@ def test_every_remedy_names_flags_of_the_train_script():
     parsed = tyro.cli(cls, args=argv, default=default)
     nested = {**dataclasses.asdict(parsed.env), **dataclasses.asdict(parsed.learner)}
     assert {name: nested[name] if name in nested else getattr(parsed, name) for name in expect} == expect
+
+
+def test_the_overall_verdict_tells_flawed_reaches_from_poor_ones():
+    """Episodes that end on the goal with a failed quality check count towards "reaches, with flaws",
+    not "converged to a poor policy" (which ends off the goal); the ok fraction (0.9) decides."""
+
+    def eps(ok, flawed, poor):
+        return [
+            {"verdict": v, "failures": [] if v == D.VERDICT_OK else ["jitter"], "metrics": {"success": v != D.VERDICT_POOR}}
+            for v, k in ((D.VERDICT_OK, ok), (D.VERDICT_FLAWED, flawed), (D.VERDICT_POOR, poor))
+            for _ in range(k)
+        ]
+
+    assert D.summarize(eps(9, 1, 0))["verdict"] == D.VERDICT_OK
+    assert D.summarize(eps(5, 4, 1))["verdict"] == D.VERDICT_FLAWED
+    assert D.summarize(eps(5, 3, 2))["verdict"] == D.VERDICT_POOR
+    assert D.summarize(eps(0, 10, 0))["verdict_counts"][D.VERDICT_FLAWED] == 10 and D.summarize(eps(5, 3, 2))["success_rate"] == 0.8

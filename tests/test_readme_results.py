@@ -16,7 +16,9 @@ def key_result_rows() -> dict[str, str]:
     """The rows of the README's "Key results" table, by their first cell."""
     text = (REPO / "README.md").read_text()
     section = text.split("## Key results", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in section.splitlines() if line.startswith("| ") and not line.startswith("| what") and not line.startswith("|---")]
+    rows = [
+        line for line in section.splitlines() if line.startswith("| ") and not line.startswith("| what") and not line.startswith("|---")
+    ]
     return {row.split(" | ")[0].lstrip("| "): row for row in rows}
 
 

@@ -241,7 +241,7 @@ def test_injected_jitter_is_flagged_at_its_steps_and_the_smooth_policy_is_not(ur
         assert j["max_change"] < 0.5 * j["threshold"]
     for ep in results["jittery"][1]:
         j = ep["checks"]["jitter"]
-        assert ep["verdict"] == D.VERDICT_POOR and ep["failures"] == ["jitter"]
+        assert ep["verdict"] == D.VERDICT_FLAWED and ep["failures"] == ["jitter"]
         assert j["steps"] == [40, 41, 100, 101] and j["abrupt_steps"] == []
         assert [e["joints"] for e in j["events"]] == [[2], [2], [0], [0]]
         assert [e["kind"] for e in j["events"]] == ["spike"] * 4

@@ -93,7 +93,7 @@ def _summary(outcome, console) -> None:
                                 ("avg", "right", None), ("reach", "right", None), ("failures", "left", 16),
                                 ("warnings", "left", 13)):  # fmt: skip
         table.add_column(col, justify=justify, min_width=width, max_width=10 if col == "verdict" else None)
-    colours = {"ok": "green", "did not converge": "red", "converged to a poor policy": "yellow"}
+    colours = {"ok": "green", "reaches, with flaws": "cyan", "did not converge": "red", "converged to a poor policy": "yellow"}
     for ep in report["episodes"]:
         m = ep["metrics"]
         table.add_row(

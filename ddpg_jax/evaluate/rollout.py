@@ -450,7 +450,7 @@ def evaluation_metrics(record: dict, success_radius: float) -> dict[str, np.ndar
 # Analysis
 # ------------------------------------------------------------------------------------------------
 
-_SEVERITY = {diagnostics.VERDICT_NOT_CONVERGED: 2, diagnostics.VERDICT_POOR: 1, diagnostics.VERDICT_OK: 0}
+_SEVERITY = {diagnostics.VERDICT_NOT_CONVERGED: 3, diagnostics.VERDICT_POOR: 2, diagnostics.VERDICT_FLAWED: 1, diagnostics.VERDICT_OK: 0}
 
 
 def read_metrics(path: Path) -> list[dict]:

@@ -12,9 +12,9 @@ for the three failure signs the document names:
 
 plus joint-limit proximity, the detour ratio (path length over straight-line distance) and the
 "last-moment sprint" (``final_err`` fine but ``avg_err`` large), and gives the episode a verdict:
-``"ok"``, ``"did not converge"`` (never gets close) or ``"converged to a poor policy"`` (gets
-there, but jitters, jumps, oscillates, detours, sprints or does not hold the goal), with the
-document's remedy for each failure.
+``"ok"``, ``"reaches, with flaws"`` (ends on the goal, but jitters, jumps, oscillates, detours or
+sprints), ``"converged to a poor policy"`` (gets close but does not end on the goal) or ``"did not
+converge"`` (never gets close), with the document's remedy for each failure.
 
 :func:`analyze_curves` reads the training log for the document's three curve shapes (critic loss
 falling while the return is flat; actor loss falling while the critic loss rises; a late collapse
@@ -49,6 +49,7 @@ from ddpg_jax.evaluate.diagnostics.config import (
     CURVE_HINTS,
     REMEDIES,
     REMEDY_FLAGS_NOTE,
+    VERDICT_FLAWED,
     VERDICT_NOT_CONVERGED,
     VERDICT_OK,
     VERDICT_POOR,
@@ -63,6 +64,7 @@ __all__ = [
     "REMEDIES",
     "REMEDY_FLAGS_NOTE",
     "VERDICTS",
+    "VERDICT_FLAWED",
     "VERDICT_NOT_CONVERGED",
     "VERDICT_OK",
     "VERDICT_POOR",

@@ -14,7 +14,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ddpg_jax.envs import task
-from ddpg_jax.evaluate.diagnostics.config import REMEDIES, VERDICT_NOT_CONVERGED, VERDICT_OK, VERDICT_POOR, DiagnosticsConfig
+from ddpg_jax.evaluate.diagnostics.config import (
+    REMEDIES,
+    VERDICT_FLAWED,
+    VERDICT_NOT_CONVERGED,
+    VERDICT_OK,
+    VERDICT_POOR,
+    DiagnosticsConfig,
+)
 from ddpg_jax.model import kinematics
 
 
@@ -414,6 +421,6 @@ def analyze_episode(
     if checks["singularity"]["flagged"]:
         warnings.append("near_singular")
         remedies["near_singular"] = REMEDIES["near_singular"]
-    if "did_not_converge" not in failures:
-        verdict = VERDICT_POOR if failures else VERDICT_OK
+    if "did_not_converge" not in failures:  # ends off the goal: poor; on it with a failed check: flawed
+        verdict = VERDICT_POOR if not metrics["success"] else VERDICT_FLAWED if failures else VERDICT_OK
     return {"verdict": verdict, "failures": failures, "warnings": warnings, "remedies": remedies, "metrics": metrics, "checks": checks}

@@ -11,7 +11,8 @@ from ddpg_jax.envs import task
 VERDICT_OK = "ok"
 VERDICT_NOT_CONVERGED = "did not converge"
 VERDICT_POOR = "converged to a poor policy"
-VERDICTS = (VERDICT_OK, VERDICT_NOT_CONVERGED, VERDICT_POOR)
+VERDICT_FLAWED = "reaches, with flaws"  # within the radius at the end, but a quality check failed
+VERDICTS = (VERDICT_OK, VERDICT_FLAWED, VERDICT_NOT_CONVERGED, VERDICT_POOR)
 
 # The document's remedies (section 5 and the reward's 0.05 action-change term, 2.3 / 5.3), keyed by
 # the failure or warning they answer, each naming the scripts/train.py flags that apply it

@@ -13,6 +13,7 @@ import numpy as np
 from ddpg_jax.evaluate.diagnostics.config import (
     CURVE_HINTS,
     REMEDY_FLAGS_NOTE,
+    VERDICT_FLAWED,
     VERDICT_NOT_CONVERGED,
     VERDICT_OK,
     VERDICT_POOR,
@@ -29,7 +30,8 @@ def summarize(episodes: Sequence[dict], curves: dict | None = None, config: Diag
     """Overall verdict of a set of analysed episodes (and optionally the curves).
 
     ``"ok"`` when at least ``overall_ok_fraction`` of the episodes are ok and no curve pattern is
-    detected; otherwise the more frequent of the two failure verdicts (ties: "did not converge").
+    detected; else "reaches, with flaws" when that many end on the goal (ok or flawed); otherwise the
+    more frequent of the two failure verdicts (ties: "did not converge").
     """
     config = config or DiagnosticsConfig()
     counts = {v: 0 for v in VERDICTS}
@@ -46,6 +48,8 @@ def summarize(episodes: Sequence[dict], curves: dict | None = None, config: Diag
         verdict = VERDICT_OK
     elif n and counts[VERDICT_OK] >= config.overall_ok_fraction * n:
         verdict = "ok (training curves show problems)"
+    elif n and counts[VERDICT_OK] + counts[VERDICT_FLAWED] >= config.overall_ok_fraction * n:
+        verdict = VERDICT_FLAWED + (" (training curves show problems)" if curve_problems else "")
     elif not n:
         verdict = "problems in the training curves" if curve_problems else "no episodes"
     elif counts[VERDICT_NOT_CONVERGED] >= counts[VERDICT_POOR]:
