@@ -3,6 +3,7 @@
 import copy
 import math
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,17 @@ def test_user_table_from_path(tmp_path):
     assert robot.name == "my_arm" and robot.path == path
     with pytest.raises(RobotTableError, match="does not exist"):
         load_robot(tmp_path / "missing.toml")
+
+
+def test_a_source_checkout_finds_the_shipped_arms_without_the_installed_package_data(monkeypatch):
+    """Imported straight from a checkout (no ``ddpg_jax._robots``), the arms come from the repository's
+    ``robots/`` folder: the fallback must point there from the module's place in its package."""
+    from ddpg_jax.model import robot as robot_module
+
+    def missing(name):
+        raise ModuleNotFoundError(name)
+
+    monkeypatch.setattr(robot_module.importlib.resources, "files", missing)
+    folder = robot_module.robots_dir()
+    assert folder == Path(__file__).resolve().parents[1] / "robots"
+    assert {"ur5e", "aubo_i5"} <= set(robot_module.list_robots())

@@ -145,7 +145,7 @@ def robots_dir() -> Path:
     try:
         return Path(str(importlib.resources.files("ddpg_jax._robots")))
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parent.parent / "robots"
+        return Path(__file__).resolve().parents[2] / "robots"  # <repo>/ddpg_jax/model/robot.py -> <repo>/robots
 
 
 def list_robots() -> list[str]:
