@@ -174,6 +174,16 @@ def test_evaluate_scores_in_percent_and_mm_and_names_the_physics(first_run, caps
     assert rows["final error, mean [mm]"] == f"{ev['final_err'] * 1e3:.1f}"
     assert evaluate.main(evaluate.Args(run_dir=run, episodes=4, backend="kinematic")) == 0
     assert "scored on the kinematic twin (ideal servo) (--backend kinematic)" in capsys.readouterr().out
+    # A second evaluation keeps the first one's file unless --overwrite, and says so in one line first.
+    before = (run / "eval_kinematic.json").read_bytes()
+    monkeypatch.setattr("ddpg_jax.evaluate.evaluation.evaluate_policy", _fail)
+    assert evaluate.main(evaluate.Args(run_dir=run, episodes=8, backend="kinematic")) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {run / 'eval_kinematic.json'} exists (an earlier evaluation); pass --overwrite to replace it"
+    assert (run / "eval_kinematic.json").read_bytes() == before
+    monkeypatch.undo()
+    assert evaluate.main(evaluate.Args(run_dir=run, episodes=8, backend="kinematic", overwrite=True)) == 0
+    assert json.loads((run / "eval_kinematic.json").read_text())["episodes"] == 8
 
 
 # ---------------------------------------------------------------------------------------- unwritable folders

@@ -143,5 +143,8 @@ def test_a_source_checkout_finds_the_shipped_arms_without_the_installed_package_
 
     monkeypatch.setattr(robot_module.importlib.resources, "files", missing)
     folder = robot_module.robots_dir()
-    assert folder == Path(__file__).resolve().parents[1] / "robots"
-    assert {"ur5e", "aubo_i5"} <= set(robot_module.list_robots())
+    beside_the_package = Path(robot_module.__file__).resolve().parents[2]  # the folder holding ddpg_jax/
+    assert (beside_the_package / "ddpg_jax" / "model" / "robot.py").is_file()
+    assert folder == beside_the_package / "robots"
+    if (Path(__file__).resolve().parents[1] / "ddpg_jax").resolve() == (beside_the_package / "ddpg_jax").resolve():
+        assert {"ur5e", "aubo_i5"} <= set(robot_module.list_robots())  # imported from this checkout: its arms

@@ -2,7 +2,7 @@
 
 Deterministic policy (exploration off), a fixed seed, N start/goal pairs, a fixed horizon with no
 early stop; prints success in % and errors in mm (as train.py's summary does) and saves the figures
-in SI units to RUN_DIR/eval_<backend>.json. The output names the physics it scored on: --backend
+in SI units to RUN_DIR/eval_<backend>.json (an earlier one is kept unless --overwrite). The output names the physics it scored on: --backend
 mjx runs MJX, cpu the C MuJoCo twin, kinematic the ideal-servo twin; the default is the run's own
 backend on a GPU and the C MuJoCo twin on a CPU-only machine.
 
@@ -43,6 +43,8 @@ class Args:
     """mjx, kinematic, rigid or cpu (default: the run's backend on a GPU, cpu otherwise)."""
     goal_speeds: tuple[float, ...] | None = None
     """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluate.evaluation.TRACK_GOAL_SPEEDS)."""
+    overwrite: bool = False
+    """Replace an earlier eval_<backend>.json of the run."""
 
 
 def figure(key: str, value: float, env_cfg) -> tuple[str, str]:
@@ -116,6 +118,9 @@ def main(args: Args) -> int:
         if problem:
             print(f"error: cannot save {out}: {problem}; make the run folder writable (or copy the run elsewhere)", file=sys.stderr)
             return 2
+        if out.is_file() and not args.overwrite:
+            print(f"error: {out} exists (an earlier evaluation); pass --overwrite to replace it", file=sys.stderr)
+            return 2
     robot, env_cfg, policy = evaluation.parts_of(config)  # the run's arm, task and actor: no trainer
     seed = config.eval_seed if args.seed is None else args.seed
     keys = evaluation.summary_keys(env_cfg)
@@ -146,7 +151,8 @@ def main(args: Args) -> int:
     physics = evaluation.PHYSICS.get(backend, f"the {backend} backend")
     trained = "" if backend == config.backend else f"; it trained on {evaluation.PHYSICS.get(config.backend, config.backend)}"
     print(textwrap.fill(f"scored on {physics} (--backend {backend}{why}){trained}", 80, break_long_words=False))
-    table = Table(title=escape(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}"))
+    print(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}")  # a line, not a title the table would wrap
+    table = Table()
     table.add_column("metric")
     if len(loaded) == 1:
         table.add_column("value", justify="right")
