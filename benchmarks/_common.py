@@ -192,6 +192,26 @@ def config_fields(overrides: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
 
 
+def timed_config(num_envs: int, chunk_steps: int, chunks: int, seeds: int, overrides: dict):
+    """The default preset's ``TrainConfig`` that the speed benchmarks time: no warm-up, ``chunks``
+    chunks long (the noise schedule's length), ``seeds`` runs per program, and a batch the first chunk
+    can fill (tiny smoke sizes), so updates run from the second chunk on."""
+    import dataclasses
+
+    from ddpg_jax.learn.config import preset_config
+
+    cfg = preset_config(
+        "default",
+        num_envs=num_envs,
+        chunk_steps=chunk_steps,
+        warmup_steps=0,
+        total_steps=num_envs * chunk_steps * chunks,
+        seeds=seeds,
+        **overrides,
+    )
+    return dataclasses.replace(cfg, batch_size=min(cfg.batch_size, num_envs * chunk_steps))
+
+
 def config_from_args(parser, cls, args):
     """The frozen config ``cls`` built from the same-named ``args`` fields and validated; a
     ``ValueError`` from its ``validate()`` becomes the parser's usage error (exit 2)."""

@@ -30,7 +30,6 @@ compiled program's HLO metadata. Saves ``profile_train-<device>.json`` and print
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import glob
 import re
 import statistics
@@ -38,7 +37,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks._common import config_fields, json_object  # noqa: E402
+from benchmarks._common import config_fields, json_object, timed_config  # noqa: E402
 
 SCOPES = (
     "physics",
@@ -204,21 +203,10 @@ def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides:
     import optax
 
     from ddpg_jax.learn import buffer
-    from ddpg_jax.learn.config import preset_config
     from ddpg_jax.learn.learner import soft_update
     from ddpg_jax.learn.trainer import Trainer
 
-    cfg = preset_config(
-        "default",
-        num_envs=num_envs,
-        chunk_steps=chunk_steps,
-        warmup_steps=0,
-        total_steps=num_envs * chunk_steps * (chunks + 4),
-        seeds=seeds,
-        **overrides,
-    )
-    cfg = dataclasses.replace(cfg, batch_size=min(cfg.batch_size, num_envs * chunk_steps))
-    trainer = Trainer(cfg)
+    trainer = Trainer(timed_config(num_envs, chunk_steps, chunks + 4, seeds, overrides))
     tc, env, learner = trainer.config, trainer.env, trainer.learner
     many = trainer.runs is not None
     per_run = (lambda f: jax.vmap(f)) if many else (lambda f: f)  # noqa: E731

@@ -16,31 +16,19 @@ ratio to one run's (what several runs per program gain per device-minute) and th
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
 
-from benchmarks._common import config_fields, json_object  # noqa: E402
+from benchmarks._common import config_fields, json_object, timed_config  # noqa: E402
 
 
 def measure(num_envs: int, chunks: int, chunk_steps: int, overrides: dict, seeds: int = 1) -> dict:
     import jax
 
-    from ddpg_jax.learn.config import preset_config
     from ddpg_jax.learn.trainer import Trainer
 
-    cfg = preset_config(
-        "default",
-        num_envs=num_envs,
-        chunk_steps=chunk_steps,
-        warmup_steps=0,
-        total_steps=num_envs * chunk_steps * (chunks + 2),
-        seeds=seeds,
-        **overrides,
-    )
-    # Tiny smoke sizes: a batch the first chunk can fill, so updates run from the second chunk on.
-    cfg = dataclasses.replace(cfg, batch_size=min(cfg.batch_size, num_envs * chunk_steps))
+    cfg = timed_config(num_envs, chunk_steps, chunks + 2, seeds, overrides)
     trainer = Trainer(cfg)
     state = trainer.init()
     t0 = time.perf_counter()
