@@ -14,6 +14,9 @@ On the evaluation's fixed start/goal pairs (exploration off, the whole horizon) 
   IK) from those states on the probe's physics;
 * the **critic's value of being closer**: Q at those states with the observed position error
   scaled by ``error_scales`` (0 = at the goal), against Q as observed;
+* the **kinematic model's step against the simulated one** along the actor's episodes, by distance band:
+  how far the TCP the ideal servo step predicts (the action rule's target through the kinematics, the
+  learner's kinematic terms) lies from where the physics took it in one control step (fixed goals);
 * **counterfactual policies** (no retraining): the actor's action scaled, cubed or ramped near the
   goal, and IK inside the success radius, each over the whole evaluation.
 
@@ -224,7 +227,9 @@ class PrecisionProbe:
     # ---------------------------------------------------------------- episodes
     def rollout(self, nets, states, steps: int, choose: Callable):
         """``steps`` control steps of ``choose(nets, state, key) -> action`` per env from ``states``;
-        per step (steps, N): dist, TCP position, joints, action."""
+        per step (steps, N): dist, TCP position, joints, action; and for :func:`model_step_error` the
+        distance before the step, the TCP the ideal servo step predicts (the action rule's target through
+        the kinematics), and the joint velocities after the step, simulated and ideal."""
         env = self.env
         weights = {"action_exponent": nets["exponent"]}
 
@@ -232,13 +237,27 @@ class PrecisionProbe:
             s = carry
             keys = jax.random.split(key, s.obs.shape[0])
             action = jnp.clip(jax.vmap(lambda si, ki: choose(nets, si, ki))(s, keys), -1.0, 1.0)
+            q0, _ = env.physics.joints(s.physics)
+            before = jnp.linalg.norm(s.info["achieved"] - s.task.goal_pos, axis=-1)
+            target = jax.vmap(lambda x, a: self.servo_step(nets, x, a))(q0, action)
+            predicted = kinematics.tcp_pose(env.dh, target)[0]
             s = jax.vmap(lambda si, ai: env.step(si, ai, weights))(s, action)
-            q, _ = env.physics.joints(s.physics)
-            return s, (s.metrics["dist"], s.info["achieved"], q, action)
+            q, qdot = env.physics.joints(s.physics)
+            ideal_qdot = (target - q0) / self.cfg.control_dt
+            return s, (s.metrics["dist"], s.info["achieved"], q, action, before, predicted, qdot, ideal_qdot)
 
         keys = jax.random.split(jax.random.PRNGKey(1), steps)
-        final, (dist, pos, q, act) = jax.lax.scan(body, states, keys)
-        return final, {"dist": dist, "tcp_pos": pos, "q": q, "action": act}
+        final, (dist, pos, q, act, before, predicted, qdot, ideal_qdot) = jax.lax.scan(body, states, keys)
+        return final, {
+            "dist": dist,
+            "tcp_pos": pos,
+            "q": q,
+            "action": act,
+            "dist_before": before,
+            "predicted_tcp": predicted,
+            "qdot": qdot,
+            "ideal_qdot": ideal_qdot,
+        }
 
     def rollout_kind(self, nets, states, kind, steps: int):
         """:meth:`rollout` of the policy ``KINDS[kind]`` (``kind`` traced: one compiled program
@@ -317,6 +336,49 @@ CONTINUATIONS = ("actor", "critic", "ik")
 """The policies that run on from the probed near-goal states."""
 
 
+MODEL_BANDS_M = (0.0, 0.005, 0.02, 0.05, 0.2, np.inf)
+"""Distance bands [m] (before the step) of :func:`model_step_error`."""
+
+
+def model_step_error(rec: dict, tcp_start: np.ndarray, goal: np.ndarray) -> dict:
+    """How far the ideal servo step (the kinematic model of ``ddpg_jax.learn.kinematic``) is from the
+    simulated one, per band of the distance to the goal before the step, from a :meth:`PrecisionProbe.rollout`
+    record (arrays (T, N, ...)), the TCP before the first step (N, 3) and the goals (N, 3): per band the steps,
+    the median and p90 of the TCP gap between prediction and simulation [mm], the median gap in the
+    distance to the goal [mm], the median share of the predicted TCP motion that the simulated step covers,
+    and the median ratio of simulated to ideal joint speed (|qdot| / |(q' - q) / dt|)."""
+    tcp_after = np.asarray(rec["tcp_pos"])
+    tcp_before = np.concatenate([np.asarray(tcp_start)[None], tcp_after[:-1]], axis=0)
+    predicted = np.asarray(rec["predicted_tcp"])
+    before = np.asarray(rec["dist_before"])
+    gap = np.linalg.norm(predicted - tcp_after, axis=-1)
+    dist_gap = np.abs(np.linalg.norm(predicted - goal[None], axis=-1) - np.asarray(rec["dist"]))
+    moved_pred = np.linalg.norm(predicted - tcp_before, axis=-1)
+    moved_sim = np.linalg.norm(tcp_after - tcp_before, axis=-1)
+    speed_ratio = np.linalg.norm(np.asarray(rec["qdot"]), axis=-1) / np.maximum(
+        np.linalg.norm(np.asarray(rec["ideal_qdot"]), axis=-1), 1e-9
+    )
+    bands = []
+    for lo, hi in zip(MODEL_BANDS_M[:-1], MODEL_BANDS_M[1:]):
+        m = (before >= lo) & (before < hi)
+        moving = m & (moved_pred > 1e-6)
+        row = {"band_mm": [lo * 1e3, hi * 1e3 if np.isfinite(hi) else None], "steps": int(m.sum())}
+        if m.any():
+            row.update(
+                tcp_gap_median_mm=float(np.median(gap[m]) * 1e3),
+                tcp_gap_p90_mm=float(np.percentile(gap[m], 90) * 1e3),
+                dist_gap_median_mm=float(np.median(dist_gap[m]) * 1e3),
+                predicted_step_median_mm=float(np.median(moved_pred[m]) * 1e3),
+            )
+        if moving.any():
+            row.update(
+                covered_share_median=float(np.median(moved_sim[moving] / moved_pred[moving])),
+                joint_speed_ratio_median=float(np.median(speed_ratio[moving])),
+            )
+        bands.append(row)
+    return {"bands": bands}
+
+
 def _pad_to(idx: np.ndarray, n: int) -> np.ndarray:
     """``idx`` repeated cyclically to length ``n`` (fixed shapes: one compiled program for any count)."""
     return np.resize(idx, n)
@@ -345,6 +407,14 @@ def run_probe(probe: PrecisionProbe, nets, log=print) -> dict:
         log(f"  {kind:>10}: success {np.mean(final_err < radius):.1%}, median final error {np.median(final_err) * 1e3:.1f} mm")
         if kind == "actor":
             final = end
+            results["model_step"] = model_step_error(rec, np.asarray(states.info["achieved"]), np.asarray(states.task.goal_pos))
+            for band in results["model_step"]["bands"]:
+                if band["steps"]:
+                    lo, hi = band["band_mm"]
+                    log(
+                        f"  model step, {lo:g}-{hi if hi is not None else 'inf'} mm: TCP gap median {band['tcp_gap_median_mm']:.2f} mm "
+                        f"(p90 {band['tcp_gap_p90_mm']:.2f}), covered {band.get('covered_share_median', float('nan')):.2f} of the predicted motion"
+                    )
             modes = end_modes(dist, np.swapaxes(rec["tcp_pos"], 0, 1), np.swapaxes(rec["q"], 0, 1), radius, env.config.control_dt, cfg)
             results["end_modes"] = summarize_modes(modes, radius)
             action = np.swapaxes(rec["action"], 0, 1)

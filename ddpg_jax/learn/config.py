@@ -319,6 +319,9 @@ class TrainConfig:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
         if not checks.is_int(self.hindsight_window) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
+        if (self.learner.kin_guide or self.learner.kin_value) and self.env_config().action_mode != "position":
+            field = "kin_guide" if self.learner.kin_guide else "kin_value"
+            checks.fail(self.learner, field, "0 with --action-mode torque (the kinematic terms model the position servo's target)")
         if self.hindsight_fraction > 0:
             why = task.relabel_unsupported(self.env_config())
             if why:
@@ -413,6 +416,8 @@ LEARNER_PARAMS = (
     "target_noise_clip",
     "preactivation_penalty",
     "smoothness_penalty",
+    "kin_guide",
+    "kin_value",
     "actor_lr",
     "critic_lr",
     "pos_error_gain",
@@ -432,6 +437,8 @@ SWITCHES = {
     "w_joint_range": 0.0,
     "preactivation_penalty": 0.0,
     "smoothness_penalty": 0.0,
+    "kin_guide": 0.0,
+    "kin_value": 0.0,
     "policy_ema": 0.0,
     "pos_error_gain": 1.0,
 }
@@ -465,6 +472,16 @@ def group_config(runs: Sequence[TrainConfig]) -> TrainConfig:
 def run_configs(config: TrainConfig) -> list[TrainConfig]:
     """The runs of ``config``: ``seeds`` copies with seeds ``seed``, ``seed + 1``, ..."""
     return [dataclasses.replace(config, seed=config.seed + i, seeds=1) for i in range(config.seeds)]
+
+
+def task_weights(env_config: ReachConfig, hp: dict) -> dict:
+    """The reward fields of a run's hparams as ``ReachEnv.step`` takes them: the task's run parameters
+    whose terms ``env_config`` switches on (``terminate_on_success`` as a bool)."""
+    return {
+        name: (hp[name] > 0 if name == "terminate_on_success" else hp[name])
+        for name in TASK_PARAMS
+        if name not in SWITCHES or getattr(env_config, name) != SWITCHES[name]
+    }
 
 
 def update_to_data_ratio(updates: int, batch_size: int, transitions: int) -> float:

@@ -26,6 +26,8 @@ from ddpg_jax.core import checks
 from ddpg_jax.learn.networks import Actor, Critic, fold_input_scale
 
 ALGOS = ("ddpg", "td3")
+GUIDE_SHAPES = ("log", "kernel")
+"""The kinematic guide's penalty shapes (:class:`ddpg_jax.learn.kinematic.KinematicModel`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +63,14 @@ class LearnerConfig:
     """Lowest atom of --critic-atoms."""
     critic_v_max: float = 100.0
     """Highest atom of --critic-atoms."""
+    kin_guide: float = 0.0
+    """Actor-loss weight on the kinematic guide."""
+    kin_value: float = 0.0
+    """Share of the one-step kinematic value."""
+    kin_guide_shape: str = "log"
+    """Kinematic guide's shape: log or kernel."""
+    kin_eps: float = 1e-3
+    """Kinematic guide: log(d + eps), eps [m]."""
 
     def validate(self) -> "LearnerConfig":
         """Raise ValueError naming the bad flag and what is allowed; return self."""
@@ -88,6 +98,14 @@ class LearnerConfig:
             bad("smoothness_penalty", "a number >= 0 (0 = off)")
         if self.critic_atoms != 0 and not (checks.is_int(self.critic_atoms) and self.critic_atoms >= 2):
             bad("critic_atoms", "0 (a scalar critic) or an integer >= 2")
+        if not (math.isfinite(self.kin_guide) and self.kin_guide >= 0):
+            bad("kin_guide", "a number >= 0 (0 = off)")
+        if not 0.0 <= self.kin_value <= 1.0:
+            bad("kin_value", "a number in [0, 1] (0 = off, 1 = the one-step value alone)")
+        if self.kin_guide_shape not in GUIDE_SHAPES:
+            bad("kin_guide_shape", f"one of {list(GUIDE_SHAPES)}")
+        if not (math.isfinite(self.kin_eps) and self.kin_eps > 0):
+            bad("kin_eps", "a positive length [m]")
         if not (math.isfinite(self.critic_v_min) and math.isfinite(self.critic_v_max) and self.critic_v_min < self.critic_v_max):
             bad("critic_v_min", f"a finite number below --critic-v-max={self.critic_v_max!r}")
         return self
@@ -104,7 +122,17 @@ class LearnerState:
     updates: jax.Array  # () int32 critic updates done
 
 
-UPDATE_PARAMS = ("gamma", "tau", "target_noise", "target_noise_clip", "preactivation_penalty", "smoothness_penalty", "input_scale")
+UPDATE_PARAMS = (
+    "gamma",
+    "tau",
+    "target_noise",
+    "target_noise_clip",
+    "preactivation_penalty",
+    "smoothness_penalty",
+    "kin_guide",
+    "kin_value",
+    "input_scale",
+)
 """The values an update may take per call (``hp``) instead of from the config: the runs of one
 vmapped program may differ in them. The learning rates live in the optimiser states instead."""
 
@@ -138,12 +166,18 @@ class Learner:
         critic_hidden=None,
         critic_joint_angles: tuple[int, int, float] | None = None,
         input_scale: tuple[float, ...] | None = None,
+        model=None,
     ):
         """``hidden``: the actor's widths (and the critic's unless ``critic_hidden`` is given);
         ``critic_joint_angles``: see :class:`ddpg_jax.learn.networks.Critic`; ``input_scale``: per-feature
-        factors both networks apply to the observation (None: none). The actor that leaves
+        factors both networks apply to the observation (None: none); ``model``: the
+        :class:`~ddpg_jax.learn.kinematic.KinematicModel` of the ``kin_guide`` / ``kin_value`` terms
+        (needed when either is on, unused otherwise). The actor that leaves
         training (checkpoint item ``actor``, export) is :meth:`plain_actor_params`, on the plain observation."""
         self.config = config.validate()
+        self.model = model if self.uses_model(config) else None
+        if self.uses_model(config) and model is None:
+            raise ValueError("kin_guide / kin_value need the kinematic model of the arm (Learner(..., model=KinematicModel(robot, task)))")
         self.obs_size, self.action_size = obs_size, action_size
         self.input_scale = None if input_scale is None else tuple(float(x) for x in input_scale)
         # Both networks see obs * input_scale (applied here, so a vmapped run may carry its own scale in ``hp``).
@@ -159,6 +193,11 @@ class Learner:
                         if config.critic_atoms else None)  # fmt: skip
         self.actor_tx = make_optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_tx = make_optimizer(config.critic_lr, config.max_grad_norm)
+
+    @staticmethod
+    def uses_model(config: LearnerConfig) -> bool:
+        """Whether the actor's loss has a kinematic term (``kin_guide`` or ``kin_value`` on)."""
+        return bool(config.kin_guide) or bool(config.kin_value)
 
     def init(self, key) -> LearnerState:
         k_actor, k_critic = jax.random.split(key)
@@ -237,20 +276,35 @@ class Learner:
         return loss, jnp.exp(log_probs[0]) @ self.support
 
     def actor_loss(self, actor_params, critic_params, obs, next_obs1=None, hp=None):
-        """-mean Q(s, mu(s)), plus the optional penalties: pre-activations beyond |2|, and with
+        """-mean Q(s, mu(s)), plus the optional terms: pre-activations beyond |2|; with
         ``smoothness_penalty`` the temporal smoothness term mean_b sum_j (mu(s) - mu(s1))^2 over
         each state s and its successor s1 (``next_obs1``, the same episode's next observation;
         CAPS, Mysore et al. 2021), which penalises a policy that flips its action from one step
-        to the next, as one that oscillates about the goal does."""
+        to the next, as one that oscillates about the goal does; and the kinematic terms
+        (:mod:`ddpg_jax.learn.kinematic`): with ``kin_value`` = w the critic's value is mixed with
+        the one-step value, -(1 - w) Q(s, mu(s)) - w (r(s, mu(s)) + gamma Q(s', mu(s'))), s' and r
+        predicted through the kinematics; with ``kin_guide`` the guide's penalty of mu(s) is added
+        at that weight. ``hp["model"]``: the run's task weights and reward scale for the model."""
         action, pre = self.actor.apply({"params": actor_params}, self._scaled(obs, hp), with_preactivation=True)
-        q = self.q_values(critic_params, obs, action, hp)
-        loss = -jnp.mean(q[0])
+        q = self.q_values(critic_params, obs, action, hp)[0]
+        model_hp = (hp or {}).get("model", {})
+        weights = {k: v for k, v in model_hp.items() if k != "reward_scale"}
+        if self.config.kin_value:
+            w = self._hp(hp, "kin_value")
+            with jax.named_scope("kin_value"):
+                reward, next_obs = self.model.value_step(obs, action, next_obs1, weights, model_hp.get("reward_scale", 1.0))
+                onward = self.q_values(critic_params, next_obs, self.policy(actor_params, next_obs, hp), hp)[0]
+                q = (1.0 - w) * q + w * (reward + self._hp(hp, "gamma") * onward)
+        loss = -jnp.mean(q)
         if self.config.preactivation_penalty:
             # Keeps the tanh out of deep saturation (|pre| > 2, tanh > 0.96) where its gradient vanishes.
             loss = loss + self._hp(hp, "preactivation_penalty") * jnp.mean(jax.nn.relu(jnp.abs(pre) - 2.0) ** 2)
         if self.config.smoothness_penalty:
             following = self.policy(actor_params, next_obs1, hp)
             loss = loss + self._hp(hp, "smoothness_penalty") * jnp.mean(jnp.sum((action - following) ** 2, axis=-1))
+        if self.config.kin_guide:
+            with jax.named_scope("kin_guide"):
+                loss = loss + self._hp(hp, "kin_guide") * jnp.mean(self.model.guide(obs, action, next_obs1, weights))
         return loss
 
     # ------------------------------------------------------------------ update
@@ -278,7 +332,7 @@ class Learner:
         updates = state.updates + 1
 
         def actor_step(_):
-            next_obs1 = batch["next_obs1"] if cfg.smoothness_penalty else None
+            next_obs1 = batch["next_obs1"] if cfg.smoothness_penalty or self.model is not None else None
             with jax.named_scope("actor_grad"):
                 a_loss, a_grads = jax.value_and_grad(self.actor_loss)(state.actor, critic, batch["obs"], next_obs1, hp)
                 a_loss, a_grads = mean((a_loss, a_grads))

@@ -20,8 +20,10 @@ from flax import struct
 from ddpg_jax.envs import make_env, task
 from ddpg_jax.learn import buffer, parallel
 from ddpg_jax.learn.buffer import ReplayBuffer
-from ddpg_jax.learn.config import LEARNER_PARAMS, RUN_PARAMS, SWITCHES, TASK_PARAMS, TrainConfig, group_config, run_configs
+from ddpg_jax.learn.config import LEARNER_PARAMS, RUN_PARAMS, TASK_PARAMS, TrainConfig, group_config, run_configs, task_weights
+from ddpg_jax.learn.kinematic import KinematicModel
 from ddpg_jax.learn.learner import UPDATE_PARAMS, Learner, LearnerState, soft_update, with_learning_rate
+from ddpg_jax.model.robot import load_robot
 
 
 @struct.dataclass
@@ -83,7 +85,7 @@ class Trainer:
         self.num_runs = None if self.runs is None else len(self.runs)
         self.env_config = config.env_config()
         self.env = make_env_for(config, self.env_config)
-        self.learner = make_learner(config)
+        self.learner = make_learner(config, self.env.robot)
         self.train_chunk = jax.jit(self.chunk_fn(), donate_argnums=0)
         self.init_program = jax.jit(self.init_runs if self.runs is not None else self.init_one)
         """The jitted initial state from :meth:`run_keys` (sharded over the mesh with several devices)."""
@@ -188,11 +190,7 @@ class Trainer:
 
     def task_weights(self, hp):
         """The reward fields of a run's hparams, as ``ReachEnv.step`` takes them (switched-on terms only)."""
-        return {
-            name: (hp[name] > 0 if name == "terminate_on_success" else hp[name])
-            for name in TASK_PARAMS
-            if name not in SWITCHES or getattr(self.env_config, name) != SWITCHES[name]
-        }
+        return task_weights(self.env_config, hp)
 
     def learner_hp(self, hp):
         """The update's values of a run's hparams (``Learner.update``'s ``hp``)."""
@@ -394,9 +392,14 @@ def chunk_metrics(per_step: dict, updates) -> dict:
     }
 
 
-def make_learner(config: TrainConfig) -> Learner:
-    """The learner (networks, optimisers, update) of a config."""
+def make_learner(config: TrainConfig, robot=None) -> Learner:
+    """The learner (networks, optimisers, update) of a config; with a kinematic term on, its
+    :class:`KinematicModel` of ``robot`` (None: the config's robot, loaded)."""
     q_slice, q_scale = task.obs_slice("q")
+    model = None
+    if Learner.uses_model(config.learner):
+        robot = robot if robot is not None else load_robot(config.robot)
+        model = KinematicModel(robot, config.env_config(), config.learner.kin_guide_shape, config.learner.kin_eps)
     return Learner(
         config.learner,
         task.OBS_SIZE,
@@ -406,6 +409,7 @@ def make_learner(config: TrainConfig) -> Learner:
         critic_hidden=config.critic_hidden or None,
         critic_joint_angles=(q_slice.start, q_slice.stop, 1.0 / q_scale) if config.critic_joint_features else None,
         input_scale=network_input_scale(config.pos_error_gain),
+        model=model,
     )
 
 
@@ -414,6 +418,8 @@ def learner_hparams(learner: Learner, hp: dict) -> dict:
     out = {name: hp[name] for name in LEARNER_PARAMS if name in UPDATE_PARAMS}
     if learner.input_scale is not None:
         out["input_scale"] = input_scale_array(hp["pos_error_gain"])
+    if learner.model is not None:  # the kinematic terms' task: the run's own weights and reward scale
+        out["model"] = {**task_weights(learner.model.config, hp), "reward_scale": hp["reward_scale"]}
     return out
 
 

@@ -57,6 +57,29 @@ def tcp_pose(dh: DHParams, q):
     return pose[..., :3, 3], pose[..., :3, :3]
 
 
+def tcp_pose_fused(dh: DHParams, q):
+    """:func:`tcp_pose` as elementwise arithmetic over the batch: the same flange position (..., 3) and
+    rotation (..., 3, 3) to float rounding, built from per-entry products instead of stacked 4x4 matrix
+    products, so XLA fuses the chain and its gradient into a few loops (the learner's minibatches)."""
+    q = jnp.asarray(q)
+    dtype = q.dtype if jnp.issubdtype(q.dtype, jnp.floating) else jnp.float32
+    zero = jnp.zeros(q.shape[:-1], dtype)
+    one = zero + 1.0
+    rot = [[one, zero, zero], [zero, one, zero], [zero, zero, one]]
+    pos = [zero, zero, zero]
+    for i in range(q.shape[-1]):
+        theta = q[..., i] + jnp.asarray(dh.theta_offset[i], dtype)
+        ct, st = jnp.cos(theta), jnp.sin(theta)
+        ca, sa = jnp.cos(jnp.asarray(dh.alpha[i], dtype)), jnp.sin(jnp.asarray(dh.alpha[i], dtype))
+        a, d = jnp.asarray(dh.a[i], dtype), jnp.asarray(dh.d[i], dtype)
+        # The link's Rz(theta) Tz(d) Tx(a) Rx(alpha): rotation rows and translation.
+        link = [[ct, -st * ca, st * sa], [st, ct * ca, -ct * sa], [zero, zero + sa, zero + ca]]
+        step = [a * ct, a * st, zero + d]
+        pos = [pos[r] + rot[r][0] * step[0] + rot[r][1] * step[1] + rot[r][2] * step[2] for r in range(3)]
+        rot = [[rot[r][0] * link[0][c] + rot[r][1] * link[1][c] + rot[r][2] * link[2][c] for c in range(3)] for r in range(3)]
+    return jnp.stack(pos, axis=-1), jnp.stack([jnp.stack(row, axis=-1) for row in rot], axis=-2)
+
+
 def geometric_jacobian(dh: DHParams, q):
     """Geometric Jacobian of the flange, shape (..., 6, n): rows 0-2 linear, 3-5 angular velocity.
 

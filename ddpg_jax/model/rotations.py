@@ -49,3 +49,25 @@ def rotvec_from_matrix(rot, xp):
 def orientation_error(rot_goal, rot, xp):
     """Rotation vector of ``R_goal R^T`` (base frame), (..., 3); its norm is the angle between them."""
     return rotvec_from_matrix(rot_goal @ xp.swapaxes(rot, -1, -2), xp)
+
+
+def rotvec_from_matrix_smooth(rot, xp):
+    """:func:`rotvec_from_matrix` with a finite gradient everywhere, the identity included (the norm of the
+    quaternion's vector part is taken with a 1e-30 floor under the square root): for losses through a rotation."""
+    quat = quaternion_from_matrix(rot, xp)
+    w, v = quat[..., 0], quat[..., 1:]
+    sin_half = xp.sqrt(xp.sum(v * v, axis=-1) + 1e-30)
+    return v * (2.0 * xp.arctan2(sin_half, w) / sin_half)[..., None]
+
+
+def matrix_from_rotvec(rotvec, xp):
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3), by Rodrigues' formula (the inverse of
+    :func:`rotvec_from_matrix`)."""
+    angle = xp.sqrt(xp.sum(rotvec * rotvec, axis=-1))
+    small = angle < 1e-12
+    axis = rotvec / xp.where(small, 1.0, angle)[..., None]
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = xp.zeros_like(x)
+    skew = xp.stack([xp.stack([zero, -z, y], -1), xp.stack([z, zero, -x], -1), xp.stack([-y, x, zero], -1)], -2)
+    s, c = xp.sin(angle)[..., None, None], (1.0 - xp.cos(angle))[..., None, None]
+    return xp.eye(3, dtype=rotvec.dtype) + s * skew + c * (skew @ skew)
