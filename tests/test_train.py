@@ -71,8 +71,10 @@ class Runs:
     stopped_state: object
     stopped_dir_had_eval: bool
     stopped_latest_step: int | None
+    stopped_restored: object  # its checkpoint read back before the resume (which drops its buffer)
+    stopped_buffer: bool
     resumed: dict
-    straight_result: dict
+    straight_result: dict  # trained with save_buffer=True: a finished run that can be extended
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +85,11 @@ def runs(tmp_path_factory) -> Runs:
     stopped_state = to_numpy(stopped["state"])
     had_eval = (split / "eval.json").exists()
     latest = checkpoint.latest_step(split)
+    restored = to_numpy(checkpoint.restore(split, "state", jax.eval_shape(Trainer(CONFIG).init), step=2)[0])
+    buffered = checkpoint.has_buffer(split, 2)
     resumed = train(CONFIG, split, resume=True, progress=False)
-    straight_result = train(CONFIG, straight, progress=False)
-    return Runs(split, straight, stopped, stopped_state, had_eval, latest, resumed, straight_result)
+    straight_result = train(CONFIG, straight, progress=False, save_buffer=True)
+    return Runs(split, straight, stopped, stopped_state, had_eval, latest, restored, buffered, resumed, straight_result)
 
 
 # ---------------------------------------------------------------------------------------- resume
@@ -101,10 +105,65 @@ def test_stop_after_two_chunks_has_updates_and_resets(runs):
 
 
 def test_checkpoint_restores_the_stopped_state_exactly(runs):
+    assert runs.stopped_buffer and runs.stopped["interrupted"] is False  # a stop keeps its replay buffer
+    assert_trees_equal(runs.stopped_restored, runs.stopped_state, "restored state")
+
+
+def test_a_finished_run_keeps_no_replay_buffer_unless_asked(runs):
+    split, straight = runs.split, runs.straight
+    assert checkpoint.saved_steps(split) == [2, 4] and checkpoint.saved_steps(straight) == [4]
+    assert [checkpoint.buffer_layout(split, s) for s in (2, 4)] == ["none", "none"]  # the default: dropped at the end
+    assert checkpoint.buffer_layout(straight, 4) == "item" and (straight / "checkpoints" / "4" / "buffer").is_dir()
+    assert checkpoint.disk_note(split) == "2 checkpoints, the replay buffer in none"
+    assert checkpoint.disk_note(straight) == "1 checkpoint, the replay buffer in checkpoint 4"
     abstract = jax.eval_shape(Trainer(CONFIG).init)
-    restored, step = checkpoint.restore(runs.split, "state", abstract, step=2)
-    assert step == 2
-    assert_trees_equal(to_numpy(restored), runs.stopped_state, "restored state")
+    with pytest.raises(checkpoint.NoBufferError, match="--save-buffer"):
+        checkpoint.restore(split, "state", abstract)
+    back, _ = checkpoint.restore(split, "state", abstract, require_buffer=False)  # online fine-tuning's way
+    assert int(back.buffer.filled) == 0 and int(back.env_steps) == 4 * 80
+    assert_trees_equal(to_numpy(back.learner), to_numpy(runs.resumed["state"].learner), "learner")
+    full, _ = checkpoint.restore(straight, "state", abstract)
+    assert_trees_equal(to_numpy(full), to_numpy(runs.straight_result["state"]), "state with its buffer")
+
+
+def test_the_replay_buffer_stays_in_the_newest_checkpoint_only(tmp_path):
+    """Each save drops the older checkpoints' buffers; a checkpoint of the layout before (the buffer
+    inside the state) restores as it was saved."""
+    import flax.struct
+    import jax.numpy as jnp
+    import orbax.checkpoint as ocp
+
+    @flax.struct.dataclass
+    class State:
+        learner: dict
+        buffer: dict
+
+    def state(i):
+        return State({"w": jnp.full(3, float(i))}, {"obs": jnp.arange(12.0).reshape(4, 3) + i, "filled": jnp.int32(i)})
+
+    abstract = jax.eval_shape(lambda: state(0))
+    actor = {"a": jnp.ones(2)}
+    for i in (1, 2, 3):
+        checkpoint.save(tmp_path, i, state(i), actor)
+    assert [checkpoint.buffer_layout(tmp_path, s) for s in (1, 2, 3)] == ["none", "none", "item"]
+    back, step = checkpoint.restore(tmp_path, "state", abstract)
+    assert step == 3
+    assert_trees_equal(to_numpy(back), to_numpy(state(3)))
+    with pytest.raises(checkpoint.NoBufferError):
+        checkpoint.restore(tmp_path, "state", abstract, step=2)
+    empty, _ = checkpoint.restore(tmp_path, "state", abstract, step=2, require_buffer=False)
+    assert float(empty.buffer["obs"].sum()) == 0.0 and float(empty.learner["w"][0]) == 2.0
+    checkpoint.save(tmp_path, 4, state(4), actor, save_buffer=False)  # a finished run's last save
+    assert not any(checkpoint.has_buffer(tmp_path, s) for s in checkpoint.saved_steps(tmp_path))
+    # The layout before: one "state" item holding the buffer, no custom metadata.
+    old = tmp_path / "old"
+    mngr = ocp.CheckpointManager((old / "checkpoints").absolute(), item_names=("state", "actor"))
+    mngr.save(5, args=ocp.args.Composite(state=ocp.args.StandardSave(checkpoint._pack(state(5))), actor=ocp.args.StandardSave(actor)))
+    mngr.wait_until_finished()
+    mngr.close()
+    assert checkpoint.buffer_layout(old, 5) == "state"
+    back, _ = checkpoint.restore(old, "state", abstract)
+    assert_trees_equal(to_numpy(back), to_numpy(state(5)))
 
 
 def test_resume_is_bit_exact(runs):

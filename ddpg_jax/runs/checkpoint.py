@@ -12,10 +12,13 @@ shardings (``parallel.abstract_state(trainer)``) lays them out for the mesh of t
 run saved on N devices resumes on M (the env axis is re-sharded; ``num_envs`` stays the same).
 Without shardings everything lands on one local device: export and evaluation work anywhere.
 
-A checkpoint may leave the replay buffer out (``save(..., save_buffer=False)``, ``train.py
---no-save-buffer``: the end of a finished run). Its actor evaluates and exports as ever and its state
+The replay buffer, most of a checkpoint's bytes, is an item of its own (``buffer``), kept in the
+newest checkpoint only: a save deletes the older checkpoints' buffers, and the end of a finished run
+saves none (``save(..., save_buffer=False)``; ``train.py --save-buffer`` keeps it,
+:data:`FINAL_BUFFER`). A checkpoint without its buffer evaluates and exports as ever and its state
 restores with an empty buffer where a caller asks for that (online fine-tuning); a resume refuses it
-(:class:`NoBufferError`), since training on from an empty buffer is not the run continued bit for bit.
+(:class:`NoBufferError`), since training on from an empty buffer is not the run continued bit for
+bit. Checkpoints saved before the split hold the buffer inside ``state``; they restore as saved.
 Before orbax reads an item, :func:`verify` reads and decodes every array of it, so a truncated or
 damaged data file is named in one line (orbax's own failure prints pages of asyncio tracebacks).
 """
@@ -29,6 +32,7 @@ import json
 import logging
 import math
 import re
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -44,7 +48,13 @@ CHECKPOINT_DIR = "checkpoints"
 KEEP = 3
 """Checkpoints a run keeps by default (``train.py --keep-checkpoints``): older ones are deleted at each save."""
 BUFFER_METADATA = "replay_buffer"
-"""Key of orbax's custom step metadata that is False where the step's state was saved without its replay buffer."""
+"""Key of orbax's custom step metadata: :data:`BUFFER_ITEM` where the replay buffer is an item of its
+own (present or deleted), False where an older version saved the state without it; absent: inside ``state``."""
+BUFFER_ITEM = "buffer"
+"""The item (folder of a checkpoint step) that holds the state's replay buffer."""
+FINAL_BUFFER = False
+"""Whether a finished run's last checkpoint keeps its replay buffer (``train.py --save-buffer``):
+without it the run evaluates, exports and fine-tunes online, but cannot be extended with --resume."""
 
 
 class CheckpointError(RuntimeError):
@@ -55,12 +65,26 @@ class NoBufferError(CheckpointError):
     """The checkpoint's state was saved without its replay buffer, and the caller needs the buffer (a resume)."""
 
 
+@contextlib.contextmanager
+def _absl_quiet():
+    """Hold back absl's ERROR lines (orbax logs a step's unreadable metadata as it opens a run, before
+    :func:`verify` names the file in one line of its own)."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        absl.setLevel(level)
+
+
 def _manager(run_dir: Path, create: bool, max_to_keep: int = KEEP):
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not create and not directory.is_dir():
         raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder: it is not a training run directory (or it never saved)")
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(directory, options=options, item_names=("state", "actor"))
+    with _absl_quiet():
+        return ocp.CheckpointManager(directory, options=options, item_names=("state", "actor", BUFFER_ITEM))
 
 
 def _pack(tree: Any, drop: Iterable[int] = ()) -> dict:
@@ -70,6 +94,12 @@ def _pack(tree: Any, drop: Iterable[int] = ()) -> dict:
     leaves = jax.tree.leaves(tree)
     drop = set(drop)
     return {f"{i:05d}": leaf for i, leaf in enumerate(leaves) if math.prod(leaf.shape) > 0 and i not in drop}
+
+
+def _pack_only(tree: Any, keep: Iterable[int]) -> dict:
+    """The leaves of ``tree`` in ``keep`` by flat index (zero-size ones left out): the buffer item."""
+    leaves = jax.tree.leaves(tree)
+    return {f"{i:05d}": leaves[i] for i in sorted(keep) if math.prod(leaves[i].shape) > 0}
 
 
 def buffer_leaves(tree: Any) -> set[int]:
@@ -95,20 +125,42 @@ def _unpack(abstract: Any, packed: dict, drop: Iterable[int] = ()) -> Any:
 def save(run_dir: Path, step: int, state: Any, actor_params: Any, max_to_keep: int = KEEP, save_buffer: bool = True) -> Path:
     """Save ``state`` (None: the actor alone) and ``actor_params`` as checkpoint ``step`` (synchronously); returns its folder.
 
-    ``max_to_keep``: older checkpoints beyond this many are deleted. ``save_buffer=False`` leaves the
-    state's replay buffer out (the step's metadata says so)."""
+    The state's replay buffer goes to the item :data:`BUFFER_ITEM` (``save_buffer=False``: nowhere),
+    and the older checkpoints' buffers are deleted: only the newest keeps one. ``max_to_keep``:
+    older checkpoints beyond this many are deleted."""
 
     mngr = _manager(run_dir, create=True, max_to_keep=max_to_keep)
     items = {"actor": ocp.args.StandardSave(_pack(actor_params))}
     custom = None
     if state is not None:  # None: the actor alone (a seed of a run of several, whose state the parent folder holds)
-        items["state"] = ocp.args.StandardSave(_pack(state, () if save_buffer else buffer_leaves(state)))
-        if not save_buffer:
-            custom = {BUFFER_METADATA: False}
+        drop = buffer_leaves(state)
+        items["state"] = ocp.args.StandardSave(_pack(state, drop))
+        if drop:  # a TrainingState (other trees have no buffer and are saved whole)
+            if save_buffer:
+                items[BUFFER_ITEM] = ocp.args.StandardSave(_pack_only(state, drop))
+            custom = {BUFFER_METADATA: BUFFER_ITEM}
     mngr.save(step, args=ocp.args.Composite(**items), force=True, custom_metadata=custom)
     mngr.wait_until_finished()
     mngr.close()
+    if state is not None and jax.process_index() == 0:  # one process deletes (a shared file system)
+        for older in saved_steps(run_dir):
+            if older != step:
+                drop_buffer(run_dir, older)
     return Path(run_dir) / CHECKPOINT_DIR / str(step)
+
+
+def drop_buffer(run_dir: Path, step: int) -> bool:
+    """Delete the replay buffer item of checkpoint ``step`` (renamed first, so a half-deleted one is
+    never read); returns whether there was one. A buffer inside an older layout's state stays."""
+    folder = Path(run_dir) / CHECKPOINT_DIR / str(step) / BUFFER_ITEM
+    if not folder.is_dir():
+        return False
+    doomed = folder.with_name(f".{BUFFER_ITEM}-deleted")
+    if doomed.exists():
+        shutil.rmtree(doomed)
+    folder.rename(doomed)
+    shutil.rmtree(doomed)
+    return True
 
 
 def saved_steps(run_dir: Path) -> list[int]:
@@ -119,21 +171,39 @@ def saved_steps(run_dir: Path) -> list[int]:
     return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
 
 
-def has_buffer(run_dir: Path, step: int) -> bool:
-    """Whether checkpoint ``step`` holds its state's replay buffer (False only where it was saved without)."""
-    path = Path(run_dir) / CHECKPOINT_DIR / str(step) / "_CHECKPOINT_METADATA"
+def buffer_layout(run_dir: Path, step: int) -> str:
+    """Where checkpoint ``step`` keeps its replay buffer: "item" (:data:`BUFFER_ITEM`), "state" (inside
+    the state, an older layout), or "none" (saved without, or deleted since)."""
+    step_dir = Path(run_dir) / CHECKPOINT_DIR / str(step)
     try:
-        custom = json.loads(path.read_text()).get("custom_metadata") or {}
+        custom = json.loads((step_dir / "_CHECKPOINT_METADATA").read_text()).get("custom_metadata") or {}
     except (OSError, ValueError, AttributeError):
-        return True  # unreadable metadata: the restore reports it
-    return custom.get(BUFFER_METADATA, True) is not False
+        return "state"  # unreadable metadata: the restore reports it
+    flag = custom.get(BUFFER_METADATA, True)
+    if flag == BUFFER_ITEM:
+        return "item" if (step_dir / BUFFER_ITEM).is_dir() else "none"
+    return "none" if flag is False else "state"
+
+
+def has_buffer(run_dir: Path, step: int) -> bool:
+    """Whether checkpoint ``step`` holds its state's replay buffer (a resume needs it)."""
+    return buffer_layout(run_dir, step) != "none"
+
+
+def disk_note(run_dir: Path) -> str:
+    """What a run's checkpoints keep, in a few words: "3 checkpoints, the replay buffer in none"."""
+    steps = saved_steps(run_dir)
+    with_buffer = [s for s in steps if has_buffer(run_dir, s)]
+    where = "none" if not with_buffer else f"checkpoint {with_buffer[-1]}" if len(with_buffer) == 1 else f"{len(with_buffer)}"
+    return f"{len(steps)} checkpoint{'s' if len(steps) != 1 else ''}, the replay buffer in {where}"
 
 
 def no_buffer_message(run_dir: Path, step: int) -> str:
     """The one line for a resume of a checkpoint saved without its replay buffer."""
     return (
-        f"checkpoint {step} of {run_dir} was saved without its replay buffer (--no-save-buffer): it evaluates and exports, "
-        "but training cannot continue from it bit for bit; start a new run (drop --resume, add --overwrite or another --out)"
+        f"checkpoint {step} of {run_dir} was saved without its replay buffer (a finished run keeps none unless trained "
+        "with --save-buffer; older checkpoints drop theirs): it evaluates and exports, but training cannot continue "
+        "from it bit for bit; start a new run (drop --resume, add --overwrite or another --out)"
     )
 
 
@@ -154,9 +224,10 @@ def _damage(err: Exception, folder: Path, array: str | None = None) -> str:
     return text[:200]
 
 
-def _damaged_hint(run_dir: Path, step: int) -> str:
-    """What to do about a damaged checkpoint: fall back on an earlier one, or train again."""
-    earlier = [s for s in saved_steps(run_dir) if s < step]
+def _damaged_hint(run_dir: Path, step: int, item: str = "actor") -> str:
+    """What to do about a damaged checkpoint: fall back on an earlier one (for the state: one that
+    holds its replay buffer), or train again."""
+    earlier = [s for s in saved_steps(run_dir) if s < step and (item == "actor" or has_buffer(run_dir, s))]
     if earlier:
         return f"delete {Path(run_dir) / CHECKPOINT_DIR / str(step)} to fall back on checkpoint {earlier[-1]}, or train the run again"
     return "train the run again"
@@ -171,7 +242,9 @@ def verify(run_dir: Path, step: int, item: str) -> None:
     is left to the restore."""
     step_dir = Path(run_dir) / CHECKPOINT_DIR / str(step)
     folder = step_dir / item
-    hint = _damaged_hint(run_dir, step)
+    hint = _damaged_hint(run_dir, step, item)
+    if item == "state" and buffer_layout(run_dir, step) == "item":
+        verify(run_dir, step, BUFFER_ITEM)  # a resume reads both
     where = f"checkpoint {step} of {run_dir}"
     if not folder.is_dir():
         raise CheckpointError(f"{where} has no {item}/ folder ({folder}); {hint}")
@@ -252,17 +325,13 @@ def saved_shapes(run_dir: Path, step: int, item: str) -> dict[str, tuple[int, ..
     """Shapes of the arrays of a saved item by packed key (orbax's metadata; nothing is read), or
     None where the metadata cannot be read (then the restore itself reports the problem)."""
 
-    absl = logging.getLogger("absl")
-    level = absl.level
-    absl.setLevel(logging.ERROR)  # reading an item's metadata alone warns that the step's metadata file is elsewhere
     try:
-        meta = ocp.StandardCheckpointer().metadata((Path(run_dir) / CHECKPOINT_DIR / str(step) / item).absolute())
+        with _absl_quiet():  # reading an item's metadata alone warns that the step's metadata file is elsewhere
+            meta = ocp.StandardCheckpointer().metadata((Path(run_dir) / CHECKPOINT_DIR / str(step) / item).absolute())
         tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
         return {str(k): tuple(v.shape) for k, v in tree.items()}
     except Exception:  # noqa: BLE001 (any unreadable metadata: leave the verdict to the restore)
         return None
-    finally:
-        absl.setLevel(level)
 
 
 def layout_difference(abstract: Any, saved: dict[str, tuple[int, ...]], drop: Iterable[int] = ()) -> str | None:
@@ -307,13 +376,18 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None, re
     except CheckpointError:
         mngr.close()
         raise
+    layout = buffer_layout(run_dir, step) if item == "state" else "state"
+    leaves = buffer_leaves(abstract)
     drop: set[int] = set()
-    if item == "state" and not has_buffer(run_dir, step):
+    if layout == "none" and leaves:
         if require_buffer:
             mngr.close()
             raise NoBufferError(no_buffer_message(run_dir, step))
-        drop = buffer_leaves(abstract)
+        drop = leaves
     saved = saved_shapes(run_dir, step, item)
+    if saved is not None and layout == "item":
+        extra = saved_shapes(run_dir, step, BUFFER_ITEM)
+        saved = None if extra is None else {**saved, **extra}
     difference = None if saved is None else layout_difference(abstract, saved, drop)
     if difference is not None:
         mngr.close()
@@ -330,11 +404,21 @@ def restore(run_dir: Path, item: str, abstract: Any, step: int | None = None, re
         )
     try:
         placed = _on_local_devices(abstract)
-        with _stderr_held():
-            restored = mngr.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(_pack(placed, drop))}))
+        if layout == "item":  # the state less its buffer, and the buffer: one tree again
+            args = {
+                item: ocp.args.StandardRestore(_pack(placed, leaves)),
+                BUFFER_ITEM: ocp.args.StandardRestore(_pack_only(placed, leaves)),
+            }
+        elif layout == "none":
+            args = {item: ocp.args.StandardRestore(_pack(placed, drop))}
+        else:
+            args = {item: ocp.args.StandardRestore(_pack(placed))}
+        with _stderr_held(), _absl_quiet():
+            restored = mngr.restore(step, args=ocp.args.Composite(**args))
     except Exception as err:  # orbax raises many types for unreadable data
         detail = " ".join(f"{type(err).__name__}: {err}".split()).split(" See full TensorStore details")[0][:300]
-        raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({detail}); {_damaged_hint(run_dir, step)}") from err
+        raise CheckpointError(f"checkpoint {step} of {run_dir} could not be read ({detail}); {_damaged_hint(run_dir, step, item)}") from err
     finally:
         mngr.close()
-    return _unpack(placed, restored[item], drop), step
+    packed = {**restored[item], **(restored[BUFFER_ITEM] if layout == "item" else {})}
+    return _unpack(placed, packed, drop), step

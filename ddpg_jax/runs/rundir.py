@@ -153,12 +153,7 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
     check_run_dir(run_dir, resume, overwrite)
     has_run = (run_dir / CONFIG_FILE).is_file()
     if resume:
-        saved = load_trainer_config(run_dir)
-        if config.total_steps > saved.total_steps:  # an explicit, longer --total-steps extends the run
-            saved = dataclasses.replace(saved, total_steps=config.total_steps)
-        # The device count is this call's, not the run's: a run saved on N devices resumes on M.
-        saved = dataclasses.replace(saved, devices=config.devices)
-        return saved, True
+        return resumed_config(run_dir, config), True
     if has_run and overwrite and parallel.is_main_process():  # asked for: remove every artefact of the old run
         old_seeds = [p.name for p in seed_dirs(run_dir)]
         for name in (
@@ -178,6 +173,24 @@ def prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite:
             elif path.exists():
                 path.unlink()
     return config, False
+
+
+def resumed_config(run_dir: Path, config: TrainConfig) -> TrainConfig:
+    """The config a resume of ``run_dir`` trains with: the saved one, extended to ``config``'s
+    ``total_steps`` where that is longer, on ``config``'s devices (a run saved on N devices resumes on M)."""
+    saved = load_trainer_config(run_dir)
+    if config.total_steps > saved.total_steps:  # an explicit, longer --total-steps extends the run
+        saved = dataclasses.replace(saved, total_steps=config.total_steps)
+    return dataclasses.replace(saved, devices=config.devices)
+
+
+def resume_line(run_dir: Path, config: TrainConfig) -> str:
+    """Where a resume of ``run_dir`` restarts: its newest checkpoint, the transitions done and to do."""
+    step = checkpoint.latest_step(run_dir)
+    resumed = resumed_config(run_dir, config).resolved()
+    done = (step or 0) * resumed.chunk_steps * resumed.num_envs
+    total = resumed.num_chunks * resumed.chunk_steps * resumed.num_envs
+    return f"resuming from checkpoint {step} of {run_dir}: {done:,} of {total:,} transitions done"
 
 
 def seed_dir(run_dir: Path, seed: int) -> Path:
@@ -277,6 +290,8 @@ __all__ = [
     "read_run_config",
     "check_run_dir",
     "prepare_run_dir",
+    "resumed_config",
+    "resume_line",
     "link_latest",
     "disk_usage",
     "seed_dir",

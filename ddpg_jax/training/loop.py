@@ -178,17 +178,19 @@ def train(
     on_chunk: Callable[[dict], None] | None = None,
     max_chunks: int | None = None,
     keep_checkpoints: int = checkpoint.KEEP,
-    save_buffer: bool = True,
+    save_buffer: bool = checkpoint.FINAL_BUFFER,
     latest_link: bool = False,
 ) -> dict[str, Any]:
-    """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped"}
+    """Train (or resume) a run in ``out``; returns {"config", "state", "eval", "rows", "stopped", "interrupted"}
     (with ``config.seeds`` > 1 also "runs": each seed's run directory, rows and evaluation, and
     "summary": their mean / min / max).
 
     ``max_chunks`` stops early after that many chunks of this call (with a checkpoint), which a
-    resume then continues exactly. ``keep_checkpoints``: the newest this many checkpoints stay on
-    disk. ``save_buffer=False``: the checkpoint at the end of a finished run leaves out the replay
-    buffer (it evaluates and exports, but cannot be resumed; a stop's checkpoint keeps it).
+    resume then continues exactly; "interrupted" says whether Ctrl-C stopped it. ``keep_checkpoints``:
+    the newest this many checkpoints stay on disk, the replay buffer in the newest only
+    (:func:`ddpg_jax.runs.checkpoint.save`). ``save_buffer``: the checkpoint at the end of a finished
+    run keeps the buffer too (without it, the default, the run evaluates and exports but cannot be
+    extended with a resume; a stop's checkpoint always keeps it).
     ``latest_link``: point ``<out's parent>/latest`` at ``out`` (:func:`ddpg_jax.runs.rundir.link_latest`).
     """
     out = Path(out)
@@ -325,6 +327,7 @@ def train(
         logger.close()
 
     result: dict[str, Any] = {"config": config, "state": state, "rows": loggers[0].rows, "stopped": stopped, "run_dir": out}
+    result["interrupted"] = flag.stop
     per_run = [{"seed": r.seed, "run_dir": d, "rows": lg.rows} for r, d, lg in zip(runs, dirs, loggers)]
     if main:
         for d, lg in zip(dirs, loggers):
