@@ -286,9 +286,9 @@ def build_metadata(
     """Everything a consumer needs next to the network, from a run's ``config.json`` contents.
 
     Robot (name, D-H table, generated MJCF), the task it was trained for, observation order and
-    scalings, action rule and max_step per joint, joint limits, physics step and decimation,
-    control rate, horizon, success radius, orientation-error convention, run id, final
-    evaluation, checkpoint step, format version. Raises :class:`ExportError` when the run's robot or task cannot be rebuilt.
+    scalings, action rule and max_step per joint, joint limits, the joint range starts and goals
+    were drawn from (``training_range``), physics step and decimation, control rate, horizon,
+    success radius, orientation-error convention, run id, final evaluation, checkpoint step, format version. Raises :class:`ExportError` when the run's robot or task cannot be rebuilt.
     """
     try:
         robot: Robot = robot_from_table(dict(run_config["robot"]))
@@ -404,6 +404,10 @@ def build_metadata(
             "orientation_tolerance_deg": env_config.orientation_tolerance_deg if env_config.pose_task else None,
         },
         "env_config": dataclasses.asdict(env_config),
+        "training_range": {
+            **task.training_range(robot.q_min, robot.q_max, env_config),
+            "meaning": "starts and goals were drawn from [q_low, q_high] [rad] of each joint (env_config.sample_fraction)",
+        },
     }
     transitions = meta["run"]["transitions"]
     if evaluation is not None and isinstance(evaluation.get("transitions"), int) and transitions:

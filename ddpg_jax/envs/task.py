@@ -11,6 +11,8 @@ import dataclasses
 import math
 from typing import Any
 
+import numpy as np
+
 from ddpg_jax.core import checks
 from ddpg_jax.model import rotations
 
@@ -543,3 +545,26 @@ def sample_range(q_min, q_max, config: ReachConfig):
     """(low, high) of the joint range that starts and goals are drawn from."""
     mid, half = 0.5 * (q_min + q_max), 0.5 * (q_max - q_min) * config.sample_fraction
     return mid - half, mid + half
+
+
+def range_text(config: ReachConfig) -> str:
+    """The range starts and goals are drawn from, in words: "the central 25% of each joint's range"."""
+    if config.sample_fraction >= 1:
+        return "each joint's whole range"
+    return f"the central {config.sample_fraction:.0%} of each joint's range"
+
+
+def training_range(q_min, q_max, config: ReachConfig) -> dict[str, Any]:
+    """The joint range a policy was trained on (:func:`sample_range`), for reports and metadata."""
+    lo, hi = sample_range(np.asarray(q_min, np.float64), np.asarray(q_max, np.float64), config)
+    return {"sample_fraction": float(config.sample_fraction), "q_low": lo.tolist(), "q_high": hi.tolist(), "text": range_text(config)}
+
+
+def outside_range(q, q_min, q_max, config: ReachConfig) -> list[int]:
+    """The joints of configuration ``q`` (6,) outside :func:`sample_range`, also a whole turn away
+    (a joint of more than a turn reaches the same pose there; 1e-9 rad of slack)."""
+    q = np.asarray(q, np.float64)
+    lo, hi = sample_range(np.asarray(q_min, np.float64), np.asarray(q_max, np.float64), config)
+    turns = np.stack([q, q - 2 * np.pi, q + 2 * np.pi])
+    inside = np.any((turns >= lo - 1e-9) & (turns <= hi + 1e-9), axis=0)
+    return [int(j) for j in np.flatnonzero(~inside)]

@@ -540,19 +540,23 @@ class RolloutOutcome:
 
 
 def default_out(spec: SourceSpec) -> Path:
-    """``RUN_DIR/rollout`` for a run directory, ``<actor>_rollout/`` beside an actor.pt."""
+    """``RUN_DIR/rollout`` for a run directory; for an actor.pt in a run directory
+    ``RUN_DIR/rollout/<actor>/`` (one rollout folder per run), elsewhere ``<actor>_rollout/`` beside it."""
     if spec.kind == "run":
         return spec.path / RUN_ROLLOUT_DIR
+    if (spec.path.parent / CONFIG_FILE).is_file():
+        return spec.path.parent / RUN_ROLLOUT_DIR / spec.path.stem
     return spec.path.with_name(f"{spec.path.stem}_rollout")
 
 
-def check_outputs(out: Path, config: RolloutConfig) -> None:
+def check_outputs(out: Path, config: RolloutConfig, default: bool = False) -> None:
     """Refuse (:class:`RolloutError`) an output folder or video that cannot be written, or that
-    would replace an existing report / npz / video without ``overwrite``."""
+    would replace an existing report / npz / video without ``overwrite``. ``default``: ``out`` is
+    :func:`default_out`'s, whose parents are made where missing."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RolloutError(f"--out {out} exists and is not a folder; choose another --out")
-    if not out.exists() and not out.parent.is_dir():
+    if not out.exists() and not out.parent.is_dir() and not default:
         raise RolloutError(f"--out {out}: its parent folder {out.parent} does not exist; create it or choose another --out")
     problem = folder_problem(out)
     if problem:
@@ -619,6 +623,7 @@ def _meta(spec: SourceSpec, config: RolloutConfig, diag: DiagnosticsConfig, seed
         "control_dt": env_cfg.control_dt,
         "success_radius": diag.success_radius,
         "goal_mode": env_cfg.goal_mode,
+        "training_range": task.training_range(spec.robot.q_min, spec.robot.q_max, env_cfg),
     }
 
 
@@ -651,8 +656,8 @@ def rollout_and_report(
     if params is not None and spec.kind != "run":
         raise RolloutError("params: in-memory actor parameters go with a run directory, not an actor.pt")
     diag = diag.for_task(spec.env_config)
+    check_outputs(Path(out) if out is not None else default_out(spec), config, default=out is None)
     out = Path(out) if out is not None else default_out(spec)
-    check_outputs(out, config)
     if config.video is not None:
         check_video_backend()
     seed = spec.eval_seed if config.seed is None else config.seed

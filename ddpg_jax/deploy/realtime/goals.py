@@ -54,7 +54,13 @@ class GoalPlan:
                 raise RealtimeError(f"--start {q0.tolist()} is outside the joint limits {arm.q_min.tolist()} .. {arm.q_max.tolist()}")
         else:
             q0 = None
-        self.details: dict[str, Any] = {"mode": self.mode}
+        self.details: dict[str, Any] = {"mode": self.mode, "training_range": task.training_range(arm.q_min, arm.q_max, arm.env_config)}
+        self.warnings: list[str] = []
+        """One line each: a start, goal or path outside the joint range the actor was trained on."""
+        if q0 is not None and self._outside(q0):
+            self.warnings.append(
+                f"--start lies outside the training range ({self.range_text}): joints {self._outside(q0)}; the actor never started there"
+            )
         if self.mode in PATH_MODES:
             self._plan_path(q0)
         else:
@@ -67,12 +73,37 @@ class GoalPlan:
                     raise RealtimeError(
                         f"--goal {list(config.goal)} is out of reach: the nearest TCP position is {err:.3f} m away; choose a goal inside the workspace"
                     )
+                if self._outside(q_goal):
+                    q_goal = self._in_range(config.goal, q_goal)
+                if self._outside(q_goal):
+                    self.warnings.append(
+                        f"--goal {list(config.goal)} lies outside the training range ({self.range_text}): no IK solution "
+                        f"found within it (joints {self._outside(q_goal)} outside); the actor was never trained there"
+                    )
                 pos, rot = arm.tcp_pose(q_goal)
                 self._set_goal(np.asarray(config.goal, np.float64), rot)
             else:
                 self._set_goal(*self._random_goal(arm.tcp_pose(self.q0)[0]))
             self._new_event(0.0)
         self.details["start_q"] = self.q0.tolist()
+
+    # ---------------------------------------------------------------- the training range
+    @property
+    def range_text(self) -> str:
+        """The joint range the actor was trained on, in words."""
+        return task.range_text(self.arm.env_config)
+
+    def _outside(self, q) -> list[int]:
+        """The joints of ``q`` outside the training range (``task.outside_range``)."""
+        return task.outside_range(q, self.arm.q_min, self.arm.q_max, self.arm.env_config)
+
+    def _in_range(self, target, q_best, tries: int = 20) -> np.ndarray:
+        """An IK solution of ``target`` within the training range (seeded from it), else ``q_best``."""
+        for _ in range(tries):
+            q, err = self.arm.position_ik(target, self.rng.uniform(self._lo, self._hi))
+            if err <= IK_TOLERANCE and not self._outside(q):
+                return q
+        return q_best
 
     # ---------------------------------------------------------------- fixed / random
     def _random_goal(self, from_pos) -> tuple[np.ndarray, np.ndarray]:
@@ -185,8 +216,8 @@ class GoalPlan:
                     f"the {cfg.mode} of radius {cfg.radius} m around {list(cfg.center)} in the {cfg.plane} plane cannot be followed: {why}"
                 )
         else:
-            why = ""
-            for _ in range(100):
+            why, found = "", None
+            for _ in range(100):  # the first path within the training range, else the first one found
                 q_center = self.rng.uniform(self._lo, self._hi)
                 center = arm.tcp_pose(q_center)[0]
                 if center[2] - cfg.radius < FLOOR_CLEARANCE:
@@ -194,12 +225,22 @@ class GoalPlan:
                     continue
                 qs, rots, why = self._solve_path(center, q_center)
                 if qs is not None:
-                    break
-            else:
+                    found = found or (center, q_center, qs, rots)
+                    if not any(self._outside(q) for q in qs):
+                        found = (center, q_center, qs, rots)
+                        break
+            if found is None:
                 raise RealtimeError(
                     f"no reachable {cfg.mode} of radius {cfg.radius} m at {cfg.speed} m/s was found around 100 random "
                     f"configurations (last: {why}); lower --radius or --speed, or give --center"
                 )
+            center, q_center, qs, rots = found
+        outside = sum(bool(self._outside(q)) for q in qs)
+        if outside:
+            self.warnings.append(
+                f"the {cfg.mode} leaves the training range ({self.range_text}) at {outside} of its {len(qs)} points; "
+                "the actor was never trained there"
+            )
         self._center = center
         _, lap_s = self._path_points(center, 8)
         self.lap_s = lap_s
