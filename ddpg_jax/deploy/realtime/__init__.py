@@ -59,7 +59,7 @@ from ddpg_jax.deploy.realtime.actor import (
 from ddpg_jax.deploy.realtime.arm import OBS_PARTS, RealtimeArm
 from ddpg_jax.deploy.realtime.config import GC_MODES, GOAL_MODES, PATH_MODES, PLANES, GoalConfig, RealtimeConfig, RealtimeError
 from ddpg_jax.deploy.realtime.goals import FLOOR_CLEARANCE, IK_TOLERANCE, PATH_SAMPLES, PATH_SPEED_MARGIN, GoalPlan
-from ddpg_jax.deploy.realtime.loop import SLACK_FOR_HOUSEKEEPING_S, run
+from ddpg_jax.deploy.realtime.loop import CTRL_C, SLACK_FOR_HOUSEKEEPING_S, run
 from ddpg_jax.deploy.realtime.report import (
     PLOT_FILE,
     REPORT_FILE,
@@ -71,11 +71,13 @@ from ddpg_jax.deploy.realtime.report import (
     plot_report,
     save_report,
     tracking_figures,
+    why_not_reached,
 )
 from ddpg_jax.deploy.realtime.settings import loop_settings
 from ddpg_jax.deploy.realtime.viewer import PassiveViewer, viewer_problem
 
 __all__ = [
+    "CTRL_C",
     "FLOOR_CLEARANCE",
     "GC_MODES",
     "GOAL_MODES",
@@ -111,5 +113,6 @@ __all__ = [
     "task_warning",
     "tracking_figures",
     "trained_task",
+    "why_not_reached",
     "viewer_problem",
 ]

@@ -20,6 +20,8 @@ from ddpg_jax.deploy.realtime.report import RealtimeResult, build_report, missed
 from ddpg_jax.deploy.realtime.settings import loop_settings
 from ddpg_jax.deploy.realtime.viewer import PassiveViewer
 
+CTRL_C = "interrupted (Ctrl-C)"
+"""The report's ``stopped_early`` where Ctrl-C ended the loop (it finishes the cycle, then the report)."""
 SLACK_FOR_HOUSEKEEPING_S = 2e-3
 """Status lines, viewer syncs and between-goal collections run only with this much slack left."""
 
@@ -61,6 +63,7 @@ def run(
     if mismatch:
         notes.append(f"task: {mismatch}")
         warnings.warn(mismatch, TaskMismatchWarning, stacklevel=2)
+    notes += [f"training range: {w}" for w in plan.warnings]  # printed by the command before the loop
     arm.reset(plan.q0)
     prev_action = np.zeros(6, np.float32)
     obs_t = torch.from_numpy(arm.obs.reshape(1, -1))  # shares the observation buffer
@@ -151,7 +154,7 @@ def run(
                 trace["infer"][k] = t_i1 - t_i
                 k += 1
                 if stop.stop:
-                    stopped_early = "interrupted (Ctrl-C)"
+                    stopped_early = CTRL_C
                     break
                 next_deadline = base + (k - k_base) * period
                 if config.paced and end - next_deadline > config.max_lag_cycles * period:

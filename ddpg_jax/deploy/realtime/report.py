@@ -56,6 +56,46 @@ def tracking_figures(dist: np.ndarray) -> dict[str, float | None]:
     return {"rms": float(np.sqrt(np.mean(dist**2))), "p95": float(np.percentile(dist, 95))}
 
 
+SETTLE_WINDOW_S = 1.0
+"""The last stretch of a goal not reached that :func:`why_not_reached` reads [s]."""
+FLIP_RATE = 0.5
+"""A joint whose action changes sign on more than this share of cycles is buzzing."""
+
+
+def why_not_reached(dist, tcp_speed, action, period: float, env_config) -> dict:
+    """Why a goal was not reached, from its cycles' distance [m], TCP speed [m/s] and actions (n, 6):
+    the figures of its last :data:`SETTLE_WINDOW_S` (final and closest distance, median speed, the
+    share of cycles each joint's action changed sign, the share within the success radius) and a
+    sentence. The task's success test needs the TCP within ``success_radius`` and slower than
+    ``settle_speed`` (a pose task: oriented too)."""
+    dist, speed, action = np.asarray(dist, float), np.asarray(tcp_speed, float), np.asarray(action, float)
+    window = slice(max(0, dist.size - max(2, int(round(SETTLE_WINDOW_S / period)))), None)
+    signs = np.sign(action[window])
+    flips = np.mean(signs[1:] * signs[:-1] < 0, axis=0) if len(signs) > 1 else np.zeros(action.shape[1])
+    radius, settle = env_config.success_radius, env_config.settle_speed
+    out = {
+        "final_dist_m": float(dist[-1]),
+        "min_dist_m": float(dist.min()),
+        "tcp_speed_m_s": float(np.median(speed[window])),
+        "within_radius_fraction": float(np.mean(dist[window] < radius)),
+        "sign_flip_fraction": [float(f) for f in flips],
+        "window_s": float(len(dist[window]) * period),
+    }
+    worst = int(np.argmax(flips))
+    buzz = f", joint {worst}'s action flipping sign on {flips[worst]:.0%} of cycles" if flips[worst] > FLIP_RATE else ""
+    final, closest, v = out["final_dist_m"] * 1e3, out["min_dist_m"] * 1e3, out["tcp_speed_m_s"]
+    if out["within_radius_fraction"] > 0.5 and v >= settle:
+        why = f"at the goal ({final:.0f} mm) but not settled: TCP {v:.2f} m/s, above the {settle:g} m/s settle limit{buzz}"
+    elif out["within_radius_fraction"] > 0.5:
+        why = f"at the goal ({final:.0f} mm) and settled ({v:.2f} m/s), the orientation outside its tolerance"
+    elif closest < radius * 1e3:
+        why = f"came within {closest:.0f} mm but left: {final:.0f} mm at the end, TCP {v:.2f} m/s{buzz}"
+    else:
+        motion = "parked" if v < settle else f"still moving at {v:.2f} m/s"
+        why = f"never within {radius * 1e3:g} mm: closest {closest:.0f} mm, {final:.0f} mm at the end, {motion}{buzz}"
+    return {**out, "why": why}
+
+
 def build_report(
     actor, arm, plan, config, applied, trace, period, notes, gc_times, garbage, swaps, reanchors, skipped, stopped_early, learner
 ) -> dict:
@@ -113,6 +153,13 @@ def build_report(
     if plan.mode in ("fixed", "random"):
         report["goals_reached"] = report["goals"]["goals_reached"]
         report["goals_total"] = report["goals"]["goals_total"]
+        for ev in report["goals"]["per_goal"]:
+            mine = trace["segment"] == ev["segment"]
+            if not ev["reached"] and mine.any():
+                ev["not_reached"] = why_not_reached(
+                    trace["dist"][mine], trace["tcp_speed"][mine], trace["action"][mine], period, arm.env_config
+                )
+                ev["timed_out"] = ev.get("t_end") is not None
     if learner is not None:
         report["learning"] = {**learner.stats(), "weight_swaps": swaps}
     return report
