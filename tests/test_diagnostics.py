@@ -560,6 +560,27 @@ def test_plots_write_pngs(tmp_path, reach):
         assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
 
 
+def test_the_goal_is_drawn_over_the_flagged_steps(reach):
+    steps = list(range(len(reach["tcp_pos"])))  # every step flagged: crosses all along the path, the goal among them
+    fig = plots.tcp_path_figure(reach["tcp_pos"], reach["goal_pos"], steps)
+    ax = fig.axes[0]
+    assert ax.computed_zorder is False  # matplotlib draws by zorder, not by depth
+    by_label = {a.get_label(): a.get_zorder() for a in [*ax.collections, *ax.lines]}
+    assert by_label["goal"] == max(by_label.values()) > by_label[f"flagged ({len(steps)})"]
+
+
+def test_moving_averages_start_at_the_first_point():
+    y = np.array([0.0, 3.0, 6.0, 9.0, 12.0, 0.0])
+    np.testing.assert_allclose(plots.moving_average(y, 3), [0.0, 1.5, 3.0, 6.0, 9.0, 7.0])
+    assert plots.moving_average(np.ones(50), 7).tolist() == [1.0] * 50  # no jump at the start of a flat curve
+
+
+def test_the_near_singular_advice_is_about_singularities_not_joint_limits():
+    text = D.REMEDIES["near_singular"]
+    assert "limit" not in text and "singular" in text and "--w-action-change" in text
+    assert "limit" in D.REMEDIES["joint_limits"]
+
+
 def _train_cli():
     """(the dataclass scripts/train.py hands to tyro.cli, its default): the trainer's real CLI."""
     import tyro

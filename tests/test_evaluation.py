@@ -52,8 +52,10 @@ def test_summaries_add_the_task_figures_and_keep_the_reach_ones():
     assert {k: s[k] for k in plain} == plain
     assert s["track_success_rate"] == 0.5 and s["track_rms"] == pytest.approx((0.01 + math.sqrt(0.012595)) / 2, rel=1e-9)
     assert s["track_rms_median"] == pytest.approx(s["track_rms"]) and s["track_p95"] == pytest.approx((0.01 + 0.0345) / 2)
-    assert evaluation.summary_keys(reach) == evaluation.SUMMARY_KEYS
-    assert evaluation.summary_keys(track) == evaluation.SUMMARY_KEYS + evaluation.TRACK_SUMMARY_KEYS
+    position_only = tuple(k for k in evaluation.SUMMARY_KEYS if k != "final_rot_err")  # no orientation asked for
+    assert len(position_only) == len(evaluation.SUMMARY_KEYS) - 1
+    assert evaluation.summary_keys(reach) == position_only
+    assert evaluation.summary_keys(track) == position_only + evaluation.TRACK_SUMMARY_KEYS
     assert evaluation.summary_keys(pose) == evaluation.SUMMARY_KEYS + ("pose_success_rate", "final_rot_err_median_deg")
     assert set(evaluation.summary_keys(track)) - {"jitter"} <= set(s)  # jitter comes from the evaluators
     assert (evaluation.eval_horizon(track), evaluation.eval_horizon(reach), track.horizon) == (300, 150, 150)
@@ -98,3 +100,21 @@ def test_the_cpu_evaluation_of_a_torque_run_draws_its_pairs_and_runs(ur5e):
     assert torque["episodes"] == position["episodes"] == 2
     # the same pairs: three control steps from the same starts leave both arms about as far from the same goals
     assert abs(torque["final_err"] - position["final_err"]) < 0.05 and position["final_err"] > 0.05
+
+
+def test_the_training_range_in_words_and_joints_outside_it():
+    from ddpg_jax.model.robot import load_robot
+
+    ur5e = load_robot("ur5e")
+    quarter = task.ReachConfig(sample_fraction=0.25)
+    assert task.range_text(quarter) == "the central 25% of each joint's range"
+    assert task.range_text(task.ReachConfig()) == "each joint's whole range"
+    rng = task.training_range(ur5e.q_min, ur5e.q_max, quarter)
+    lo, hi = task.sample_range(np.asarray(ur5e.q_min), np.asarray(ur5e.q_max), quarter)
+    assert rng["q_low"] == lo.tolist() and rng["q_high"] == hi.tolist() and rng["sample_fraction"] == 0.25
+    assert rng["q_high"][0] == pytest.approx(0.25 * ur5e.q_max[0])  # the UR5e's joints are centred on 0
+    q = np.zeros(6)
+    assert task.outside_range(q, ur5e.q_min, ur5e.q_max, quarter) == []
+    q[2] = 0.9 * hi[2] + 0.1 * ur5e.q_max[2]  # beyond the central quarter
+    q[4] = hi[4] + 2 * np.pi - 0.01  # a whole turn from a joint angle inside it: the same pose
+    assert task.outside_range(q, ur5e.q_min, ur5e.q_max, quarter) == [2]

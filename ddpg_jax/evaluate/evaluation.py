@@ -50,6 +50,8 @@ SUMMARY_KEYS = (
 """The figures of :func:`summarize` that tables print (``scripts/evaluate.py``, the quickstart notebook)."""
 TRACK_SUMMARY_KEYS = ("track_rms", "track_p95", "track_success_rate", "track_rms_median")
 """The track task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
+ORIENTATION_KEYS = ("final_rot_err",)
+"""Figures of ``SUMMARY_KEYS`` a position-only task's table leaves out (its orientation is not asked for)."""
 POSE_SUMMARY_KEYS = ("pose_success_rate", "final_err_median", "final_rot_err_median_deg")
 """The pose task's figures of :func:`summarize`, printed after ``SUMMARY_KEYS`` (:func:`summary_keys`)."""
 
@@ -68,10 +70,11 @@ RATES = {"success": "success_rate", "track_success": "track_success_rate", "pose
 
 
 def summary_keys(env_config) -> tuple[str, ...]:
-    """The figures a table prints for a task: ``SUMMARY_KEYS``, then the track or pose figures."""
+    """The figures a table prints for a task: ``SUMMARY_KEYS`` (the orientation error only for a pose
+    task), then the track or pose figures."""
     extra = TRACK_SUMMARY_KEYS if env_config.goal_mode == "moving" else ()
     extra += tuple(k for k in POSE_SUMMARY_KEYS if env_config.pose_task and k not in SUMMARY_KEYS)
-    return SUMMARY_KEYS + extra
+    return tuple(k for k in SUMMARY_KEYS if env_config.pose_task or k not in ORIENTATION_KEYS) + extra
 
 
 def eval_horizon(env_config) -> int:

@@ -46,23 +46,29 @@ def _idx(flagged_idx, n: int) -> np.ndarray:
 
 def plot_tcp_path_3d(tcp_pos, goal_pos, flagged_idx, path, *, title: str = "TCP path") -> Path:
     """TCP path in 3D with its start, the goal (a point, or the moving goal's path) and the
-    flagged steps (e.g. TCP jumps or jitter) in red."""
+    flagged steps (e.g. TCP jumps or jitter) in red (:func:`tcp_path_figure`)."""
+    return _save(tcp_path_figure(tcp_pos, goal_pos, flagged_idx, title=title), path)
+
+
+def tcp_path_figure(tcp_pos, goal_pos, flagged_idx, *, title: str = "TCP path"):
+    """The figure of :func:`plot_tcp_path_3d`: tcp_pos (T, 3), goal_pos (T, 3) or (3,); the goal is
+    drawn last, over the flagged crosses."""
     p = np.asarray(tcp_pos, dtype=float)
     g = np.asarray(goal_pos, dtype=float)
     fig = _figure((6.4, 5.6), projection_3d=True)
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:blue", lw=1.5, label="TCP")
-    ax.scatter(*p[0], color="black", s=30, marker="o", label="start")
-    ax.scatter(*p[-1], color="tab:blue", s=30, marker="s", label="end")
-    if g.ndim == 2 and np.ptp(g, axis=0).max() > 1e-6:
-        ax.plot(g[:, 0], g[:, 1], g[:, 2], color="tab:green", lw=1.0, ls="--", label="goal path")
-        ax.scatter(*g[-1], color="tab:green", s=80, marker="*", label="final goal")
-    else:
-        g0 = g.reshape(-1, 3)[0]
-        ax.scatter(*g0, color="tab:green", s=120, marker="*", label="goal")
+    ax = fig.add_subplot(projection="3d", computed_zorder=False)  # drawn in order: the goal last, on top
+    ax.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:blue", lw=1.5, label="TCP", zorder=1)
     idx = _idx(flagged_idx, len(p))
     if idx.size:
-        ax.scatter(p[idx, 0], p[idx, 1], p[idx, 2], color="red", s=28, marker="x", label=f"flagged ({idx.size})")
+        ax.scatter(p[idx, 0], p[idx, 1], p[idx, 2], color="red", s=28, marker="x", label=f"flagged ({idx.size})", zorder=2)
+    ax.scatter(*p[0], color="black", s=30, marker="o", label="start", zorder=3)
+    ax.scatter(*p[-1], color="tab:blue", s=30, marker="s", label="end", zorder=3)
+    star = dict(color="tab:green", marker="*", edgecolors="black", linewidths=0.6, depthshade=False, zorder=4)
+    if g.ndim == 2 and np.ptp(g, axis=0).max() > 1e-6:
+        ax.plot(g[:, 0], g[:, 1], g[:, 2], color="tab:green", lw=1.0, ls="--", label="goal path", zorder=1)
+        ax.scatter(*g[-1], s=160, label="final goal", **star)
+    else:
+        ax.scatter(*g.reshape(-1, 3)[0], s=220, label="goal", **star)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
@@ -74,7 +80,7 @@ def plot_tcp_path_3d(tcp_pos, goal_pos, flagged_idx, path, *, title: str = "TCP 
     ax.set_zlim(centre[2] - half, centre[2] + half)
     ax.set_title(title)
     ax.legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
+    return fig
 
 
 def plot_distance(dist, success_radius, path, *, flagged_idx=None, title: str = "Distance to the goal") -> Path:
@@ -172,6 +178,16 @@ def _curve(records: Sequence[dict], key: str):
     return np.asarray(xs)[order], np.asarray(ys)[order]
 
 
+def moving_average(y, window: int) -> np.ndarray:
+    """The trailing mean of ``y`` (n,) over ``window`` points, over those there are at the start:
+    ``out[i] = mean(y[max(0, i - window + 1) : i + 1])``, so it begins at ``y[0]`` (no jump)."""
+    y = np.asarray(y, dtype=float)
+    total = np.concatenate([[0.0], np.cumsum(y)])
+    end = np.arange(1, len(y) + 1)
+    start = np.maximum(0, end - window)
+    return (total[end] - total[start]) / (end - start)
+
+
 def plot_training_curves(records: Sequence[dict], path, *, title: str = "Training curves") -> Path:
     """Four panels against transitions: episode return (cumulative reward), critic loss, actor loss
     and success rate. Missing keys and NaN values are skipped (an empty panel says so); a dashed
@@ -191,8 +207,7 @@ def plot_training_curves(records: Sequence[dict], path, *, title: str = "Trainin
             ax.plot(x, y, color=colour, lw=1.0, alpha=0.6 if len(y) >= 10 else 1.0, marker="." if len(y) < 30 else None)
             if len(y) >= 10:
                 w = max(3, len(y) // 20)
-                smooth = np.convolve(y, np.ones(w) / w, mode="valid")
-                ax.plot(x[w - 1 :], smooth, color=colour, lw=2.0, ls="--", label=f"mean of {w}")
+                ax.plot(x, moving_average(y, w), color=colour, lw=2.0, ls="--", label=f"mean of the last {w}")
                 ax.legend(fontsize=7)
             if key == "critic_loss" and np.all(y > 0) and y.max() / max(y.min(), 1e-300) > 100:
                 ax.set_yscale("log")

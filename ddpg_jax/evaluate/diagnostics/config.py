@@ -24,9 +24,10 @@ REMEDIES: dict[str, str] = {
         "and let the exploration noise end below 0.05 late in training (--noise-end, --noise-decay-fraction)."
     ),
     "jump_singular": (
-        "TCP jumps near singular configurations: add the joint-range penalty (document 5.3; e.g. "
-        "--w-joint-range 1) so the policy keeps its joints away from their limits, and raise the "
-        "action-change weight (--w-action-change, the document's 0.05)."
+        "TCP jumps near singular configurations (where the arm loses a direction of motion and small "
+        "TCP moves need large joint moves): raise the action-change weight (--w-action-change, the "
+        "document's 0.05; e.g. 0.25) so the policy crosses them smoothly; the document's joint-range "
+        "penalty (5.3; --w-joint-range 1) helps where the singularity lies at a joint's limit."
     ),
     "jump": (
         "TCP jumps away from singular configurations: raise the action-change weight (the "
@@ -67,8 +68,10 @@ REMEDIES: dict[str, str] = {
         "--w-joint-range 1) and check that the environment's clip is not doing the policy's work."
     ),
     "near_singular": (
-        "The trajectory passes near singular configurations: add the joint-range penalty "
-        "(document 5.3; e.g. --w-joint-range 1) so the policy keeps its joints away from their limits."
+        "The trajectory passes near singular configurations (a warning: the arm loses a direction of "
+        "motion there, e.g. the wrist's axes aligned). Harmless where the motion stays smooth; where "
+        "jumps or jitter come with it, raise the action-change weight (--w-action-change, e.g. 0.25), "
+        "or train on goals away from the workspace's edge (--sample-fraction)."
     ),
 }
 
