@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -41,6 +42,14 @@ def snapshot(root: Path) -> dict:
 
 def _fail(*args, **kwargs):
     raise AssertionError("work started before the inputs and outputs were checked")
+
+
+def fits_80_columns(text: str) -> bool:
+    """Every line within 80 columns, but one that holds a path longer than a line leaves (the
+    scratch folders' paths are long; a path is never broken)."""
+    long = [line for line in text.splitlines() if len(line) > 80 and not any("/" in word and len(word) > 30 for word in line.split())]
+    assert long == [], long
+    return True
 
 
 def one_error_line(captured) -> str:
@@ -122,13 +131,40 @@ def test_train_summary_gives_the_run_folders_size(first_run):
 
 
 def test_keep_checkpoints_and_no_save_buffer(first_run):
-    _, run, _ = first_run
+    _, run, text = first_run
     assert checkpoint.saved_steps(run) == [CHUNKS - 1, CHUNKS]  # --keep-checkpoints 2
-    assert checkpoint.has_buffer(run, CHUNKS - 1) and not checkpoint.has_buffer(run, CHUNKS)  # only the last drops it
-    sizes = {
-        s: sum(f.stat().st_size for f in (run / "checkpoints" / str(s) / "state").rglob("*") if f.is_file()) for s in (CHUNKS - 1, CHUNKS)
-    }
-    assert sizes[CHUNKS] < sizes[CHUNKS - 1]
+    assert not any(checkpoint.has_buffer(run, s) for s in (CHUNKS - 1, CHUNKS))  # a finished run keeps none
+    assert not list((run / "checkpoints").rglob(checkpoint.BUFFER_ITEM))
+    said = " ".join(text.split())
+    assert "kept: 2 checkpoints, the replay buffer in none (a finished run keeps none unless --save-buffer)" in said
+    assert "trained on each joint's whole range (--sample-fraction 1): evaluate, rollout and realtime draw their goals from it" in said
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """SMALL stopped after 2 of its 4 chunks, a checkpoint after each: an unfinished run."""
+    from ddpg_jax.learn.config import TrainConfig
+    from ddpg_jax.training.loop import train
+
+    out = tmp_path_factory.mktemp("stopped") / "run"
+    result = train(TrainConfig.from_fields(**{**SMALL, "checkpoint_every": 1}), out, max_chunks=2, progress=False)
+    assert result["stopped"] and not result["interrupted"]
+    return out
+
+
+def test_an_unfinished_run_keeps_the_replay_buffer_in_its_newest_checkpoint_only(stopped_run):
+    assert checkpoint.saved_steps(stopped_run) == [1, 2]
+    assert [checkpoint.buffer_layout(stopped_run, s) for s in (1, 2)] == ["none", "item"]
+    assert checkpoint.disk_note(stopped_run) == "2 checkpoints, the replay buffer in checkpoint 2"
+    from ddpg_jax.runs.rundir import check_run_dir, resume_line
+
+    check_run_dir(stopped_run, resume=True, overwrite=False)  # resumable
+    from ddpg_jax.learn.config import TrainConfig
+
+    assert (
+        resume_line(stopped_run, TrainConfig.from_fields(**SMALL))
+        == f"resuming from checkpoint 2 of {stopped_run}: 1,280 of 2,560 transitions done"
+    )
 
 
 def test_a_checkpoint_without_its_buffer_restores_with_an_empty_one_only_when_asked(first_run):
@@ -145,8 +181,8 @@ def test_a_checkpoint_without_its_buffer_restores_with_an_empty_one_only_when_as
     state, step = checkpoint.restore(run, "state", abstract, require_buffer=False)  # online fine-tuning's way
     assert step == CHUNKS and int(state.env_steps) == CHUNKS * SMALL["chunk_steps"]
     assert int(state.buffer.filled) == 0 and not np.any(np.asarray(state.buffer.obs))
-    full, _ = checkpoint.restore(run, "state", abstract, step=CHUNKS - 1)
-    assert int(full.buffer.filled) > 0 and int(full.env_steps) == (CHUNKS - 1) * SMALL["chunk_steps"]
+    with pytest.raises(checkpoint.NoBufferError):  # the older one dropped its buffer at the next save
+        checkpoint.restore(run, "state", abstract, step=CHUNKS - 1)
 
 
 def test_resume_of_a_checkpoint_without_its_buffer_says_so_in_one_line(first_run, monkeypatch, capsys):
@@ -162,10 +198,13 @@ def test_resume_of_a_checkpoint_without_its_buffer_says_so_in_one_line(first_run
 def test_evaluate_scores_in_percent_and_mm_and_names_the_physics(first_run, capsys, monkeypatch):
     _, run, _ = first_run
     evaluate = load_script("evaluate")
-    monkeypatch.setenv("COLUMNS", "100")
+    monkeypatch.setenv("COLUMNS", "80")
     assert evaluate.main(evaluate.Args(run_dir=run, episodes=4)) == 0  # no --backend on a CPU-only machine: C MuJoCo
     text = capsys.readouterr().out
+    assert fits_80_columns(text)
     assert "scored on C MuJoCo (--backend cpu: the default on a CPU-only machine)" in " ".join(text.split())
+    assert "pairs drawn from each joint's whole range, as trained" in " ".join(text.split())
+    assert "orientation" not in text  # a position-only task
     ev = json.loads((run / "eval_cpu.json").read_text())
     assert ev["backend"] == "cpu" and ev["episodes"] == 4
     rows = {m.group(1).strip(): m.group(2) for m in re.finditer(r"│ (.+?) +│ +(\S+) │", text)}
@@ -308,18 +347,37 @@ def test_damaged_checkpoint_data_of_the_same_size_is_one_line(first_run, tmp_pat
     assert "Exception ignored" not in captured.err
 
 
-def test_resume_of_a_truncated_state_is_one_line_before_any_work(first_run, tmp_path, monkeypatch, capsys):
-    bad = copy_run(first_run[1], tmp_path / "run")
-    shutil.rmtree(bad / "checkpoints" / str(CHUNKS))  # the latest is now a checkpoint with its buffer
-    for p in (bad / "checkpoints" / str(CHUNKS - 1) / "state").rglob("d/*"):
+@pytest.mark.parametrize("item", ["state", checkpoint.BUFFER_ITEM])
+def test_resume_of_a_truncated_state_is_one_line_before_any_work(item, stopped_run, tmp_path, monkeypatch, capsys):
+    bad = copy_run(stopped_run, tmp_path / "run")
+    for p in (bad / "checkpoints" / "2" / item).rglob("d/*"):
         if p.is_file():
             p.write_bytes(b"")
     monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _fail)
     before = snapshot(bad)
     assert load_script("train").main(["--out", str(bad), "--resume", "--no-progress"]) == 2
     line = one_error_line(capsys.readouterr())
-    assert line.startswith(f"error: --resume: checkpoint {CHUNKS - 1} of {bad} could not be read") and "is truncated" in line
+    assert line.startswith(f"error: --resume: checkpoint 2 of {bad} could not be read") and "is truncated" in line
+    assert str(bad / "checkpoints" / "2" / item) in line and line.endswith("train the run again")  # checkpoint 1 cannot resume
     assert snapshot(bad) == before
+
+
+def test_an_unreadable_step_metadata_is_one_line_without_absl_lines(first_run, tmp_path, monkeypatch, capfd):
+    bad = copy_run(first_run[1], tmp_path / "run")
+    (bad / "checkpoints" / str(CHUNKS) / "_CHECKPOINT_METADATA").write_text("{")
+    monkeypatch.setattr("ddpg_jax.evaluate.evaluation.evaluate_policy", _fail)
+    import logging
+
+    absl = logging.getLogger("absl")
+    handler = logging.StreamHandler(sys.stderr)  # as absl's own handler prints in a command's process
+    absl.addHandler(handler)
+    try:
+        evaluate = load_script("evaluate")
+        assert evaluate.main(evaluate.Args(run_dir=bad, episodes=4, backend="kinematic")) == 2
+    finally:
+        absl.removeHandler(handler)
+    line = one_error_line(capfd.readouterr())
+    assert f"{bad / 'checkpoints' / str(CHUNKS) / '_CHECKPOINT_METADATA'} is not valid JSON" in line
 
 
 def test_export_checks_the_run_before_its_output(tmp_path, capsys):
@@ -384,24 +442,128 @@ def test_realtime_writes_beside_the_actor_and_keeps_an_earlier_report(actor, tmp
     assert snapshot(out) != before
 
 
+def test_export_says_what_it_measured_and_the_training_range_in_80_columns(first_run, actor, tmp_path, monkeypatch, capsys):
+    import numpy as np
+
+    from ddpg_jax.envs import task
+    from ddpg_jax.model.robot import robot_from_table
+
+    monkeypatch.setenv("COLUMNS", "80")
+    export = load_script("export")
+    assert export.main(export.Args(run_dir=first_run[1], out=tmp_path / "actor.pt")) == 0
+    text = capsys.readouterr().out
+    assert fits_80_columns(text) and "float32 rounding allows" not in text
+    meta = json.loads((tmp_path / "actor.json").read_text())
+    measured = float(re.search(r"max \|difference\| (\S+) over 512 states", text).group(1))
+    assert measured <= meta["export_check"]["float32_bound"]["max"]
+    assert "actor: 24 -> 32 -> 32 -> 6 (Linear layers, ReLU between, tanh out)" in text
+    robot = robot_from_table(meta["robot"]["table"])
+    expected = task.training_range(robot.q_min, robot.q_max, task.ReachConfig(**meta["env_config"]))
+    assert {k: meta["training_range"][k] for k in expected} == expected
+    np.testing.assert_allclose(meta["training_range"]["q_low"], robot.q_min)  # SMALL trains on the whole range
+    assert "trained on each joint's whole range (in the metadata)" in text
+
+
+def test_rollout_of_a_runs_actor_goes_to_the_runs_rollout_folder_in_80_columns(first_run, actor, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("COLUMNS", "80")
+    run = copy_run(first_run[1], tmp_path / "run")
+    for p in (actor, actor.with_suffix(".pt2"), actor.with_suffix(".json")):
+        shutil.copy(p, run / p.name)
+    rollout = load_script("rollout")
+    assert (
+        rollout.main(tyro.cli(rollout.Args, args=[str(run / "actor.pt"), "--episodes", "2", "--plot-episodes", "0", "--no-progress"])) == 0
+    )
+    text = capsys.readouterr().out
+    assert fits_80_columns(text)
+    assert (run / "rollout" / "actor" / "report.json").is_file() and not (run / "actor_rollout").exists()
+    report = json.loads((run / "rollout" / "actor" / "report.json").read_text())
+    assert report["rollout"]["training_range"]["sample_fraction"] == 1.0
+    lines = text.splitlines()
+    assert "pairs drawn from each joint's whole range, as trained" in lines
+    assert [line.split() for line in lines if line.startswith(" ep ")] == [
+        ["ep", "verdict", "final", "[mm]", "avg", "[mm]", "first", "reach", "[step]"]
+    ]
+    for ep in report["episodes"]:  # one row per episode, its figures in mm
+        row = next(line for line in lines if line.startswith(f"{ep['index']:>3}  {ep['verdict']}"))
+        assert row.split()[-3:-1] == [f"{ep['metrics']['final_err'] * 1e3:.1f}", f"{ep['metrics']['avg_err'] * 1e3:.1f}"]
+
+
+def test_make_robot_keeps_a_model_that_differs_unless_overwrite(tmp_path, capsys):
+    make_robot = load_script("make_robot")
+    table = tmp_path / "my_arm.toml"
+    shutil.copy(REPO / "robots" / "ur5e" / "ur5e.toml", table)
+    xml = tmp_path / "my_arm.xml"
+    assert make_robot.cli([str(table), "--no-check"]) == 0 and "wrote" in capsys.readouterr().out
+    generated = xml.read_text()
+    assert make_robot.cli([str(table), "--no-check"]) == 0 and "is up to date" in capsys.readouterr().out
+    xml.write_text(generated.replace("ur5e", "edited"))
+    assert make_robot.cli([str(table), "--no-check"]) == 2
+    line = one_error_line(capsys.readouterr())
+    assert f"{xml} exists and differs" in line and "--overwrite" in line and "edited" in xml.read_text()
+    assert make_robot.cli([str(table), "--no-check", "--overwrite"]) == 0 and xml.read_text() == generated
+
+
 # ---------------------------------------------------------------------------------------- --help, banner, .gitignore
 SPHINX = re.compile(r"``|:(func|data|class|mod|meth|attr|obj|ref):")
 
 
-def test_train_help_is_short_plain_and_readable(monkeypatch, capsys):
+COMMANDS = ("train", "evaluate", "export", "rollout", "realtime", "make_robot")
+
+
+def _help(name: str, flag: str, monkeypatch, capsys) -> list[str]:
+    """The lines ``--help`` (or ``--help-all``) of command ``name`` prints at 80 columns."""
     monkeypatch.setenv("COLUMNS", "80")
+    monkeypatch.setattr("sys.argv", [f"scripts/{name}.py"])  # the program name the usage line shows
+    script = load_script(name)
     with pytest.raises(SystemExit) as done:
-        load_script("train").main(["--help"])
+        (script.main if name == "train" else script.cli)([flag])
     assert done.value.code == 0
-    lines = capsys.readouterr().out.splitlines()
-    assert 60 < len(lines) <= 160, f"--help is {len(lines)} lines at 80 columns"  # 302 before; 153 measured
-    assert all(len(line) <= 80 for line in lines[1:]), [line for line in lines[1:] if len(line) > 80]  # [0]: usage: <argv[0]>
-    assert [line for line in lines if SPHINX.search(line)] == []
-    assert [line for line in lines if re.search(r"\d\.\d{7,}", line)] == []  # no 0.004166666666666667
-    text = "\n".join(lines)
-    assert "(default: 1/240)" in text and "(default: 1_000_000)" in text
-    for flag in ("--keep-checkpoints", "--no-save-buffer", "--hold-bonus", "--gamma"):
-        assert flag in text
+    return capsys.readouterr().out.splitlines()
+
+
+def _parser_flags(name: str) -> set[str]:
+    """Every option string of the command's tyro parser (the parser itself, not the help)."""
+    import warnings
+
+    from tyro.extras import get_parser
+
+    script = load_script(name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        parser = get_parser(script.args_class() if name == "train" else script.Args)
+    return {option for action in parser._actions for option in action.option_strings}
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_every_commands_help_fits_80_columns_in_60_lines_and_names_only_real_flags(name, monkeypatch, capsys):
+    from ddpg_jax.cli import helptext
+
+    own = _parser_flags(name)
+    flags = set().union(*(_parser_flags(c) for c in COMMANDS)) | {"--help-all"}  # a help may name another command's flag
+    for flag, most in (("--help", helptext.MAX_LINES), ("--help-all", None)):
+        lines = _help(name, flag, monkeypatch, capsys)
+        assert most is None or len(lines) <= most, f"{name} {flag}: {len(lines)} lines"
+        assert lines[0].startswith(f"usage: scripts/{name}.py ") and lines[0].endswith(" [flags]")
+        assert [line for line in lines if len(line) > 80] == []
+        text = "\n".join(lines)
+        assert "(default: None)" not in text and "{None}" not in text and not SPHINX.search(text)
+        # A flag cut by a wrap would leave a token that is no flag: every one named is the parser's.
+        named = {m.replace("[no-]", "") for m in re.findall(r"--[a-z0-9\[\]-]+", text)}
+        named |= {m.replace("[no-]", "no-") for m in re.findall(r"--\[no-\][a-z0-9-]+", text)}
+        assert named - flags == set(), f"{name} {flag}: {sorted(named - flags)}"
+        if flag == "--help-all":  # every flag described
+            assert {f for f in own if not f.startswith("--no-")} - {"-h", "--help"} <= named
+
+
+def test_train_help_gives_the_common_flags_and_help_all_every_default(monkeypatch, capsys):
+    short = "\n".join(_help("train", "--help", monkeypatch, capsys))
+    for flag in ("--keep-checkpoints", "--[no-]save-buffer", "--sample-fraction", "--num-envs", "docs/task.md#flags"):
+        assert flag in short
+    assert "--gamma" in short and "(default: 0.97)" not in short  # named, not described
+    full = "\n".join(_help("train", "--help-all", monkeypatch, capsys))
+    assert re.search(r"--gamma X +Discount factor, in \(0, 1\) \(default: 0.97\)", full)
+    assert "(default: 1/240)" in full and "(default: 1_000_000)" in full and "--[no-]save-buffer" in full
+    assert [line for line in full.splitlines() if re.search(r"\d\.\d{7,}", line)] == []  # no 0.004166666666666667
 
 
 def test_readable_defaults_parse_back_to_the_same_numbers(tmp_path, monkeypatch):

@@ -121,7 +121,7 @@ def _robot_and_config(run_dir):
 
 def test_cli_writes_document_actor(cli, paths, flax_actor):
     proc, _ = cli
-    assert "max |torch - jax|" in proc.stdout
+    assert "torch and JAX agree: max |difference| " in proc.stdout and "actor: 24 -> 256 -> 256 -> 6" in proc.stdout
     assert "DeprecationWarning" not in proc.stderr
     assert all(p.is_file() for p in paths.as_list())
     params, _, _, _ = flax_actor

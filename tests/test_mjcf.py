@@ -10,7 +10,7 @@ from ddpg_jax.model.mjcf import generate_mjcf, load_model, shipped_mjcf_path
 def test_shipped_models_are_the_generator_output(shipped_robot):
     path = shipped_mjcf_path(shipped_robot)
     assert path.read_text() == generate_mjcf(shipped_robot), (
-        f"{path} is stale: regenerate it with `python scripts/make_robot.py {shipped_robot.name}`"
+        f"{path} is stale: regenerate it with `python scripts/make_robot.py {shipped_robot.name} --overwrite`"
     )
 
 

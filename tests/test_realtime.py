@@ -458,3 +458,87 @@ def test_online_replay_sums_n_steps_along_one_chain_only():
     one = rep.sample(np.random.default_rng(1), 1, 64, n=1, gamma=gamma)
     np.testing.assert_allclose(one["reward"], one["action"][..., 0] + 1)
     np.testing.assert_allclose(one["discount"], gamma * (1 - one["terminated"]))
+
+
+# ------------------------------------------------------------------------------------------------
+# Why a goal was not reached; the live status line; the training range
+# ------------------------------------------------------------------------------------------------
+
+
+def test_why_a_goal_was_not_reached_names_distance_speed_and_sign_flips():
+    """The issue's case: 5 mm from the goal, the TCP at 0.08-0.12 m/s (above the 0.05 m/s settle
+    limit) while one joint's action flips sign every cycle; and a reach that parks short."""
+    period, n = 1 / 60, 300
+    cfg = task.ReachConfig()
+    action = np.full((n, 6), 0.2)
+    action[:, 4] = 0.3 * (-1.0) ** np.arange(n)
+    speed = np.where(np.arange(n) % 2, 0.12, 0.08)
+    buzz = rt.why_not_reached(np.full(n, 0.005), speed, action, period, cfg)
+    assert buzz["final_dist_m"] == 0.005 and buzz["tcp_speed_m_s"] == pytest.approx(0.10) and buzz["within_radius_fraction"] == 1.0
+    assert buzz["sign_flip_fraction"] == [0.0, 0.0, 0.0, 0.0, 1.0, 0.0] and buzz["window_s"] == pytest.approx(1.0)
+    assert buzz["why"] == (
+        "at the goal (5 mm) but not settled: TCP 0.10 m/s, above the 0.05 m/s settle limit, joint 4's action flipping sign on 100% of cycles"
+    )
+    parked = rt.why_not_reached(np.linspace(0.2, 0.1, n), np.full(n, 0.01), np.full((n, 6), 0.1), period, cfg)
+    assert parked["why"] == "never within 20 mm: closest 100 mm, 100 mm at the end, parked"
+    left = rt.why_not_reached(np.r_[np.full(100, 0.01), np.full(200, 0.04)], np.full(n, 0.2), action, period, cfg)
+    assert left["why"].startswith("came within 10 mm but left: 40 mm at the end, TCP 0.20 m/s, joint 4's")
+
+
+def test_live_status_line_fits_its_width_dropping_the_least_needed_figures():
+    from ddpg_jax.cli.realtime import status_line
+
+    s = dict(t=1234.5, cycle_p50_ms=0.333, cycle_p99_ms=12.345, cycle_max_ms=123.456, missed=12345, dist_m=1.234,
+             goals_reached=12, segment=40, infer_p50_ms=0.271, learn_updates=123456, learn_version=789)  # fmt: skip
+    full = status_line(s, 200)
+    assert full == (
+        "t 1234.5 s | p99 12.345 ms | missed 12345 | dist 1234 mm | goals 12/41 | learn 123456 upd v789 "
+        "| p50 0.333 | max 123.456 | infer 0.271 ms"
+    )
+    for width in (79, 60, 40):
+        assert len(status_line(s, width)) <= width
+    assert status_line(s, 79).startswith("t 1234.5 s | p99 12.345 ms | missed 12345 | dist 1234 mm | goals 12/41")
+
+
+def test_goals_outside_the_training_range_are_warned_in_one_line(actor_path):
+    import dataclasses
+
+    arm = rt.RealtimeArm(rt.load_actor(actor_path).metadata)
+    assert arm.env_config.sample_fraction == 1.0 and rt.GoalPlan(arm, rt.GoalConfig("random", seed=0)).warnings == []
+    arm.env_config = dataclasses.replace(arm.env_config, sample_fraction=0.02)  # the central 2%: +-7.2 deg on the UR5e
+    lo, hi = task.sample_range(arm.q_min, arm.q_max, arm.env_config)
+    plan = rt.GoalPlan(arm, rt.GoalConfig("random", seed=0))
+    assert plan.warnings == [] and task.outside_range(plan.q0, arm.q_min, arm.q_max, arm.env_config) == []
+    assert np.all((plan.q0 >= lo) & (plan.q0 <= hi))
+    far = (1.5, -1.0, 1.0, 0.5, 0.5, 0.5)
+    start = rt.GoalPlan(arm, rt.GoalConfig("random", start=far, seed=0)).warnings
+    assert start == [
+        "--start lies outside the training range (the central 2% of each joint's range): joints [0, 1, 2, 3, 4, 5]; the actor never started there"
+    ]
+    goal = tuple(float(x) for x in arm.tcp_pose(np.asarray(far))[0])
+    warned = rt.GoalPlan(arm, rt.GoalConfig("fixed", goal=goal, seed=0)).warnings
+    assert len(warned) == 1 and warned[0].startswith(f"--goal {list(goal)} lies outside the training range (the central 2%")
+    near = tuple(float(x) for x in arm.tcp_pose(np.zeros(6))[0])
+    assert rt.GoalPlan(arm, rt.GoalConfig("fixed", goal=near, seed=0)).warnings == []
+    assert rt.GoalPlan(arm, rt.GoalConfig("random", seed=0)).details["training_range"]["q_high"] == pytest.approx(hi.tolist())
+
+
+def test_script_says_why_each_goal_timed_out(actor_path, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "80")
+    script = load_script("realtime")
+    out = tmp_path / "report"
+    assert script.main(script.Args(actor=actor_path, duration=1.0, mode="random", timeout=0.25, out=out, quiet=True)) == 0
+    captured = capsys.readouterr()
+    assert "trained on each joint's whole range; random starts and goals are drawn from it" in " ".join(captured.err.split())
+    report = json.loads((out / "realtime.json").read_text())
+    goals = report["goals"]["per_goal"]
+    missed = [g for g in goals if not g["reached"]]
+    assert missed and all(g["not_reached"]["why"] for g in missed)
+    trace = np.load(out / "realtime_trace.npz")
+    first = missed[0]
+    mine = trace["segment"] == first["segment"]
+    assert first["not_reached"]["final_dist_m"] == pytest.approx(float(trace["dist"][mine][-1]))
+    said = " ".join(captured.out.split())
+    how = f"timed out after {first['t_end'] - first['t_start']:.1f} s" if first["timed_out"] else "not reached when the run ended"
+    assert f"goal {first['segment']} {how}: {first['not_reached']['why']}" in said
+    assert all(len(line) <= 80 or "/" in line for line in captured.out.splitlines())

@@ -476,11 +476,23 @@ def trainer_config_of_cli(monkeypatch, capsys):
     return config_of
 
 
-def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli):
+def test_cli_resume_can_extend_total_steps(runs, trainer_config_of_cli, capsys):
     before = snapshot(runs.straight)
     config = trainer_config_of_cli(["--out", str(runs.straight), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK)])
     assert config == dataclasses.replace(CONFIG, total_steps=8 * TRANSITIONS_PER_CHUNK)
     assert snapshot(runs.straight) == before
+    said = " ".join(capsys.readouterr().out.split())
+    assert f"resuming from checkpoint 4 of {runs.straight}: 2,560 of 5,120 transitions done" in said
+
+
+def test_a_finished_run_without_its_buffer_refuses_to_be_extended(runs, monkeypatch, capsys):
+    monkeypatch.setattr("ddpg_jax.training.loop.Trainer", _no_trainer)
+    before = snapshot(runs.split)
+    script = load_script("train")
+    assert script.main(["--out", str(runs.split), "--resume", "--total-steps", str(8 * TRANSITIONS_PER_CHUNK), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: --resume: checkpoint 4 of {runs.split} was saved without its replay buffer")
+    assert "--save-buffer" in err[0] and snapshot(runs.split) == before
 
 
 def test_resume_without_a_length_keeps_the_saved_total(runs, monkeypatch):
@@ -535,8 +547,13 @@ def test_ctrl_c_checkpoints_and_resume_continues(runs, tmp_path):  # `runs` firs
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    assert rc == 0, stderr.read_text()[-3000:]
+    assert rc == 130, stderr.read_text()[-3000:]  # a script can tell an interrupted run from a finished one
     assert "stopped early" in stdout.read_text()
+    said = " ".join(stderr.read_text().split())
+    assert (
+        f"interrupted (Ctrl-C): checkpoint {checkpoint.latest_step(out)} saved; continue with: python scripts/train.py --out {out} --resume"
+        in said
+    )
     rows = read_rows(out)
     n = len(rows)
     assert 1 <= n < TrainConfig.from_fields(**CTRL_C).num_chunks

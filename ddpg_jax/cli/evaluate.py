@@ -1,15 +1,10 @@
-"""Evaluate a trained run: python scripts/evaluate.py RUN_DIR [--episodes 1000] [--backend cpu]
+"""Evaluate a trained run: python scripts/evaluate.py RUN_DIR [--episodes 1000]
 
-Deterministic policy (exploration off), a fixed seed, N start/goal pairs, a fixed horizon with no
-early stop; prints success in % and errors in mm (as train.py's summary does) and saves the figures
-in SI units to RUN_DIR/eval_<backend>.json (an earlier one is kept unless --overwrite). The output names the physics it scored on: --backend
-mjx runs MJX, cpu the C MuJoCo twin, kinematic the ideal-servo twin; the default is the run's own
-backend on a GPU and the C MuJoCo twin on a CPU-only machine.
-
-Track runs are also scored at each of --goal-speeds (default 0.05 0.1 0.2 m/s) on the same episodes:
-RMS and p95 distance over the last 100 control steps of a 300-step episode and the fraction of
-episodes under 2 cm RMS (ddpg_jax.evaluate.evaluation.track_metrics), saved under "by_goal_speed"; pose runs
-add success at 2 cm and 10 degrees and the median angle error.
+The deterministic policy on N fixed start/goal pairs, drawn as in training (the joint range it was
+trained on), over the full horizon; prints success in % and errors in mm and saves the figures in
+SI units to RUN_DIR/eval_<backend>.json (an earlier one is kept unless --overwrite). It names the
+physics it scored on: the run's own backend on a GPU, C MuJoCo on a CPU-only machine. Track runs
+are also scored at each --goal-speeds; pose runs add the orientation. More: docs/task.md#evaluation.
 """
 
 from __future__ import annotations
@@ -26,15 +21,17 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from ddpg_jax.cli import exits, helptext
 from ddpg_jax.core import utils
 from ddpg_jax.core.utils import folder_problem, one_line
 from ddpg_jax.envs import BACKENDS
+from ddpg_jax.envs.task import range_text
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     run_dir: tyro.conf.Positional[Path]
-    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed."""
+    """A training run directory (the --out of scripts/train.py); one of several seeds: each seed."""
     episodes: int = 1000
     """Start/goal pairs to evaluate."""
     seed: int | None = None
@@ -42,7 +39,7 @@ class Args:
     backend: str | None = None
     """mjx, kinematic, rigid or cpu (default: the run's backend on a GPU, cpu otherwise)."""
     goal_speeds: tuple[float, ...] | None = None
-    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2; ddpg_jax.evaluate.evaluation.TRACK_GOAL_SPEEDS)."""
+    """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2)."""
     overwrite: bool = False
     """Replace an earlier eval_<backend>.json of the run."""
 
@@ -150,8 +147,9 @@ def main(args: Args) -> int:
     )
     physics = evaluation.PHYSICS.get(backend, f"the {backend} backend")
     trained = "" if backend == config.backend else f"; it trained on {evaluation.PHYSICS.get(config.backend, config.backend)}"
-    print(textwrap.fill(f"scored on {physics} (--backend {backend}{why}){trained}", 80, break_long_words=False))
-    print(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}")  # a line, not a title the table would wrap
+    print(fill(f"scored on {physics} (--backend {backend}{why}){trained}"))
+    print(fill(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}"))  # not a title the table would wrap
+    print(fill(f"pairs drawn from {range_text(env_cfg)}, as trained"))
     table = Table()
     table.add_column("metric")
     if len(loaded) == 1:
@@ -182,9 +180,18 @@ def main(args: Args) -> int:
     return 0
 
 
-def cli() -> int:
+def fill(text: str) -> str:
+    """``text`` wrapped at spaces to 80 columns (a path stays whole)."""
+    return textwrap.fill(text, 80, break_long_words=False, break_on_hyphens=False)
+
+
+def cli(argv: list[str] | None = None) -> int:
     """The command: parse the arguments, run, return the exit code."""
-    return main(tyro.cli(Args, description=__doc__))
+    args = helptext.parse(Args, argv, summary=__doc__ or "")
+    try:
+        return main(args)
+    except KeyboardInterrupt:
+        return exits.interrupted("the eval_<backend>.json files printed as saved are kept; no other was written")
 
 
 if __name__ == "__main__":

@@ -1,17 +1,14 @@
-"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR [--out actor.pt] [--step N] [--overwrite]
+"""Export a trained actor to PyTorch: python scripts/export.py RUN_DIR
 
 Writes three files side by side (default RUN_DIR/actor.pt):
 
-  actor.pt    TorchScript (torch.jit.load), metadata inside as the extra file metadata.json
-  actor.pt2   torch.export program with a dynamic batch (torch.export.load), same metadata
-  actor.json  the metadata alone: robot and D-H table, MJCF, observation layout and scalings,
-              action rule and max_step, limits, timing, success radius, run id, evaluation
+  actor.pt    TorchScript (torch.jit.load), the metadata inside
+  actor.pt2   torch.export program with a dynamic batch (torch.export.load)
+  actor.json  the metadata: robot, MJCF, observation, action rule, timing,
+              the joint range it was trained on, the run and its evaluation
 
-Neither model file needs ddpg_jax or JAX to load. TorchScript is deprecated upstream: prefer the
-.pt2. Needs PyTorch: pip install ".[export]" in a clone (pip install "ddpg_jax[export]" where the
-package is installed). Exit codes: 0 done, 2 bad input (no run directory, no or corrupt
-checkpoint, unwritable output, an earlier export without --overwrite), with a message saying what
-to do; existing files are never left half-written.
+Neither file needs ddpg_jax or JAX to load. Needs PyTorch: pip install ".[export]". Exit codes:
+0 done, 2 bad input (one line, nothing written), 130 Ctrl-C. More: docs/deploy.md#export.
 """
 
 from __future__ import annotations
@@ -23,16 +20,16 @@ from pathlib import Path
 
 import tyro
 
+from ddpg_jax.cli import exits, helptext
 from ddpg_jax.core.utils import one_line, read_json_object
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     run_dir: tyro.conf.Positional[Path]
-    """A training run directory (holding config.json and checkpoints/); one of several seeds: each seed's."""
+    """A training run directory (the --out of scripts/train.py); one of several seeds: each seed."""
     out: Path | None = None
-    """TorchScript file to write (*.pt); the .pt2 and .json go beside it. Default: RUN_DIR/actor.pt
-    (several seeds: RUN_DIR/seed_<seed>/actor.pt each)."""
+    """The .pt to write, the .pt2 and .json beside it (default: RUN_DIR/actor.pt; each seed's own)."""
     step: int | None = None
     """Checkpoint step to export (default: the latest)."""
     overwrite: bool = False
@@ -70,6 +67,28 @@ def input_problem(run_dir: Path) -> str | None:
     except ValueError as err:
         return f"{err}; restore it from a copy, or train the run again"
     return None
+
+
+def summary_lines(run_dir: Path, meta: dict, result) -> list[str]:
+    """What an export printed: the run and checkpoint, the network, the parity check's measured
+    difference, the training range, and the three files (each line within 80 columns but a long path)."""
+    check = meta.get("export_check") or {}
+    rng = meta.get("training_range") or {}
+    sizes = [meta["observation"]["size"], *meta["network"]["hidden"], meta["action"]["size"]]
+    lines = [
+        f"exported {run_dir}: run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}",
+        f"  actor: {' -> '.join(map(str, sizes))} (Linear layers, ReLU between, tanh out)",
+        f"  torch and JAX agree: max |difference| {result.max_abs_diff:.1e} over {check.get('inputs', 'the check')} states",
+        "  (within float32 rounding); weights bit-exact",
+    ]
+    if rng:
+        lines.append(f"  trained on {rng['text']} (in the metadata)")
+    lines += [
+        f"  TorchScript (torch.jit.load): {result.paths.torchscript}",
+        f"  torch.export (torch.export.load(...).module()): {result.paths.program}",
+        f"  metadata: {result.paths.sidecar}",
+    ]
+    return lines
 
 
 def main(args: Args) -> int:
@@ -123,20 +142,18 @@ def main(args: Args) -> int:
             )
             return 2
         meta = result.metadata
-        print(
-            f"exported {run_dir} (run {meta['run']['run_id']}, checkpoint {meta['run']['checkpoint_step']}, "
-            f"{meta['network']['architecture']}); max |torch - jax| = {result.max_abs_diff:.2e} "
-            f"(float32 rounding allows up to {meta['export_check']['float32_bound']['max']:.2e} here; tensors bit-exact)"
-        )
-        print(f"  {result.paths.torchscript}  TorchScript (deprecated upstream; still loads with torch.jit.load)")
-        print(f"  {result.paths.program}  torch.export program (torch.export.load(...).module())")
-        print(f"  {result.paths.sidecar}  metadata")
+        for line in summary_lines(run_dir, meta, result):
+            print(line)
     return 0
 
 
-def cli() -> int:
+def cli(argv: list[str] | None = None) -> int:
     """The command: parse the arguments, run, return the exit code."""
-    return main(tyro.cli(Args, description=__doc__))
+    args = helptext.parse(Args, argv, summary=__doc__ or "")
+    try:
+        return main(args)
+    except KeyboardInterrupt:  # the files are written at the end, each whole (write_files)
+        return exits.interrupted("no file is half-written (an export ends by moving its three files into place)")
 
 
 if __name__ == "__main__":

@@ -1,29 +1,11 @@
-"""Drive the C MuJoCo arm in real time with an exported actor: python scripts/realtime.py actor.pt
+"""Drive the C MuJoCo arm in real time with an exported actor (its actor.pt).
 
-The arm, the control rate (60 Hz for the default training setting), the observation and the action
-rule all come from the actor's metadata (written by scripts/export.py). Each cycle reads the state,
-builds the observation, runs the actor under torch.inference_mode, applies the action rule and steps
-the physics; cycles are paced to the wall clock (sleep, then spin the last 0.2 ms).
-
-Goals (--mode): fixed (--goal X Y Z, or a random reachable one), random (a sequence of random
-reachable goals, each held --hold s once reached or given up after --timeout s), circle or figure8
-(a moving goal of --radius m at --speed m/s in --plane around --center, checked reachable by IK).
-
-Live status on stderr; at the end a summary table, and in --out (default: realtime/ beside the
-actor, e.g. runs/x/realtime/; an earlier report there is kept without --overwrite): realtime.json (cycle time
-p50/p99/max, wake-up latency, missed deadlines, inference time, tracking error with its RMS and p95,
-goals reached), realtime.png and realtime_trace.npz (every cycle). An actor driven with goals of a
-task it was not trained for (a reach actor on a circle, a track actor on fixed goals; the export
-metadata's task) gets a warning on stderr and in the report.
-
-  --viewer          MuJoCo's interactive viewer (needs a display)
-  --record out.mp4  render the run offscreen afterwards with the goal drawn (EGL/OSMesa; .gif also works)
-  --learn RUN_DIR   online fine-tuning of the run the actor came from, in a learner thread; the
-                    fine-tuned run is saved as a new run directory (--learn-out), which
-                    scripts/export.py and scripts/evaluate.py read like any run
-
-Exit codes: 0 done, 2 bad input (message says what to change; nothing is overwritten), 1 a failure
-during the run (the report is still written).
+The arm, control rate, observation and action rule come from the actor's metadata; cycles are
+paced to the wall clock. Goals: fixed, random reachable ones (drawn from the joint range the actor
+was trained on) or a moving goal on a circle or figure-eight. At the end a summary (cycle times,
+deadlines, tracking error, goals reached and why the others were not) and realtime.json, .png and
+_trace.npz in realtime/ beside the actor (an earlier report is kept unless --overwrite). Exit
+codes: 0 done, 1 a failure during the run, 2 bad input, 130 Ctrl-C. More: docs/deploy.md#realtime.
 """
 
 from __future__ import annotations
@@ -31,7 +13,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import shutil
 import sys
+import textwrap
 import time
 import warnings
 from pathlib import Path
@@ -41,6 +25,7 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from ddpg_jax.cli import exits, helptext
 from ddpg_jax.core import utils
 from ddpg_jax.core.utils import folder_problem, one_line
 from ddpg_jax.deploy import realtime as rt
@@ -50,43 +35,43 @@ from ddpg_jax.evaluate import render
 @dataclasses.dataclass(frozen=True)
 class Args:
     actor: tyro.conf.Positional[Path]
-    """The exported actor: actor.pt (TorchScript) or actor.pt2, as written by scripts/export.py."""
+    """An actor.pt or actor.pt2 written by scripts/export.py."""
     duration: float = 10.0
     """Length of the run [s of wall clock]."""
     mode: Literal["fixed", "random", "circle", "figure8"] = "random"
-    """Goal: fixed, a sequence of random reachable goals, or a moving goal on a circle / figure-eight."""
+    """Goals: one fixed, a random sequence, or moving on a circle / figure-eight."""
     goal: tuple[float, float, float] | None = None
-    """--mode fixed: goal position x y z [m] (default: the TCP of a random configuration)."""
+    """--mode fixed: the goal x y z [m] (default: a random reachable one)."""
     start: tuple[float, float, float, float, float, float] | None = None
-    """Start joint angles [rad] (default: random, or the path centre's configuration)."""
+    """Start joint angles [rad] (default: random, or the path centre's)."""
     center: tuple[float, float, float] | None = None
-    """--mode circle/figure8: centre of the path [m] (default: a random reachable one)."""
+    """Path modes: its centre x y z [m] (default: a random reachable one)."""
     radius: float = 0.1
-    """--mode circle/figure8: radius / half-width [m]."""
+    """Path modes: radius / half-width [m]."""
     speed: float = 0.1
-    """--mode circle/figure8: mean goal speed [m/s]."""
+    """Path modes: mean goal speed [m/s]."""
     plane: Literal["xy", "xz", "yz"] = "xy"
-    """--mode circle/figure8: plane of the path."""
+    """Path modes: the plane of the path."""
     hold: float = 0.5
-    """--mode random: hold a reached goal this long before the next [s]."""
+    """--mode random: hold a reached goal this long [s]."""
     timeout: float = 5.0
     """--mode random: give a goal up after this long [s]."""
     seed: int = 0
-    """Seed of the start configuration and the goals."""
+    """Seed of the start and the goals."""
     out: Path | None = None
-    """Folder for realtime.json, realtime.png and realtime_trace.npz (default: realtime/ beside the actor)."""
+    """Report folder (default: realtime/ beside the actor)."""
     overwrite: bool = False
-    """Replace an earlier report in --out (and an earlier --record video)."""
+    """Replace an earlier report (and --record video)."""
     viewer: bool = False
-    """Open MuJoCo's interactive viewer (passive; needs a display). Closing it ends the run."""
+    """MuJoCo's viewer (needs a display); closing it ends the run."""
     record: Path | None = None
-    """Render the run offscreen to this .mp4 (or .gif) afterwards, the goal drawn."""
+    """Render the run offscreen to this .mp4 or .gif afterwards."""
     record_fps: float = 30.0
     """Frames per second of --record (the trajectory is sampled at this rate)."""
     record_size: tuple[int, int] = (640, 480)
     """Width and height of --record [pixels]."""
     learn: Path | None = None
-    """Fine-tune online: the training run directory the actor was exported from."""
+    """Fine-tune online the run the actor was exported from."""
     learn_out: Path | None = None
     """Where the fine-tuned run goes (default: RUN_DIR-online-<time> beside the run)."""
     learn_batch: int = 256
@@ -104,9 +89,9 @@ class Args:
     spin: float = 2e-4
     """Spin on the clock for this last part of each wait [s]."""
     rt_priority: int = 0
-    """SCHED_FIFO priority of the control thread (1-99, Linux, root or CAP_SYS_NICE; 0 = off)."""
+    """SCHED_FIFO priority of the loop (1-99, needs root; 0 = off)."""
     unpaced: bool = False
-    """Run cycles back to back (measures the cycle cost; not real time)."""
+    """Cycles back to back (the cycle cost; not real time)."""
     quiet: bool = False
     """No live status line."""
 
@@ -118,23 +103,40 @@ class _Status:
         self.enabled = enabled
         self.tty = sys.stderr.isatty()
         self.last = -math.inf
+        self.width = min(shutil.get_terminal_size((80, 24)).columns, 80) - 1
 
     def __call__(self, s: dict) -> None:
         if not self.enabled or (not self.tty and s["t"] - self.last < 2.0):
             return
         self.last = s["t"]
-        goals = f" | goals {s['goals_reached']}/{s['segment'] + 1}" if s.get("goals_reached") is not None else ""
-        learn = f" | learn {s['learn_transitions']} tr {s['learn_updates']} upd v{s['learn_version']}" if "learn_updates" in s else ""
-        line = (
-            f"t {s['t']:6.1f} s | cycle p50 {s['cycle_p50_ms']:.3f} p99 {s['cycle_p99_ms']:.3f} max {s['cycle_max_ms']:.3f} ms "
-            f"| missed {s['missed']} | infer {s['infer_p50_ms']:.3f} ms | dist {s['dist_m']:.3f} m{goals}{learn}"
-        )
+        line = status_line(s, self.width)
         sys.stderr.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
         sys.stderr.flush()
 
     def close(self) -> None:
         if self.enabled and self.tty:
             sys.stderr.write("\n")
+
+
+def status_line(s: dict, width: int = 79) -> str:
+    """The live figures in at most ``width`` columns: the most important first (time, cycle p99,
+    missed deadlines, distance, goals, learning), the others (p50, max, inference) where they fit."""
+    parts = [
+        (0, f"t {s['t']:5.1f} s"),
+        (0, f"p99 {s['cycle_p99_ms']:.3f} ms"),
+        (0, f"missed {s['missed']}"),
+        (0, f"dist {s['dist_m'] * 1e3:.0f} mm"),
+    ]
+    if s.get("goals_reached") is not None:
+        parts.append((0, f"goals {s['goals_reached']}/{s['segment'] + 1}"))
+    if "learn_updates" in s:
+        parts.append((1, f"learn {s['learn_updates']} upd v{s['learn_version']}"))
+    parts += [(2, f"p50 {s['cycle_p50_ms']:.3f}"), (2, f"max {s['cycle_max_ms']:.3f}"), (3, f"infer {s['infer_p50_ms']:.3f} ms")]
+    for level in (3, 2, 1, 0):
+        line = " | ".join(text for rank, text in parts if rank <= level)
+        if len(line) <= width:
+            return line
+    return line[:width]
 
 
 FLAGS = {
@@ -155,7 +157,7 @@ FLAGS = {
 
 def _error(msg: str) -> int:
     print(f"error: {one_line(msg)}", file=sys.stderr)
-    return 2
+    return exits.BAD_INPUT
 
 
 def _flag_error(err: ValueError) -> str:
@@ -242,16 +244,17 @@ def main(args: Args) -> int:
         return _error(_flag_error(err))
 
     meta = actor.metadata
-    print(
+    header = (
         f"{actor.path}: {meta['robot']['name']} run {meta.get('run', {}).get('run_id')}, {meta['control_rate_hz']:.0f} Hz "
         f"(physics {1 / meta['physics_dt']:.0f} Hz x {meta['decimation']}), goal {args.mode}, {args.duration:g} s"
         + (f", learning from {args.learn}" if learner else "")
-        + ("" if config.paced else " (unpaced)"),
-        file=sys.stderr,
+        + ("" if config.paced else " (unpaced)")
     )
+    for line in [header, f"trained on {plan.range_text}; random starts and goals are drawn from it"]:
+        print(fill(line), file=sys.stderr)
     mismatch = rt.task_warning(meta, plan.config)
-    if mismatch:
-        print(f"warning: {mismatch}", file=sys.stderr)
+    for warning in ([mismatch] if mismatch else []) + plan.warnings:
+        print(f"warning: {one_line(warning)}", file=sys.stderr)  # one line each, as an error
     status = _Status(not args.quiet)
     try:
         with warnings.catch_warnings():  # printed above
@@ -262,7 +265,7 @@ def main(args: Args) -> int:
         if viewer is not None:
             viewer.close()
     paths = rt.save_report(result, out)
-    rc = 0
+    rc = exits.DONE
     print_summary(result.report, paths)
     if learner is not None:
         if learner.error is not None:
@@ -270,7 +273,7 @@ def main(args: Args) -> int:
                 f"error: the learner thread failed: {learner.stats()['error']} (the control loop went on with the last weights)",
                 file=sys.stderr,
             )
-            rc = 1
+            rc = exits.FAILED
         else:
             saved = learner.save()
             print(f"fine-tuned run saved to {saved}: python scripts/export.py {saved} --out {saved}/actor.pt")
@@ -294,8 +297,15 @@ def main(args: Args) -> int:
             )
         except (render.RenderError, ValueError) as err:
             print(f"error: --record failed: {err}", file=sys.stderr)
-            rc = 1
+            rc = exits.FAILED
+    if result.report["stopped_early"] == rt.CTRL_C and rc == exits.DONE:
+        return exits.interrupted(f"the report of the {result.report['cycles']} cycles run is in {out}")
     return rc
+
+
+def fill(text: str, indent: str = "") -> str:
+    """``text`` wrapped at spaces to 80 columns (paths stay whole), later lines indented."""
+    return textwrap.fill(text, 80, subsequent_indent=indent, break_long_words=False, break_on_hyphens=False)
 
 
 def print_summary(report: dict, paths: dict) -> None:
@@ -335,6 +345,10 @@ def print_summary(report: dict, paths: dict) -> None:
     goals = report["goals"]
     if goals.get("goals_total") is not None:
         lines.append(f"goals reached: {goals['goals_reached']} of {goals['goals_total']}")
+        for ev in goals.get("per_goal", []):
+            if ev.get("not_reached"):
+                how = f"timed out after {ev['t_end'] - ev['t_start']:.1f} s" if ev.get("timed_out") else "not reached when the run ended"
+                lines.append(f"  goal {ev['segment']} {how}: {ev['not_reached']['why']}")
     else:
         lines.append(f"{goals['mode']} of radius {goals['radius']} m at {goals['speed']} m/s: {goals['laps']:.2f} laps")
     if "learning" in report:
@@ -347,14 +361,32 @@ def print_summary(report: dict, paths: dict) -> None:
     applied = ", ".join(f"{k} {v}" for k, v in report["applied"].items() if k != "gc_mode")
     lines.append(f"gc {gc_['mode']}: {gc_['collections_in_loop']} collections in the loop; {applied}")
     lines += [f"note: {n}" for n in report["notes"]]
-    lines += [f"report: {paths['report']}", f"plot: {paths['plot']}", f"trace: {paths['trace']}"]
     for line in lines:
-        print(line)  # plain lines: the terminal wraps them, rich never breaks a path
+        print(fill(line, indent="    " if line.startswith("  ") else "  "))  # at spaces: a path stays whole
+    for name in ("report", "plot", "trace"):
+        print(f"{name}: {paths[name]}")  # whole lines, each pastes as it is
 
 
-def cli() -> int:
+SHOWN = ("duration", "mode", "goal", "start", "center", "radius", "speed", "plane", "hold", "timeout", "seed", "out",
+         "overwrite", "viewer", "record", "learn", "rt-priority", "unpaced", "quiet")  # fmt: skip
+"""The flags ``--help`` describes; it names the others (recording, learning, the loop's settings)."""
+GROUPS = {
+    **{name: "recording" for name in ("record_fps", "record_size")},
+    **{name: "learning" for name in ("learn_out", "learn_batch", "learn_updates_per_call", "learn_updates_per_transition", "learn_noise")},
+    **{name: "the loop" for name in ("gc", "switch_interval", "spin")},
+}
+
+
+def cli(argv: list[str] | None = None) -> int:
     """The command: parse the arguments, run, return the exit code."""
-    return main(tyro.cli(Args, description=__doc__))
+    args = helptext.parse(
+        Args, argv, summary=__doc__ or "", shown=SHOWN, groups=GROUPS,
+        more="more flags (--help-all describes each; docs/deploy.md#realtime):",
+    )  # fmt: skip
+    try:
+        return main(args)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the loop: no report
+        return exits.interrupted("no report was written")
 
 
 if __name__ == "__main__":

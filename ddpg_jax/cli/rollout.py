@@ -1,31 +1,19 @@
-"""Rollout a frozen policy and diagnose it: python scripts/rollout.py RUN_DIR_or_actor.pt [--episodes 8]
+"""Roll out a frozen policy and diagnose it: python scripts/rollout.py SOURCE
 
-The trained actor (a run directory's checkpoint, or an exported actor.pt) is rolled out without
-exploration on C MuJoCo from a fixed set of start/goal pairs (the evaluation's pairs for --seed,
-default the run's eval_seed), over the full horizon. Every step is recorded and checked for the
-source document's failure signs (section 5.3): action jitter (a step changing the actions by more
-than 5x the episode's typical step), TCP jumps (and whether they happen near singular
-configurations), oscillation around the goal, joint-limit proximity, detours and the last-moment
-sprint; a run directory's training curves are read for the document's three patterns. Every
-threshold is an option below.
-
-Writes (default RUN_DIR/rollout/, or <actor>_rollout/ beside an actor.pt):
-
-  rollout.npz        every step (obs, action, q, qdot, tcp_pos, tcp_rot, goal_pos, dist, rot_err, ...),
-                    arrays (episodes, T, ...); keys documented in ddpg_jax.evaluate.rollout.NPZ_KEYS
-  report.md/.json   the verdict overall and per episode and the document's remedy for each failure
-  plots/*.png       TCP path (3-D), distance, actions and manipulability of the worst episodes;
-                    the training curves
-  --video out.mp4   the rollout rendered offscreen
-
-Exit codes: 0 done, 2 bad input (no run or actor, unknown checkpoint step, bad threshold, an
-existing report without --overwrite, no offscreen GL for --video), reported before any work.
+The actor (a run's checkpoint or an exported actor.pt) runs without exploration on C MuJoCo from the
+evaluation's start/goal pairs, drawn from the joint range it was trained on, over the full horizon.
+Each episode is checked for the source document's failure signs (section 5.3: jitter, TCP jumps,
+oscillation, joint limits, detours, the last-moment sprint) and gets a verdict and remedies; a run's
+training curves are read too. Writes report.md/.json, rollout.npz (every step) and plots to
+RUN_DIR/rollout/ (for RUN_DIR/actor.pt: RUN_DIR/rollout/actor/; elsewhere <actor>_rollout/).
+Exit codes: 0 done, 2 bad input (before any work), 130 Ctrl-C. More: docs/deploy.md#rollout.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Literal
@@ -34,8 +22,8 @@ import tyro
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
+from ddpg_jax.cli import exits, helptext
 from ddpg_jax.core import utils
 from ddpg_jax.core.utils import one_line
 from ddpg_jax.evaluate.diagnostics import REMEDY_FLAGS_NOTE, DiagnosticsConfig
@@ -51,7 +39,7 @@ class Args:
     source: tyro.conf.Positional[Path]
     """A training run directory (the --out of scripts/train.py) or an exported actor.pt."""
     out: Path | None = None
-    """Output folder (default: RUN_DIR/rollout, or <actor>_rollout beside an actor.pt)."""
+    """Output folder (default: RUN_DIR/rollout, RUN_DIR/rollout/actor for its actor.pt)."""
     episodes: int = 8
     """Start/goal pairs to roll out (each over the task's full horizon)."""
     seed: int | None = None
@@ -79,41 +67,70 @@ def _diagnostics_config(thresholds: Thresholds) -> DiagnosticsConfig:
     return DiagnosticsConfig(**{f.name: getattr(thresholds, f.name) for f in dataclasses.fields(DiagnosticsConfig)})
 
 
-def _summary(outcome, console) -> None:
+def summary_lines(outcome) -> list[str]:
+    """What a rollout printed, each line within 80 columns but a long path: the source, the range of
+    its pairs, a line per episode (its failures and warnings below it), the overall verdict and the
+    remedies. Rich markup colours the verdicts."""
     report = outcome.report
-    meta, overall = report["rollout"], report["overall"]
+    meta, overall, ev = report["rollout"], report["overall"], report["evaluation"]
 
-    def f(x, fmt=".4f"):
-        return "-" if x is None else format(x, fmt)
+    def mm(x) -> str:
+        return "-" if x is None else f"{x * 1e3:.1f}"
 
     step = meta.get("checkpoint_step")
-    title = f"{meta['source']} ({meta['source_kind']}{f', checkpoint {step}' if step is not None else ''}; {meta['episodes']} pairs, seed {meta['seed']})"
-    table = Table(title=escape(title), caption="final, avg: final_err and avg_err in m; reach: first step within the success radius")
-    for col, justify, width in (("ep", "right", None), ("verdict", "left", None), ("final", "right", None),
-                                ("avg", "right", None), ("reach", "right", None), ("failures", "left", 16),
-                                ("warnings", "left", 13)):  # fmt: skip
-        table.add_column(col, justify=justify, min_width=width, max_width=10 if col == "verdict" else None)
-    colours = {"ok": "green", "reaches, with flaws": "cyan", "did not converge": "red", "converged to a poor policy": "yellow"}
+    kind = {"run": "run directory", "torchscript": "exported actor"}.get(meta["source_kind"], meta["source_kind"])
+    lines = _fill(
+        f"{meta['source']} ({kind}{f', checkpoint {step}' if step is not None else ''}): {meta['episodes']} pairs, seed {meta['seed']}"
+    )
+    if meta.get("training_range"):
+        lines += _fill(f"pairs drawn from {meta['training_range']['text']}, as trained")
+    lines.append(escape(f"{'ep':>3}  {'verdict':<27}{'final [mm]':>11}{'avg [mm]':>10}{'first reach [step]':>20}"))
     for ep in report["episodes"]:
-        m = ep["metrics"]
-        table.add_row(
-            str(ep["index"]), f"[{colours.get(ep['verdict'], 'white')}]{ep['verdict']}[/]", f(m["final_err"]), f(m["avg_err"]),
-            str(m["first_reach_step"]), "\n".join(ep["failures"]) or "-", "\n".join(ep["warnings"]) or "-",
-        )  # fmt: skip
-    console.print(table)
-    ev = report["evaluation"]
-    console.print(
-        f"[bold]overall: {overall['verdict']}[/] | success {f(ev['success_rate'], '.0%')} | final_err {f(ev['final_err'])} m | "
-        f"avg_err {f(ev['avg_err'])} m | hold {f(ev['hold_fraction'], '.2f')}"
+        m, verdict = ep["metrics"], ep["verdict"]
+        colour = VERDICT_COLOURS.get(verdict, "white")
+        reach = "-" if m["first_reach_step"] is None or m["first_reach_step"] < 0 else str(m["first_reach_step"])
+        lines.append(f"{ep['index']:>3}  [{colour}]{escape(verdict):<27}[/]{mm(m['final_err']):>11}{mm(m['avg_err']):>10}{reach:>20}")
+        flaws = "; ".join(x for x in (", ".join(ep["failures"]) and f"failures: {', '.join(ep['failures'])}",
+                                      ", ".join(ep["warnings"]) and f"warnings: {', '.join(ep['warnings'])}") if x)  # fmt: skip
+        if flaws:
+            lines += _fill(flaws, indent="     ")
+    lines.append(f"[bold]overall: {escape(overall['verdict'])}[/]")
+    lines += _fill(
+        f"success {ev['success_rate']:.0%}, final error {mm(ev['final_err'])} mm, error over the episode "
+        f"{mm(ev['avg_err'])} mm, hold {ev['hold_fraction']:.2f}",
+        indent="  ",
     )
     curves = report.get("curves")
     if curves:
         found = ", ".join(curves["detected"]) or "none of the document's patterns"
-        console.print(f"training curves ({curves['points']} points): {curves['verdict']} ({found})")
+        lines += _fill(f"training curves ({curves['points']} points): {curves['verdict']} ({found})")
     if overall["remedies"]:
-        console.print(escape(REMEDY_FLAGS_NOTE))
+        lines += _fill(REMEDY_FLAGS_NOTE)
     for name, text in overall["remedies"].items():
-        console.print(f"  [bold]{escape(name)}[/]: {escape(text)}")
+        lines += _fill(f"{name}: {text}", indent="    ", first="  ")
+    return lines
+
+
+VERDICT_COLOURS = {"ok": "green", "reaches, with flaws": "cyan", "did not converge": "red", "converged to a poor policy": "yellow"}
+
+
+def _fill(text: str, indent: str = "", first: str | None = None) -> list[str]:
+    """``text`` (escaped for rich) wrapped at spaces to 80 columns; words longer than a line stay whole."""
+    lead = indent if first is None else first
+    return [escape(line) for line in textwrap.wrap(text, 80, initial_indent=lead, subsequent_indent=indent,
+                                                   break_long_words=False, break_on_hyphens=False)]  # fmt: skip
+
+
+def file_lines(outcome, seconds: float) -> list[str]:
+    """The files a rollout wrote, named inside its folder."""
+    p, out = outcome.paths, outcome.out_dir
+    lines = [f"rolled out in {seconds:.1f} s into {out}/:", "  report.md, report.json  verdicts and remedies",
+             "  rollout.npz             every step (keys: docs/deploy.md#rollout)"]  # fmt: skip
+    if p["plots"]:
+        lines.append(f"  plots/                  {len(p['plots'])} PNG plots")
+    if p["video"] is not None:
+        lines.append(f"  video: {p['video']}")
+    return lines
 
 
 def main(args: Args) -> int:
@@ -156,26 +173,35 @@ def main(args: Args) -> int:
         if progress is not None:
             progress.stop()
         print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
+        return exits.BAD_INPUT
     finally:
         if progress is not None:
             progress.stop()
-    _summary(outcome, console)
-    p = outcome.paths
-    print(f"rolled out in {time.perf_counter() - t0:.1f} s")
-    print(f"  {p['markdown']}  report (Markdown)")
-    print(f"  {p['json']}  report (JSON)")
-    print(f"  {p['npz']}  every step (keys: ddpg_jax.rollout.NPZ_KEYS)")
-    if p["plots"]:
-        print(f"  {outcome.out_dir / 'plots'}/  {len(p['plots'])} PNG plots")
-    if p["video"] is not None:
-        print(f"  {p['video']}  video")
-    return 0
+    for line in summary_lines(outcome):
+        console.print(line, soft_wrap=True)  # each line fits 80 columns already; rich never breaks one
+    for line in file_lines(outcome, time.perf_counter() - t0):
+        print(line)
+    return exits.DONE
 
 
-def cli() -> int:
+SHOWN = ("out", "episodes", "seed", "step", "plot-episodes", "video", "video-episodes", "video-fps", "overwrite", "progress")
+"""The flags ``--help`` describes; the thresholds it names (docs/deploy.md#rollout)."""
+
+
+def cli(argv: list[str] | None = None) -> int:
     """The command: parse the arguments, run, return the exit code."""
-    return main(tyro.cli(Args, description=__doc__))
+    args = helptext.parse(
+        Args,
+        argv,
+        summary=__doc__ or "",
+        shown=SHOWN,
+        groups={"thresholds": "thresholds of the checks"},
+        more="more flags (--help-all describes each; the checks: docs/deploy.md#rollout):",
+    )
+    try:
+        return main(args)
+    except KeyboardInterrupt:  # the report is written last
+        return exits.interrupted("no report was written (an earlier one in the folder is as it was)")
 
 
 if __name__ == "__main__":

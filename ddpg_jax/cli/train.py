@@ -1,8 +1,9 @@
 """Train a policy: python scripts/train.py [--num-envs 1024] [--out RUN_DIR]
 
-Without --out: runs/<robot>-<task>-<algo>-<time>, and runs/latest points at it.
-No --preset on a CPU-only machine: --preset cpu. 0 (--batch-size, ...): auto.
-Ctrl-C saves a checkpoint; --resume continues. More: README.md, docs/task.md.
+Without --out the run goes to runs/<robot>-<task>-<algo>-<time> and runs/latest points at it. With
+no --preset a CPU-only machine trains --preset cpu. 0 for --total-steps, --batch-size or
+--updates-per-step: the machine's choice. Ctrl-C saves a checkpoint (exit 130); --resume continues.
+A finished run keeps its checkpoints' actors and no replay buffer (--save-buffer keeps the last).
 """
 
 from __future__ import annotations
@@ -13,12 +14,13 @@ import textwrap
 import time
 from pathlib import Path
 
-import tyro
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec
 
+from ddpg_jax.cli import exits, helptext
+from ddpg_jax.cli.helptext import readable_float, readable_int
 from ddpg_jax.core import utils
 from ddpg_jax.core.utils import one_line
 
@@ -29,22 +31,6 @@ WIDTH = 80
 def _wrap(text: str) -> str:
     """``text`` wrapped at word boundaries to :data:`WIDTH` columns (long words, such as paths, stay whole)."""
     return "\n".join(textwrap.wrap(text, WIDTH, break_long_words=False, break_on_hyphens=False))
-
-
-def _description() -> str:
-    """The module docstring as tyro's help description, its lines kept (tyro joins lines that begin with a letter)."""
-    return "\n".join(f" {line}" for line in (__doc__ or "").splitlines() if line)
-
-
-def readable_float(x: float) -> str:
-    """A default as help shows it: ``1/240`` for 0.004166666666666667, otherwise the shortest repr."""
-    text = repr(float(x))
-    if len(text) > 8 and x != 0:
-        n = round(1 / x)
-        if abs(n) >= 2 and 1 / n == x:
-            return f"1/{n}"
-        return f"{x:.6g}"
-    return text
 
 
 def parse_float(text: str) -> float:
@@ -75,11 +61,27 @@ def _registry():
                 metavar="INT",
                 instance_from_str=lambda args: int(args[0]),
                 is_instance=lambda x: True if isinstance(x, int) and not isinstance(x, bool) else ("~" if isinstance(x, bool) else False),
-                str_from_instance=lambda x: [f"{x:_}" if abs(x) >= 100_000 else str(x)],
+                str_from_instance=lambda x: [readable_int(x)],
             )
         return None
 
     return registry
+
+
+SHOWN = (
+    "robot", "task", "algo", "preset", "backend", "seed", "seeds", "num-envs", "total-steps", "batch-size",
+    "updates-per-step", "buffer-size", "sample-fraction", "eval-episodes", "rollout-episodes", "devices",
+    "out", "resume", "overwrite", "checkpoint-every", "keep-checkpoints", "save-buffer", "progress",
+)  # fmt: skip
+"""The flags ``--help`` describes; it names the others (``--help-all``, docs/task.md#flags: each)."""
+MORE = "more flags (docs/task.md#flags explains them; --help-all: with defaults):"
+GROUPS = {
+    "env": "task and reward",
+    "learner": "update",
+    **{name: "run folder" for name in ("out", "resume", "overwrite", "keep_checkpoints", "save_buffer", "progress")},
+    **{name: "several hosts" for name in ("distributed", "coordinator_address", "num_processes", "process_id")},
+}
+"""The headings of ``--help``'s flags: the task's and the update's fields, the run folder's, the hosts'."""
 
 
 def _preset_from_argv(argv: list[str]) -> str:
@@ -97,16 +99,10 @@ def _preset_from_argv(argv: list[str]) -> str:
     return default_preset()
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if "--deterministic" in argv:  # before anything starts JAX's backends (choosing the preset may)
-        utils.request_deterministic_ops()
-    utils.enable_compilation_cache()
-    # here, not at the top: JAX, MuJoCo and orbax load in seconds; --help and refused input answer at once
-    from ddpg_jax.learn.config import TrainConfig, preset_config
-    from ddpg_jax.runs.checkpoint import CheckpointError
-    from ddpg_jax.runs.rundir import RunDirError
-    from ddpg_jax.training.loop import train
+def args_class() -> type:
+    """The flags of this command: TrainConfig's fields and the run's own (the run folder, several hosts)."""
+    from ddpg_jax.learn.config import TrainConfig  # JAX, as in main
+    from ddpg_jax.runs.checkpoint import FINAL_BUFFER, KEEP
 
     @dataclasses.dataclass(frozen=True)
     class TrainArgs(TrainConfig):
@@ -116,10 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         """Continue the run in --out."""
         overwrite: bool = False
         """Replace a run already in --out."""
-        keep_checkpoints: int = 3
+        keep_checkpoints: int = KEEP
         """Checkpoints kept, the newest."""
-        save_buffer: bool = True
-        """Replay buffer in the last checkpoint."""
+        save_buffer: bool = FINAL_BUFFER
+        """A finished run keeps its replay buffer (to extend it with --resume)."""
         progress: bool = True
         """Show the progress bar."""
         deterministic: bool = False
@@ -133,6 +129,21 @@ def main(argv: list[str] | None = None) -> int:
         process_id: int | None = None
         """Multi-host: this process's index."""
 
+    return TrainArgs
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--deterministic" in argv:  # before anything starts JAX's backends (choosing the preset may)
+        utils.request_deterministic_ops()
+    utils.enable_compilation_cache()
+    # here, not at the top: JAX, MuJoCo and orbax load in seconds; --help and refused input answer at once
+    from ddpg_jax.learn.config import TrainConfig, preset_config
+    from ddpg_jax.runs.checkpoint import CheckpointError
+    from ddpg_jax.runs.rundir import RunDirError
+    from ddpg_jax.training.loop import train
+
+    TrainArgs = args_class()
     preset = _preset_from_argv(argv)
     try:
         defaults = preset_config(preset)
@@ -140,16 +151,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
-    args = tyro.cli(
+    args = helptext.parse(
         TrainArgs,
-        args=argv,
+        argv,
+        summary=__doc__ or "",
         default=TrainArgs(**{name: getattr(defaults, name) for name in fields}),
-        description=_description(),
+        shown=SHOWN,
+        more=MORE,
+        groups=GROUPS,
+        other="sizes, networks, noise",
         registry=_registry(),
     )
     config = TrainConfig(**{name: getattr(args, name) for name in fields})
     out = args.out or Path("runs") / f"{Path(config.robot).stem}-{config.task}-{config.learner.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    from ddpg_jax.runs.rundir import check_run_dir  # as above: after the flags are parsed
+    from ddpg_jax.runs.rundir import check_run_dir, resume_line  # as above: after the flags are parsed
     from ddpg_jax.training.loop import check_robot
 
     try:
@@ -172,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
                 if choices:
                     print(_wrap(choices), flush=True)
             print(f"run folder: {out}" + (" (runs/latest points at it)" if args.out is None else ""), flush=True)
+            if args.resume:
+                print(_wrap(resume_line(out, config)), flush=True)
         result = train(
             config,
             out,
@@ -184,10 +201,24 @@ def main(argv: list[str] | None = None) -> int:
         )
     except (ValueError, RunDirError, CheckpointError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
+        return exits.BAD_INPUT
+    except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the current chunk
+        saved = latest_step(out)
+        return exits.interrupted(
+            f"a second Ctrl-C stopped {out} at once; its newest checkpoint is {saved}" if saved is not None else "no checkpoint was saved"
+        )
     if jax_process_index() == 0:
         print_summary(result)
-    return 0
+    if result.get("interrupted"):
+        step = latest_step(out)
+        return exits.interrupted(f"checkpoint {step} saved; continue with: python scripts/train.py --out {out} --resume")
+    return exits.DONE
+
+
+def latest_step(out: Path) -> int | None:
+    from ddpg_jax.runs.checkpoint import latest_step as newest  # as in main: JAX loads only for a run
+
+    return newest(out)
 
 
 def jax_process_index() -> int:
@@ -210,7 +241,9 @@ def describe(config) -> str:
 
 def print_summary(result: dict) -> None:
     """The run's figures with their units, one row per seed for several, and the next commands."""
-    from ddpg_jax.runs.rundir import disk_usage  # as in main: JAX loads only for a run
+    from ddpg_jax.envs.task import range_text  # as in main: JAX loads only for a run
+    from ddpg_jax.runs.checkpoint import disk_note
+    from ddpg_jax.runs.rundir import disk_usage
 
     rows = result["rows"]
     last = rows[-1] if rows else {}
@@ -268,8 +301,20 @@ def print_summary(result: dict) -> None:
                 f"max {s['max']['success_rate']:.1%} ({result['run_dir']}/summary.json)"
             )
         )
-    if ckpt > BIG_CHECKPOINTS:
-        print(_wrap("most of it is checkpoints with their replay buffers: --keep-checkpoints 1 and --no-save-buffer keep less"))
+    print(
+        _wrap(
+            f"trained on {range_text(cfg.env)} (--sample-fraction {cfg.env.sample_fraction:g}): evaluate, rollout and realtime draw their goals from it"
+        )
+    )
+    kept = disk_note(Path(result["run_dir"]))
+    why = (
+        "--resume continues from it"
+        if result["stopped"]
+        else "a finished run keeps none unless --save-buffer"
+        if kept.endswith("in none")
+        else "--resume --total-steps N extends the run"
+    )
+    print(_wrap(f"kept: {kept} ({why})"))
     if not result["stopped"]:
         one = Path(runs[0]["run_dir"])
         print("next:")
@@ -281,10 +326,6 @@ def print_summary(result: dict) -> None:
 def _mb(size: int) -> str:
     """Bytes as megabytes, one decimal below 10 MB."""
     return f"{size / 1e6:.1f}" if size < 10e6 else f"{size / 1e6:,.0f}"
-
-
-BIG_CHECKPOINTS = 100e6
-"""Checkpoint bytes above which the summary says how to keep fewer."""
 
 
 def next_commands(run_dir: Path, one: Path) -> list[str]:
