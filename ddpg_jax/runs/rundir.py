@@ -6,7 +6,8 @@ Layout::
                               table, the run id, versions and ``format_version``
     RUN_DIR/metrics.jsonl     one row per chunk (transitions, losses, return, success, rates)
     RUN_DIR/tb/               TensorBoard events of the same rows
-    RUN_DIR/checkpoints/N/    orbax: the whole TrainingState ("state") and the actor ("actor")
+    RUN_DIR/checkpoints/N/    orbax: the TrainingState less its replay buffer ("state"), the actor
+                              ("actor"), the buffer ("buffer": the newest checkpoint only)
     RUN_DIR/plots/*.png       training curves (reward, critic loss, actor loss, success rate)
     RUN_DIR/eval.json         the final evaluation
     RUN_DIR/rollout/          the frozen-policy rollout and its diagnostics (ddpg_jax.evaluate.rollout)
