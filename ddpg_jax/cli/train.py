@@ -202,10 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, RunDirError, CheckpointError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return exits.BAD_INPUT
-    except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the current chunk
+    except KeyboardInterrupt:  # a second Ctrl-C, or one outside the training loop: no checkpoint of this moment
         saved = latest_step(out)
         return exits.interrupted(
-            f"a second Ctrl-C stopped {out} at once; its newest checkpoint is {saved}" if saved is not None else "no checkpoint was saved"
+            f"stopped at once; the newest checkpoint of {out} is {saved}" if saved is not None else "stopped before the first checkpoint"
         )
     if jax_process_index() == 0:
         print_summary(result)
