@@ -49,6 +49,8 @@ VARIED = dict(
     target_noise_clip=0.3,
     preactivation_penalty=0.5,
     smoothness_penalty=0.2,
+    kin_guide=0.5,
+    kin_value=0.3,
     actor_lr=1e-4,
     critic_lr=5e-4,
     pos_error_gain=2.0,
@@ -128,8 +130,8 @@ def test_runs_stay_within_rounding_of_their_seeds_alone(seeds3):
 def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
     """Two runs of one seed in one program, the second with every run parameter changed: each is
     its own config trained alone (and the two are far apart, so each really used its own values).
-    The first (SMALL) has the hold, settle, action, orientation, joint-range and smoothness terms and
-    the action exponent off, which the program switches on for the second: in the first run they compute nothing."""
+    The first (SMALL) has the hold, settle, action, orientation, joint-range, smoothness and kinematic
+    terms and the action exponent off, which the program switches on for the second: in the first run they compute nothing."""
     a, b = CONFIG, CONFIG.replace(**VARIED)
     assert set(VARIED) == set(RUN_PARAMS)
     assert [name for name, off in SWITCHES.items() if a.get(name) == off] == [
@@ -140,6 +142,8 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
         "w_orientation",
         "w_joint_range",
         "smoothness_penalty",
+        "kin_guide",
+        "kin_value",
     ]
     together = train_chunks(Trainer(a, runs=[a, b]))
     alone_a, alone_b = train_chunks(Trainer(a)), train_chunks(Trainer(b))
