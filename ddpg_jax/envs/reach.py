@@ -89,16 +89,49 @@ class KinematicPhysics:
         return phys.q, phys.qdot
 
 
+MJX_DISABLED = {"full": (), "no_limits": ("LIMIT",), "lean": ("LIMIT", "GRAVITY", "SPRING", "DAMPER")}
+"""``mujoco.mjtDisableBit`` names (without ``mjDSBL_``) each :data:`~ddpg_jax.envs.task.MJX_VARIANTS` entry sets on
+the MJX model: work this arm never needs (contacts are off in every variant)."""
+
+
+def mjx_model(robot: Robot, config: ReachConfig):
+    """The ``mujoco.MjModel`` the MJX backend steps: the generated arm with ``config.mjx_variant``'s disable
+    flags (:data:`MJX_DISABLED`); raises ``ValueError`` where a flag would change this model's physics (a link
+    without gravity compensation, a joint spring or damper)."""
+    import mujoco  # here only: MuJoCo picks its GL backend at import (mjcf.load_model imports it too)
+
+    model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
+    names = MJX_DISABLED[config.mjx_variant]
+    if "GRAVITY" in names and not (model.body_gravcomp[1:] == 1).all():
+        raise ValueError(f"mjx_variant={config.mjx_variant!r} drops gravity, but not every link of this model is gravity-compensated")
+    if ("SPRING" in names or "DAMPER" in names) and (model.jnt_stiffness.any() or model.dof_damping.any()):
+        raise ValueError(f"mjx_variant={config.mjx_variant!r} drops springs and dampers, but this model has joint stiffness or damping")
+    for name in names:
+        model.opt.disableflags |= int(getattr(mujoco.mjtDisableBit, f"mjDSBL_{name}"))
+    return model
+
+
 class MJXPhysics:
-    """MuJoCo MJX physics of the generated model, ``decimation`` substeps per control step."""
+    """MuJoCo MJX physics of the generated model, ``decimation`` substeps per control step.
+
+    ``config.mjx_variant`` picks the model's work (:func:`mjx_model`; ``full``: the generated model as it is),
+    ``config.mjx_impl`` MJX's implementation (``jax``, or ``warp``: MuJoCo Warp, which needs ``warp-lang``)."""
 
     name = "mjx"
 
     def __init__(self, robot: Robot, config: ReachConfig):
         mjx = utils.quiet_mjx_import()
         self._mjx = mjx
-        self.mj_model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
-        self.model = mjx.put_model(self.mj_model)
+        self.variant, self.impl = config.mjx_variant, config.mjx_impl
+        self.mj_model = mjx_model(robot, config)
+        self._template = None
+        if self.impl == "warp":
+            if not warp_available():
+                raise ValueError("mjx_impl='warp' needs the warp-lang package (pip install warp-lang); mjx_impl='jax' runs without it")
+            self.model = mjx.put_model(self.mj_model, impl="warp")
+            self._template = mjx.make_data(self.mj_model, impl="warp")  # Warp builds its data from the MjModel only
+        else:
+            self.model = mjx.put_model(self.mj_model)
         self.decimation = config.decimation
         self.position_mode = config.action_mode == "position"
         self.tcp_site = self.mj_model.site(mjcf.TCP_SITE).id
@@ -106,7 +139,7 @@ class MJXPhysics:
         self.with_payload = config.payload_mass_max > 0
 
     def init(self, q0):
-        data = self._mjx.make_data(self.model)
+        data = self._mjx.make_data(self.model) if self._template is None else self._template
         ctrl = q0 if self.position_mode else jnp.zeros_like(q0)
         data = data.replace(qpos=q0.astype(data.qpos.dtype), ctrl=ctrl.astype(data.ctrl.dtype))
         if self.with_payload:  # the payload wrench of the first substep needs the flange pose
@@ -130,6 +163,14 @@ class MJXPhysics:
 
     def joints(self, data):
         return data.qpos, data.qvel
+
+
+def warp_available() -> bool:
+    """Whether MJX's Warp implementation can run here (the ``warp-lang`` package imports)."""
+    utils.quiet_mjx_import()
+    from mujoco.mjx import warp as mjx_warp  # mujoco.mjx's own check of the warp import
+
+    return bool(mjx_warp.WARP_INSTALLED)
 
 
 PHYSICS = {"mjx": MJXPhysics, "kinematic": KinematicPhysics, "rigid": RigidPhysics}
