@@ -1,4 +1,5 @@
-"""The MJX backend's physics options (``ReachConfig.mjx_variant``, ``mjx_impl``) against the full model and C MuJoCo.
+"""The MJX backend's physics options (``ReachConfig.mjx_physics``: a model variant, on MJX's JAX or Warp implementation)
+against the full model and C MuJoCo.
 
 One program per variant (8 vmapped UR5e arms, 100 control steps of the env's action rule through
 ``MJXPhysics.step``), shared by the module. The lanes: 3 of smooth actions and 3 of random (saturating) ones
@@ -68,7 +69,7 @@ def _c_mujoco(robot, q0, actions):
 
 
 def _mjx(robot, variant, q0, actions):
-    env = ReachEnv(robot, dataclasses.replace(CONFIG, mjx_variant=variant), backend="mjx", autoreset=False)
+    env = ReachEnv(robot, dataclasses.replace(CONFIG, mjx_physics=variant), backend="mjx", autoreset=False)
     physics = env.physics
 
     def run(q, acts):
@@ -95,13 +96,14 @@ def test_variant_flags_and_validation(ur5e):
     bit = lambda name: int(getattr(mujoco.mjtDisableBit, f"mjDSBL_{name}"))  # noqa: E731
     base = mjcf.load_model(ur5e, timestep=CONFIG.physics_dt, actuator="position").opt.disableflags
     for variant in task.MJX_VARIANTS:
-        m = reach.mjx_model(ur5e, dataclasses.replace(CONFIG, mjx_variant=variant))
+        m = reach.mjx_model(ur5e, dataclasses.replace(CONFIG, mjx_physics=variant))
         assert m.opt.disableflags == base | sum(bit(n) for n in reach.MJX_DISABLED[variant])
-    assert ReachConfig().mjx_variant == "full" and ReachConfig().mjx_impl == "jax"
-    with pytest.raises(ValueError, match="mjx-variant"):
-        ReachConfig(mjx_variant="fast").validate()
-    with pytest.raises(ValueError, match="mjx-impl"):
-        ReachConfig(mjx_impl="cuda").validate()
+        assert reach.mjx_model(ur5e, dataclasses.replace(CONFIG, mjx_physics=f"warp:{variant}")).opt.disableflags == m.opt.disableflags
+        assert task.mjx_parts(variant) == ("jax", variant) and task.mjx_parts(f"warp:{variant}") == ("warp", variant)
+    assert ReachConfig().mjx_physics == "full"
+    for bad in ("fast", "jax:full", "warp:"):
+        with pytest.raises(ValueError, match="--mjx-physics="):
+            ReachConfig(mjx_physics=bad).validate()
 
 
 def test_variants_equal_full_within_the_range(runs):
@@ -134,9 +136,11 @@ def test_warp_follows_jax(ur5e):
     """MJX's Warp implementation steps the same arm as its JAX one (20 control steps, the smooth lanes)."""
     q0, actions = _lanes(ur5e)
     q0, actions = q0[SMOOTH], actions[SMOOTH, :20]
-    envs = {impl: ReachEnv(ur5e, dataclasses.replace(CONFIG, mjx_impl=impl), backend="mjx", autoreset=False) for impl in ("jax", "warp")}
+    envs = {
+        mjx: ReachEnv(ur5e, dataclasses.replace(CONFIG, mjx_physics=mjx), backend="mjx", autoreset=False) for mjx in ("full", "warp:full")
+    }
     out = {}
-    for impl, env in envs.items():
+    for mjx, env in envs.items():
         physics = env.physics
 
         def run(q, acts, env=env, physics=physics):
@@ -147,5 +151,5 @@ def test_warp_follows_jax(ur5e):
 
             return jax.lax.scan(body, physics.init(q), acts)[1]
 
-        out[impl] = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(q0), jnp.asarray(actions)))
-    np.testing.assert_allclose(out["warp"], out["jax"], atol=1e-4)
+        out[mjx] = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(q0), jnp.asarray(actions)))
+    np.testing.assert_allclose(out["warp:full"], out["full"], atol=1e-4)

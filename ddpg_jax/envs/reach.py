@@ -95,17 +95,18 @@ the MJX model: work this arm never needs (contacts are off in every variant)."""
 
 
 def mjx_model(robot: Robot, config: ReachConfig):
-    """The ``mujoco.MjModel`` the MJX backend steps: the generated arm with ``config.mjx_variant``'s disable
-    flags (:data:`MJX_DISABLED`); raises ``ValueError`` where a flag would change this model's physics (a link
+    """The ``mujoco.MjModel`` the MJX backend steps: the generated arm with the disable flags of ``config.mjx_physics``'s
+    variant (:data:`MJX_DISABLED`); raises ``ValueError`` where a flag would change this model's physics (a link
     without gravity compensation, a joint spring or damper)."""
     import mujoco  # here only: MuJoCo picks its GL backend at import (mjcf.load_model imports it too)
 
     model = mjcf.load_model(robot, timestep=config.physics_dt, actuator=config.action_mode)
-    names = MJX_DISABLED[config.mjx_variant]
+    variant = task.mjx_parts(config.mjx_physics)[1]
+    names = MJX_DISABLED[variant]
     if "GRAVITY" in names and not (model.body_gravcomp[1:] == 1).all():
-        raise ValueError(f"mjx_variant={config.mjx_variant!r} drops gravity, but not every link of this model is gravity-compensated")
+        raise ValueError(f"mjx_physics={config.mjx_physics!r} drops gravity, but not every link of this model is gravity-compensated")
     if ("SPRING" in names or "DAMPER" in names) and (model.jnt_stiffness.any() or model.dof_damping.any()):
-        raise ValueError(f"mjx_variant={config.mjx_variant!r} drops springs and dampers, but this model has joint stiffness or damping")
+        raise ValueError(f"mjx_physics={config.mjx_physics!r} drops springs and dampers, but this model has joint stiffness or damping")
     for name in names:
         model.opt.disableflags |= int(getattr(mujoco.mjtDisableBit, f"mjDSBL_{name}"))
     return model
@@ -114,20 +115,22 @@ def mjx_model(robot: Robot, config: ReachConfig):
 class MJXPhysics:
     """MuJoCo MJX physics of the generated model, ``decimation`` substeps per control step.
 
-    ``config.mjx_variant`` picks the model's work (:func:`mjx_model`; ``full``: the generated model as it is),
-    ``config.mjx_impl`` MJX's implementation (``jax``, or ``warp``: MuJoCo Warp, which needs ``warp-lang``)."""
+    ``config.mjx_physics`` picks the model's work (:func:`mjx_model`; ``full``: the generated model as it is) and MJX's
+    implementation (``jax``; ``warp:<variant>``: MuJoCo Warp, which needs ``warp-lang``)."""
 
     name = "mjx"
 
     def __init__(self, robot: Robot, config: ReachConfig):
         mjx = utils.quiet_mjx_import()
         self._mjx = mjx
-        self.variant, self.impl = config.mjx_variant, config.mjx_impl
+        self.impl, self.variant = task.mjx_parts(config.mjx_physics)
         self.mj_model = mjx_model(robot, config)
         self._template = None
         if self.impl == "warp":
             if not warp_available():
-                raise ValueError("mjx_impl='warp' needs the warp-lang package (pip install warp-lang); mjx_impl='jax' runs without it")
+                raise ValueError(
+                    f"mjx_physics={config.mjx_physics!r} needs the warp-lang package (pip install warp-lang); mjx_physics={self.variant!r} runs without it"
+                )
             self.model = mjx.put_model(self.mj_model, impl="warp")
             self._template = mjx.make_data(self.mj_model, impl="warp")  # Warp builds its data from the MjModel only
         else:

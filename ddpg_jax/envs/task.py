@@ -43,15 +43,23 @@ GRAVITY = 9.81
 ACTION_MODES = ("position", "torque")
 GOAL_MODES = ("fixed", "moving")
 MJX_VARIANTS = ("full", "no_limits", "lean")
-"""What the MJX backend's model computes (``ReachConfig.mjx_variant``; the flags: ``ddpg_jax.envs.reach.MJX_DISABLED``):
-``full``, the generated model as C MuJoCo steps it; ``no_limits``, without joint-limit constraint rows, so MJX
-skips its constraint solver (the same trajectories while every joint stays within its range: the servo targets
-are clipped to it, but an underdamped servo can pass a limit it is driven to); ``lean``, ``no_limits`` without
-gravity and its compensation (every link is compensated, so they cancel), springs and dampers (none in the
-model). Other backends ignore it (docs/benchmarks.md#physics-speed)."""
-MJX_IMPLS = ("jax", "warp")
-"""MJX's implementations (``ReachConfig.mjx_impl``): ``jax`` (XLA) or ``warp`` (MuJoCo Warp; needs the
-``warp-lang`` package and, for speed, an NVIDIA GPU)."""
+"""What the MJX backend's model computes (the flags: ``ddpg_jax.envs.reach.MJX_DISABLED``): ``full``, the generated
+model as C MuJoCo steps it; ``no_limits``, without joint-limit constraint rows, so MJX skips its constraint solver
+(the same trajectories while every joint stays within its range: the servo targets are clipped to it, but an
+underdamped servo can carry a joint driven to its limit past it); ``lean``, ``no_limits`` without gravity and its
+compensation (every link is compensated, so they cancel), springs and dampers (none in the model)."""
+MJX_PHYSICS = MJX_VARIANTS + tuple(f"warp:{v}" for v in MJX_VARIANTS)
+"""``ReachConfig.mjx_physics``: a variant on MJX's JAX implementation, or ``warp:<variant>`` on MuJoCo Warp (MJX's
+``impl="warp"``: needs the ``warp-lang`` package and, for speed, an NVIDIA GPU). Other backends ignore it
+(docs/benchmarks.md#physics-speed)."""
+
+
+def mjx_parts(mjx: str) -> tuple[str, str]:
+    """``ReachConfig.mjx_physics`` as (MJX implementation, model variant): ``"warp:lean"`` -> ``("warp", "lean")``, ``"full"`` -> ``("jax", "full")``."""
+    impl, _, variant = mjx.rpartition(":")
+    return impl or "jax", variant
+
+
 SUCCESS_RADIUS = 0.02
 """The success radius [m] (the document's 0.02 m, section 2.3): ``ReachConfig``'s default, declared once;
 everything else (evaluation, diagnostics, real time, export metadata) reads a task config's."""
@@ -123,10 +131,8 @@ class ReachConfig:
     """Share of range the penalty acts on."""
     normalize_terms: bool = False
     """Normalise terms before weighting."""
-    mjx_variant: str = "full"
-    """MJX model: full, no_limits or lean."""
-    mjx_impl: str = "jax"
-    """MJX implementation: jax or warp."""
+    mjx_physics: str = "full"
+    """full, no_limits, lean; warp:NAME."""
 
     @property
     def control_dt(self) -> float:
@@ -142,8 +148,7 @@ class ReachConfig:
                 ("horizon", checks.is_int(self.horizon) and self.horizon >= 1, "an integer >= 1"),
                 ("action_mode", self.action_mode in ACTION_MODES, f"one of {list(ACTION_MODES)}"),
                 ("goal_mode", self.goal_mode in GOAL_MODES, f"one of {list(GOAL_MODES)}"),
-                ("mjx_variant", self.mjx_variant in MJX_VARIANTS, f"one of {list(MJX_VARIANTS)}"),
-                ("mjx_impl", self.mjx_impl in MJX_IMPLS, f"one of {list(MJX_IMPLS)}"),
+                ("mjx_physics", self.mjx_physics in MJX_PHYSICS, f"one of {list(MJX_PHYSICS)}"),
                 ("goal_speed", self.goal_speed >= 0 and math.isfinite(self.goal_speed), "a finite speed >= 0 [m/s]"),
                 ("min_goal_distance", self.min_goal_distance >= 0, ">= 0"),
                 ("sample_fraction", 0 < self.sample_fraction <= 1, "in (0, 1]"),
