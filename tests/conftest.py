@@ -48,6 +48,7 @@ SLOW_FILES = (
     "test_runs.py", "test_learning.py", "test_train.py", "test_trainer.py", "test_benchmarks_env.py", "test_export.py",
     "test_multidevice.py", "test_notebooks.py", "test_track.py", "test_reach_env.py", "test_precision.py", "test_commands.py",
     "test_env_parity.py", "test_learner.py", "test_rollout.py", "test_determinism.py", "test_rigid.py",
+    "test_benchmarks_physics.py", "test_mjx_variants.py",
 )  # fmt: skip
 
 
