@@ -1,7 +1,7 @@
 """Where a training program's time goes: per env step, each part of the jitted chunk, against a roofline.
 
     python benchmarks/profile_train.py --num-envs 1024 --seeds 1 8             # one GPU: K = 1 and K = 8
-    python benchmarks/profile_train.py --num-envs 1024 --seeds 1 --trace DIR    # also a jax.profiler trace
+    python benchmarks/profile_train.py --num-envs 1024 --seeds 1 8 --trace DIR --trace-only   # the trace alone
     python benchmarks/profile_train.py --num-envs 8 --seeds 1 2 --backend kinematic --chunk-steps 5   # CPU smoke
 
 For each K (runs per program, vmapped as ``--seeds K`` trains them), the default preset's program at
@@ -20,11 +20,17 @@ For each K (runs per program, vmapped as ``--seeds K`` trains them), the default
    device's measured peaks (a large float32 matmul at the default and the highest precision; a
    large elementwise op for memory bandwidth).
 
-With ``--trace DIR`` one chunk runs under ``jax.profiler`` (view it with TensorBoard or Perfetto);
-its device events are summed by the named scopes the trainer, learner and env put on their parts
-(``physics``, ``transition``, ``reset``, ``noise``, ``act``, ``buffer_insert``, ``sample``,
-``critic_target``, ``critic_grad``, ``critic_opt``, ``actor_grad``, ``actor_opt``, ``targets``) via the
-compiled program's HLO metadata. Saves ``profile_train-<device>.json`` and prints Markdown tables.
+With ``--trace DIR`` the chunk's own executable (the one timed above) runs ``--trace-chunks`` more chunks under
+``jax.profiler`` into ``DIR/k<K>/`` (view it with TensorBoard or Perfetto), and the trace's ops are summed by the
+named scopes the env, trainer and learner put on their parts (``physics``, ``transition``, ``reset``, ``noise``,
+``act``, ``buffer_insert``, ``sample``, ``critic_target``, ``critic_grad``, ``critic_opt``, ``actor_grad``,
+``actor_opt``, ``targets``, ``kin_value``, ``kin_guide``), read from that executable's HLO metadata (an op XLA
+made without metadata takes its operands' scope): per scope and per part (:data:`GROUPS`: physics, task,
+acting, buffer, sampling, critic, actor, targets, other) the ms per env step and the share of the ops' summed
+time, and how much of the traced calls' wall time the device was busy (the rest is the host, kernel launches
+and waits). On a GPU the ops are the device's ("XLA Ops", else its streams' kernels), on a CPU the XLA threads'
+thunks. ``--trace-only`` skips 2. and 3. (one compile per K instead of about ten). Saves
+``profile_train-<device>.json`` and prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ from pathlib import Path
 from benchmarks._common import config_fields, json_object, timed_config  # noqa: E402
 
 SCOPES = (
+    "kin_value",
+    "kin_guide",
     "physics",
     "transition",
     "reset",
@@ -96,7 +104,12 @@ def tree_bytes(tree) -> int:
 
 def _cost(fn, *args) -> dict:
     """XLA's FLOP and byte counts of the compiled ``fn(*args)`` (zeros where the backend gives none)."""
-    analysis = fn.lower(*args).compile().cost_analysis()
+    return _analysis(fn.lower(*args).compile())
+
+
+def _analysis(compiled) -> dict:
+    """XLA's FLOP and byte counts of a compiled program (zeros where the backend gives none)."""
+    analysis = compiled.cost_analysis()
     if isinstance(analysis, (list, tuple)):
         analysis = analysis[0] if analysis else {}
     analysis = analysis or {}
@@ -140,13 +153,17 @@ def _scope_of(op_name: str) -> str | None:
 
 def hlo_scopes(hlo_text: str) -> dict[str, str]:
     """Instruction name -> named scope, from a compiled program's HLO text: its own ``op_name``
-    metadata, or for a fusion without one, the scope most of its fused instructions carry."""
+    metadata; for a fusion without one, the scope most of its fused instructions carry; for an
+    instruction XLA made without metadata (a gradient's transposed matmul, a layout copy), the scope
+    most of its operands carry (repeated until nothing changes)."""
     table: dict[str, str] = {}
     inside: dict[str, list[str]] = {}  # computation -> scopes of its instructions
     calls: dict[str, str] = {}  # instruction -> the computation it calls
+    operands: dict[str, list[str]] = {}
     computation = None
     head = re.compile(r"^\s*(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
     instr = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=")
+    called_by = re.compile(r"(?:calls|body|condition|to_apply|branch_computations|true_computation|false_computation)=\{?%?[\w.\-, %]+\}?")
     for line in hlo_text.splitlines():
         m = instr.match(line)
         if m is None:
@@ -164,40 +181,164 @@ def hlo_scopes(hlo_text: str) -> dict[str, str]:
         called = re.search(r"calls=%?([\w.\-]+)", line)
         if called:
             calls[name] = called.group(1)
+        rest = called_by.sub("", line[m.end() :].split(", metadata=")[0])
+        operands[name] = [x for x in re.findall(r"%([\w.\-]+)", rest) if x != name]
     for name, computation in calls.items():
         if name not in table and inside.get(computation):
             found = inside[computation]
             table[name] = max(set(found), key=found.count)
+    for _ in range(64):  # operands' scopes flow to the instructions made without metadata
+        changed = False
+        for name, ops in operands.items():
+            if name in table:
+                continue
+            found = [table[o] for o in ops if o in table]
+            if found:
+                table[name] = max(set(found), key=found.count)
+                changed = True
+        if not changed:
+            break
     return table
 
 
+GROUPS = {
+    "physics": ("physics",),
+    "task": ("transition", "reset"),
+    "acting": ("noise", "act"),
+    "buffer": ("buffer_insert",),
+    "sampling": ("sample",),
+    "critic": ("critic_target", "critic_grad", "critic_opt"),
+    "actor": ("actor_grad", "actor_opt", "kin_guide", "kin_value"),
+    "targets": ("targets",),
+    "other": ("unlabelled",),
+}
+"""The parts of a chunk the trace's shares are summed into (named scopes; ``other``: ops under none of them)."""
+
+DEVICE_SKIP_LINES = ("XLA Modules", "Steps", "Launch Stats", "TraceMe", "Framework", "Source", "Host")
+"""Lines of a device plane that summarise or annotate the ops (counting them would count an op twice)."""
+
+
+def _op_lines(plane) -> list:
+    """The lines of a trace plane whose events are the program's ops: on a device, "XLA Ops" where the
+    trace has it, else its streams' kernels; on the host (a CPU program), the XLA client's threads."""
+    lines = list(plane.lines)
+    if plane.name.startswith("/device:"):
+        ops = [line for line in lines if line.name == "XLA Ops"]
+        return ops or [line for line in lines if not any(skip in line.name for skip in DEVICE_SKIP_LINES)]
+    return [line for line in lines if "XLA" in line.name]
+
+
+def _union_ms(intervals: list[tuple[float, float]]) -> float:
+    """Total length of the union of ``(start, end)`` intervals [ns], in ms."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(intervals):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total / 1e6
+
+
 def trace_by_scope(trace_dir: Path, scopes: dict[str, str], module_hint: str = "chunk") -> dict:
-    """Device (or, on a CPU, XLA thunk) time of the traced events, summed by named scope [ms]."""
+    """Device (or, on a CPU, XLA thunk) time of the traced ops of the program whose module name contains
+    ``module_hint``, summed by named scope [ms] (``scopes``: :func:`hlo_scopes` of that program; an event's own
+    ``tf_op`` path wins where the trace records one), with each scope's and each of :data:`GROUPS`' share of
+    the ops' summed time; ``busy_ms``: the union of the ops' intervals (ops on parallel streams or threads
+    overlap, so their sum may exceed it); ``module_ms``: the program's own events where the trace has them.
+    Device planes are read where they hold the program's ops, the host's XLA threads otherwise (a CPU)."""
     from jax.profiler import ProfileData
 
     files = sorted(glob.glob(str(trace_dir / "**" / "*.xplane.pb"), recursive=True))
     if not files:
         return {"error": f"no .xplane.pb under {trace_dir}"}
     data = ProfileData.from_file(files[-1])
-    totals: dict[str, float] = {}
-    events = 0
-    for plane in data.planes:
-        device = plane.name.startswith("/device:")
-        for line in plane.lines:
-            if not device and "XLA" not in line.name:
-                continue
-            for event in line.events:
-                stats = dict(event.stats)
-                op, module = stats.get("hlo_op", event.name), str(stats.get("hlo_module", ""))
-                if module_hint not in module or op.split(".")[0] in CONTAINERS:
-                    continue  # another program's, or a loop or branch that holds the ops counted inside it
-                name = scopes.get(op, "unlabelled")
-                totals[name] = totals.get(name, 0.0) + event.duration_ns / 1e6
-                events += 1
-    return {"file": files[-1], "events": events, "ms": dict(sorted(totals.items(), key=lambda kv: -kv[1]))}
+    loose = {name.replace(".", "_"): scope for name, scope in scopes.items()}  # kernels named after their fusions
+
+    unlabelled: dict[str, float] = {}  # op -> ms, the largest reported (what no scope names)
+
+    def read(planes):
+        unlabelled.clear()
+        totals: dict[str, float] = {}
+        spans, modules, events = [], 0.0, 0
+        for plane in planes:
+            for line in plane.lines:
+                if line.name == "XLA Modules":
+                    modules += sum(e.duration_ns for e in line.events if module_hint in e.name) / 1e6
+            for line in _op_lines(plane):
+                for event in line.events:
+                    stats = dict(event.stats)
+                    op, module = str(stats.get("hlo_op", event.name)), str(stats.get("hlo_module", ""))
+                    if module_hint not in module or op.split(".")[0] in CONTAINERS:
+                        continue  # another program's, or a loop or branch that holds the ops counted inside it
+                    path = str(stats.get("tf_op", ""))
+                    name = (_scope_of(path) if "/" in path else None) or scopes.get(op) or loose.get(op.replace(".", "_"), "unlabelled")
+                    totals[name] = totals.get(name, 0.0) + event.duration_ns / 1e6
+                    if name == "unlabelled":
+                        unlabelled[op] = unlabelled.get(op, 0.0) + event.duration_ns / 1e6
+                    spans.append((event.start_ns, event.start_ns + event.duration_ns))
+                    events += 1
+        return totals, spans, modules, events
+
+    device = [plane for plane in data.planes if plane.name.startswith("/device:")]
+    totals, spans, modules, events = read(device)
+    where = "device"
+    if not events:  # a CPU program: its thunks run on the host's XLA threads
+        totals, spans, modules, events = read([plane for plane in data.planes if not plane.name.startswith("/device:")])
+        where = "host XLA threads"
+    summed = sum(totals.values())
+    share = {k: v / summed for k, v in totals.items()} if summed else {}
+    groups = {g: sum(totals.get(name, 0.0) for name in names) for g, names in GROUPS.items()}
+    out = {
+        "file": files[-1],
+        "read_from": where,
+        "events": events,
+        "ms": dict(sorted(totals.items(), key=lambda kv: -kv[1])),
+        "share": dict(sorted(share.items(), key=lambda kv: -kv[1])),
+        "groups_ms": groups,
+        "groups_share": {g: v / summed if summed else 0.0 for g, v in groups.items()},
+        "summed_ms": summed,
+        "busy_ms": _union_ms(spans),
+    }
+    if modules:
+        out["module_ms"] = modules
+    out["top_unlabelled_ms"] = dict(sorted(unlabelled.items(), key=lambda kv: -kv[1])[:12])
+    return out
 
 
-def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides: dict, trace_dir: Path | None) -> dict:
+def trace_chunk(chunk, state, trace_dir: Path, chunks: int, chunk_steps: int):
+    """``chunks`` calls of the compiled ``chunk`` under ``jax.profiler`` into ``trace_dir``, summed by named
+    scope (:func:`trace_by_scope` over :func:`hlo_scopes` of the same executable); per env step, and the
+    traced calls' wall time, of which the device was busy ``busy_ms`` (the rest: the host, launches, waits)."""
+    import jax
+
+    scopes = hlo_scopes(chunk.as_text())
+    jax.block_until_ready(state)
+    jax.profiler.start_trace(str(trace_dir))
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+        state, metrics = chunk(state)
+    jax.block_until_ready((state, metrics))
+    wall_ms = (time.perf_counter() - t0) * 1e3
+    jax.profiler.stop_trace()
+    traced = trace_by_scope(trace_dir, scopes)
+    if "ms" in traced:
+        steps = chunks * chunk_steps
+        traced.update(chunks=chunks, wall_ms=wall_ms, wall_ms_per_env_step=wall_ms / steps)
+        traced["ms_per_env_step"] = {k: v / steps for k, v in traced["ms"].items()}
+        traced["groups_ms_per_env_step"] = {k: v / steps for k, v in traced["groups_ms"].items()}
+        traced["busy_share_of_wall"] = traced["busy_ms"] / wall_ms
+    return state, traced
+
+
+def profile(
+    num_envs: int,
+    seeds: int,
+    chunks: int,
+    chunk_steps: int,
+    overrides: dict,
+    trace_dir: Path | None,
+    trace_only: bool = False,
+    trace_chunks: int = 2,
+) -> dict:
     import jax
     import jax.numpy as jnp
     import optax
@@ -206,32 +347,49 @@ def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides:
     from ddpg_jax.learn.learner import soft_update
     from ddpg_jax.learn.trainer import Trainer
 
-    trainer = Trainer(timed_config(num_envs, chunk_steps, chunks + 4, seeds, overrides))
+    trainer = Trainer(timed_config(num_envs, chunk_steps, chunks + 4 + trace_chunks, seeds, overrides))
     tc, env, learner = trainer.config, trainer.env, trainer.learner
     many = trainer.runs is not None
     per_run = (lambda f: jax.vmap(f)) if many else (lambda f: f)  # noqa: E731
     state = trainer.init()
     t0 = time.perf_counter()
-    state, metrics = trainer.train_chunk(state)
+    chunk = trainer.train_chunk.lower(state).compile()  # one executable: timed, traced, and its HLO read
+    state, metrics = chunk(state)
     jax.block_until_ready(metrics)
     compile_s = time.perf_counter() - t0
-    state, metrics = trainer.train_chunk(state)
+    state, metrics = chunk(state)
     jax.block_until_ready(metrics)
 
     # 1. the chunk, device time and with the loop's host work
     device, host = [], []
     for _ in range(chunks):
         t0 = time.perf_counter()
-        state, metrics = trainer.train_chunk(state)
+        state, metrics = chunk(state)
         jax.block_until_ready(metrics)
         device.append(time.perf_counter() - t0)
     for _ in range(chunks):
         t0 = time.perf_counter()
-        state, metrics = trainer.train_chunk(state)
+        state, metrics = chunk(state)
         jax.device_get(metrics)
         host.append(time.perf_counter() - t0)
     chunk_ms = statistics.median(device) * 1e3 / chunk_steps
     host_ms = statistics.median(host) * 1e3 / chunk_steps
+    out = {
+        "num_envs": num_envs,
+        "seeds": seeds,
+        "batch_size": tc.batch_size,
+        "updates_per_env_step": tc.updates_per_event / tc.update_every,
+        "chunk_steps": chunk_steps,
+        "compile_plus_first_chunk_s": compile_s,
+        "chunk_ms_per_env_step": chunk_ms,
+        "chunk_with_host_ms_per_env_step": host_ms,
+        "host_ms_per_env_step": host_ms - chunk_ms,
+        "transitions_per_s": seeds * num_envs / (chunk_ms * 1e-3),
+    }
+    if trace_dir is not None:
+        state, out["trace"] = trace_chunk(chunk, state, trace_dir / f"k{seeds}", trace_chunks, chunk_steps)
+    if trace_only:
+        return out
 
     # 2. the parts, each jitted on its own
     ups = tc.updates_per_event / tc.update_every
@@ -321,18 +479,8 @@ def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides:
     update_cost = _cost(j["update"], ls, batch, hp, keys)
     # the fewest bytes an update must move: its inputs read once (learner state, minibatch), its outputs written once
     update_cost["min_bytes"] = float(2 * tree_bytes(ls) + tree_bytes(batch))
-    chunk_cost = _cost(trainer.train_chunk, state)
-    out = {
-        "num_envs": num_envs,
-        "seeds": seeds,
-        "batch_size": tc.batch_size,
-        "updates_per_env_step": ups,
-        "chunk_steps": chunk_steps,
-        "compile_plus_first_chunk_s": compile_s,
-        "chunk_ms_per_env_step": chunk_ms,
-        "chunk_with_host_ms_per_env_step": host_ms,
-        "host_ms_per_env_step": host_ms - chunk_ms,
-        "transitions_per_s": seeds * num_envs / (chunk_ms * 1e-3),
+    chunk_cost = _analysis(chunk)
+    out.update({
         "parts_ms": parts,
         "parts_estimate_ms_per_env_step": estimate,
         "update_ms_per_env_step": ups * (parts["draw"] + parts["update"]),
@@ -343,18 +491,7 @@ def profile(num_envs: int, seeds: int, chunks: int, chunk_steps: int, overrides:
         "update_flops_per_env_step": ups * update_cost["flops"],
         "update_bytes_per_env_step": ups * update_cost["min_bytes"],
         "update_xla_bytes_per_env_step": ups * update_cost["bytes"],
-    }
-    if trace_dir is not None:
-        run_dir = trace_dir / f"k{seeds}"
-        jax.profiler.start_trace(str(run_dir))
-        state, metrics = trainer.train_chunk(state)
-        jax.block_until_ready(metrics)
-        jax.profiler.stop_trace()
-        scopes = hlo_scopes(trainer.train_chunk.lower(state).compile().as_text())
-        traced = trace_by_scope(run_dir, scopes)
-        if "ms" in traced:
-            traced["ms_per_env_step"] = {k: v / chunk_steps for k, v in traced["ms"].items()}
-        out["trace"] = traced
+    })  # fmt: skip
     return out
 
 
@@ -382,12 +519,16 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-steps", type=int, default=50)
     p.add_argument("--backend", default="mjx", choices=["mjx", "rigid", "kinematic"])
     p.add_argument("--overrides", type=json_object, default={}, help="JSON object of TrainConfig fields")
-    p.add_argument("--trace", type=Path, default=None, help="also trace one chunk per K into this folder")
+    p.add_argument("--trace", type=Path, default=None, help="also trace --trace-chunks chunks per K into this folder")
+    p.add_argument("--trace-chunks", type=int, default=2, help="chunks traced per K (default 2)")
+    p.add_argument("--trace-only", action="store_true", help="with --trace: the chunk's timing and its trace, not the parts timed alone")
     p.add_argument("--matmul-n", type=int, default=0, help="size of the peak-FLOP/s matmul (0: 8192 on a GPU, 1024 on a CPU)")
     p.add_argument("--copy-mib", type=int, default=0, help="size of the bandwidth test (0: 1024 MiB on a GPU, 64 on a CPU)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
-    for name in ("num_envs", "chunks", "chunk_steps"):
+    if args.trace_only and args.trace is None:
+        p.error("--trace-only needs --trace DIR")
+    for name in ("num_envs", "chunks", "chunk_steps", "trace_chunks"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} is not allowed: a positive integer")
     if any(k < 1 for k in args.seeds):
@@ -402,44 +543,70 @@ def main(argv=None) -> int:
     from benchmarks._common import device_info, save_results
 
     gpu = jax.default_backend() != "cpu"
-    peaks = device_peaks(args.matmul_n or (8192 if gpu else 1024), args.copy_mib or (1024 if gpu else 64))
+    peaks = None if args.trace_only else device_peaks(args.matmul_n or (8192 if gpu else 1024), args.copy_mib or (1024 if gpu else 64))
     rows = []
     for k in args.seeds:
-        row = profile(args.num_envs, k, args.chunks, args.chunk_steps, overrides, args.trace)
-        row["roofline"] = roofline(row, peaks)
+        row = profile(args.num_envs, k, args.chunks, args.chunk_steps, overrides, args.trace, args.trace_only, args.trace_chunks)
+        if peaks is not None:
+            row["roofline"] = roofline(row, peaks)
         rows.append(row)
         print(f"K = {k}: {row['chunk_ms_per_env_step']:.3f} ms per env step, {row['transitions_per_s']:,.0f} transitions/s", flush=True)
     payload = {"backend": args.backend, "overrides": args.overrides, "peaks": peaks, "rows": rows}
     path = save_results("profile_train", payload, args.out_dir, info=device_info())
-    headers = ["part [ms per call]", *(f"K = {r['seeds']}" for r in rows)]
-    names = list(rows[0]["parts_ms"])
-    table = [[name, *(f"{r['parts_ms'][name]:.3f}" for r in rows)] for name in names]
-    table += [
-        ["estimate per env step", *(f"{r['parts_estimate_ms_per_env_step']:.3f}" for r in rows)],
-        ["chunk per env step (device)", *(f"{r['chunk_ms_per_env_step']:.3f}" for r in rows)],
-        ["chunk per env step (with host)", *(f"{r['chunk_with_host_ms_per_env_step']:.3f}" for r in rows)],
-        ["update GFLOP per env step", *(f"{r['update_flops_per_env_step'] / 1e9:.2f}" for r in rows)],
-        [
-            "update floor [ms] (bound)",
-            *(
-                f"{max(r['roofline']['update_flop_floor_ms'], r['roofline']['update_byte_floor_ms']):.3f} ({r['roofline']['update_bound']})"
-                for r in rows
-            ),
-        ],
-        ["update measured / floor", *(f"{r['roofline']['update_measured_over_floor']:.1f}" for r in rows)],
-    ]
-    print("| " + " | ".join(headers) + " |\n|" + "---|" * len(headers))
-    for line in table:
-        print("| " + " | ".join(line) + " |")
-    print(
-        f"peaks: matmul {peaks['matmul_default_tflops']:.1f} TFLOP/s (default precision), {peaks['matmul_highest_tflops']:.1f} (highest); memory {peaks['bandwidth_gb_s']:.0f} GB/s"
-    )
-    for r in rows:
-        if "trace" in r and "ms_per_env_step" in r["trace"]:
-            top = ", ".join(f"{k} {v:.3f}" for k, v in list(r["trace"]["ms_per_env_step"].items())[:8])
-            print(f"trace K = {r['seeds']} [ms per env step]: {top}")
+    print(render(rows, peaks))
     print(f"saved {path}")
     return 0
+
+
+def render(rows: list[dict], peaks: dict | None) -> str:
+    """The parts timed alone (where measured) and the trace's shares by part (where traced), as Markdown."""
+    headers = ["part [ms per call]", *(f"K = {r['seeds']}" for r in rows)]
+    lines = []
+    if all("parts_ms" in r for r in rows):
+        names = list(rows[0]["parts_ms"])
+        table = [[name, *(f"{r['parts_ms'][name]:.3f}" for r in rows)] for name in names]
+        table += [
+            ["estimate per env step", *(f"{r['parts_estimate_ms_per_env_step']:.3f}" for r in rows)],
+            ["chunk per env step (device)", *(f"{r['chunk_ms_per_env_step']:.3f}" for r in rows)],
+            ["chunk per env step (with host)", *(f"{r['chunk_with_host_ms_per_env_step']:.3f}" for r in rows)],
+            ["update GFLOP per env step", *(f"{r['update_flops_per_env_step'] / 1e9:.2f}" for r in rows)],
+            [
+                "update floor [ms] (bound)",
+                *(
+                    f"{max(r['roofline']['update_flop_floor_ms'], r['roofline']['update_byte_floor_ms']):.3f} ({r['roofline']['update_bound']})"
+                    for r in rows
+                ),
+            ],
+            ["update measured / floor", *(f"{r['roofline']['update_measured_over_floor']:.1f}" for r in rows)],
+        ]
+        lines += ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+        lines += ["| " + " | ".join(line) + " |" for line in table]
+        lines.append(
+            f"peaks: matmul {peaks['matmul_default_tflops']:.1f} TFLOP/s (default precision), {peaks['matmul_highest_tflops']:.1f} (highest); memory {peaks['bandwidth_gb_s']:.0f} GB/s"
+        )
+    traced = [r for r in rows if "groups_share" in r.get("trace", {})]
+    if traced:
+        head = ["share of the chunk's traced op time", *(f"K = {r['seeds']}" for r in traced)]
+        lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for group in GROUPS:
+            cells = [f"{r['trace']['groups_share'][group]:.1%} ({r['trace']['groups_ms_per_env_step'][group]:.3f} ms)" for r in traced]
+            lines.append("| " + " | ".join([group, *cells]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    "ops' time per env step [ms]",
+                    *(f"{r['trace']['summed_ms'] / (r['trace']['chunks'] * r['chunk_steps']):.3f}" for r in traced),
+                ]
+            )
+            + " |"
+        )
+        lines.append("| " + " | ".join(["wall per env step [ms]", *(f"{r['trace']['wall_ms_per_env_step']:.3f}" for r in traced)]) + " |")
+        lines.append("| " + " | ".join(["device busy / wall", *(f"{r['trace']['busy_share_of_wall']:.1%}" for r in traced)]) + " |")
+        for r in traced:
+            t = r["trace"]
+            lines.append(f"trace K = {r['seeds']}: {t['events']} events read from the {t['read_from']}, {t['file']}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

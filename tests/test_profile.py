@@ -51,3 +51,55 @@ def test_roofline_takes_the_larger_floor():
     assert r["update_flop_floor_default_precision_ms"] == pytest.approx(2.5)
     assert r["update_bound"] == "flops" and r["update_measured_over_floor"] == pytest.approx(2.0)
     assert profile_train.tree_bytes({"a": jnp.zeros((3, 4)), "b": jnp.zeros(5, jnp.int8)}) == 3 * 4 * 4 + 5
+
+
+def test_trace_lines_are_the_ops_once():
+    """A device plane's ops come from its "XLA Ops" line where the trace has one (its streams hold the same
+    kernels, its "XLA Modules" line the program), else from its streams; a host plane's from the XLA threads."""
+    from types import SimpleNamespace as NS
+
+    def plane(name, *lines):
+        return NS(name=name, lines=[NS(name=n) for n in lines])
+
+    pick = lambda p: [line.name for line in profile_train._op_lines(p)]  # noqa: E731
+    assert pick(plane("/device:GPU:0", "XLA Modules", "XLA Ops", "Stream #13(Compute)", "Steps")) == ["XLA Ops"]
+    assert pick(plane("/device:GPU:0", "XLA Modules", "Stream #13(Compute)", "Stream #14(MemcpyD2H)", "Launch Stats")) == [
+        "Stream #13(Compute)",
+        "Stream #14(MemcpyD2H)",
+    ]
+    assert pick(plane("/host:CPU", "python", "tf_XLAPjRtCpuClient/123", "tf_XLAEigen/4")) == ["tf_XLAPjRtCpuClient/123", "tf_XLAEigen/4"]
+    assert profile_train._union_ms([(0, 2e6), (1e6, 3e6), (5e6, 6e6)]) == pytest.approx(4.0)
+
+
+def test_instructions_without_metadata_take_their_operands_scope():
+    text = """HloModule jit_chunk
+
+ENTRY %main.1 (p: f32[4,4]) -> f32[4,4] {
+  %p = f32[4,4]{1,0} parameter(0)
+  %a = f32[4,4]{1,0} tanh(%p), metadata={op_name="jit(chunk)/while/body/critic_grad/tanh"}
+  %b = f32[4,4]{1,0} dot(%a, %p), lhs_contracting_dims={0}, rhs_contracting_dims={0}, metadata={stack_frame_id=3}
+  %c = f32[4,4]{1,0} copy(%b)
+  ROOT %d = f32[4,4]{1,0} add(%c, %p), metadata={op_name="jit(chunk)/while/body/vmap(physics)/add"}
+}
+"""
+    scopes = profile_train.hlo_scopes(text)
+    assert scopes == {"a": "critic_grad", "b": "critic_grad", "c": "critic_grad", "d": "physics"}
+
+
+def test_a_real_chunk_is_traced_into_shares(tmp_path):
+    """benchmarks/profile_train.py --trace-only on a tiny kinematic program (8 envs, chunks of 3 env steps):
+    the JSON holds the trace's shares by part, which sum to one, with the update's parts and the task in them."""
+    import json
+
+    assert profile_train.main(["--num-envs", "8", "--seeds", "1", "--backend", "kinematic", "--chunk-steps", "3", "--chunks", "1",
+                               "--trace", str(tmp_path / "trace"), "--trace-only", "--out-dir", str(tmp_path)]) == 0  # fmt: skip
+    (path,) = tmp_path.glob("profile_train-*.json")
+    (row,) = json.loads(path.read_text())["rows"]
+    trace = row["trace"]
+    assert "parts_ms" not in row and trace["read_from"] == "host XLA threads" and trace["events"] > 0
+    assert set(trace["groups_share"]) == set(profile_train.GROUPS)
+    assert sum(trace["groups_share"].values()) == pytest.approx(1.0) and sum(trace["share"].values()) == pytest.approx(1.0)
+    for group in ("task", "critic", "actor", "sampling"):
+        assert trace["groups_share"][group] > 0.0, group
+    assert trace["groups_share"]["other"] < 0.25
+    assert 0.0 < trace["busy_share_of_wall"] <= 1.0 and trace["chunks"] == 2
