@@ -100,6 +100,21 @@ def compile_concurrently(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
         return {name: future.result() for name, future in futures.items()}
 
 
+def compile_in_background(jobs: dict[str, tuple[Any, tuple]]) -> dict[str, Any]:
+    """:func:`compile_concurrently` without waiting: ``{name: (jitted, args)} -> {name: Future of its Compiled}``.
+
+    Each program is lowered (traced) here, one after the other, and compiled on its own worker thread;
+    the caller goes on (building more, running a program already compiled) and takes each ``result()``
+    when it needs it. A program compiled from ``jax.eval_shape`` shapes is the one its first call would
+    compile, and on one device hits the same persistent-cache entry.
+    """
+    pool = ThreadPoolExecutor(max_workers=max(1, len(jobs)), thread_name_prefix="ddpg_jax-compile")
+    try:
+        return {name: pool.submit(fn.lower(*args).compile) for name, (fn, args) in jobs.items()}
+    finally:
+        pool.shutdown(wait=False)
+
+
 def quiet_mjx_import():
     """Import ``mujoco.mjx`` without its "Failed to import warp" lines on stdout (harmless)."""
 

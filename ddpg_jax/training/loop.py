@@ -151,6 +151,29 @@ class Chunk:
     """Its wall time, fetching the metrics included (with ``fetch``: the chunk's own time)."""
 
 
+def start_programs(trainer: Trainer) -> dict[str, Any]:
+    """The init and chunk programs of a new run on one device, compiling on worker threads from their input
+    shapes (:func:`ddpg_jax.core.utils.compile_in_background`): ``{"init": Future, "chunk": Future}``; on
+    several devices ``{}`` (each program compiles at its first call)."""
+    if trainer.mesh is not None:
+        return {}
+    keys = trainer.run_keys()
+    shapes = jax.eval_shape(trainer.init_program, keys)
+    return utils.compile_in_background({"init": (trainer.init_program, (keys,)), "chunk": (trainer.train_chunk, (shapes,))})
+
+
+class _Awaited:
+    """A program compiling in the background, called as the program itself: the first call waits for it."""
+
+    def __init__(self, future):
+        self._future, self._program = future, None
+
+    def __call__(self, *args):
+        if self._program is None:
+            self._program = self._future.result()
+        return self._program(*args)
+
+
 def run_chunks(trainer: Trainer, state, start: int = 0, stop: int | None = None, train_chunk=None, fetch: bool = True) -> Iterator[Chunk]:
     """The loop every training shares (:func:`train`, the benchmarks' sweeps and curves): ``train_chunk``
     (default ``trainer.train_chunk``, or its compiled form) from chunk ``start`` until ``stop``
@@ -231,6 +254,11 @@ def train(
     if latest_link and main:
         link_latest(out)
     evaluators = run_evaluators(trainer)
+    # A new run's init and chunk programs compile on worker threads first, so the evaluator built next and the
+    # initial state's run are off the way to the first chunk (the same programs as their first calls compile).
+    t_programs = time.perf_counter()
+    programs = start_programs(trainer) if not resuming else {}
+    phases["programs"] = time.perf_counter() - t_programs  # their tracing; the compiles go on meanwhile
     if main and jax.default_backend() != "cpu":  # on a CPU the compile would take cores from training
         evaluators.precompile(evaluation_backend(trainer), config.eval_episodes, config.eval_seed)
         if config.eval_every:
@@ -243,7 +271,7 @@ def train(
         meta = read_run_config(out)
         chunk = int(step)
     else:
-        state, chunk = trainer.init(), 0
+        state, chunk = (programs["init"].result()(trainer.run_keys()) if programs else trainer.init()), 0
         meta = {
             "run_id": uuid.uuid4().hex[:12],
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -272,7 +300,7 @@ def train(
     first_chunk_s = None
     bar = Progress(config, enabled=progress and main, start=chunk)
     with utils.StopFlag() as flag, bar:
-        for step in run_chunks(trainer, state, start=chunk):
+        for step in run_chunks(trainer, state, start=chunk, train_chunk=_Awaited(programs["chunk"]) if programs else None):
             state, metrics, dt, chunk = step.state, step.metrics, step.seconds, step.index
             if first_chunk_s is None:
                 first_chunk_s = dt
