@@ -255,7 +255,7 @@ def trace_by_scope(trace_dir: Path, scopes: dict[str, str], module_hint: str = "
 
     unlabelled: dict[str, float] = {}  # op -> ms, the largest reported (what no scope names)
 
-    def read(planes):
+    def read(planes, device: bool):
         unlabelled.clear()
         totals: dict[str, float] = {}
         spans, modules, events = [], 0.0, 0
@@ -267,8 +267,8 @@ def trace_by_scope(trace_dir: Path, scopes: dict[str, str], module_hint: str = "
                 for event in line.events:
                     stats = dict(event.stats)
                     op, module = str(stats.get("hlo_op", event.name)), str(stats.get("hlo_module", ""))
-                    if module_hint not in module or op.split(".")[0] in CONTAINERS:
-                        continue  # another program's, or a loop or branch that holds the ops counted inside it
+                    if (module or not device) and module_hint not in module or op.split(".")[0] in CONTAINERS:
+                        continue  # another program's (a device kernel without the annotation is the traced chunk's), or a loop or branch holding ops counted inside it
                     path = str(stats.get("tf_op", ""))
                     name = (_scope_of(path) if "/" in path else None) or scopes.get(op) or loose.get(op.replace(".", "_"), "unlabelled")
                     totals[name] = totals.get(name, 0.0) + event.duration_ns / 1e6
@@ -279,10 +279,10 @@ def trace_by_scope(trace_dir: Path, scopes: dict[str, str], module_hint: str = "
         return totals, spans, modules, events
 
     device = [plane for plane in data.planes if plane.name.startswith("/device:")]
-    totals, spans, modules, events = read(device)
+    totals, spans, modules, events = read(device, True)
     where = "device"
     if not events:  # a CPU program: its thunks run on the host's XLA threads
-        totals, spans, modules, events = read([plane for plane in data.planes if not plane.name.startswith("/device:")])
+        totals, spans, modules, events = read([plane for plane in data.planes if not plane.name.startswith("/device:")], False)
         where = "host XLA threads"
     summed = sum(totals.values())
     share = {k: v / summed for k, v in totals.items()} if summed else {}
