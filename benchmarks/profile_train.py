@@ -29,7 +29,9 @@ made without metadata takes its operands' scope): per scope and per part (:data:
 acting, buffer, sampling, critic, actor, targets, other) the ms per env step and the share of the ops' summed
 time, and how much of the traced calls' wall time the device was busy (the rest is the host, kernel launches
 and waits). On a GPU the ops are the device's ("XLA Ops", else its streams' kernels), on a CPU the XLA threads'
-thunks. ``--trace-only`` skips 2. and 3. (one compile per K instead of about ten). Saves
+thunks; a traced run turns XLA's GPU command buffers off (:data:`NO_COMMAND_BUFFERS`: with them a CUDA graph of
+many kernels is one traced event, ``command_buffer_<n>``, whose scopes cannot be read).
+``--trace-only`` skips 2. and 3. (one compile per K instead of about ten). Saves
 ``profile_train-<device>.json`` and prints Markdown tables.
 """
 
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import os
 import re
 import statistics
 import sys
@@ -511,6 +514,10 @@ def roofline(row: dict, peaks: dict) -> dict:
     }
 
 
+NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
+"""The XLA flag a traced profile runs under: no GPU command buffers, so every kernel is its own traced op."""
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--num-envs", type=int, default=1024)
@@ -537,6 +544,13 @@ def main(argv=None) -> int:
         overrides = config_fields({"backend": args.backend, **args.overrides})
     except ValueError as err:
         p.error(str(err))
+    if args.trace is not None:
+        # XLA's GPU command buffers (CUDA graphs) run many kernels as one traced event (`command_buffer_<n>`),
+        # which no scope can be read from: a traced profile turns them off, before JAX starts (the JSON's
+        # device record keeps the flags; the timing then is that of the program without them).
+        from ddpg_jax.core import utils
+
+        os.environ["XLA_FLAGS"] = utils.with_xla_flag(os.environ.get("XLA_FLAGS", ""), NO_COMMAND_BUFFERS)
 
     import jax
 

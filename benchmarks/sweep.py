@@ -33,6 +33,8 @@ from benchmarks._common import config_fields  # noqa: E402
 POINT_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
 """The evaluation figures (``ddpg_jax.evaluate.evaluation.summarize``) kept at every point of a run's curve."""
 SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "jitter")
+TASK_KEYS = ("track_success_rate", "track_rms_median", "pose_success_rate", "final_rot_err_median_deg")
+"""The track and pose tasks' figures, kept at every point and spread over seeds where the task has them."""
 """The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 
 
@@ -131,7 +133,7 @@ def run_program(
                     "transitions": transitions,
                     "train_s": train_s,
                     "wall_s": time.perf_counter() - t0,
-                    **{key: ev[key] for key in POINT_KEYS},
+                    **{key: ev[key] for key in POINT_KEYS + TASK_KEYS if key in ev},
                 }
             )
         success = [c[-1]["success_rate"] for c in curves]
@@ -217,7 +219,7 @@ def summarize_configs(records: list[dict], target: float = 0.95) -> list[dict]:
             "program_transitions_per_s": members[0][1]["transitions_per_s"],
             "program_runs": members[0][1]["num_runs"],
         }
-        for key in SPREAD_KEYS:
+        for key in SPREAD_KEYS + tuple(k for k in TASK_KEYS if all(k in p for p in points)):
             values = [float(p[key]) for p in points]
             row[key] = {"mean": float(np.mean(values)), "min": float(np.min(values)), "max": float(np.max(values)), "per_seed": values}
         reached = [next((p for p in run["curve"] if p["success_rate"] >= target), None) for run, _ in members]

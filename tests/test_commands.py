@@ -223,6 +223,15 @@ def test_evaluate_scores_in_percent_and_mm_and_names_the_physics(first_run, caps
     monkeypatch.undo()
     assert evaluate.main(evaluate.Args(run_dir=run, episodes=8, backend="kinematic", overwrite=True)) == 0
     assert json.loads((run / "eval_kinematic.json").read_text())["episodes"] == 8
+    # Pairs from another share of the joint ranges go to a file of their own, and the output says both ranges.
+    assert evaluate.main(evaluate.Args(run_dir=run, episodes=4, backend="kinematic", sample_fraction=0.5)) == 0
+    said = " ".join(capsys.readouterr().out.split())
+    assert "pairs drawn from the central 50% of each joint's range; it trained on each joint's whole range" in said
+    other = json.loads((run / "eval_kinematic_range0.5.json").read_text())
+    assert other["pairs_range"] == "the central 50% of each joint's range" and other["episodes"] == 4
+    assert json.loads((run / "eval_kinematic.json").read_text())["episodes"] == 8  # the run's own evaluation kept
+    assert evaluate.main(evaluate.Args(run_dir=run, episodes=4, sample_fraction=1.5)) == 2
+    assert capsys.readouterr().err.strip() == "error: --sample-fraction=1.5; allowed: a share of each joint's range in (0, 1]"
 
 
 # ---------------------------------------------------------------------------------------- unwritable folders
@@ -594,7 +603,7 @@ def test_banner_fits_80_columns_at_word_boundaries():
     text = script.describe(config)
     assert all(len(line) <= 80 for line in text.splitlines()) and len(text.splitlines()) >= 2
     assert " ".join(text.split()) == " ".join(text.replace("\n", " ").split())
-    assert "cpu preset" in text and "25% of each joint's range" in text
+    assert "cpu preset" in text and f"{config.env.sample_fraction:.0%} of each joint's range" in text
 
 
 def test_gitignore_covers_what_the_commands_write_by_default():

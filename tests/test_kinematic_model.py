@@ -96,12 +96,14 @@ def test_the_guides_gradient_is_that_of_the_kinematics(twin):
     # In float32, as training runs it, the same gradient.
     grad32 = jax.grad(lambda a: jnp.sum(model.guide(obs, a, nxt, weights)))(action)
     np.testing.assert_allclose(grad32, grad, atol=1e-3 * np.abs(grad).max())
-    # The guide of the log shape is log(d' + eps) (+ the orientation's for the pose task).
+    # The guide of the log shape is log(d' + eps); for the pose task of the pose error d' + 0.1 m x angle'.
     step = model.step(obs, action, nxt, weights)
-    expected = np.log(np.asarray(step["dist"]) + model.eps)
-    if model.orientation:
-        expected = expected + np.log(0.1 * np.asarray(step["rot_err"]) + model.eps)
+    error = np.asarray(step["dist"]) + (0.1 * np.asarray(step["rot_err"]) if model.orientation else 0.0)
+    expected = np.log(error + model.eps)
     np.testing.assert_allclose(model.guide(obs, action, nxt, weights), expected, rtol=1e-5)
+    # The kernel shape: minus the reward's kernel term (weight 1) of the same error.
+    kernel = -task.kernel_term(error, dataclasses.replace(model.config, w_kernel=1.0), np)
+    np.testing.assert_allclose(model.shape(model.guide_error(obs, action, nxt, weights), "kernel"), kernel, rtol=1e-5, atol=1e-12)
 
 
 def _train_batch(model, env, states, after, action):
@@ -119,9 +121,10 @@ def test_the_terms_at_weight_zero_change_no_update_bit_for_bit():
     env, model, states, action, after, weights, config = _twin("reach")
     batch = _train_batch(model, env, states, after, action)
     plain = Learner(LearnerConfig(), task.OBS_SIZE, task.ACTION_SIZE, hidden=(32, 32))
-    with_terms = Learner(LearnerConfig(kin_guide=1.0, kin_value=0.5), task.OBS_SIZE, task.ACTION_SIZE, hidden=(32, 32), model=model)
+    terms = LearnerConfig(kin_guide=1.0, kin_guide_kernel=1.0, kin_value=0.5)
+    with_terms = Learner(terms, task.OBS_SIZE, task.ACTION_SIZE, hidden=(32, 32), model=model)
     state = plain.init(jax.random.PRNGKey(5))
-    hp = {"kin_guide": jnp.float32(0.0), "kin_value": jnp.float32(0.0), "model": weights}
+    hp = {"kin_guide": jnp.float32(0.0), "kin_guide_kernel": jnp.float32(0.0), "kin_value": jnp.float32(0.0), "model": weights}
     a, _ = jax.jit(plain.update)(state, batch, jax.random.PRNGKey(6))
     b, _ = jax.jit(with_terms.update)(state, batch, jax.random.PRNGKey(6), hp=hp)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
@@ -130,6 +133,12 @@ def test_the_terms_at_weight_zero_change_no_update_bit_for_bit():
     on = {**hp, "kin_guide": jnp.float32(1.0), "kin_value": jnp.float32(0.5)}
     c, _ = jax.jit(with_terms.update)(state, batch, jax.random.PRNGKey(6), hp=on)
     assert not np.allclose(c.actor["Dense_0"]["kernel"], a.actor["Dense_0"]["kernel"])
+    # The kernel-shaped guide pulls within centimetres only: on goals 1 cm away it moves the actor.
+    pos, _ = task.obs_slice("tcp_pos_error")
+    near = {**batch, "obs": batch["obs"].at[:, pos].set(0.01 * jax.random.normal(jax.random.PRNGKey(7), (N, 3)))}
+    off, _ = jax.jit(with_terms.update)(state, near, jax.random.PRNGKey(6), hp=hp)
+    k, _ = jax.jit(with_terms.update)(state, near, jax.random.PRNGKey(6), hp={**hp, "kin_guide_kernel": jnp.float32(1.0)})
+    assert not np.allclose(k.actor["Dense_0"]["kernel"], off.actor["Dense_0"]["kernel"])
     np.testing.assert_array_equal(c.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"], a.critic["Vmap_QNetwork_0"]["Dense_0"]["kernel"])
     with pytest.raises(ValueError, match="need the kinematic model"):
         Learner(LearnerConfig(kin_guide=1.0), task.OBS_SIZE, task.ACTION_SIZE)
@@ -171,6 +180,8 @@ def test_bad_kinematic_settings_are_refused_by_name():
         LearnerConfig(kin_value=1.5).validate()
     with pytest.raises(ValueError, match=r"--kin-guide=-1\.0 is not allowed"):
         LearnerConfig(kin_guide=-1.0).validate()
+    with pytest.raises(ValueError, match=r"--kin-guide-kernel=nan is not allowed: a number >= 0"):
+        LearnerConfig(kin_guide_kernel=float("nan")).validate()
     with pytest.raises(ValueError, match=r"--kin-guide-shape='cubic' is not allowed: one of \['log', 'kernel'\]"):
         LearnerConfig(kin_guide_shape="cubic").validate()
     with pytest.raises(ValueError, match=r"--kin-eps=0\.0 is not allowed"):

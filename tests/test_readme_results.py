@@ -40,23 +40,26 @@ def figure(row: str, pattern: str) -> float:
     return float(found.group(1).replace(",", ""))
 
 
+CPU_ROW, CPU_RESULT = "the main job on a CPU", "main-job-seed0-eval.json"
+"""The README's CPU main-job row and the result file (in the folder it links) its figures are."""
+
+
 @pytest.mark.parametrize(
-    ("prefix", "result_file"),
-    [("the main job on a CPU", "x0-eval.json"), ("the main job (`train.py --num-envs 1024`", "eval-nvidia-h200.json")],
+    ("prefix", "result_file"), [(CPU_ROW, CPU_RESULT), ("the main job (`train.py --num-envs 1024`", "main-job-1-eval.json")]
 )
 def test_the_readme_states_the_main_jobs_recorded_figures(prefix, result_file):
     row = row_starting(prefix)
     recorded = json.loads((linked_folder(row) / result_file).read_text())
     assert figure(row, r"\*\*(\d+\.\d)%\*\*") == round(100 * recorded["success_rate"], 1)
     assert figure(row, r"median final error (\d+\.\d) mm") == round(1000 * recorded["final_err_median"], 1)
-    if "phases_s" in recorded:  # the CPU row also states the training loop's and the whole run's seconds
+    if prefix == CPU_ROW:  # the CPU row also states the training loop's and the whole run's seconds
         assert figure(row, r"(\d+\.\d) s training loop") == round(recorded["phases_s"]["train_loop"], 1)
         assert figure(row, r"(\d+\.\d) s the whole run") == round(recorded["phases_s"]["total_since_import"], 1)
 
 
 def test_the_cpu_row_meets_the_first_runs_targets():
-    """The CPU default's promise (issue "A first run that works"): >= 80% at 2 cm scored on C MuJoCo
-    in <= 5 minutes of training on the 2-core machine."""
-    recorded = json.loads((linked_folder(row_starting("the main job on a CPU")) / "x0-eval.json").read_text())
+    """The CPU default's promise (issue "A first run a person trusts"): >= 90% at 2 cm scored on C MuJoCo
+    on its range in <= 5 minutes of training on the 2-core machine."""
+    recorded = json.loads((linked_folder(row_starting(CPU_ROW)) / CPU_RESULT).read_text())
     assert recorded["backend"] == "cpu", "the CPU row must be scored on C MuJoCo"
-    assert recorded["success_rate"] >= 0.80 and recorded["phases_s"]["train_loop"] <= 300.0
+    assert recorded["success_rate"] >= 0.90 and recorded["phases_s"]["train_loop"] <= 300.0

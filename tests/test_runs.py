@@ -50,6 +50,7 @@ VARIED = dict(
     preactivation_penalty=0.5,
     smoothness_penalty=0.2,
     kin_guide=0.5,
+    kin_guide_kernel=2.0,
     kin_value=0.3,
     actor_lr=1e-4,
     critic_lr=5e-4,
@@ -143,6 +144,7 @@ def test_a_run_parameter_varied_along_the_run_axis_is_that_config_alone():
         "w_joint_range",
         "smoothness_penalty",
         "kin_guide",
+        "kin_guide_kernel",
         "kin_value",
     ]
     together = train_chunks(Trainer(a, runs=[a, b]))

@@ -528,9 +528,10 @@ def test_auto_values_follow_the_machine_and_the_env_count_and_given_values_stay(
         64,
         (256, 256),
         (128, 128),
-        0.25,
+        0.3125,
     )
-    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (128, 4.0, 1_000_000)
+    assert (cpu.batch_size, cpu.updates_per_step, cpu.total_steps) == (128, 4.0, 1_250_000)
+    assert (cpu.learner.kin_guide, cpu.learner.kin_value) == (10.0, 0.0)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert default_preset() == "default"
     gpu = TrainConfig(num_envs=1024).resolved()
@@ -559,17 +560,17 @@ def test_compile_concurrently_builds_each_program_from_its_shapes():
 
 def test_the_main_job_on_a_cpu_trains_what_the_readme_says():
     """``python scripts/train.py`` with no flags on a CPU-only machine: the cpu preset, which the
-    README's set-up section describes (the rigid-body twin on the central quarter of each joint's
-    range, the document's actor) and whose auto sizes fit a CPU."""
+    README's set-up section describes (the rigid-body twin with the kinematic guide on the central 5/16
+    of each joint's range, the document's actor) and whose auto sizes fit a CPU."""
     readme = " ".join((REPO / "README.md").read_text().split())
     assert "pip install . && python scripts/train.py " in readme
     assert (
-        "the `cpu` preset: the rigid-body twin (the arm's dynamics in JAX, whose policy runs unchanged on C MuJoCo) on the central quarter of each joint's range"
+        "the `cpu` preset: the rigid-body twin (the arm's dynamics in JAX, whose policy runs unchanged on C MuJoCo) with the kinematic guide, on the central 5/16 of each joint's range"
         in readme
     )
     script = load_script("train")
     assert script._preset_from_argv([]) == "cpu" and script._preset_from_argv(["--preset", "document"]) == "document"
     config = preset_config(script._preset_from_argv([])).resolved()
-    assert (config.backend, config.env.sample_fraction, config.hidden) == ("rigid", 0.25, (256, 256))
-    assert (config.batch_size, config.updates_per_step, config.total_steps) == (128, 4.0, 1_000_000)
+    assert (config.backend, config.env.sample_fraction, config.hidden) == ("rigid", 0.3125, (256, 256))
+    assert (config.batch_size, config.updates_per_step, config.total_steps) == (128, 4.0, 1_250_000)
     assert config.validate() is config

@@ -2,7 +2,8 @@
 
 The deterministic policy on N fixed start/goal pairs, drawn as in training (the joint range it was
 trained on), over the full horizon; prints success in % and errors in mm and saves the figures in
-SI units to RUN_DIR/eval_<backend>.json (an earlier one is kept unless --overwrite). It names the
+SI units to RUN_DIR/eval_<backend>.json (an earlier one is kept unless --overwrite;
+--sample-fraction 1 scores the whole range into eval_<backend>_range1.json). It names the
 physics it scored on: the run's own backend on a GPU, C MuJoCo on a CPU-only machine. Track runs
 are also scored at each --goal-speeds; pose runs add the orientation. More: docs/task.md#evaluation.
 """
@@ -40,6 +41,8 @@ class Args:
     """mjx, kinematic, rigid or cpu (default: the run's backend on a GPU, cpu otherwise)."""
     goal_speeds: tuple[float, ...] | None = None
     """Track runs: goal speeds [m/s] to score too (default: 0.05 0.1 0.2)."""
+    sample_fraction: float | None = None
+    """Draw the pairs from this share of each joint's range, 1 = all of it (default: the trained range)."""
     overwrite: bool = False
     """Replace an earlier eval_<backend>.json of the run."""
 
@@ -95,6 +98,9 @@ def main(args: Args) -> int:
     if args.backend not in (None, *BACKENDS):
         print(f"error: --backend={args.backend!r}; allowed: {', '.join(BACKENDS)}", file=sys.stderr)
         return 2
+    if args.sample_fraction is not None and not 0 < args.sample_fraction <= 1:
+        print(f"error: --sample-fraction={args.sample_fraction!r}; allowed: a share of each joint's range in (0, 1]", file=sys.stderr)
+        return 2
     if args.goal_speeds is not None and not (args.goal_speeds and all(v > 0 and v < float("inf") for v in args.goal_speeds)):
         print(f"error: --goal-speeds={list(args.goal_speeds)}; allowed: one or more positive speeds [m/s]", file=sys.stderr)
         return 2
@@ -109,8 +115,9 @@ def main(args: Args) -> int:
         print(f"error: --goal-speeds is for track runs; this run's task is {config.task!r}", file=sys.stderr)
         return 2
     backend = evaluation.backend_for(config.backend, args.backend)
+    name = output_name(backend, args.sample_fraction)
     for run_dir, *_ in loaded:  # the output: eval_<backend>.json in each run folder
-        out = Path(run_dir) / f"eval_{backend}.json"
+        out = Path(run_dir) / name
         problem = f"{out} is a folder" if out.is_dir() else folder_problem(run_dir)
         if problem:
             print(f"error: cannot save {out}: {problem}; make the run folder writable (or copy the run elsewhere)", file=sys.stderr)
@@ -119,6 +126,9 @@ def main(args: Args) -> int:
             print(f"error: {out} exists (an earlier evaluation); pass --overwrite to replace it", file=sys.stderr)
             return 2
     robot, env_cfg, policy = evaluation.parts_of(config)  # the run's arm, task and actor: no trainer
+    trained_cfg = env_cfg
+    if args.sample_fraction is not None:  # the pairs from another share of the joint ranges; the task as trained
+        env_cfg = dataclasses.replace(env_cfg, sample_fraction=args.sample_fraction)
     seed = config.eval_seed if args.seed is None else args.seed
     keys = evaluation.summary_keys(env_cfg)
     evals = []
@@ -133,7 +143,8 @@ def main(args: Args) -> int:
                 )
                 for speed in args.goal_speeds or evaluation.TRACK_GOAL_SPEEDS
             }
-        out = Path(run_dir) / f"eval_{backend}.json"
+        ev["pairs_range"] = range_text(env_cfg)
+        out = Path(run_dir) / name
         out.write_text(json.dumps(ev, indent=2))
         evals.append(ev)
         print(f"saved {out}")
@@ -149,7 +160,10 @@ def main(args: Args) -> int:
     trained = "" if backend == config.backend else f"; it trained on {evaluation.PHYSICS.get(config.backend, config.backend)}"
     print(fill(f"scored on {physics} (--backend {backend}{why}){trained}"))
     print(fill(f"{args.run_dir}: checkpoint {step}, {args.episodes} pairs, seed {seed}"))  # not a title the table would wrap
-    print(fill(f"pairs drawn from {range_text(env_cfg)}, as trained"))
+    if env_cfg.sample_fraction == trained_cfg.sample_fraction:
+        print(fill(f"pairs drawn from {range_text(env_cfg)}, as trained"))
+    else:
+        print(fill(f"pairs drawn from {range_text(env_cfg)}; it trained on {range_text(trained_cfg)}"))
     table = Table()
     table.add_column("metric")
     if len(loaded) == 1:
@@ -178,6 +192,12 @@ def main(args: Args) -> int:
                 speeds.add_row(speed, *(figure(k, r[k], env_cfg)[1] for k in evaluation.TRACK_SUMMARY_KEYS))
             Console().print(speeds)
     return 0
+
+
+def output_name(backend: str, sample_fraction: float | None) -> str:
+    """The evaluation's file in the run folder: ``eval_<backend>.json``, or with another range of pairs
+    ``eval_<backend>_range<fraction>.json`` (``eval_cpu_range1.json`` for the whole range)."""
+    return f"eval_{backend}.json" if sample_fraction is None else f"eval_{backend}_range{sample_fraction:g}.json"
 
 
 def fill(text: str) -> str:

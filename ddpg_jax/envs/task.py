@@ -572,7 +572,7 @@ def range_text(config: ReachConfig) -> str:
     """The range starts and goals are drawn from, in words: "the central 25% of each joint's range"."""
     if config.sample_fraction >= 1:
         return "each joint's whole range"
-    return f"the central {config.sample_fraction:.0%} of each joint's range"
+    return f"the central {100 * config.sample_fraction:.4g}% of each joint's range"
 
 
 def training_range(q_min, q_max, config: ReachConfig) -> dict[str, Any]:

@@ -31,7 +31,7 @@ AUTO_ENV_STEPS_GPU = 7_813
 """The auto length on a GPU in env steps (more envs bring more data to the same number of updates)."""
 AUTO_TOTAL_STEPS_CPU = 4_096
 """The auto length on a CPU-only machine in transitions: a smoke run of the whole pipeline."""
-AUTO_TOTAL_STEPS_CPU_PRESET = 1_000_000
+AUTO_TOTAL_STEPS_CPU_PRESET = 1_250_000
 """The auto length of ``--preset cpu`` in transitions."""
 AUTO_BATCH_GPU = 8192
 AUTO_BATCH_CPU = 256
@@ -319,8 +319,9 @@ class TrainConfig:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
         if not checks.is_int(self.hindsight_window) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
-        if (self.learner.kin_guide or self.learner.kin_value) and self.env_config().action_mode != "position":
-            field = "kin_guide" if self.learner.kin_guide else "kin_value"
+        kin_on = [f for f in ("kin_guide", "kin_guide_kernel", "kin_value") if getattr(self.learner, f)]
+        if kin_on and self.env_config().action_mode != "position":
+            field = kin_on[0]
             checks.fail(self.learner, field, "0 with --action-mode torque (the kinematic terms model the position servo's target)")
         if self.hindsight_fraction > 0:
             why = task.relabel_unsupported(self.env_config())
@@ -373,13 +374,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         hidden=(256, 256),
         critic_hidden=(128, 128),
         batch_size=128,
-        env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.25),
+        env=dataclasses.replace(TRAINING_TASK, sample_fraction=0.3125),
+        learner=dataclasses.replace(TRAINING_LEARNER, kin_guide=10.0),
     ),
 }
 """Each preset's overrides of the default one: ``document`` is the source document's table (its task
 and update as ``ReachConfig`` and ``LearnerConfig`` define them), ``cpu`` a run that learns on a
 laptop's cores in minutes (the rigid-body twin, whose policy runs unchanged on C MuJoCo, on the
-central quarter of each joint's range; the document's actor, a smaller critic)."""
+central 5/16 of each joint's range; the document's actor, a smaller critic; the kinematic guide)."""
 
 
 def default_preset() -> str:
@@ -417,6 +419,7 @@ LEARNER_PARAMS = (
     "preactivation_penalty",
     "smoothness_penalty",
     "kin_guide",
+    "kin_guide_kernel",
     "kin_value",
     "actor_lr",
     "critic_lr",
@@ -438,6 +441,7 @@ SWITCHES = {
     "preactivation_penalty": 0.0,
     "smoothness_penalty": 0.0,
     "kin_guide": 0.0,
+    "kin_guide_kernel": 0.0,
     "kin_value": 0.0,
     "policy_ema": 0.0,
     "pos_error_gain": 1.0,

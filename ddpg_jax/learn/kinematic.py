@@ -10,8 +10,8 @@ observation are all differentiable in the action. :class:`KinematicModel` gives 
 learner adds to the actor's loss (``LearnerConfig.kin_guide`` and ``kin_value``):
 
 * the **kinematic guide**: a precision-shaped penalty ``k(d')`` of the distance ``d'`` after the step
-  (``log(d' + eps)``, or the kernel term's shape), plus the same of the orientation error for tasks
-  that score the orientation;
+  (``log(d' + eps)``, or the kernel term's shape); for tasks that score the orientation, of the pose
+  error ``d' + L angle'`` (the orientation error as a length, :data:`ROTATION_LENGTH`);
 * the **one-step value**: ``r(s, a) + gamma Q(s', mu(s'))`` with ``s'`` and ``r`` predicted (SVG(1)).
 
 Nothing here is used outside training: the exported actor and the action rule are unchanged.
@@ -31,8 +31,10 @@ from ddpg_jax.model import kinematics, rotations
 from ddpg_jax.model.robot import Robot
 
 ROTATION_LENGTH = 0.1
-"""Lever arm [m] that turns an orientation error into a length for the guide: log(angle + eps / ROTATION_LENGTH)
-weighs a 1 mm floor of the position like a 0.01 rad floor of the orientation."""
+"""Lever arm [m] that turns an orientation error into a length for the guide's pose error d + L angle: 10 degrees
+weigh as 17 mm (the pose task's tolerances, 2 cm and 10 degrees, about alike). One shape of the summed error,
+not a sum of two shapes: a log barrier on the position alone would hold the TCP in place while the orientation
+is still wrong."""
 
 
 def _split(obs):
@@ -98,22 +100,24 @@ class KinematicModel:
         rot_err = jnp.sqrt(jnp.sum(rot_vec**2, axis=-1) + 1e-18)
         return {"q": q, "q1": q1, "tcp1": tcp1, "rot1": rot1, "goal_pos": goal_pos, "goal_rot": goal_rot, "dist": dist, "rot_err": rot_err}
 
-    def shape(self, dist):
+    def shape(self, dist, shape: str | None = None):
         """The guide's precision-shaped penalty of a distance [m]: log(d + eps), or minus the kernel
-        term's sum of kernels (the task's scales)."""
-        if self.guide_shape == "log":
+        term's sum of kernels (the task's scales); ``shape``: that one instead of the model's."""
+        if (shape or self.guide_shape) == "log":
             return jnp.log(dist + self.eps)
         return -task.kernel_term(dist, dataclasses.replace(self.config, w_kernel=1.0), jnp)
 
     # ---------------------------------------------------------------- the two forms
-    def guide(self, obs, action, next_obs1, weights=None):
-        """(B,) the kinematic guide's penalty of each action: the shape of the distance after the step,
-        plus that of the orientation error (as a length, :data:`ROTATION_LENGTH`) where the task has one."""
+    def guide_error(self, obs, action, next_obs1, weights=None):
+        """(B,) the error the guide shapes [m]: the distance after the step, or where the task has an
+        orientation the pose error, the distance plus the orientation error as a length
+        (:data:`ROTATION_LENGTH`)."""
         s = self.step(obs, action, next_obs1, weights)
-        penalty = self.shape(s["dist"])
-        if self.orientation:
-            penalty = penalty + self.shape(ROTATION_LENGTH * s["rot_err"])
-        return penalty
+        return s["dist"] + ROTATION_LENGTH * s["rot_err"] if self.orientation else s["dist"]
+
+    def guide(self, obs, action, next_obs1, weights=None):
+        """(B,) the kinematic guide's penalty of each action: the shape of :meth:`guide_error`."""
+        return self.shape(self.guide_error(obs, action, next_obs1, weights))
 
     def value_step(self, obs, action, next_obs1, weights=None, reward_scale=1.0):
         """(reward (B,), next observation (B, 24)) of the predicted step: the task's own reward terms

@@ -69,6 +69,8 @@ class LearnerConfig:
     """Share of the one-step kinematic value."""
     kin_guide_shape: str = "log"
     """Kinematic guide's shape: log or kernel."""
+    kin_guide_kernel: float = 0.0
+    """Actor-loss weight on a kernel-shaped kinematic guide."""
     kin_eps: float = 1e-3
     """Kinematic guide: log(d + eps), eps [m]."""
 
@@ -102,6 +104,8 @@ class LearnerConfig:
             bad("kin_guide", "a number >= 0 (0 = off)")
         if not 0.0 <= self.kin_value <= 1.0:
             bad("kin_value", "a number in [0, 1] (0 = off, 1 = the one-step value alone)")
+        if not (math.isfinite(self.kin_guide_kernel) and self.kin_guide_kernel >= 0):
+            bad("kin_guide_kernel", "a number >= 0 (0 = off)")
         if self.kin_guide_shape not in GUIDE_SHAPES:
             bad("kin_guide_shape", f"one of {list(GUIDE_SHAPES)}")
         if not (math.isfinite(self.kin_eps) and self.kin_eps > 0):
@@ -130,6 +134,7 @@ UPDATE_PARAMS = (
     "preactivation_penalty",
     "smoothness_penalty",
     "kin_guide",
+    "kin_guide_kernel",
     "kin_value",
     "input_scale",
 )
@@ -177,7 +182,9 @@ class Learner:
         self.config = config.validate()
         self.model = model if self.uses_model(config) else None
         if self.uses_model(config) and model is None:
-            raise ValueError("kin_guide / kin_value need the kinematic model of the arm (Learner(..., model=KinematicModel(robot, task)))")
+            raise ValueError(
+                "kin_guide / kin_guide_kernel / kin_value need the kinematic model of the arm (Learner(..., model=KinematicModel(robot, task)))"
+            )
         self.obs_size, self.action_size = obs_size, action_size
         self.input_scale = None if input_scale is None else tuple(float(x) for x in input_scale)
         # Both networks see obs * input_scale (applied here, so a vmapped run may carry its own scale in ``hp``).
@@ -196,8 +203,8 @@ class Learner:
 
     @staticmethod
     def uses_model(config: LearnerConfig) -> bool:
-        """Whether the actor's loss has a kinematic term (``kin_guide`` or ``kin_value`` on)."""
-        return bool(config.kin_guide) or bool(config.kin_value)
+        """Whether the actor's loss has a kinematic term (``kin_guide``, ``kin_guide_kernel`` or ``kin_value`` on)."""
+        return bool(config.kin_guide) or bool(config.kin_guide_kernel) or bool(config.kin_value)
 
     def init(self, key) -> LearnerState:
         k_actor, k_critic = jax.random.split(key)
@@ -284,7 +291,8 @@ class Learner:
         (:mod:`ddpg_jax.learn.kinematic`): with ``kin_value`` = w the critic's value is mixed with
         the one-step value, -(1 - w) Q(s, mu(s)) - w (r(s, mu(s)) + gamma Q(s', mu(s'))), s' and r
         predicted through the kinematics; with ``kin_guide`` the guide's penalty of mu(s) is added
-        at that weight. ``hp["model"]``: the run's task weights and reward scale for the model."""
+        at that weight (``kin_guide_kernel``: the same with the kernel's shape, which pulls within a few
+        centimetres only). ``hp["model"]``: the run's task weights and reward scale for the model."""
         action, pre = self.actor.apply({"params": actor_params}, self._scaled(obs, hp), with_preactivation=True)
         q = self.q_values(critic_params, obs, action, hp)[0]
         model_hp = (hp or {}).get("model", {})
@@ -302,9 +310,13 @@ class Learner:
         if self.config.smoothness_penalty:
             following = self.policy(actor_params, next_obs1, hp)
             loss = loss + self._hp(hp, "smoothness_penalty") * jnp.mean(jnp.sum((action - following) ** 2, axis=-1))
-        if self.config.kin_guide:
+        if self.config.kin_guide or self.config.kin_guide_kernel:
             with jax.named_scope("kin_guide"):
-                loss = loss + self._hp(hp, "kin_guide") * jnp.mean(self.model.guide(obs, action, next_obs1, weights))
+                error = self.model.guide_error(obs, action, next_obs1, weights)
+                if self.config.kin_guide:
+                    loss = loss + self._hp(hp, "kin_guide") * jnp.mean(self.model.shape(error))
+                if self.config.kin_guide_kernel:
+                    loss = loss + self._hp(hp, "kin_guide_kernel") * jnp.mean(self.model.shape(error, "kernel"))
         return loss
 
     # ------------------------------------------------------------------ update
