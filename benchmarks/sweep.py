@@ -33,9 +33,9 @@ from benchmarks._common import config_fields  # noqa: E402
 POINT_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "final_err", "jitter", "reached_rate", "left_rate")
 """The evaluation figures (``ddpg_jax.evaluate.evaluation.summarize``) kept at every point of a run's curve."""
 SPREAD_KEYS = ("success_rate", "success_1cm_rate", "final_err_median", "final_err_p90", "jitter")
+"""The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 TASK_KEYS = ("track_success_rate", "track_rms_median", "pose_success_rate", "final_rot_err_median_deg")
 """The track and pose tasks' figures, kept at every point and spread over seeds where the task has them."""
-"""The figures whose mean / min / max over seeds the sweep's summary gives per config."""
 
 
 def expand(entries: list[dict], seeds: int, base: dict) -> list[tuple[str, object]]:

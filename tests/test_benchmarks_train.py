@@ -93,3 +93,21 @@ def test_every_committed_sweep_builds_a_valid_config(request):
         assert isinstance(entries, list) and entries, path.name
         for entry in entries:
             sweep_config({k: v for k, v in entry.items() if k != "label"}).validate()
+
+
+def test_the_sweep_summary_spreads_the_tasks_own_figures_where_every_seed_has_them():
+    from benchmarks.sweep import SPREAD_KEYS, summarize_configs
+
+    def run(label, seed, **task_figures):
+        point = {"transitions": 100, "train_s": 1.0, "wall_s": 2.0, **{key: 0.5 + seed / 10 for key in SPREAD_KEYS}, **task_figures}
+        return {"label": label, "seed": seed, "curve": [point]}
+
+    record = {
+        "robot": "ur5e",
+        "transitions_per_s": 10.0,
+        "num_runs": 4,
+        "runs": [run("pose", 0, pose_success_rate=0.8), run("pose", 1, pose_success_rate=0.9), run("reach", 0), run("reach", 1)],
+    }
+    pose, reach = summarize_configs([record])
+    assert pose["pose_success_rate"] == {"mean": pytest.approx(0.85), "min": 0.8, "max": 0.9, "per_seed": [0.8, 0.9]}
+    assert "pose_success_rate" not in reach and reach["success_rate"]["per_seed"] == [0.5, 0.6]
