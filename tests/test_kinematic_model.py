@@ -144,17 +144,12 @@ def test_the_terms_at_weight_zero_change_no_update_bit_for_bit():
         Learner(LearnerConfig(kin_guide=1.0), task.OBS_SIZE, task.ACTION_SIZE)
 
 
-def test_the_guide_alone_steers_the_actor_onto_the_goal():
-    """A known answer: with the critic's value flat, minimising the guide is reaching the goal in one
-    ideal servo step, which the goals within one step's reach allow (the IK step's distance: ~0)."""
-    env, model, states, _, after, weights, config = _twin("reach")
-    # States whose goal lies within reach of one step: goals moved near the TCP.
-    pos, _ = task.obs_slice("tcp_pos_error")
-    obs = states.obs.at[:, pos].set(0.01 * jax.random.normal(jax.random.PRNGKey(7), (N, 3)))
+def fit_to_the_guide(model, obs, weights, steps=1500):
+    """(learner, initial and fitted actor parameters) of an actor fitted to the kinematic guide alone on
+    ``obs``, the critic held flat (Q = 0 everywhere); ``weights``: the model's task weights."""
     learner = Learner(LearnerConfig(kin_guide=1.0, actor_lr=1e-3), task.OBS_SIZE, task.ACTION_SIZE, hidden=(64, 64), model=model)
     ls = learner.init(jax.random.PRNGKey(8))
     flat = jax.tree.map(jnp.zeros_like, ls.critic)  # Q = 0 everywhere: only the guide remains
-    weights = {k: v for k, v in weights.items() if k != "reward_scale"}
     hp = {"kin_guide": jnp.float32(1.0), "model": weights}
     tx = optax.adam(1e-3)
 
@@ -166,10 +161,21 @@ def test_the_guide_alone_steers_the_actor_onto_the_goal():
             u, o = tx.update(g, o, p)
             return (optax.apply_updates(p, u), o), None
 
-        return jax.lax.scan(body, (params, opt), None, length=1500)[0]
+        return jax.lax.scan(body, (params, opt), None, length=steps)[0]
 
-    before = model.step(obs, learner.policy(ls.actor, obs), obs, weights)["dist"]
-    params, _ = fit(ls.actor, tx.init(ls.actor))
+    return learner, ls.actor, fit(ls.actor, tx.init(ls.actor))[0]
+
+
+def test_the_guide_alone_steers_the_actor_onto_the_goal():
+    """A known answer: with the critic's value flat, minimising the guide is reaching the goal in one
+    ideal servo step, which the goals within one step's reach allow (the IK step's distance: ~0)."""
+    env, model, states, _, after, weights, config = _twin("reach")
+    # States whose goal lies within reach of one step: goals moved near the TCP.
+    pos, _ = task.obs_slice("tcp_pos_error")
+    obs = states.obs.at[:, pos].set(0.01 * jax.random.normal(jax.random.PRNGKey(7), (N, 3)))
+    weights = {k: v for k, v in weights.items() if k != "reward_scale"}
+    learner, initial, params = fit_to_the_guide(model, obs, weights)
+    before = model.step(obs, learner.policy(initial, obs), obs, weights)["dist"]
     dist = model.step(obs, learner.policy(params, obs), obs, weights)["dist"]
     assert float(jnp.median(before)) > 5e-3
     assert float(jnp.median(dist)) < 1e-3, float(jnp.median(dist))

@@ -24,7 +24,7 @@ from ddpg_jax.core import checks
 from ddpg_jax.envs import BACKENDS, TASKS, task
 from ddpg_jax.envs.task import ReachConfig, eval_env_config  # noqa: F401  (eval_env_config: its old home; task owns it)
 from ddpg_jax.learn import buffer, parallel
-from ddpg_jax.learn.learner import LearnerConfig
+from ddpg_jax.learn.learner import KIN_TERMS, LearnerConfig
 
 NOISE_TYPES = ("gaussian", "ou")
 AUTO_ENV_STEPS_GPU = 7_813
@@ -319,7 +319,7 @@ class TrainConfig:
             bad("turn_augmentation", "a probability in [0, 1] (0 = off)")
         if not checks.is_int(self.hindsight_window) or self.hindsight_window <= 0:
             bad("hindsight_window", "a positive integer")
-        kin_on = [f for f in ("kin_guide", "kin_guide_kernel", "kin_value") if getattr(self.learner, f)]
+        kin_on = [f for f in KIN_TERMS if getattr(self.learner, f)]
         if kin_on and self.env_config().action_mode != "position":
             field = kin_on[0]
             checks.fail(self.learner, field, "0 with --action-mode torque (the kinematic terms model the position servo's target)")

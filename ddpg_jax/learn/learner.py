@@ -28,6 +28,8 @@ from ddpg_jax.learn.networks import Actor, Critic, fold_input_scale
 ALGOS = ("ddpg", "td3")
 GUIDE_SHAPES = ("log", "kernel")
 """The kinematic guide's penalty shapes (:class:`ddpg_jax.learn.kinematic.KinematicModel`)."""
+KIN_TERMS = ("kin_guide", "kin_guide_kernel", "kin_value")
+"""The weights of the actor-loss terms through the arm's kinematics (any on: the learner needs the model)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +206,7 @@ class Learner:
     @staticmethod
     def uses_model(config: LearnerConfig) -> bool:
         """Whether the actor's loss has a kinematic term (``kin_guide``, ``kin_guide_kernel`` or ``kin_value`` on)."""
-        return bool(config.kin_guide) or bool(config.kin_guide_kernel) or bool(config.kin_value)
+        return any(getattr(config, term) for term in KIN_TERMS)
 
     def init(self, key) -> LearnerState:
         k_actor, k_critic = jax.random.split(key)

@@ -14,14 +14,12 @@ from pathlib import Path
 def main() -> None:
     repo = Path(__file__).resolve().parents[3]
     sys.path[:0] = [str(repo / "tests"), str(repo)]
-    import jax  # noqa: PLC0415 (after the path: the test module's twin)
+    import jax  # noqa: PLC0415 (after the path: the test module's twin and fit)
     import jax.numpy as jnp  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
-    import optax  # noqa: PLC0415
     import test_kinematic_model as twins  # noqa: PLC0415
 
     from ddpg_jax.envs import task  # noqa: PLC0415
-    from ddpg_jax.learn.learner import Learner, LearnerConfig  # noqa: PLC0415
 
     _, model, states, _, _, weights, _ = twins._twin("pose")
     n = twins.N
@@ -31,27 +29,11 @@ def main() -> None:
     axis = jax.random.normal(k_axis, (n, 3))
     axis = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
     w = {k: v for k, v in weights.items() if k != "reward_scale"}
-    hp = {"kin_guide": jnp.float32(1.0), "model": w}
     for angle in (0.05, 0.2, 0.6):
         obs = states.obs.at[:, pos].set(0.01 * jax.random.normal(k_pos, (n, 3)))
         obs = obs.at[:, rot].set(angle * axis * rot_scale)
-        learner = Learner(LearnerConfig(kin_guide=1.0, actor_lr=1e-3), task.OBS_SIZE, task.ACTION_SIZE, hidden=(64, 64), model=model)
-        ls = learner.init(jax.random.PRNGKey(8))
-        flat = jax.tree.map(jnp.zeros_like, ls.critic)  # Q = 0 everywhere: only the guide remains
-        tx = optax.adam(1e-3)
-
-        @jax.jit
-        def fit(params, opt, obs=obs, learner=learner, flat=flat, tx=tx):
-            def body(carry, _):
-                p, o = carry
-                g = jax.grad(learner.actor_loss)(p, flat, obs, obs, hp)
-                u, o = tx.update(g, o, p)
-                return (optax.apply_updates(p, u), o), None
-
-            return jax.lax.scan(body, (params, opt), None, length=1500)[0]
-
+        learner, _, params = twins.fit_to_the_guide(model, obs, w)
         before = model.step(obs, jnp.zeros((n, 6)), obs, w)
-        params, _ = fit(ls.actor, tx.init(ls.actor))
         after = model.step(obs, learner.policy(params, obs), obs, w)
         print(
             f"angle {angle} rad: zero action {1e3 * np.median(before['dist']):.1f} mm, "
